@@ -1,0 +1,106 @@
+//! The `ablation-planner` command line: `serve` (default), `simulate`, `plan`, `scenario`,
+//! `reproduce`, `bench`. A thin shell over the library: read JSON, call, write JSON.
+
+use std::io::Read;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use ablation_planner::job;
+use ablation_planner::model::problem::from_json_str;
+use ablation_planner::model::ValidationError;
+use ablation_planner::scenario;
+
+#[derive(Parser)]
+#[command(name = "ablation-planner", version, about = "Planning service for robotic laser surgery")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Forward model: reads {"problem" | "scenario", "cuts"} on stdin, writes points and metrics.
+    Simulate,
+    /// Prints a canonical scenario's problem JSON.
+    Scenario {
+        /// square-well, sawtooth, two-cut or tumor-3d
+        name: Option<String>,
+        /// List the scenarios instead.
+        #[arg(long)]
+        list: bool,
+    },
+}
+
+/// Exit status 2: the input was refused (message on stderr).
+const EXIT_BAD_INPUT: u8 = 2;
+
+fn read_stdin() -> Result<String, String> {
+    let mut s = String::new();
+    std::io::stdin().read_to_string(&mut s).map_err(|e| format!("reading stdin: {e}"))?;
+    Ok(s)
+}
+
+fn bad_input(e: &ValidationError) -> ExitCode {
+    eprintln!("invalid input: {e}");
+    ExitCode::from(EXIT_BAD_INPUT)
+}
+
+fn print_json(v: &impl serde::Serialize) -> ExitCode {
+    match serde_json::to_string(v) {
+        Ok(s) => {
+            println!("{s}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        None => {
+            eprintln!("the HTTP service is not built yet; see `ablation-planner --help`");
+            ExitCode::FAILURE
+        }
+        Some(Command::Simulate) => {
+            let text = match read_stdin() {
+                Ok(t) => t,
+                Err(e) => {
+                    eprintln!("{e}");
+                    return ExitCode::FAILURE;
+                }
+            };
+            let req: job::SimulateRequest = match from_json_str(&text) {
+                Ok(r) => r,
+                Err(e) => return bad_input(&e),
+            };
+            match job::simulate(&req) {
+                Ok(r) => print_json(&r),
+                Err(e) => bad_input(&e),
+            }
+        }
+        Some(Command::Scenario { name, list }) => {
+            if list || name.is_none() {
+                for s in &scenario::SCENARIOS {
+                    println!("{:<12} {}-D {:>6} points  {}", s.name, s.dims, s.points, s.description);
+                }
+                return ExitCode::SUCCESS;
+            }
+            let name = name.unwrap_or_default();
+            match scenario::problem(&name) {
+                Some(p) => print_json(&p),
+                None => bad_input(&ValidationError::one(
+                    "name",
+                    format!(
+                        "unknown scenario {name:?}; known: {}",
+                        scenario::names().collect::<Vec<_>>().join(", ")
+                    ),
+                )),
+            }
+        }
+    }
+}

@@ -1,0 +1,471 @@
+//! The problem format shared by the CLI and the HTTP API, and its validation.
+//!
+//! `ProblemSpec` is the JSON shape users send; `Problem` is the validated, resolved form the
+//! physics and planners work on. Validation never panics and names every bad field.
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::beam::{self, Laser, Tissue};
+use super::grid::{Field, Grid};
+use super::surface::Surface;
+
+/// Largest problem accepted: the planners hold a few copies of the state per thread.
+pub const MAX_POINTS: usize = 1_000_000;
+/// A point this far below the constraint counts as violating it (SPEC.md section 4).
+pub const VIOLATION_TOL: f64 = 1e-9;
+
+/// One bad field: `field` is a JSON path such as `laser.w` or `objective[3][7]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FieldError {
+    pub field: String,
+    pub message: String,
+}
+
+/// Every problem found in an input, not just the first.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}", .errors.iter().map(|e| format!("{}: {}", e.field, e.message)).collect::<Vec<_>>().join("; "))]
+pub struct ValidationError {
+    pub errors: Vec<FieldError>,
+}
+
+impl ValidationError {
+    pub fn one(field: impl Into<String>, message: impl Into<String>) -> Self {
+        ValidationError { errors: vec![FieldError { field: field.into(), message: message.into() }] }
+    }
+    /// The same errors with `prefix.` put before each field name.
+    pub fn prefixed(mut self, prefix: &str) -> Self {
+        for e in &mut self.errors {
+            e.field = if e.field.is_empty() || e.field == "." {
+                prefix.to_string()
+            } else if e.field.starts_with('[') {
+                format!("{prefix}{}", e.field)
+            } else {
+                format!("{prefix}.{}", e.field)
+            };
+        }
+        self
+    }
+}
+
+/// Deserialises `value` into `T`, naming the offending field on failure.
+pub fn from_value<T: DeserializeOwned>(value: Value) -> Result<T, ValidationError> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." { String::new() } else { path };
+        ValidationError::one(field, e.into_inner().to_string())
+    })
+}
+
+/// Parses JSON text into `T`, naming the offending field on failure.
+pub fn from_json_str<T: DeserializeOwned>(text: &str) -> Result<T, ValidationError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let v: T = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." { String::new() } else { path };
+        ValidationError::one(field, e.into_inner().to_string())
+    })?;
+    de.end().map_err(|e| ValidationError::one("", e.to_string()))?;
+    Ok(v)
+}
+
+/// The grid as sent: `y` absent means a 2-D problem.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridSpec {
+    pub x: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y: Option<Vec<f64>>,
+}
+
+/// Power levels: a count (evenly from phi/dt to max_power) or an explicit list in W.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PowerLevels {
+    Count(usize),
+    List(Vec<f64>),
+}
+
+/// Laser fields as sent; each missing one takes the SPEC.md default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LaserSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub w: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dt: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_power: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub order: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub power_levels: Option<PowerLevels>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_angle: Option<f64>,
+}
+
+/// The problem as users send it. Height arrays are 1-D in 2-D and rows `z[iy][ix]` in 3-D;
+/// they are kept as JSON values here so that validation can name the exact bad element.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProblemSpec {
+    pub grid: GridSpec,
+    /// Defaults to a flat surface at z = 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial: Option<Value>,
+    pub objective: Value,
+    /// The floor never to cut below (nerve, vessel). Absent means no floor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub constraint: Option<Value>,
+    pub tissue: Tissue,
+    #[serde(default)]
+    pub laser: LaserSpec,
+}
+
+/// A validated problem: every array matches the grid, every number is finite and in range.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub grid: Grid,
+    /// Initial heights, row-major.
+    pub initial: Vec<f64>,
+    pub objective: Field,
+    pub constraint: Option<Field>,
+    pub tissue: Tissue,
+    pub laser: Laser,
+    /// Cell size (length in 2-D, area in 3-D) of each point, for volumes.
+    pub cells: Vec<f64>,
+}
+
+impl Problem {
+    pub fn is_3d(&self) -> bool {
+        self.grid.is_3d()
+    }
+    pub fn len(&self) -> usize {
+        self.grid.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.grid.is_empty()
+    }
+    pub fn initial_surface(&self) -> Surface {
+        Surface::from_grid(&self.grid, &self.initial)
+    }
+    /// Objective height z_d at (x, y).
+    #[inline]
+    pub fn zd(&self, x: f64, y: f64) -> f64 {
+        self.objective.at(x, y)
+    }
+    /// Constraint height z_c at (x, y); -infinity where the problem has no floor.
+    #[inline]
+    pub fn zc(&self, x: f64, y: f64) -> f64 {
+        self.constraint.as_ref().map_or(f64::NEG_INFINITY, |c| c.at(x, y))
+    }
+    /// Whether a point at (x, y, z) has cut into the constraint.
+    #[inline]
+    pub fn violates(&self, x: f64, y: f64, z: f64) -> bool {
+        match &self.constraint {
+            None => false,
+            Some(c) => z < c.at(x, y) - VIOLATION_TOL,
+        }
+    }
+
+    /// The same problem with another tissue (a plant whose parameters differ).
+    pub fn with_tissue(&self, tissue: Tissue) -> Problem {
+        Problem { tissue, ..self.clone() }
+    }
+}
+
+impl ProblemSpec {
+    /// Validates and resolves defaults. Collects every error it can find.
+    pub fn validate(&self) -> Result<Problem, ValidationError> {
+        let mut errs = Vec::new();
+        let mut push = |f: &str, m: String| errs.push(FieldError { field: f.into(), message: m });
+
+        check_axis(&self.grid.x, "grid.x", &mut push);
+        if let Some(y) = &self.grid.y {
+            check_axis(y, "grid.y", &mut push);
+        }
+        let nx = self.grid.x.len();
+        let ny = self.grid.y.as_ref().map_or(1, |y| y.len());
+        if nx.saturating_mul(ny) > MAX_POINTS {
+            push(
+                "grid",
+                format!("{nx} x {ny} = {} points, more than the {MAX_POINTS} allowed", nx * ny),
+            );
+        }
+
+        let t = &self.tissue;
+        positive(t.beta, "tissue.beta", &mut push);
+        if !t.phi.is_finite() || t.phi < 0.0 {
+            push("tissue.phi", format!("must be a finite number >= 0, got {}", t.phi));
+        }
+        let l = &self.laser;
+        let w = l.w.unwrap_or(beam::DEFAULT_W);
+        let dt = l.dt.unwrap_or(beam::DEFAULT_DT);
+        let max_power = l.max_power.unwrap_or(beam::DEFAULT_MAX_POWER);
+        let order = l.order.unwrap_or(1.0);
+        let max_angle = l.max_angle.unwrap_or(beam::DEFAULT_MAX_ANGLE);
+        positive(w, "laser.w", &mut push);
+        positive(dt, "laser.dt", &mut push);
+        positive(max_power, "laser.max_power", &mut push);
+        if !order.is_finite() || order < 1.0 {
+            push("laser.order", format!("must be a finite number >= 1, got {order}"));
+        }
+        if !max_angle.is_finite() || !(0.0..=1.4).contains(&max_angle) {
+            push("laser.max_angle", format!("must lie in [0, 1.4] rad, got {max_angle}"));
+        }
+        let levels = match &l.power_levels {
+            None => Some(beam::DEFAULT_POWER_LEVELS),
+            Some(PowerLevels::Count(c)) => {
+                if *c < 1 || *c > 10_000 {
+                    push("laser.power_levels", format!("count must be 1..=10000, got {c}"));
+                }
+                Some(*c)
+            }
+            Some(PowerLevels::List(v)) => {
+                if v.is_empty() || v.len() > 10_000 {
+                    push("laser.power_levels", "list must hold 1..=10000 powers".into());
+                }
+                for (i, p) in v.iter().enumerate() {
+                    if !p.is_finite() || *p <= 0.0 || *p > max_power {
+                        push(
+                            &format!("laser.power_levels[{i}]"),
+                            format!("must be > 0 and <= max_power ({max_power}), got {p}"),
+                        );
+                    }
+                }
+                None
+            }
+        };
+
+        // Height arrays: only checked against the grid when the grid itself is sound.
+        let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
+        let mut objective = Vec::new();
+        let mut initial = Vec::new();
+        let mut constraint = None;
+        if grid_ok {
+            let is3 = self.grid.y.is_some();
+            objective = heights(&self.objective, "objective", nx, ny, is3, &mut errs);
+            initial = match &self.initial {
+                None => vec![0.0; nx * ny],
+                Some(v) => heights(v, "initial", nx, ny, is3, &mut errs),
+            };
+            constraint =
+                self.constraint.as_ref().map(|v| heights(v, "constraint", nx, ny, is3, &mut errs));
+            if let Some(c) = &constraint {
+                if c.len() == nx * ny && initial.len() == nx * ny {
+                    let mut bad = 0usize;
+                    let mut first = None;
+                    for k in 0..nx * ny {
+                        if c[k] > initial[k] + VIOLATION_TOL {
+                            bad += 1;
+                            first.get_or_insert(k);
+                        }
+                    }
+                    if let Some(k) = first {
+                        let at = index_name("constraint", k, nx, is3);
+                        errs.push(FieldError {
+                            field: at,
+                            message: format!(
+                                "constraint {} lies above the initial surface {} ({bad} grid point(s) do): the start would already violate it",
+                                c[k], initial[k]
+                            ),
+                        });
+                    }
+                }
+            }
+        }
+        if !errs.is_empty() {
+            return Err(ValidationError { errors: errs });
+        }
+
+        let grid = Grid { x: self.grid.x.clone(), y: self.grid.y.clone() };
+        let power_levels = match (&l.power_levels, levels) {
+            (Some(PowerLevels::List(v)), _) => {
+                let mut v = v.clone();
+                v.sort_by(f64::total_cmp);
+                v.dedup();
+                v
+            }
+            (_, Some(c)) => Laser::default_levels(t.phi, dt, max_power, c),
+            (_, None) => unreachable!("levels are either a list or a count"),
+        };
+        let cells = grid.cell_sizes();
+        Ok(Problem {
+            objective: Field::new(&grid, objective),
+            constraint: constraint.map(|c| Field::new(&grid, c)),
+            initial,
+            tissue: *t,
+            laser: Laser { w, dt, max_power, order, power_levels, max_angle },
+            cells,
+            grid,
+        })
+    }
+}
+
+fn positive(v: f64, field: &str, push: &mut impl FnMut(&str, String)) {
+    if !v.is_finite() || v <= 0.0 {
+        push(field, format!("must be a finite number > 0, got {v}"));
+    }
+}
+
+fn check_axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
+    if a.len() < 2 {
+        push(field, format!("needs at least 2 points, got {}", a.len()));
+        return;
+    }
+    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+        push(&format!("{field}[{i}]"), format!("must be finite, got {}", a[i]));
+        return;
+    }
+    if let Some(i) = (1..a.len()).find(|&i| a[i] <= a[i - 1]) {
+        push(
+            &format!("{field}[{i}]"),
+            format!("axis must be strictly increasing: {} follows {}", a[i], a[i - 1]),
+        );
+    }
+}
+
+fn index_name(name: &str, k: usize, nx: usize, is3: bool) -> String {
+    if is3 {
+        format!("{name}[{}][{}]", k / nx, k % nx)
+    } else {
+        format!("{name}[{k}]")
+    }
+}
+
+/// Reads a height array of the grid's shape into row-major order, recording each problem.
+fn heights(
+    v: &Value,
+    name: &str,
+    nx: usize,
+    ny: usize,
+    is3: bool,
+    errs: &mut Vec<FieldError>,
+) -> Vec<f64> {
+    let mut out = Vec::with_capacity(nx * ny);
+    let mut err = |f: String, m: String| errs.push(FieldError { field: f, message: m });
+    let Some(rows) = v.as_array() else {
+        err(name.into(), format!("must be an array of {}", if is3 { "rows" } else { "numbers" }));
+        return out;
+    };
+    let number = |x: &Value, f: String, err: &mut dyn FnMut(String, String)| -> f64 {
+        match x.as_f64() {
+            Some(z) if z.is_finite() => z,
+            Some(z) => {
+                err(f, format!("must be finite, got {z}"));
+                f64::NAN
+            }
+            None => {
+                err(f, format!("must be a number, got {x}"));
+                f64::NAN
+            }
+        }
+    };
+    if !is3 {
+        if rows.len() != nx {
+            err(name.into(), format!("has {} values but grid.x has {nx}", rows.len()));
+            return out;
+        }
+        for (i, x) in rows.iter().enumerate() {
+            out.push(number(x, format!("{name}[{i}]"), &mut err));
+        }
+    } else {
+        if rows.len() != ny {
+            err(name.into(), format!("has {} rows but grid.y has {ny}", rows.len()));
+            return out;
+        }
+        for (iy, row) in rows.iter().enumerate() {
+            let Some(row) = row.as_array() else {
+                err(format!("{name}[{iy}]"), "must be an array (one row of z[iy][ix])".into());
+                continue;
+            };
+            if row.len() != nx {
+                err(format!("{name}[{iy}]"), format!("has {} values but grid.x has {nx}", row.len()));
+                continue;
+            }
+            for (ix, x) in row.iter().enumerate() {
+                out.push(number(x, format!("{name}[{iy}][{ix}]"), &mut err));
+            }
+        }
+    }
+    if errs.iter().any(|e| e.field.starts_with(name)) {
+        out.clear();
+    }
+    out
+}
+
+/// Height rows of a problem for JSON output: 1-D in 2-D, `z[iy][ix]` in 3-D.
+pub fn heights_value(grid: &Grid, z: &[f64]) -> Value {
+    if grid.is_3d() {
+        Value::Array(z.chunks(grid.nx()).map(|r| serde_json::json!(r)).collect())
+    } else {
+        serde_json::json!(z)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn base() -> Value {
+        json!({"grid": {"x": [0.0, 1.0, 2.0]}, "objective": [0.0, -1.0, 0.0],
+               "constraint": [-0.5, -2.0, -0.5], "tissue": {"beta": 3.0, "phi": 2.0}})
+    }
+
+    fn errors(v: Value) -> Vec<FieldError> {
+        let spec: ProblemSpec = match from_value(v) {
+            Ok(s) => s,
+            Err(e) => return e.errors,
+        };
+        spec.validate().err().map(|e| e.errors).unwrap_or_default()
+    }
+
+    #[test]
+    fn a_good_problem_takes_the_defaults() {
+        let p = from_value::<ProblemSpec>(base()).unwrap().validate().unwrap();
+        assert_eq!(p.laser.w, beam::DEFAULT_W);
+        assert_eq!(p.laser.power_levels.len(), 100);
+        assert_eq!(p.initial, vec![0.0; 3]);
+    }
+
+    #[test]
+    fn each_rule_names_its_field() {
+        let cases: Vec<(Box<dyn Fn(&mut Value)>, &str)> = vec![
+            (Box::new(|v| v["objective"] = json!([0.0, 1.0])), "objective"),
+            (Box::new(|v| v["grid"]["x"] = json!([0.0, 0.0, 1.0])), "grid.x[1]"),
+            (Box::new(|v| v["grid"]["x"] = json!([0.0])), "grid.x"),
+            (Box::new(|v| v["tissue"]["beta"] = json!(0.0)), "tissue.beta"),
+            (Box::new(|v| v["tissue"]["phi"] = json!(-1.0)), "tissue.phi"),
+            (Box::new(|v| v["laser"] = json!({"w": -1.0})), "laser.w"),
+            (Box::new(|v| v["laser"] = json!({"dt": 0.0})), "laser.dt"),
+            (Box::new(|v| v["laser"] = json!({"max_power": 0.0})), "laser.max_power"),
+            (Box::new(|v| v["laser"] = json!({"order": 0.5})), "laser.order"),
+            (Box::new(|v| v["constraint"] = json!([0.5, -2.0, -0.5])), "constraint[0]"),
+            (Box::new(|v| v["objective"] = json!([0.0, "a", 0.0])), "objective[1]"),
+            (Box::new(|v| v["tissue"] = json!({"beta": 1.0})), "tissue"),
+        ];
+        for (edit, field) in cases {
+            let mut v = base();
+            edit(&mut v);
+            let e = errors(v);
+            assert!(e.iter().any(|e| e.field == field), "expected {field}, got {e:?}");
+        }
+    }
+
+    #[test]
+    fn a_floor_above_the_objective_is_allowed() {
+        let mut v = base();
+        v["constraint"] = json!([-0.5, 0.0, -0.5]);
+        assert!(errors(v).is_empty());
+    }
+
+    #[test]
+    fn too_many_points_is_refused_before_reading_heights() {
+        let x: Vec<f64> = (0..1001).map(|i| i as f64).collect();
+        let v = json!({"grid": {"x": x, "y": x}, "objective": [], "tissue": {"beta": 1.0, "phi": 1.0}});
+        let e = errors(v);
+        assert!(e.iter().any(|e| e.field == "grid" && e.message.contains("1000000")), "{e:?}");
+    }
+}
