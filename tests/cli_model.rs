@@ -1,0 +1,143 @@
+//! The model CLI as a user calls it: `scenario`, `simulate`, and every validation rule
+//! answered with exit status 2 and a message naming the field.
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+
+use serde_json::{json, Value};
+
+fn run(args: &[&str], stdin: &str) -> (i32, String, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ablation-planner"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn problem() -> Value {
+    json!({"grid": {"x": [-2.0, -1.0, 0.0, 1.0, 2.0]}, "objective": [0.0, -1.0, -1.5, -1.0, 0.0],
+           "constraint": [-0.2, -1.5, -2.0, -1.5, -0.2], "tissue": {"beta": 2.995, "phi": 1.939}})
+}
+
+#[test]
+fn simulate_writes_points_and_every_metric() {
+    let req = json!({"problem": problem(), "cuts": [{"x": 0.0, "theta_x": 0.0, "power": 9.0}]});
+    let (code, out, err) = run(&["simulate"], &req.to_string());
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["points"].as_array().unwrap().len(), 5);
+    assert!(v["points"][2][2].as_f64().unwrap() < -1.0, "the centre is cut");
+    assert_eq!(v["points"][0][1], 0.0, "2-D points have y = 0");
+    for k in ["mse", "rmse", "max_abs_error", "cost", "violating_points", "violation_fraction",
+              "original_volume", "remaining_volume", "overcut_volume", "remaining_pct",
+              "overcut_pct", "within_1mm", "within_2mm", "chamfer"] {
+        assert!(v["metrics"][k].is_number(), "metric {k} missing: {}", v["metrics"]);
+    }
+    assert!(v["metrics"]["histogram"]["edges"].is_array());
+    assert!(v["metrics"]["histogram"]["counts"].is_array());
+}
+
+#[test]
+fn simulate_takes_a_scenario_by_name_in_3d() {
+    let req = json!({"scenario": "tumor-3d",
+                     "cuts": [{"x": -2.0, "y": 1.0, "theta_x": 0.1, "theta_y": -0.2, "power": 11.0}]});
+    let (code, out, err) = run(&["simulate"], &req.to_string());
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["points"].as_array().unwrap().len(), 10_000);
+    assert!((v["metrics"]["original_volume"].as_f64().unwrap() - 1848.3).abs() < 0.05);
+}
+
+#[test]
+fn scenario_prints_a_problem_and_lists() {
+    let (code, out, _) = run(&["scenario", "square-well"], "");
+    assert_eq!(code, 0);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["grid"]["x"].as_array().unwrap().len(), 100);
+    let (code, out, _) = run(&["scenario", "--list"], "");
+    assert_eq!(code, 0);
+    for n in ["square-well", "sawtooth", "two-cut", "tumor-3d"] {
+        assert!(out.contains(n));
+    }
+    let (code, _, err) = run(&["scenario", "nope"], "");
+    assert_eq!(code, 2);
+    assert!(err.contains("unknown scenario"));
+}
+
+/// Each rule of issue #2: (edit to a good problem, field the message must name).
+#[test]
+fn every_validation_rule_exits_2_naming_the_field() {
+    type Edit = Box<dyn Fn(&mut Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        ("objective length", Box::new(|p| p["objective"] = json!([0.0, 1.0])), "problem.objective"),
+        ("initial length", Box::new(|p| p["initial"] = json!([0.0])), "problem.initial"),
+        ("constraint length", Box::new(|p| p["constraint"] = json!(vec![-1.0; 7])), "problem.constraint"),
+        ("3-D rows", Box::new(|p| { p["grid"]["y"] = json!([0.0, 1.0]); }), "problem.objective"),
+        ("grid not increasing", Box::new(|p| p["grid"]["x"] = json!([-2.0, -1.0, -1.0, 1.0, 2.0])), "problem.grid.x[2]"),
+        ("grid decreasing y", Box::new(|p| { p["grid"]["y"] = json!([1.0, 0.0]); }), "problem.grid.y[1]"),
+        ("grid too small", Box::new(|p| { p["grid"]["x"] = json!([0.0]); p["objective"] = json!([0.0]); }), "problem.grid.x"),
+        ("not a number", Box::new(|p| p["objective"][1] = json!("deep")), "problem.objective[1]"),
+        ("infinite", Box::new(|p| p["objective"][1] = json!(null)), "problem.objective[1]"),
+        ("beta 0", Box::new(|p| p["tissue"]["beta"] = json!(0.0)), "problem.tissue.beta"),
+        ("beta < 0", Box::new(|p| p["tissue"]["beta"] = json!(-3.0)), "problem.tissue.beta"),
+        ("phi < 0", Box::new(|p| p["tissue"]["phi"] = json!(-0.1)), "problem.tissue.phi"),
+        ("w 0", Box::new(|p| p["laser"] = json!({"w": 0.0})), "problem.laser.w"),
+        ("dt < 0", Box::new(|p| p["laser"] = json!({"dt": -1.0})), "problem.laser.dt"),
+        ("max_power 0", Box::new(|p| p["laser"] = json!({"max_power": 0.0})), "problem.laser.max_power"),
+        ("order < 1", Box::new(|p| p["laser"] = json!({"order": 0.9})), "problem.laser.order"),
+        ("constraint above initial", Box::new(|p| p["constraint"][0] = json!(0.1)), "problem.constraint[0]"),
+        ("unknown field", Box::new(|p| p["objectve"] = json!([0.0])), "problem"),
+        ("tissue missing", Box::new(|p| { p.as_object_mut().unwrap().remove("tissue"); }), "problem"),
+    ];
+    for (what, edit, field) in cases {
+        let mut p = problem();
+        edit(&mut p);
+        let req = json!({"problem": p, "cuts": []});
+        let (code, out, err) = run(&["simulate"], &req.to_string());
+        assert_eq!(code, 2, "{what}: exit {code}, stdout {out}, stderr {err}");
+        assert!(err.contains(field), "{what}: stderr does not name {field}: {err}");
+        assert!(!err.contains("panicked"), "{what}: {err}");
+    }
+}
+
+#[test]
+fn non_finite_json_numbers_and_malformed_input_are_refused() {
+    let text = problem().to_string().replace("-1.5,", "-1e999,");
+    let (code, _, err) = run(&["simulate"], &format!("{{\"problem\": {text}, \"cuts\": []}}"));
+    assert_eq!(code, 2, "{err}");
+    // serde_json keeps keys sorted, so the first -1.5 replaced is constraint[1].
+    assert!(err.contains("problem.constraint[1]") && err.contains("out of range"), "{err}");
+    let (code, _, err) = run(&["simulate"], "{\"problem\": ");
+    assert_eq!(code, 2, "{err}");
+    let (code, _, err) = run(&["simulate"], &json!({"problem": problem(),
+        "cuts": [{"x": 0.0, "power": -1.0}]}).to_string());
+    assert_eq!(code, 2);
+    assert!(err.contains("cuts[0].power"), "{err}");
+}
+
+#[test]
+fn more_than_a_million_points_is_refused() {
+    let x: Vec<f64> = (0..1001).map(|i| i as f64).collect();
+    let req = json!({"problem": {"grid": {"x": x, "y": x}, "objective": [],
+                     "tissue": {"beta": 1.0, "phi": 1.0}}, "cuts": []});
+    let (code, _, err) = run(&["simulate"], &req.to_string());
+    assert_eq!(code, 2);
+    assert!(err.contains("problem.grid") && err.contains("1000000"), "{err}");
+}
+
+#[test]
+fn a_floor_above_the_objective_is_accepted() {
+    let mut p = problem();
+    p["constraint"][2] = json!(-0.5); // above the objective (-1.5), below the start (0)
+    let (code, _, err) = run(&["simulate"], &json!({"problem": p, "cuts": []}).to_string());
+    assert_eq!(code, 0, "{err}");
+}
