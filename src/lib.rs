@@ -11,3 +11,5 @@ pub mod metrics;
 pub mod model;
 pub mod scenario;
 pub mod job;
+pub mod control;
+pub mod planner;

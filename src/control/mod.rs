@@ -1,0 +1,257 @@
+//! Receding-horizon control (SPEC.md 5.3): plan jobs in feed-forward or feedback mode, the
+//! plant simulator, and the step-by-step decision a feedback session makes.
+
+pub mod plant;
+pub mod session;
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::{self, Metrics};
+use crate::model::problem::{ProblemSpec, ValidationError};
+use crate::model::{Cut, Problem, Surface};
+use crate::planner::{PlannerSpec, Progress, Steering};
+
+pub use plant::{Plant, PlantSpec};
+
+/// Default seed when a job names none: plans are reproducible even then.
+pub const DEFAULT_SEED: u64 = 1;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// Plan the whole sequence on the nominal model, then execute it without correction.
+    #[default]
+    Feedforward,
+    /// Execute only the first cut of each plan, observe, re-plan.
+    Feedback,
+}
+
+/// `control` of a job. Without `plant`, the plant is the nominal model itself.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlSpec {
+    #[serde(default)]
+    pub mode: Mode,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant: Option<PlantSpec>,
+}
+
+/// The job of `ablation-planner plan` and `POST /v1/jobs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanJob {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<ProblemSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<String>,
+    #[serde(default)]
+    pub planner: PlannerSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control: Option<ControlSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+/// A job whose every field has been checked and resolved.
+#[derive(Debug, Clone)]
+pub struct ValidJob {
+    pub problem: Problem,
+    pub planner: PlannerSpec,
+    pub mode: Mode,
+    /// The plant cuts are executed on; None = the nominal model, noise-free.
+    pub plant: Option<Plant>,
+    pub seed: u64,
+}
+
+impl PlanJob {
+    pub fn validate(&self) -> Result<ValidJob, ValidationError> {
+        let problem = crate::job::resolve(&self.problem, &self.scenario)?;
+        let mut errors = Vec::new();
+        if let Err(e) = self.planner.validate(&problem) {
+            errors.extend(e.errors);
+        }
+        let control = self.control.clone().unwrap_or_default();
+        let seed = self.seed.unwrap_or(DEFAULT_SEED);
+        let plant = match &control.plant {
+            None => None,
+            Some(p) => match p.resolve(&problem, seed) {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    errors.extend(e.prefixed("control.plant").errors);
+                    None
+                }
+            },
+        };
+        if !errors.is_empty() {
+            return Err(ValidationError { errors });
+        }
+        Ok(ValidJob { problem, planner: self.planner.clone(), mode: control.mode, plant, seed })
+    }
+}
+
+/// How and why a plan stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// A round improved C* by less than eps_c of the initial C*.
+    Converged,
+    /// The plan reached max_cuts.
+    MaxCuts,
+    /// The plan reached max_rounds.
+    MaxRounds,
+    /// The cancel flag was set; the result is the best plan found so far.
+    Cancelled,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    pub nodes_expanded: u64,
+    pub rounds: usize,
+    pub runtime_s: f64,
+    pub stop_reason: StopReason,
+}
+
+/// The result of a plan: cuts in execution order, the final surface (the plant's, when a
+/// plant or feedback is used), its metrics, and what the work took.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanResult {
+    pub cuts: Vec<Cut>,
+    pub points: Vec<[f64; 3]>,
+    pub metrics: Metrics,
+    pub stats: Stats,
+}
+
+/// Runs a job to the end (or to cancellation) and reports progress on the way.
+pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
+    let t0 = Instant::now();
+    let p = &job.problem;
+    let h = job.planner.horizon();
+    let start = p.initial_surface();
+    let c0 = metrics::cost(p, &start, h.lambda);
+    let mut progress = Progress { round: 0, nodes_expanded: 0, best_cost: c0, cuts: 0 };
+    let mut cuts: Vec<Cut> = Vec::new();
+    let stop;
+    let final_surface = match job.mode {
+        Mode::Feedforward => {
+            // Plan on the nominal model from the predicted state, round after round.
+            let mut state = start.clone();
+            let mut cost = c0;
+            loop {
+                if steer.cancelled() {
+                    stop = StopReason::Cancelled;
+                    break;
+                }
+                if progress.round >= h.max_rounds {
+                    stop = StopReason::MaxRounds;
+                    break;
+                }
+                progress.round += 1;
+                let r = job.planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
+                progress.nodes_expanded += r.work;
+                let improvement = cost - r.cost;
+                if !r.cuts.is_empty() && r.cost <= cost {
+                    let room = h.max_cuts - cuts.len();
+                    if r.cuts.len() > room {
+                        // Keep the first `room` cuts and re-simulate the state they reach.
+                        cuts.extend_from_slice(&r.cuts[..room]);
+                        state.apply_all(&r.cuts[..room], &p.tissue, &p.laser);
+                        cost = metrics::cost(p, &state, h.lambda);
+                    } else {
+                        cuts.extend_from_slice(&r.cuts);
+                        state = r.state;
+                        cost = r.cost;
+                    }
+                }
+                progress.best_cost = cost;
+                progress.cuts = cuts.len();
+                (steer.progress)(&progress);
+                if steer.cancelled() {
+                    stop = StopReason::Cancelled;
+                    break;
+                }
+                if cuts.len() >= h.max_cuts {
+                    stop = StopReason::MaxCuts;
+                    break;
+                }
+                if improvement < h.eps_c * c0 {
+                    stop = StopReason::Converged;
+                    break;
+                }
+            }
+            match &job.plant {
+                None => state,
+                Some(plant) => {
+                    let mut s = start.clone();
+                    for c in &cuts {
+                        s = plant.execute(p, &s, c);
+                    }
+                    s
+                }
+            }
+        }
+        Mode::Feedback => {
+            // Execute the first cut of each plan on the plant, observe, re-plan.
+            let nominal = Plant::nominal(p, job.seed);
+            let plant = job.plant.as_ref().unwrap_or(&nominal);
+            let mut truth = start.clone();
+            let mut observed = start.clone();
+            loop {
+                if steer.cancelled() {
+                    stop = StopReason::Cancelled;
+                    break;
+                }
+                if cuts.len() >= h.max_cuts {
+                    stop = StopReason::MaxCuts;
+                    break;
+                }
+                if progress.round >= h.max_rounds {
+                    stop = StopReason::MaxRounds;
+                    break;
+                }
+                let d = session::decide(job, &observed, c0, cuts.len(), steer, progress);
+                progress.round += 1;
+                progress.nodes_expanded += d.work;
+                match d.next {
+                    session::Next::Done(reason) => {
+                        stop = reason;
+                        break;
+                    }
+                    session::Next::Cut(c) => {
+                        truth = plant.execute(p, &truth, &c);
+                        observed = plant.observe(&truth, cuts.len());
+                        cuts.push(c);
+                    }
+                }
+                progress.cuts = cuts.len();
+                progress.best_cost = metrics::cost(p, &observed, h.lambda);
+                (steer.progress)(&progress);
+            }
+            truth
+        }
+    };
+    let m = metrics::evaluate(p, &start, &final_surface, h.lambda);
+    PlanResult {
+        cuts,
+        points: final_surface.to_triples(),
+        metrics: m,
+        stats: Stats {
+            nodes_expanded: progress.nodes_expanded,
+            rounds: progress.round,
+            runtime_s: t0.elapsed().as_secs_f64(),
+            stop_reason: stop,
+        },
+    }
+}
+
+/// Convenience for tests and the CLI: validate and run without cancellation.
+pub fn plan(job: &PlanJob) -> Result<PlanResult, ValidationError> {
+    let v = job.validate()?;
+    Ok(crate::planner::unsteered(|s| run_plan(&v, s)))
+}
+
+/// A surface from measured heights on the problem's grid (row-major).
+pub fn surface_from_heights(problem: &Problem, z: &[f64]) -> Surface {
+    Surface::from_grid(&problem.grid, z)
+}
