@@ -13,3 +13,4 @@ pub mod scenario;
 pub mod job;
 pub mod control;
 pub mod planner;
+pub mod service;

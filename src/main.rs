@@ -20,8 +20,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the HTTP service (the default when no subcommand is given).
+    Serve(ablation_planner::service::ServeArgs),
     /// Forward model: reads {"problem" | "scenario", "cuts"} on stdin, writes points and metrics.
     Simulate,
+    /// Plans a job read on stdin ({"problem" | "scenario", "planner", "control"?, "seed"?}) and
+    /// writes {"cuts", "points", "metrics", "stats"}.
+    Plan,
     /// Prints a canonical scenario's problem JSON.
     Scenario {
         /// square-well, sawtooth, two-cut or tumor-3d
@@ -63,9 +68,15 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         None => {
-            eprintln!("the HTTP service is not built yet; see `ablation-planner --help`");
-            ExitCode::FAILURE
+            // `ablation-planner` alone is `ablation-planner serve` with its defaults/env.
+            let args = match Cli::try_parse_from(["ablation-planner", "serve"]) {
+                Ok(Cli { command: Some(Command::Serve(a)) }) => a,
+                Ok(_) => unreachable!("parsed serve"),
+                Err(e) => e.exit(),
+            };
+            ablation_planner::service::run(args)
         }
+        Some(Command::Serve(args)) => ablation_planner::service::run(args),
         Some(Command::Simulate) => {
             let text = match read_stdin() {
                 Ok(t) => t,
@@ -79,6 +90,23 @@ fn main() -> ExitCode {
                 Err(e) => return bad_input(&e),
             };
             match job::simulate(&req) {
+                Ok(r) => print_json(&r),
+                Err(e) => bad_input(&e),
+            }
+        }
+        Some(Command::Plan) => {
+            let text = match read_stdin() {
+                Ok(t) => t,
+                Err(e) => {
+                    eprintln!("{e}");
+                    return ExitCode::FAILURE;
+                }
+            };
+            let job: ablation_planner::control::PlanJob = match from_json_str(&text) {
+                Ok(j) => j,
+                Err(e) => return bad_input(&e),
+            };
+            match ablation_planner::control::plan(&job) {
                 Ok(r) => print_json(&r),
                 Err(e) => bad_input(&e),
             }
