@@ -87,7 +87,13 @@ impl PlanJob {
         if !errors.is_empty() {
             return Err(ValidationError { errors });
         }
-        Ok(ValidJob { problem, planner: self.planner.clone(), mode: control.mode, plant, seed })
+        Ok(ValidJob {
+            problem,
+            planner: self.planner.clone(),
+            mode: control.mode,
+            plant,
+            seed,
+        })
     }
 }
 
@@ -130,7 +136,12 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let h = job.planner.horizon();
     let start = p.initial_surface();
     let c0 = metrics::cost(p, &start, h.lambda);
-    let mut progress = Progress { round: 0, nodes_expanded: 0, best_cost: c0, cuts: 0 };
+    let mut progress = Progress {
+        round: 0,
+        nodes_expanded: 0,
+        best_cost: c0,
+        cuts: 0,
+    };
     let mut cuts: Vec<Cut> = Vec::new();
     let stop;
     let final_surface = match job.mode {
@@ -148,7 +159,9 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
                     break;
                 }
                 progress.round += 1;
-                let r = job.planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
+                let r =
+                    job.planner
+                        .plan_round(p, &state, job.seed, progress.round, steer, progress);
                 progress.nodes_expanded += r.work;
                 let improvement = cost - r.cost;
                 if !r.cuts.is_empty() && r.cost <= cost {
@@ -166,6 +179,15 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
                 }
                 progress.best_cost = cost;
                 progress.cuts = cuts.len();
+                if std::env::var_os("ABLATION_DEBUG").is_some() {
+                    eprintln!(
+                        "round {} cuts {} (+{}) cost {cost} improvement {improvement} work {}",
+                        progress.round,
+                        cuts.len(),
+                        r.cuts.len(),
+                        r.work
+                    );
+                }
                 (steer.progress)(&progress);
                 if steer.cancelled() {
                     stop = StopReason::Cancelled;

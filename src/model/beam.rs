@@ -21,7 +21,10 @@ pub struct Tissue {
 
 impl Default for Tissue {
     fn default() -> Self {
-        Tissue { beta: DEFAULT_BETA, phi: DEFAULT_PHI }
+        Tissue {
+            beta: DEFAULT_BETA,
+            phi: DEFAULT_PHI,
+        }
     }
 }
 
@@ -71,7 +74,13 @@ pub struct Cut {
 
 impl Cut {
     pub fn vertical(x: f64, y: f64, power: f64) -> Self {
-        Cut { x, y, theta_x: 0.0, theta_y: 0.0, power }
+        Cut {
+            x,
+            y,
+            theta_x: 0.0,
+            theta_y: 0.0,
+            power,
+        }
     }
 
     /// Unit beam direction e = (tan theta_x, tan theta_y, -1) / |.|; theta = 0 fires down.
@@ -137,14 +146,22 @@ impl CutKernel {
     /// The displaced point (paper eq. 1): p + depth(d) e.
     #[inline]
     pub fn displace(&self, p: &Point3<f64>) -> Point3<f64> {
+        self.displaced(p).unwrap_or(*p)
+    }
+
+    /// The displaced point, or None when the cut leaves `p` where it is. The planners use
+    /// this very function, so their predictions equal the simulator's bit for bit.
+    #[inline]
+    pub fn displaced(&self, p: &Point3<f64>) -> Option<Point3<f64>> {
         if self.radius <= 0.0 {
-            return *p;
+            return None;
         }
         let d = self.distance(p);
         if d >= self.radius {
-            return *p;
+            return None;
         }
-        p + self.depth_at_distance(d) * self.dir
+        let depth = self.depth_at_distance(d);
+        (depth > 0.0).then(|| p + depth * self.dir)
     }
 }
 

@@ -91,7 +91,7 @@ pub struct Horizon {
 }
 
 pub const DEFAULT_EPS_C: f64 = 1e-3;
-pub const DEFAULT_MAX_CUTS: usize = 2000;
+pub const DEFAULT_MAX_CUTS: usize = 10_000;
 pub const DEFAULT_MAX_ROUNDS: usize = 500;
 
 impl PlannerSpec {
