@@ -1,9 +1,148 @@
-//! Service configuration: flags with environment fallbacks.
+//! Service configuration: flags with environment fallbacks, resolved into a [`Config`].
 
-/// `ablation-planner serve` flags.
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// Address to listen on.
+    /// Address to listen on (port 0 picks a free port; the bound address is printed).
     #[arg(long, env = "ABLATION_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
+    /// Directory of the embedded store (SQLite, `ablation.db`); created when missing.
+    #[arg(long, env = "ABLATION_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// Planner worker threads (default: the number of cores). 0 accepts and queues jobs
+    /// without running them.
+    #[arg(long, env = "ABLATION_WORKERS")]
+    pub workers: Option<usize>,
+    /// Most jobs waiting in the queue; one more is answered 429.
+    #[arg(long, env = "ABLATION_QUEUE_CAPACITY", default_value_t = 1024)]
+    pub queue_capacity: usize,
+    /// Largest request body: bytes, or with a unit (KiB, MiB, GiB, KB, MB, GB).
+    #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
+    pub body_limit: usize,
+    /// Require `Authorization: Bearer KEY` on every route except /healthz, /readyz,
+    /// /openapi.yaml and the static page.
+    #[arg(long, env = "ABLATION_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Origins allowed by CORS (comma-separated, or `*`); none by default (same origin).
+    #[arg(long, env = "ABLATION_CORS_ORIGIN", value_delimiter = ',')]
+    pub cors_origin: Vec<String>,
+    /// Timeout of the synchronous routes (simulate, scenarios, job and session reads), s.
+    #[arg(long, env = "ABLATION_REQUEST_TIMEOUT", default_value_t = 30.0)]
+    pub request_timeout: f64,
+    /// Timeout of a feedback-session step (the planner runs inside the request), s.
+    #[arg(long, env = "ABLATION_STEP_TIMEOUT", default_value_t = 300.0)]
+    pub step_timeout: f64,
+    /// Directory served at `/` (the embedded page is served when it is missing).
+    #[arg(long, env = "ABLATION_STATIC_DIR", default_value = "static")]
+    pub static_dir: PathBuf,
+}
+
+/// The resolved configuration of a running service.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub data_dir: PathBuf,
+    pub workers: usize,
+    pub queue_capacity: usize,
+    pub body_limit: usize,
+    pub api_key: Option<String>,
+    pub cors_origins: Vec<String>,
+    pub request_timeout: Duration,
+    pub step_timeout: Duration,
+    pub static_dir: PathBuf,
+    /// How often a running job's progress is written to the store.
+    pub progress_flush: Duration,
+}
+
+/// The number of cores, the default worker count.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+impl Config {
+    /// Defaults for a data directory (what `serve` uses without flags).
+    pub fn new(data_dir: impl Into<PathBuf>) -> Config {
+        Config {
+            data_dir: data_dir.into(),
+            workers: cores(),
+            queue_capacity: 1024,
+            body_limit: 16 << 20,
+            api_key: None,
+            cors_origins: Vec::new(),
+            request_timeout: Duration::from_secs(30),
+            step_timeout: Duration::from_secs(300),
+            static_dir: PathBuf::from("static"),
+            progress_flush: Duration::from_secs(1),
+        }
+    }
+}
+
+impl TryFrom<&ServeArgs> for Config {
+    type Error = String;
+
+    fn try_from(a: &ServeArgs) -> Result<Config, String> {
+        let secs = |v: f64, flag: &str| {
+            if v.is_finite() && v > 0.0 && v < 1e9 {
+                Ok(Duration::from_secs_f64(v))
+            } else {
+                Err(format!("--{flag} must be a positive number of seconds, got {v}"))
+            }
+        };
+        if a.api_key.as_deref() == Some("") {
+            return Err("--api-key must not be empty".into());
+        }
+        Ok(Config {
+            data_dir: a.data_dir.clone(),
+            workers: a.workers.unwrap_or_else(cores),
+            queue_capacity: a.queue_capacity,
+            body_limit: a.body_limit,
+            api_key: a.api_key.clone(),
+            cors_origins: a.cors_origin.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+            request_timeout: secs(a.request_timeout, "request-timeout")?,
+            step_timeout: secs(a.step_timeout, "step-timeout")?,
+            static_dir: a.static_dir.clone(),
+            progress_flush: Duration::from_secs(1),
+        })
+    }
+}
+
+/// Parses `16MiB`, `512KB`, `1048576` into bytes.
+pub fn parse_size(s: &str) -> Result<usize, String> {
+    let s = s.trim();
+    let split = s.find(|c: char| !c.is_ascii_digit()).unwrap_or(s.len());
+    let (num, unit) = s.split_at(split);
+    let n: usize = num.parse().map_err(|_| format!("not a size: {s:?} (e.g. 16MiB or 1048576)"))?;
+    let mult: usize = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1,
+        "k" | "kb" => 1000,
+        "kib" => 1 << 10,
+        "m" | "mb" => 1_000_000,
+        "mib" => 1 << 20,
+        "g" | "gb" => 1_000_000_000,
+        "gib" => 1 << 30,
+        u => return Err(format!("unknown size unit {u:?} in {s:?}")),
+    };
+    let v = n.checked_mul(mult).ok_or_else(|| format!("size {s:?} is too large"))?;
+    if v == 0 {
+        return Err("the body limit must be at least 1 byte".into());
+    }
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_parse_with_units() {
+        assert_eq!(parse_size("16MiB"), Ok(16 << 20));
+        assert_eq!(parse_size("512KB"), Ok(512_000));
+        assert_eq!(parse_size("1048576"), Ok(1 << 20));
+        assert_eq!(parse_size("2 gib"), Ok(2 << 30));
+        assert!(parse_size("lots").is_err());
+        assert!(parse_size("3 parsecs").is_err());
+        assert!(parse_size("0").is_err());
+    }
 }

@@ -1,12 +1,210 @@
-//! The HTTP service (issue #4): routes, jobs and worker pool, sessions, store, errors, config.
-//! A thin layer over `control` and `planner`.
+//! The HTTP service (issue #4): plan jobs on a worker pool, step-by-step feedback sessions,
+//! the forward model and the scenarios over HTTP, with every accepted job persisted.
+//!
+//! - [`config`]: flags and environment, resolved into [`Config`]
+//! - [`routes`]: one router per area (jobs, sessions, catalog, ops), assembled with the
+//!   tower-http layers in [`routes::app`]
+//! - [`jobs`]: queue, worker threads, cancel flags, live progress
+//! - [`sessions`]: feedback sessions
+//! - [`store`]: the [`store::Store`] trait and the embedded SQLite store
+//! - [`error`]: problem+json errors; [`metrics`]: Prometheus text
+//!
+//! Tests start the service on a listener of their own with [`serve`].
 
 pub mod config;
+pub mod error;
+pub mod jobs;
+pub mod metrics;
+pub mod routes;
+pub mod sessions;
+pub mod store;
 
-pub use config::ServeArgs;
+use std::future::Future;
+use std::process::ExitCode;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
 
-/// Runs the service until SIGTERM / Ctrl-C. Returns the process exit code.
-pub fn run(_args: ServeArgs) -> std::process::ExitCode {
-    eprintln!("the HTTP service is not built yet");
-    std::process::ExitCode::FAILURE
+use tokio::net::TcpListener;
+use tokio::sync::{watch, Semaphore};
+
+pub use config::{Config, ServeArgs};
+use error::ApiError;
+use jobs::Jobs;
+use sessions::Sessions;
+use store::{SqliteStore, Store, StoreError};
+
+/// What the handlers share.
+#[derive(Clone)]
+pub struct AppState {
+    pub cfg: Arc<Config>,
+    pub store: Arc<dyn Store>,
+    pub jobs: Arc<Jobs>,
+    pub sessions: Arc<Sessions>,
+    pub metrics: Arc<metrics::Metrics>,
+    /// Bounds the synchronous CPU work of `/v1/simulate`.
+    pub cpu: Arc<Semaphore>,
+    /// Turns true when the service begins to shut down (ends SSE streams).
+    pub shutdown: watch::Receiver<bool>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{0}")]
+    Config(String),
+    #[error("server: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs blocking work (the store, validation, the forward model) off the async threads.
+pub(crate) async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::internal(format!("blocking task failed: {e}")))?
+}
+
+/// Opens the store in `cfg.data_dir`, starts the workers and serves HTTP on `listener`
+/// until `shutdown` resolves; then drains the open requests, interrupts running jobs (they
+/// go back to the queue) and waits for the workers.
+pub async fn serve(
+    listener: TcpListener,
+    cfg: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    let dir = cfg.data_dir.clone();
+    let store: Arc<dyn Store> = Arc::new(
+        tokio::task::spawn_blocking(move || SqliteStore::open(&dir))
+            .await
+            .map_err(|e| ServiceError::Config(e.to_string()))??,
+    );
+    serve_with_store(listener, cfg, store, shutdown).await
+}
+
+/// [`serve`] with a store of the caller's choosing.
+pub async fn serve_with_store(
+    listener: TcpListener,
+    cfg: Config,
+    store: Arc<dyn Store>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    let metrics = Arc::new(metrics::Metrics::default());
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let jobs = {
+        let store = store.clone();
+        let metrics = metrics.clone();
+        let (w, c, f) = (cfg.workers, cfg.queue_capacity, cfg.progress_flush);
+        tokio::task::spawn_blocking(move || Jobs::start(store, w, c, f, metrics))
+            .await
+            .map_err(|e| ServiceError::Config(e.to_string()))??
+    };
+    let permits = cfg.workers.max(1);
+    let sessions = Arc::new(Sessions::new(store.clone(), permits, metrics.clone(), stop_rx.clone()));
+    let state = AppState {
+        cpu: Arc::new(Semaphore::new(config::cores())),
+        cfg: Arc::new(cfg),
+        store,
+        jobs: jobs.clone(),
+        sessions,
+        metrics,
+        shutdown: stop_rx,
+    };
+    let app = routes::app(state).map_err(ServiceError::Config)?;
+    tracing::info!(addr = %listener.local_addr()?, workers = jobs.workers, "serving");
+    let on_stop = {
+        let jobs = jobs.clone();
+        async move {
+            shutdown.await;
+            tracing::info!("shutting down: draining requests, interrupting running jobs");
+            jobs.begin_shutdown();
+            let _ = stop_tx.send(true);
+        }
+    };
+    let served = axum::serve(listener, app).with_graceful_shutdown(on_stop).await;
+    jobs.begin_shutdown();
+    let j = jobs.clone();
+    let _ = tokio::task::spawn_blocking(move || j.join(Duration::from_secs(10))).await;
+    tracing::info!("stopped");
+    served.map_err(ServiceError::Io)
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// `ablation-planner serve`: runs the service until SIGTERM / Ctrl-C. Prints
+/// `listening on ADDR` on stdout once the socket is bound.
+pub fn run(args: ServeArgs) -> ExitCode {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+    let cfg = match Config::try_from(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("invalid configuration: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    rt.block_on(async move {
+        let listener = match TcpListener::bind(&args.bind).await {
+            Ok(l) => l,
+            Err(e) => {
+                eprintln!("error: cannot listen on {}: {e}", args.bind);
+                return ExitCode::FAILURE;
+            }
+        };
+        match listener.local_addr() {
+            Ok(a) => {
+                use std::io::Write;
+                println!("listening on {a}");
+                let _ = std::io::stdout().flush();
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+        match serve(listener, cfg, shutdown_signal()).await {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        }
+    })
 }

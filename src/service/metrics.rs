@@ -1,0 +1,175 @@
+//! `GET /metrics`: Prometheus text exposition, written by hand. Counters and histograms kept
+//! here; job counts by state come from the store when scraped.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt::Write;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::middleware::Next;
+use axum::response::Response;
+
+use super::store::JobState;
+use super::AppState;
+
+/// Upper bounds (s) of the job duration histogram.
+const JOB_BUCKETS: [f64; 13] =
+    [0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0, 7200.0];
+/// Upper bounds (s) of the HTTP request duration histogram.
+const HTTP_BUCKETS: [f64; 10] = [0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0];
+
+#[derive(Debug, Clone, Default)]
+struct Histogram {
+    /// Per bucket (not cumulative); the last entry is +Inf.
+    counts: Vec<u64>,
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn observe(&mut self, bounds: &[f64], v: f64) {
+        if self.counts.is_empty() {
+            self.counts = vec![0; bounds.len() + 1];
+        }
+        let i = bounds.iter().position(|b| v <= *b).unwrap_or(bounds.len());
+        self.counts[i] += 1;
+        self.sum += v;
+        self.count += 1;
+    }
+
+    fn render(&self, out: &mut String, name: &str, labels: &str, bounds: &[f64]) {
+        let sep = if labels.is_empty() { "" } else { "," };
+        let mut cum = 0;
+        for (i, b) in bounds.iter().enumerate() {
+            cum += self.counts.get(i).copied().unwrap_or(0);
+            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
+        }
+        let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}", self.count);
+        let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
+        let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
+    }
+}
+
+/// The service's own counters.
+pub struct Metrics {
+    /// (method, route, status) -> count
+    http: Mutex<BTreeMap<(String, String, u16), u64>>,
+    /// route -> request durations
+    http_durations: Mutex<BTreeMap<String, Histogram>>,
+    job_durations: Mutex<HashMap<JobState, Histogram>>,
+    pub session_steps: AtomicU64,
+    started: Instant,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Metrics {
+            http: Mutex::default(),
+            http_durations: Mutex::default(),
+            job_durations: Mutex::default(),
+            session_steps: AtomicU64::new(0),
+            started: Instant::now(),
+        }
+    }
+}
+
+/// Gauges read at scrape time.
+pub struct Gauges {
+    pub jobs: HashMap<JobState, u64>,
+    pub queue_capacity: usize,
+    pub workers: usize,
+    pub workers_busy: usize,
+    pub sessions: u64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn escape(s: &str) -> String {
+    s.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")
+}
+
+impl Metrics {
+    pub fn record_http(&self, method: &str, route: &str, status: u16, took: Duration) {
+        *lock(&self.http).entry((method.to_string(), route.to_string(), status)).or_default() += 1;
+        lock(&self.http_durations)
+            .entry(route.to_string())
+            .or_default()
+            .observe(&HTTP_BUCKETS, took.as_secs_f64());
+    }
+
+    pub fn record_job(&self, state: JobState, took: Duration) {
+        lock(&self.job_durations).entry(state).or_default().observe(&JOB_BUCKETS, took.as_secs_f64());
+    }
+
+    pub fn render(&self, g: &Gauges) -> String {
+        let mut out = String::with_capacity(4096);
+        out.push_str("# HELP ablation_jobs Jobs in the store by state.\n# TYPE ablation_jobs gauge\n");
+        for s in JobState::ALL {
+            let _ = writeln!(out, "ablation_jobs{{state=\"{}\"}} {}", s.as_str(), g.jobs.get(&s).copied().unwrap_or(0));
+        }
+        let queued = g.jobs.get(&JobState::Queued).copied().unwrap_or(0);
+        let _ = write!(
+            out,
+            "# HELP ablation_queue_depth Jobs waiting for a worker.\n# TYPE ablation_queue_depth gauge\nablation_queue_depth {queued}\n\
+             # HELP ablation_queue_capacity Most jobs that may wait.\n# TYPE ablation_queue_capacity gauge\nablation_queue_capacity {}\n\
+             # HELP ablation_workers Planner worker threads.\n# TYPE ablation_workers gauge\nablation_workers {}\n\
+             # HELP ablation_workers_busy Worker threads running a job.\n# TYPE ablation_workers_busy gauge\nablation_workers_busy {}\n\
+             # HELP ablation_sessions Feedback sessions in the store.\n# TYPE ablation_sessions gauge\nablation_sessions {}\n\
+             # HELP ablation_session_steps_total Feedback-session decisions made.\n# TYPE ablation_session_steps_total counter\nablation_session_steps_total {}\n\
+             # HELP ablation_uptime_seconds Seconds since the service started.\n# TYPE ablation_uptime_seconds gauge\nablation_uptime_seconds {:.3}\n",
+            g.queue_capacity,
+            g.workers,
+            g.workers_busy,
+            g.sessions,
+            self.session_steps.load(Ordering::Relaxed),
+            self.started.elapsed().as_secs_f64()
+        );
+        out.push_str(
+            "# HELP ablation_job_duration_seconds Run time of finished jobs, by final state.\n\
+             # TYPE ablation_job_duration_seconds histogram\n",
+        );
+        let jobs = lock(&self.job_durations).clone();
+        for s in JobState::ALL {
+            if let Some(h) = jobs.get(&s) {
+                h.render(&mut out, "ablation_job_duration_seconds", &format!("state=\"{}\"", s.as_str()), &JOB_BUCKETS);
+            }
+        }
+        out.push_str(
+            "# HELP ablation_http_requests_total HTTP requests by method, route and status.\n\
+             # TYPE ablation_http_requests_total counter\n",
+        );
+        for ((m, r, s), n) in lock(&self.http).iter() {
+            let _ = writeln!(
+                out,
+                "ablation_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{s}\"}} {n}",
+                escape(m),
+                escape(r)
+            );
+        }
+        out.push_str(
+            "# HELP ablation_http_request_duration_seconds Time to the response head, by route.\n\
+             # TYPE ablation_http_request_duration_seconds histogram\n",
+        );
+        for (r, h) in lock(&self.http_durations).iter() {
+            h.render(&mut out, "ablation_http_request_duration_seconds", &format!("route=\"{}\"", escape(r)), &HTTP_BUCKETS);
+        }
+        out
+    }
+}
+
+/// Middleware: counts every request by its route template (`/v1/jobs/{id}`, not the id).
+pub async fn track(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "fallback".to_string(), |p| p.as_str().to_string());
+    let method = req.method().clone();
+    let t0 = Instant::now();
+    let resp = next.run(req).await;
+    state.metrics.record_http(method.as_str(), &route, resp.status().as_u16(), t0.elapsed());
+    resp
+}

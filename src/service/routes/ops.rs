@@ -1,0 +1,98 @@
+//! Operations routes (not under /v1): health, readiness, metrics, the OpenAPI document and
+//! the static page.
+
+use axum::body::Body;
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderValue, Method};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::get;
+use axum::Json;
+use serde_json::json;
+use tower::ServiceExt;
+use tower_http::services::ServeDir;
+
+use super::Routes;
+use crate::service::config::Config;
+use crate::service::error::{self, ApiError};
+use crate::service::metrics::Gauges;
+use crate::service::{blocking, AppState};
+
+/// The OpenAPI 3.1 description of this service.
+pub const OPENAPI_YAML: &str = include_str!("../../../openapi/openapi.yaml");
+/// The page served at `/` when the static directory is missing.
+pub const INDEX_HTML: &str = include_str!("../../../static/index.html");
+
+/// Routes open without the API key.
+pub fn open(_cfg: &Config) -> Routes {
+    Routes::new()
+        .add("/healthz", &["GET"], get(healthz))
+        .add("/readyz", &["GET"], get(readyz))
+        .add("/openapi.yaml", &["GET"], get(openapi))
+        .add("/", &["GET"], get(index))
+}
+
+/// Routes behind the API key (when one is configured).
+pub fn protected(_cfg: &Config) -> Routes {
+    Routes::new().add("/metrics", &["GET"], get(metrics))
+}
+
+/// Liveness: the process answers.
+async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({"status": "ok"}))
+}
+
+/// Readiness: the store answers and the service is not shutting down.
+async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    if s.jobs.is_stopping() {
+        return Err(ApiError::Unavailable("the service is shutting down".into()));
+    }
+    let store = s.store.clone();
+    blocking(move || store.ping().map_err(|e| ApiError::Unavailable(format!("the store does not answer: {e}")))).await?;
+    Ok(Json(json!({"status": "ready", "workers": s.jobs.workers, "workers_busy": s.jobs.busy()})))
+}
+
+async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
+    let store = s.store.clone();
+    let (jobs, sessions) = blocking(move || {
+        let jobs = store.job_counts().map_err(ApiError::internal)?;
+        let sessions = store.session_count().map_err(ApiError::internal)?;
+        Ok((jobs, sessions))
+    })
+    .await?;
+    let text = s.metrics.render(&Gauges {
+        jobs,
+        queue_capacity: s.jobs.capacity,
+        workers: s.jobs.workers,
+        workers_busy: s.jobs.busy(),
+        sessions,
+    });
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"))], text)
+        .into_response())
+}
+
+async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"))], OPENAPI_YAML).into_response()
+}
+
+/// `static/index.html` from the static directory, else the copy built into the binary.
+async fn index(State(s): State<AppState>) -> Response {
+    let path = s.cfg.static_dir.join("index.html");
+    match tokio::fs::read_to_string(&path).await {
+        Ok(text) => Html(text).into_response(),
+        Err(_) => Html(INDEX_HTML).into_response(),
+    }
+}
+
+/// The fallback: the other files of the static directory; anything else is a
+/// problem+json 404.
+pub async fn fallback(State(s): State<AppState>, req: Request) -> Response {
+    let (method, path) = (req.method().clone(), req.uri().path().to_string());
+    if method == Method::GET || method == Method::HEAD {
+        let dir = ServeDir::new(&s.cfg.static_dir).append_index_html_on_directories(false);
+        let Ok(resp) = dir.oneshot(req).await;
+        if resp.status().is_success() || resp.status().is_redirection() {
+            return resp.map(Body::new);
+        }
+    }
+    error::no_route(&method, &path)
+}

@@ -1,0 +1,58 @@
+//! `/v1/sessions`: feedback sessions driven step by step by a robot or a simulated plant.
+
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Json;
+
+use super::{parse_id, timeout, JsonBody, Routes};
+use crate::service::config::Config;
+use crate::service::error::ApiError;
+use crate::service::sessions::{SessionView, StepView};
+use crate::service::AppState;
+
+pub fn routes(cfg: &Config) -> Routes {
+    let t = timeout(cfg.request_timeout);
+    // The planner runs inside these three requests: they get the (longer) step timeout.
+    let step = timeout(cfg.step_timeout);
+    Routes::new()
+        .add("/v1/sessions", &["POST"], post(create).layer(step))
+        .add("/v1/sessions/{id}", &["GET", "DELETE"], get(show).delete(delete).layer(t))
+        .add("/v1/sessions/{id}/observations", &["POST"], post(observe).layer(step))
+        .add("/v1/sessions/{id}/advance", &["POST"], post(advance).layer(step))
+}
+
+async fn create(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+    let view = s.sessions.create(body).await?;
+    let location = HeaderValue::from_str(&view.links.self_).map_err(ApiError::internal)?;
+    let mut r = (StatusCode::CREATED, Json(view)).into_response();
+    r.headers_mut().insert(header::LOCATION, location);
+    Ok(r)
+}
+
+async fn show(State(s): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionView>, ApiError> {
+    let id = parse_id(&id, "session")?;
+    Ok(Json(s.sessions.get(id).await?))
+}
+
+async fn delete(State(s): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+    let id = parse_id(&id, "session")?;
+    s.sessions.delete(id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+async fn observe(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    JsonBody(body): JsonBody,
+) -> Result<Json<StepView>, ApiError> {
+    let id = parse_id(&id, "session")?;
+    Ok(Json(s.sessions.observe(id, body).await?))
+}
+
+/// Takes no body (any body is ignored).
+async fn advance(State(s): State<AppState>, Path(id): Path<String>) -> Result<Json<StepView>, ApiError> {
+    let id = parse_id(&id, "session")?;
+    Ok(Json(s.sessions.advance(id).await?))
+}
