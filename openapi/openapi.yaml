@@ -1,1 +1,913 @@
 openapi: 3.1.0
+info:
+  title: ablation-planner
+  version: 0.1.0
+  summary: Planning service for robotic laser surgery.
+  description: |
+    Plans laser-ablation sequences for tissue volumes (2-D profiles and 3-D surfaces) and
+    steers them cut by cut against the measured result, after *Sampling-Based Model
+    Predictive Control for Volumetric Ablation in Robotic Laser Surgery*.
+
+    - **Plan jobs** (`/v1/jobs`) run on a bounded pool of worker threads. A job is
+      persisted before `202 Accepted` leaves and survives a restart: finished jobs keep
+      their results, queued or running ones run again (plans are deterministic by seed).
+    - **Feedback sessions** (`/v1/sessions`) are the step-by-step interface a robot drives:
+      post the measured surface after each cut, get the next cut (or `done`). A session with
+      a simulated `plant` is stepped with `/advance` instead.
+    - **Simulate** (`/v1/simulate`) is the forward model; **scenarios** are the canonical
+      problems.
+
+    Units everywhere: lengths mm, angles rad, power W, time s, energy J, beta J/mm^3,
+    phi J/mm^2. Errors are RFC 9457 `application/problem+json`; validation errors name each
+    bad field in `errors`. When the service runs with an API key, every route except
+    `/healthz`, `/readyz`, `/openapi.yaml` and `/` needs `Authorization: Bearer KEY`.
+  license:
+    name: MIT
+    identifier: MIT
+servers:
+  - url: /
+tags:
+  - name: jobs
+    description: Plan jobs on the worker pool.
+  - name: sessions
+    description: Step-by-step feedback sessions.
+  - name: catalog
+    description: The forward model and the canonical scenarios.
+  - name: ops
+    description: Health, readiness, metrics, this document, the web page.
+security:
+  - {}
+  - bearer: []
+
+paths:
+  /v1/jobs:
+    post:
+      tags: [jobs]
+      operationId: submitJob
+      summary: Submit a plan job
+      description: |
+        The body is the job of `ablation-planner plan`. The job is validated (422 names
+        every bad field), committed to the store, and queued. Send an `Idempotency-Key` to
+        make retries safe: the same key with the same body answers the same job (with
+        `Idempotent-Replayed: true`); the same key with another body is 422.
+      parameters:
+        - $ref: '#/components/parameters/IdempotencyKey'
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/PlanJob'}
+            examples:
+              square-well:
+                value: {scenario: square-well, planner: {kind: graph-search, k_f: 2000, max_rounds: 3}, seed: 1}
+      responses:
+        '202':
+          description: Accepted and queued (or the earlier job of this Idempotency-Key).
+          headers:
+            Location:
+              description: The job resource.
+              schema: {type: string}
+            Idempotent-Replayed:
+              description: '`true` when the answer is an earlier job of this Idempotency-Key.'
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '429': {$ref: '#/components/responses/QueueFull'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+    get:
+      tags: [jobs]
+      operationId: listJobs
+      summary: List jobs, newest first
+      parameters:
+        - name: state
+          in: query
+          schema: {$ref: '#/components/schemas/JobState'}
+        - name: limit
+          in: query
+          schema: {type: integer, minimum: 1, maximum: 500, default: 50}
+        - name: cursor
+          in: query
+          description: '`next_cursor` of the previous page.'
+          schema: {type: string, pattern: '^[1-9][0-9]{0,17}$'}
+      responses:
+        '200':
+          description: A page of jobs.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/JobPage'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs]
+      operationId: getJob
+      summary: Job status and progress
+      responses:
+        '200':
+          description: The job.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+    delete:
+      tags: [jobs]
+      operationId: cancelJob
+      summary: Cancel a job
+      description: |
+        A queued job is cancelled at once (its result is the empty plan); a running one
+        stops within about a second and keeps the best plan found so far as its result
+        (`stats.stop_reason` = `cancelled`). Cancelling a cancelled job answers it again;
+        a succeeded or failed job is 409.
+      responses:
+        '200':
+          description: Cancelled.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '202':
+          description: Running; asked to stop (`cancel_requested` is true).
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}/result:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs]
+      operationId: getJobResult
+      summary: The plan of a finished job
+      description: Available once the job has succeeded or was cancelled; 409 before, and for a failed job.
+      responses:
+        '200':
+          description: The plan, as `ablation-planner plan` prints it.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/PlanResult'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}/events:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs]
+      operationId: jobEvents
+      summary: Server-sent events of a job
+      description: |
+        `event: state` at once and on every change of state, `event: progress` while it runs
+        (at most ten a second); each `data` is the job resource. The stream ends after the
+        `state` event of a finished job.
+      responses:
+        '200':
+          description: An event stream.
+          content:
+            text/event-stream:
+              schema: {type: string}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+
+  /v1/sessions:
+    post:
+      tags: [sessions]
+      operationId: createSession
+      summary: Start a feedback session
+      description: |
+        Plans from the initial surface and answers the first `next_cut`. Without `plant`,
+        post the measured surface after each cut to `/observations`; with `plant`, step it
+        with `/advance`.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/SessionRequest'}
+            examples:
+              square-well:
+                value: {scenario: square-well, planner: {kind: graph-search, k_f: 2000}, seed: 1}
+      responses:
+        '201':
+          description: The session, with its first `next_cut`.
+          headers:
+            Location:
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Session'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/sessions/{id}:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    get:
+      tags: [sessions]
+      operationId: getSession
+      summary: A session and its whole history
+      responses:
+        '200':
+          description: The session; `history` holds every step (cut, observation, metrics).
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Session'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+    delete:
+      tags: [sessions]
+      operationId: deleteSession
+      summary: Delete a session
+      responses:
+        '204':
+          description: Deleted.
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/sessions/{id}/observations:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    post:
+      tags: [sessions]
+      operationId: observeSession
+      summary: Report the surface measured after the last `next_cut`
+      description: |
+        Answers the metrics of the observed state and the next cut, or `done: true` with the
+        reason. Give `step` (cuts executed including this one) to make retries safe: a step
+        already recorded is answered again instead of being counted twice. 409 when the
+        session is done, is driven by its plant, or `step` does not follow.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/Observation'}
+      responses:
+        '200':
+          description: The step.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Step'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/sessions/{id}/advance:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    post:
+      tags: [sessions]
+      operationId: advanceSession
+      summary: Execute the next cut on the session's simulated plant
+      description: Executes `next_cut` on the plant, observes it (with the plant's noise) and answers as an observation does. 409 for a session without a plant or one that is done. Takes no body.
+      responses:
+        '200':
+          description: The step.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Step'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/simulate:
+    post:
+      tags: [catalog]
+      operationId: simulate
+      summary: The forward model (the `simulate` CLI)
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/SimulateRequest'}
+            examples:
+              one-cut:
+                value: {scenario: square-well, cuts: [{x: 0, theta_x: 0.2, power: 9}]}
+      responses:
+        '200':
+          description: The surface after the cuts, in grid order, and its metrics.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/SimulateResult'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/scenarios:
+    get:
+      tags: [catalog]
+      operationId: listScenarios
+      summary: The canonical scenarios
+      responses:
+        '200':
+          description: Every scenario.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [scenarios]
+                properties:
+                  scenarios:
+                    type: array
+                    items: {$ref: '#/components/schemas/ScenarioInfo'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/scenarios/{name}:
+    parameters:
+      - name: name
+        in: path
+        required: true
+        schema: {type: string}
+        example: square-well
+    get:
+      tags: [catalog]
+      operationId: getScenario
+      summary: A scenario's problem
+      description: The problem JSON (what `ablation-planner scenario NAME` prints); it can be sent back as `problem`.
+      responses:
+        '200':
+          description: The problem.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/ProblemSpec'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /healthz:
+    get:
+      tags: [ops]
+      operationId: healthz
+      summary: Liveness
+      security: [{}]
+      responses:
+        '200':
+          description: The process answers.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [status]
+                properties:
+                  status: {const: ok}
+
+  /readyz:
+    get:
+      tags: [ops]
+      operationId: readyz
+      summary: Readiness
+      description: 200 when the store answers and the service is not shutting down; else 503.
+      security: [{}]
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [status, workers, workers_busy]
+                properties:
+                  status: {const: ready}
+                  workers: {type: integer, minimum: 0}
+                  workers_busy: {type: integer, minimum: 0}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /metrics:
+    get:
+      tags: [ops]
+      operationId: metrics
+      summary: Prometheus metrics
+      description: |
+        Text exposition: `ablation_jobs{state}`, `ablation_queue_depth`,
+        `ablation_queue_capacity`, `ablation_workers`, `ablation_workers_busy`,
+        `ablation_sessions`, `ablation_session_steps_total`,
+        `ablation_job_duration_seconds` (histogram by final state),
+        `ablation_http_requests_total{method,route,status}`,
+        `ablation_http_request_duration_seconds` (histogram by route).
+      responses:
+        '200':
+          description: Metrics.
+          content:
+            text/plain:
+              schema: {type: string}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /openapi.yaml:
+    get:
+      tags: [ops]
+      operationId: openapi
+      summary: This document
+      security: [{}]
+      responses:
+        '200':
+          description: OpenAPI 3.1, YAML.
+          content:
+            application/yaml:
+              schema: {type: string}
+
+  /:
+    get:
+      tags: [ops]
+      operationId: index
+      summary: The web page (static/index.html)
+      security: [{}]
+      responses:
+        '200':
+          description: HTML.
+          content:
+            text/html:
+              schema: {type: string}
+
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+      description: The `--api-key` of the service (only when one is configured).
+
+  parameters:
+    JobId:
+      name: id
+      in: path
+      required: true
+      description: The job id (a UUID; anything else is 404).
+      schema: {type: string}
+    SessionId:
+      name: id
+      in: path
+      required: true
+      description: The session id (a UUID; anything else is 404).
+      schema: {type: string}
+    IdempotencyKey:
+      name: Idempotency-Key
+      in: header
+      required: false
+      description: 1 to 255 visible ASCII characters; makes a retried submission safe.
+      schema: {type: string, minLength: 1, maxLength: 255, pattern: '^[!-~]+$'}
+
+  responses:
+    BadRequest:
+      description: Malformed request (not JSON, bad query or header).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Invalid:
+      description: Well-formed but invalid; `errors` names every bad field.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Unauthorized:
+      description: An API key is configured and `Authorization` does not carry it.
+      headers:
+        WWW-Authenticate:
+          schema: {type: string}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    NotFound:
+      description: Unknown id or name.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Conflict:
+      description: Not possible in the resource's current state.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    TooLarge:
+      description: The body is larger than the service's body limit.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    UnsupportedMediaType:
+      description: The body is not `application/json`.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    QueueFull:
+      description: The queue holds `--queue-capacity` jobs; retry after `Retry-After` seconds.
+      headers:
+        Retry-After:
+          schema: {type: integer}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Unavailable:
+      description: Shutting down, the store does not answer, or the request ran past its timeout.
+      headers:
+        Retry-After:
+          schema: {type: integer}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+
+  schemas:
+    Problem:
+      type: object
+      description: RFC 9457 problem details.
+      required: [type, title, status, detail]
+      properties:
+        type: {type: string, description: 'A URI; `about:blank` for plain HTTP statuses.'}
+        title: {type: string}
+        status: {type: integer, minimum: 400, maximum: 599}
+        detail: {type: string}
+        errors:
+          type: array
+          description: For validation errors, every bad field.
+          items: {$ref: '#/components/schemas/FieldError'}
+    FieldError:
+      type: object
+      required: [field, message]
+      properties:
+        field: {type: string, description: 'A JSON path such as `problem.laser.w` or `problem.objective[3]`; empty for the whole body.'}
+        message: {type: string}
+
+    Heights:
+      description: Heights on the grid, mm. 2-D problems - one value per x; 3-D - rows `z[iy][ix]`.
+      anyOf:
+        - type: array
+          items: {type: number}
+        - type: array
+          items:
+            type: array
+            items: {type: number}
+    ProblemSpec:
+      type: object
+      description: |
+        The problem. No `grid.y` means a 2-D problem. `initial` defaults to flat z = 0;
+        `constraint` (the floor never to cut below) may be omitted for no floor; it may rise
+        above the objective (that part is unreachable) but not above the initial surface.
+        At most 1,000,000 grid points.
+      additionalProperties: false
+      required: [grid, objective, tissue]
+      properties:
+        grid:
+          type: object
+          additionalProperties: false
+          required: [x]
+          properties:
+            x:
+              type: array
+              minItems: 2
+              description: Strictly increasing, mm.
+              items: {type: number}
+            y:
+              type: array
+              minItems: 2
+              description: Strictly increasing, mm (3-D problems).
+              items: {type: number}
+        initial: {$ref: '#/components/schemas/Heights'}
+        objective: {$ref: '#/components/schemas/Heights'}
+        constraint: {$ref: '#/components/schemas/Heights'}
+        tissue: {$ref: '#/components/schemas/Tissue'}
+        laser: {$ref: '#/components/schemas/Laser'}
+    Tissue:
+      type: object
+      additionalProperties: false
+      required: [beta, phi]
+      properties:
+        beta: {type: number, exclusiveMinimum: 0, description: 'J/mm^3'}
+        phi: {type: number, minimum: 0, description: 'J/mm^2, ablation threshold'}
+    Laser:
+      type: object
+      additionalProperties: false
+      description: Every field optional (defaults w 0.966, dt 1, max_power 11.07, order 1, power_levels 100, max_angle 0.35).
+      properties:
+        w: {type: number, exclusiveMinimum: 0, description: '1/e^2 beam radius, mm'}
+        dt: {type: number, exclusiveMinimum: 0, description: 'exposure per cut, s'}
+        max_power: {type: number, exclusiveMinimum: 0, description: W}
+        order: {type: number, minimum: 1, description: 'super-Gaussian order P (1 = Gaussian)'}
+        power_levels: {$ref: '#/components/schemas/PowerLevels'}
+        max_angle: {type: number, minimum: 0, maximum: 1.4, description: rad}
+    PowerLevels:
+      description: A count (evenly from phi/dt to max_power) or an explicit list in W.
+      oneOf:
+        - {type: integer, minimum: 1, maximum: 10000}
+        - type: array
+          minItems: 1
+          maxItems: 10000
+          items: {type: number, exclusiveMinimum: 0}
+
+    Planner:
+      description: The planner and its parameters; every parameter optional (SPEC.md defaults).
+      oneOf:
+        - $ref: '#/components/schemas/GraphSearch'
+        - $ref: '#/components/schemas/NonlinearOpt'
+      discriminator:
+        propertyName: kind
+        mapping:
+          graph-search: '#/components/schemas/GraphSearch'
+          nonlinear-opt: '#/components/schemas/NonlinearOpt'
+    GraphSearch:
+      type: object
+      additionalProperties: false
+      required: [kind]
+      properties:
+        kind: {const: graph-search}
+        k_f: {type: integer, minimum: 1, maximum: 5000000, description: 'tree size per round (default 100000)'}
+        a: {type: number, minimum: 0, maximum: 64}
+        b: {type: number, minimum: 0}
+        lambda: {type: number, minimum: 1}
+        eps_n: {type: number, exclusiveMinimum: 0}
+        eps_l: {type: number, exclusiveMinimum: 0}
+        theta_max: {type: number, minimum: 0, maximum: 1.4}
+        power_levels: {$ref: '#/components/schemas/PowerLevels'}
+        target_cost: {type: number, minimum: 0}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1}
+        eps_c: {type: number, minimum: 0}
+        max_cuts: {type: integer, minimum: 1}
+        max_rounds: {type: integer, minimum: 1}
+    NonlinearOpt:
+      type: object
+      additionalProperties: false
+      required: [kind]
+      properties:
+        kind: {const: nonlinear-opt}
+        lambda: {type: number, minimum: 1}
+        eps_c: {type: number, minimum: 0}
+        max_cuts: {type: integer, minimum: 1}
+        max_rounds: {type: integer, minimum: 1}
+        max_iter: {type: integer, minimum: 1}
+        starts: {type: integer, minimum: 1, maximum: 5}
+        tol: {type: number, minimum: 0}
+        floor_margin: {type: number}
+        max_pairs: {type: integer, minimum: 1}
+    Plant:
+      type: object
+      description: The built-in plant simulator's true tissue (and beam) and its measurement noise.
+      additionalProperties: false
+      required: [beta, phi]
+      properties:
+        beta: {type: number, exclusiveMinimum: 0}
+        phi: {type: number, minimum: 0}
+        w: {type: number, exclusiveMinimum: 0}
+        noise_std: {type: number, minimum: 0, description: 'mm, 1 sigma on each z'}
+    Control:
+      type: object
+      additionalProperties: false
+      properties:
+        mode: {enum: [feedforward, feedback], default: feedforward}
+        plant: {$ref: '#/components/schemas/Plant'}
+    Seed:
+      type: integer
+      minimum: 0
+      maximum: 18446744073709551615
+      description: Fixes every random draw (default 1).
+
+    PlanJob:
+      type: object
+      description: Exactly one of `problem` and `scenario`.
+      additionalProperties: false
+      properties:
+        problem: {$ref: '#/components/schemas/ProblemSpec'}
+        scenario: {type: string, description: 'square-well, sawtooth, two-cut or tumor-3d'}
+        planner: {$ref: '#/components/schemas/Planner'}
+        control: {$ref: '#/components/schemas/Control'}
+        seed: {$ref: '#/components/schemas/Seed'}
+    JobState:
+      enum: [queued, running, succeeded, failed, cancelled]
+    Timestamp:
+      type: string
+      format: date-time
+    Job:
+      type: object
+      required: [id, state, created_at, started_at, finished_at, progress, cancel_requested, links]
+      properties:
+        id: {type: string, format: uuid}
+        state: {$ref: '#/components/schemas/JobState'}
+        created_at: {$ref: '#/components/schemas/Timestamp'}
+        started_at:
+          oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
+        finished_at:
+          oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
+        progress: {$ref: '#/components/schemas/JobProgress'}
+        error: {type: string, description: Why a failed job failed.}
+        cancel_requested: {type: boolean}
+        links:
+          type: object
+          required: [self, result, events]
+          properties:
+            self: {type: string}
+            result: {type: string}
+            events: {type: string}
+    JobProgress:
+      type: object
+      required: [round, nodes_expanded, best_cost, cuts, elapsed_s]
+      properties:
+        round: {type: integer, minimum: 0}
+        nodes_expanded: {type: integer, minimum: 0}
+        best_cost: {type: ['number', 'null'], description: 'Lowest C* so far; null before the job starts.'}
+        cuts: {type: integer, minimum: 0}
+        elapsed_s: {type: number, minimum: 0}
+    JobPage:
+      type: object
+      required: [jobs, next_cursor]
+      properties:
+        jobs:
+          type: array
+          items: {$ref: '#/components/schemas/Job'}
+        next_cursor: {type: ['string', 'null'], description: 'Pass as `cursor` for the next page; null on the last.'}
+
+    Cut:
+      type: object
+      description: One cut - beam through (x, y, 0), tilted by theta_x / theta_y, at power W for the problem's dt.
+      required: [x, power]
+      properties:
+        x: {type: number}
+        y: {type: number, default: 0}
+        theta_x: {type: number, default: 0}
+        theta_y: {type: number, default: 0}
+        power: {type: number, minimum: 0}
+    Point:
+      type: array
+      description: '[x, y, z], mm (2-D: y = 0).'
+      minItems: 3
+      maxItems: 3
+      items: {type: number}
+    Histogram:
+      type: object
+      required: [edges, counts]
+      properties:
+        edges:
+          type: array
+          items: {type: number}
+        counts:
+          type: array
+          items: {type: integer, minimum: 0}
+    Metrics:
+      type: object
+      description: SPEC.md section 4.
+      required: [mse, rmse, max_abs_error, cost, violating_points, violation_fraction, original_volume,
+                 remaining_volume, overcut_volume, remaining_pct, overcut_pct, within_1mm, within_2mm,
+                 chamfer, histogram]
+      properties:
+        mse: {type: number}
+        rmse: {type: number}
+        max_abs_error: {type: number}
+        cost: {type: number, description: 'C* = sum max(0,e)^2 + lambda sum min(0,e)^2'}
+        violating_points: {type: integer, minimum: 0}
+        violation_fraction: {type: number}
+        original_volume: {type: number}
+        remaining_volume: {type: number}
+        overcut_volume: {type: number}
+        remaining_pct: {type: number}
+        overcut_pct: {type: number}
+        within_1mm: {type: number}
+        within_2mm: {type: number}
+        chamfer: {type: number}
+        histogram: {$ref: '#/components/schemas/Histogram'}
+    PlanResult:
+      type: object
+      required: [cuts, points, metrics, stats]
+      properties:
+        cuts:
+          type: array
+          items: {$ref: '#/components/schemas/Cut'}
+        points:
+          type: array
+          description: The final surface in grid order.
+          items: {$ref: '#/components/schemas/Point'}
+        metrics: {$ref: '#/components/schemas/Metrics'}
+        stats:
+          type: object
+          required: [nodes_expanded, rounds, runtime_s, stop_reason]
+          properties:
+            nodes_expanded: {type: integer, minimum: 0}
+            rounds: {type: integer, minimum: 0}
+            runtime_s: {type: number, minimum: 0}
+            stop_reason: {$ref: '#/components/schemas/StopReason'}
+    StopReason:
+      enum: [converged, max_cuts, max_rounds, cancelled]
+
+    SessionRequest:
+      type: object
+      description: Exactly one of `problem` and `scenario`.
+      additionalProperties: false
+      properties:
+        problem: {$ref: '#/components/schemas/ProblemSpec'}
+        scenario: {type: string}
+        planner: {$ref: '#/components/schemas/Planner'}
+        seed: {$ref: '#/components/schemas/Seed'}
+        plant: {$ref: '#/components/schemas/Plant'}
+    Observation:
+      type: object
+      description: Exactly one of `heights` and `points`.
+      additionalProperties: false
+      properties:
+        heights: {$ref: '#/components/schemas/Heights'}
+        points:
+          type: array
+          description: One point per grid point, in grid order.
+          items: {$ref: '#/components/schemas/Point'}
+        step: {type: integer, minimum: 0, description: 'Cuts executed including the one observed.'}
+    Step:
+      type: object
+      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work]
+      properties:
+        session_id: {type: string, format: uuid}
+        step: {type: integer, minimum: 1}
+        at: {$ref: '#/components/schemas/Timestamp'}
+        cut: {$ref: '#/components/schemas/Cut'}
+        observed:
+          type: array
+          items: {$ref: '#/components/schemas/Point'}
+        metrics: {$ref: '#/components/schemas/Metrics'}
+        done: {type: boolean}
+        reason:
+          oneOf: [{$ref: '#/components/schemas/StopReason'}, {type: 'null'}]
+        next_cut:
+          oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
+        predicted_cost: {type: number}
+        work: {type: integer, minimum: 0}
+    Session:
+      type: object
+      required: [id, state, created_at, updated_at, scenario, planner, seed, plant, cuts_done, next_cut,
+                 done, reason, predicted_cost, work, initial_metrics, history, links]
+      properties:
+        id: {type: string, format: uuid}
+        state: {enum: [active, done]}
+        created_at: {$ref: '#/components/schemas/Timestamp'}
+        updated_at: {$ref: '#/components/schemas/Timestamp'}
+        scenario: {type: ['string', 'null']}
+        planner: {type: string}
+        seed: {$ref: '#/components/schemas/Seed'}
+        plant: {type: boolean}
+        cuts_done: {type: integer, minimum: 0}
+        next_cut:
+          oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
+        done: {type: boolean}
+        reason:
+          oneOf: [{$ref: '#/components/schemas/StopReason'}, {type: 'null'}]
+        predicted_cost: {type: ['number', 'null']}
+        work: {type: integer, minimum: 0}
+        initial_metrics: {$ref: '#/components/schemas/Metrics'}
+        history:
+          type: array
+          items: {$ref: '#/components/schemas/Step'}
+        links:
+          type: object
+          required: [self, observations, advance]
+          properties:
+            self: {type: string}
+            observations: {type: string}
+            advance: {type: string}
+
+    SimulateRequest:
+      type: object
+      description: Exactly one of `problem` and `scenario`.
+      additionalProperties: false
+      required: [cuts]
+      properties:
+        problem: {$ref: '#/components/schemas/ProblemSpec'}
+        scenario: {type: string}
+        cuts:
+          type: array
+          items: {$ref: '#/components/schemas/Cut'}
+        lambda: {type: number, minimum: 1, default: 2}
+    SimulateResult:
+      type: object
+      required: [points, metrics]
+      properties:
+        points:
+          type: array
+          items: {$ref: '#/components/schemas/Point'}
+        metrics: {$ref: '#/components/schemas/Metrics'}
+    ScenarioInfo:
+      type: object
+      required: [name, dims, points, description]
+      properties:
+        name: {type: string}
+        dims: {enum: [2, 3]}
+        points: {type: integer, minimum: 1}
+        description: {type: string}

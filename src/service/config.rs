@@ -87,7 +87,9 @@ impl TryFrom<&ServeArgs> for Config {
             if v.is_finite() && v > 0.0 && v < 1e9 {
                 Ok(Duration::from_secs_f64(v))
             } else {
-                Err(format!("--{flag} must be a positive number of seconds, got {v}"))
+                Err(format!(
+                    "--{flag} must be a positive number of seconds, got {v}"
+                ))
             }
         };
         if a.api_key.as_deref() == Some("") {
@@ -99,7 +101,12 @@ impl TryFrom<&ServeArgs> for Config {
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
             api_key: a.api_key.clone(),
-            cors_origins: a.cors_origin.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+            cors_origins: a
+                .cors_origin
+                .iter()
+                .map(|s| s.trim().to_string())
+                .filter(|s| !s.is_empty())
+                .collect(),
             request_timeout: secs(a.request_timeout, "request-timeout")?,
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
@@ -113,7 +120,9 @@ pub fn parse_size(s: &str) -> Result<usize, String> {
     let s = s.trim();
     let split = s.find(|c: char| !c.is_ascii_digit()).unwrap_or(s.len());
     let (num, unit) = s.split_at(split);
-    let n: usize = num.parse().map_err(|_| format!("not a size: {s:?} (e.g. 16MiB or 1048576)"))?;
+    let n: usize = num
+        .parse()
+        .map_err(|_| format!("not a size: {s:?} (e.g. 16MiB or 1048576)"))?;
     let mult: usize = match unit.trim().to_ascii_lowercase().as_str() {
         "" | "b" => 1,
         "k" | "kb" => 1000,
@@ -124,7 +133,9 @@ pub fn parse_size(s: &str) -> Result<usize, String> {
         "gib" => 1 << 30,
         u => return Err(format!("unknown size unit {u:?} in {s:?}")),
     };
-    let v = n.checked_mul(mult).ok_or_else(|| format!("size {s:?} is too large"))?;
+    let v = n
+        .checked_mul(mult)
+        .ok_or_else(|| format!("size {s:?} is too large"))?;
     if v == 0 {
         return Err("the body limit must be at least 1 byte".into());
     }

@@ -46,7 +46,10 @@ pub struct Problem {
 pub enum ApiError {
     /// Not JSON, or not the JSON of the expected shape at the top level (400).
     #[error("{detail}")]
-    Malformed { detail: String, errors: Vec<FieldError> },
+    Malformed {
+        detail: String,
+        errors: Vec<FieldError>,
+    },
     /// Well-formed but invalid: every bad field named (422).
     #[error("{0}")]
     Validation(#[from] ValidationError),
@@ -72,10 +75,16 @@ pub enum ApiError {
 
 impl ApiError {
     pub fn malformed(detail: impl Into<String>) -> Self {
-        ApiError::Malformed { detail: detail.into(), errors: Vec::new() }
+        ApiError::Malformed {
+            detail: detail.into(),
+            errors: Vec::new(),
+        }
     }
     pub fn not_found(what: &'static str, id: impl Into<String>) -> Self {
-        ApiError::NotFound { what, id: id.into() }
+        ApiError::NotFound {
+            what,
+            id: id.into(),
+        }
     }
     pub fn internal(e: impl std::fmt::Display) -> Self {
         ApiError::Internal(e.to_string())
@@ -132,7 +141,8 @@ impl Problem {
         let body = serde_json::to_vec(&self).unwrap_or_default();
         let mut r = Response::new(Body::from(body));
         *r.status_mut() = status;
-        r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        r.headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
         r
     }
 }
@@ -146,7 +156,8 @@ impl IntoResponse for ApiError {
         let mut r = self.problem().into_response_with(status);
         match &self {
             ApiError::QueueFull { retry_after_s, .. } => {
-                r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+                r.headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
             }
             ApiError::Unauthorized => {
                 r.headers_mut().insert(
@@ -155,7 +166,8 @@ impl IntoResponse for ApiError {
                 );
             }
             ApiError::Unavailable(_) => {
-                r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+                r.headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
             }
             _ => {}
         }
@@ -198,14 +210,25 @@ pub async fn problemize(req: Request, next: Next) -> Response {
         .map(|b| String::from_utf8_lossy(&b).trim().to_string())
         .unwrap_or_default();
     let (kind, detail) = match status {
-        StatusCode::PAYLOAD_TOO_LARGE => (types::TOO_LARGE, "request body larger than the limit".to_string()),
-        StatusCode::SERVICE_UNAVAILABLE | StatusCode::REQUEST_TIMEOUT => {
-            (types::UNAVAILABLE, "the request took longer than the server's timeout".to_string())
-        }
-        StatusCode::METHOD_NOT_ALLOWED => ("about:blank", "method not allowed on this route".to_string()),
+        StatusCode::PAYLOAD_TOO_LARGE => (
+            types::TOO_LARGE,
+            "request body larger than the limit".to_string(),
+        ),
+        StatusCode::SERVICE_UNAVAILABLE | StatusCode::REQUEST_TIMEOUT => (
+            types::UNAVAILABLE,
+            "the request took longer than the server's timeout".to_string(),
+        ),
+        StatusCode::METHOD_NOT_ALLOWED => (
+            "about:blank",
+            "method not allowed on this route".to_string(),
+        ),
         _ => ("about:blank", text.clone()),
     };
-    let detail = if text.is_empty() || detail == text { detail } else { format!("{detail}: {text}") };
+    let detail = if text.is_empty() || detail == text {
+        detail
+    } else {
+        format!("{detail}: {text}")
+    };
     let problem = Problem {
         kind: kind.into(),
         title: status.canonical_reason().unwrap_or("Error").into(),
@@ -214,10 +237,15 @@ pub async fn problemize(req: Request, next: Next) -> Response {
         errors: None,
     };
     let body = serde_json::to_vec(&problem).unwrap_or_default();
-    parts.headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+    parts
+        .headers
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
     parts.headers.remove(header::CONTENT_LENGTH);
-    if status == StatusCode::SERVICE_UNAVAILABLE && !parts.headers.contains_key(header::RETRY_AFTER) {
-        parts.headers.insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+    if status == StatusCode::SERVICE_UNAVAILABLE && !parts.headers.contains_key(header::RETRY_AFTER)
+    {
+        parts
+            .headers
+            .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
     }
     Response::from_parts(parts, Body::from(body))
 }

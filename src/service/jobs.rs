@@ -80,7 +80,11 @@ impl JobView {
             progress,
             error: rec.error.clone(),
             cancel_requested: rec.cancel_requested,
-            links: JobLinks { result: format!("{base}/result"), events: format!("{base}/events"), self_: base },
+            links: JobLinks {
+                result: format!("{base}/result"),
+                events: format!("{base}/events"),
+                self_: base,
+            },
         }
     }
 }
@@ -215,7 +219,13 @@ fn empty_plan(body: &str) -> Option<String> {
     let valid = job.validate().ok()?;
     let flag = AtomicBool::new(true);
     let sink = |_: &Progress| {};
-    let r = run_plan(&valid, &Steering { cancel: &flag, progress: &sink });
+    let r = run_plan(
+        &valid,
+        &Steering {
+            cancel: &flag,
+            progress: &sink,
+        },
+    );
     serde_json::to_string(&r).ok()
 }
 
@@ -230,7 +240,11 @@ impl Jobs {
     ) -> Result<Arc<Jobs>, StoreError> {
         let (requeued, failed) = store.recover(MAX_ATTEMPTS, Utc::now())?;
         if requeued + failed > 0 {
-            tracing::info!(requeued, failed, "recovered jobs left running by an earlier process");
+            tracing::info!(
+                requeued,
+                failed,
+                "recovered jobs left running by an earlier process"
+            );
         }
         let jobs = Arc::new(Jobs {
             store,
@@ -280,12 +294,22 @@ impl Jobs {
             let canonical = serde_json::to_string(&body).map_err(ApiError::internal)?;
             let job: PlanJob = from_value(body)?;
             job.validate()?;
-            let new = NewJob { id: Uuid::new_v4(), body: canonical, idempotency_key: idempotency_key.clone(), created_at: Utc::now() };
+            let new = NewJob {
+                id: Uuid::new_v4(),
+                body: canonical,
+                idempotency_key: idempotency_key.clone(),
+                created_at: Utc::now(),
+            };
             match me.store.submit_job(new, me.capacity).map_err(store_err)? {
                 Submitted::Created(r) => Ok((JobView::of(&r, Utc::now()), false)),
                 Submitted::Replayed(r) => Ok((me.view_live(&r), true)),
-                Submitted::KeyConflict => Err(ApiError::IdempotencyMismatch(idempotency_key.unwrap_or_default())),
-                Submitted::QueueFull => Err(ApiError::QueueFull { capacity: me.capacity, retry_after_s: RETRY_AFTER_S }),
+                Submitted::KeyConflict => Err(ApiError::IdempotencyMismatch(
+                    idempotency_key.unwrap_or_default(),
+                )),
+                Submitted::QueueFull => Err(ApiError::QueueFull {
+                    capacity: me.capacity,
+                    retry_after_s: RETRY_AFTER_S,
+                }),
             }
         })
         .await?;
@@ -313,8 +337,13 @@ impl Jobs {
 
     async fn record(self: &Arc<Self>, id: Uuid) -> Result<JobRecord, ApiError> {
         let me = self.clone();
-        blocking(move || me.store.job(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("job", id.to_string())))
-            .await
+        blocking(move || {
+            me.store
+                .job(id)
+                .map_err(store_err)?
+                .ok_or_else(|| ApiError::not_found("job", id.to_string()))
+        })
+        .await
     }
 
     pub async fn get(self: &Arc<Self>, id: Uuid) -> Result<JobView, ApiError> {
@@ -330,9 +359,19 @@ impl Jobs {
     ) -> Result<JobPage, ApiError> {
         let me = self.clone();
         blocking(move || {
-            let recs = me.store.list_jobs(state, limit, before).map_err(store_err)?;
-            let next_cursor = if recs.len() == limit { recs.last().map(|r| r.seq.to_string()) } else { None };
-            Ok(JobPage { jobs: recs.iter().map(|r| me.view_live(r)).collect(), next_cursor })
+            let recs = me
+                .store
+                .list_jobs(state, limit, before)
+                .map_err(store_err)?;
+            let next_cursor = if recs.len() == limit {
+                recs.last().map(|r| r.seq.to_string())
+            } else {
+                None
+            };
+            Ok(JobPage {
+                jobs: recs.iter().map(|r| me.view_live(r)).collect(),
+                next_cursor,
+            })
         })
         .await
     }
@@ -341,7 +380,11 @@ impl Jobs {
     pub async fn result(self: &Arc<Self>, id: Uuid) -> Result<String, ApiError> {
         let me = self.clone();
         blocking(move || {
-            let rec = me.store.job(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
+            let rec = me
+                .store
+                .job(id)
+                .map_err(store_err)?
+                .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
             match rec.state {
                 JobState::Queued | JobState::Running => Err(ApiError::Conflict(format!(
                     "job {id} is {}: its result is available once it has finished",
@@ -351,11 +394,11 @@ impl Jobs {
                     "job {id} failed and has no result: {}",
                     rec.error.unwrap_or_default()
                 ))),
-                JobState::Succeeded | JobState::Cancelled => me
-                    .store
-                    .job_result(id)
-                    .map_err(store_err)?
-                    .ok_or_else(|| ApiError::internal(format!("job {id} finished without a stored result"))),
+                JobState::Succeeded | JobState::Cancelled => {
+                    me.store.job_result(id).map_err(store_err)?.ok_or_else(|| {
+                        ApiError::internal(format!("job {id} finished without a stored result"))
+                    })
+                }
             }
         })
         .await
@@ -368,12 +411,24 @@ impl Jobs {
         let me = self.clone();
         blocking(move || {
             for _ in 0..3 {
-                let rec = me.store.job(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
+                let rec = me
+                    .store
+                    .job(id)
+                    .map_err(store_err)?
+                    .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
                 match rec.state {
                     JobState::Queued => {
                         let result = empty_plan(&rec.body).unwrap_or_else(|| "null".into());
-                        if me.store.cancel_queued(id, &result, Utc::now()).map_err(store_err)? {
-                            let rec = me.store.job(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
+                        if me
+                            .store
+                            .cancel_queued(id, &result, Utc::now())
+                            .map_err(store_err)?
+                        {
+                            let rec = me
+                                .store
+                                .job(id)
+                                .map_err(store_err)?
+                                .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
                             let v = JobView::of(&rec, Utc::now());
                             me.hub.finish(id, v.clone());
                             me.metrics.record_job(JobState::Cancelled, Duration::ZERO);
@@ -404,7 +459,9 @@ impl Jobs {
                     }
                 }
             }
-            Err(ApiError::Conflict(format!("job {id} changed state during the cancellation; retry")))
+            Err(ApiError::Conflict(format!(
+                "job {id} changed state during the cancellation; retry"
+            )))
         })
         .await
     }
@@ -421,7 +478,10 @@ impl Jobs {
             drop(tx);
             rx
         } else {
-            self.hub.entry(id, || JobView::of(&first, Utc::now())).tx.subscribe()
+            self.hub
+                .entry(id, || JobView::of(&first, Utc::now()))
+                .tx
+                .subscribe()
         };
         let now = self.record(id).await?;
         Ok((rx, now))
@@ -453,7 +513,10 @@ impl Jobs {
         }
         let all = threads.is_empty();
         if !all {
-            tracing::warn!(left = threads.len(), "workers still running at shutdown; their jobs run again at the next start");
+            tracing::warn!(
+                left = threads.len(),
+                "workers still running at shutdown; their jobs run again at the next start"
+            );
         }
         all
     }
@@ -512,7 +575,13 @@ impl Jobs {
         let outcome = catch_unwind(AssertUnwindSafe(|| -> Result<PlanResult, String> {
             let job: PlanJob = from_json_str(&rec.body).map_err(|e| format!("invalid job: {e}"))?;
             let valid = job.validate().map_err(|e| format!("invalid job: {e}"))?;
-            Ok(run_plan(&valid, &Steering { cancel: &live.cancel, progress: &on_progress }))
+            Ok(run_plan(
+                &valid,
+                &Steering {
+                    cancel: &live.cancel,
+                    progress: &on_progress,
+                },
+            ))
         }));
         self.busy.fetch_sub(1, Ordering::Relaxed);
         let took = t0.elapsed();
@@ -544,15 +613,39 @@ impl Jobs {
                     elapsed_s: took.as_secs_f64(),
                 };
                 match serde_json::to_string(&r) {
-                    Ok(json) => Finish { state, result: Some(json), error: None, progress: Some(progress), finished_at: Utc::now() },
-                    Err(e) => Finish { state: JobState::Failed, result: None, error: Some(format!("the result could not be encoded: {e}")), progress: Some(progress), finished_at: Utc::now() },
+                    Ok(json) => Finish {
+                        state,
+                        result: Some(json),
+                        error: None,
+                        progress: Some(progress),
+                        finished_at: Utc::now(),
+                    },
+                    Err(e) => Finish {
+                        state: JobState::Failed,
+                        result: None,
+                        error: Some(format!("the result could not be encoded: {e}")),
+                        progress: Some(progress),
+                        finished_at: Utc::now(),
+                    },
                 }
             }
-            Ok(Err(msg)) => Finish { state: JobState::Failed, result: None, error: Some(msg), progress: None, finished_at: Utc::now() },
+            Ok(Err(msg)) => Finish {
+                state: JobState::Failed,
+                result: None,
+                error: Some(msg),
+                progress: None,
+                finished_at: Utc::now(),
+            },
             Err(p) => {
                 let msg = format!("the planner failed: {}", panic_message(p.as_ref()));
                 tracing::error!(job = %id, error = %msg, "job failed");
-                Finish { state: JobState::Failed, result: None, error: Some(msg), progress: None, finished_at: Utc::now() }
+                Finish {
+                    state: JobState::Failed,
+                    result: None,
+                    error: Some(msg),
+                    progress: None,
+                    finished_at: Utc::now(),
+                }
             }
         };
         let state = finish.state;

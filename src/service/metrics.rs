@@ -15,10 +15,13 @@ use super::store::JobState;
 use super::AppState;
 
 /// Upper bounds (s) of the job duration histogram.
-const JOB_BUCKETS: [f64; 13] =
-    [0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0, 7200.0];
+const JOB_BUCKETS: [f64; 13] = [
+    0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0, 7200.0,
+];
 /// Upper bounds (s) of the HTTP request duration histogram.
-const HTTP_BUCKETS: [f64; 10] = [0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0];
+const HTTP_BUCKETS: [f64; 10] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0,
+];
 
 #[derive(Debug, Clone, Default)]
 struct Histogram {
@@ -46,7 +49,11 @@ impl Histogram {
             cum += self.counts.get(i).copied().unwrap_or(0);
             let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
         }
-        let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}", self.count);
+        let _ = writeln!(
+            out,
+            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}",
+            self.count
+        );
         let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
         let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
     }
@@ -89,12 +96,16 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 fn escape(s: &str) -> String {
-    s.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")
+    s.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
 }
 
 impl Metrics {
     pub fn record_http(&self, method: &str, route: &str, status: u16, took: Duration) {
-        *lock(&self.http).entry((method.to_string(), route.to_string(), status)).or_default() += 1;
+        *lock(&self.http)
+            .entry((method.to_string(), route.to_string(), status))
+            .or_default() += 1;
         lock(&self.http_durations)
             .entry(route.to_string())
             .or_default()
@@ -102,14 +113,24 @@ impl Metrics {
     }
 
     pub fn record_job(&self, state: JobState, took: Duration) {
-        lock(&self.job_durations).entry(state).or_default().observe(&JOB_BUCKETS, took.as_secs_f64());
+        lock(&self.job_durations)
+            .entry(state)
+            .or_default()
+            .observe(&JOB_BUCKETS, took.as_secs_f64());
     }
 
     pub fn render(&self, g: &Gauges) -> String {
         let mut out = String::with_capacity(4096);
-        out.push_str("# HELP ablation_jobs Jobs in the store by state.\n# TYPE ablation_jobs gauge\n");
+        out.push_str(
+            "# HELP ablation_jobs Jobs in the store by state.\n# TYPE ablation_jobs gauge\n",
+        );
         for s in JobState::ALL {
-            let _ = writeln!(out, "ablation_jobs{{state=\"{}\"}} {}", s.as_str(), g.jobs.get(&s).copied().unwrap_or(0));
+            let _ = writeln!(
+                out,
+                "ablation_jobs{{state=\"{}\"}} {}",
+                s.as_str(),
+                g.jobs.get(&s).copied().unwrap_or(0)
+            );
         }
         let queued = g.jobs.get(&JobState::Queued).copied().unwrap_or(0);
         let _ = write!(
@@ -135,7 +156,12 @@ impl Metrics {
         let jobs = lock(&self.job_durations).clone();
         for s in JobState::ALL {
             if let Some(h) = jobs.get(&s) {
-                h.render(&mut out, "ablation_job_duration_seconds", &format!("state=\"{}\"", s.as_str()), &JOB_BUCKETS);
+                h.render(
+                    &mut out,
+                    "ablation_job_duration_seconds",
+                    &format!("state=\"{}\"", s.as_str()),
+                    &JOB_BUCKETS,
+                );
             }
         }
         out.push_str(
@@ -155,7 +181,12 @@ impl Metrics {
              # TYPE ablation_http_request_duration_seconds histogram\n",
         );
         for (r, h) in lock(&self.http_durations).iter() {
-            h.render(&mut out, "ablation_http_request_duration_seconds", &format!("route=\"{}\"", escape(r)), &HTTP_BUCKETS);
+            h.render(
+                &mut out,
+                "ablation_http_request_duration_seconds",
+                &format!("route=\"{}\"", escape(r)),
+                &HTTP_BUCKETS,
+            );
         }
         out
     }
@@ -170,6 +201,11 @@ pub async fn track(State(state): State<AppState>, req: Request, next: Next) -> R
     let method = req.method().clone();
     let t0 = Instant::now();
     let resp = next.run(req).await;
-    state.metrics.record_http(method.as_str(), &route, resp.status().as_u16(), t0.elapsed());
+    state.metrics.record_http(
+        method.as_str(),
+        &route,
+        resp.status().as_u16(),
+        t0.elapsed(),
+    );
     resp
 }

@@ -105,7 +105,12 @@ pub async fn serve_with_store(
             .map_err(|e| ServiceError::Config(e.to_string()))??
     };
     let permits = cfg.workers.max(1);
-    let sessions = Arc::new(Sessions::new(store.clone(), permits, metrics.clone(), stop_rx.clone()));
+    let sessions = Arc::new(Sessions::new(
+        store.clone(),
+        permits,
+        metrics.clone(),
+        stop_rx.clone(),
+    ));
     let state = AppState {
         cpu: Arc::new(Semaphore::new(config::cores())),
         cfg: Arc::new(cfg),
@@ -126,7 +131,9 @@ pub async fn serve_with_store(
             let _ = stop_tx.send(true);
         }
     };
-    let served = axum::serve(listener, app).with_graceful_shutdown(on_stop).await;
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(on_stop)
+        .await;
     jobs.begin_shutdown();
     let j = jobs.clone();
     let _ = tokio::task::spawn_blocking(move || j.join(Duration::from_secs(10))).await;
@@ -173,7 +180,10 @@ pub fn run(args: ServeArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the runtime: {e}");

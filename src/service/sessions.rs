@@ -54,7 +54,10 @@ impl SessionRequest {
             problem: self.problem.clone(),
             scenario: self.scenario.clone(),
             planner: self.planner.clone(),
-            control: Some(ControlSpec { mode: Mode::Feedback, plant: self.plant.clone() }),
+            control: Some(ControlSpec {
+                mode: Mode::Feedback,
+                plant: self.plant.clone(),
+            }),
             seed: self.seed,
         }
     }
@@ -182,8 +185,12 @@ fn step_view(id: Uuid, s: &StepRecord) -> StepView {
 }
 
 fn session_view(rec: &SessionRecord, steps: &[StepRecord]) -> SessionView {
-    let sum: Summary = serde_json::from_str(&rec.body)
-        .unwrap_or(Summary { scenario: None, seed: None, planner: None, plant: None });
+    let sum: Summary = serde_json::from_str(&rec.body).unwrap_or(Summary {
+        scenario: None,
+        seed: None,
+        planner: None,
+        plant: None,
+    });
     let planner = sum
         .planner
         .as_ref()
@@ -194,7 +201,11 @@ fn session_view(rec: &SessionRecord, steps: &[StepRecord]) -> SessionView {
     let base = format!("/v1/sessions/{}", rec.id);
     SessionView {
         id: rec.id,
-        state: if rec.reason.is_some() { "done" } else { "active" },
+        state: if rec.reason.is_some() {
+            "done"
+        } else {
+            "active"
+        },
         created_at: ts(rec.created_at),
         updated_at: ts(rec.updated_at),
         scenario: sum.scenario,
@@ -222,19 +233,33 @@ fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, Val
     let n = problem.len();
     let (nx, ny) = (problem.grid.nx(), problem.grid.ny());
     let mut errors = Vec::new();
-    let mut bad = |f: String, m: String| errors.push(FieldError { field: f, message: m });
+    let mut bad = |f: String, m: String| {
+        errors.push(FieldError {
+            field: f,
+            message: m,
+        })
+    };
     let surface = match (&obs.heights, &obs.points) {
         (Some(_), Some(_)) => {
-            return Err(ValidationError::one("points", "give either heights or points, not both"))
+            return Err(ValidationError::one(
+                "points",
+                "give either heights or points, not both",
+            ))
         }
         (None, None) => {
-            return Err(ValidationError::one("heights", "required (or give points [[x, y, z]])"))
+            return Err(ValidationError::one(
+                "heights",
+                "required (or give points [[x, y, z]])",
+            ))
         }
         (None, Some(pts)) => {
             if pts.len() != n {
                 return Err(ValidationError::one(
                     "points",
-                    format!("has {} points but the problem has {n} (one per grid point, in grid order)", pts.len()),
+                    format!(
+                        "has {} points but the problem has {n} (one per grid point, in grid order)",
+                        pts.len()
+                    ),
                 ));
             }
             for (i, p) in pts.iter().enumerate() {
@@ -246,13 +271,19 @@ fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, Val
         }
         (Some(h), None) => {
             let Some(arr) = h.as_array() else {
-                return Err(ValidationError::one("heights", "must be an array of numbers"));
+                return Err(ValidationError::one(
+                    "heights",
+                    "must be an array of numbers",
+                ));
             };
             let mut z = Vec::with_capacity(n);
             let rows = problem.is_3d() && arr.first().is_some_and(Value::is_array);
             if rows {
                 if arr.len() != ny {
-                    return Err(ValidationError::one("heights", format!("has {} rows but grid.y has {ny}", arr.len())));
+                    return Err(ValidationError::one(
+                        "heights",
+                        format!("has {} rows but grid.y has {ny}", arr.len()),
+                    ));
                 }
                 for (iy, row) in arr.iter().enumerate() {
                     match row.as_array() {
@@ -260,25 +291,40 @@ fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, Val
                             for (ix, v) in r.iter().enumerate() {
                                 match v.as_f64() {
                                     Some(x) if x.is_finite() => z.push(x),
-                                    _ => bad(format!("heights[{iy}][{ix}]"), format!("must be a finite number, got {v}")),
+                                    _ => bad(
+                                        format!("heights[{iy}][{ix}]"),
+                                        format!("must be a finite number, got {v}"),
+                                    ),
                                 }
                             }
                         }
-                        Some(r) => bad(format!("heights[{iy}]"), format!("has {} values but grid.x has {nx}", r.len())),
-                        None => bad(format!("heights[{iy}]"), "must be an array (one row z[iy][ix])".into()),
+                        Some(r) => bad(
+                            format!("heights[{iy}]"),
+                            format!("has {} values but grid.x has {nx}", r.len()),
+                        ),
+                        None => bad(
+                            format!("heights[{iy}]"),
+                            "must be an array (one row z[iy][ix])".into(),
+                        ),
                     }
                 }
             } else {
                 if arr.len() != n {
                     return Err(ValidationError::one(
                         "heights",
-                        format!("has {} values but the grid has {n} points (row-major)", arr.len()),
+                        format!(
+                            "has {} values but the grid has {n} points (row-major)",
+                            arr.len()
+                        ),
                     ));
                 }
                 for (i, v) in arr.iter().enumerate() {
                     match v.as_f64() {
                         Some(x) if x.is_finite() => z.push(x),
-                        _ => bad(format!("heights[{i}]"), format!("must be a finite number, got {v}")),
+                        _ => bad(
+                            format!("heights[{i}]"),
+                            format!("must be a finite number, got {v}"),
+                        ),
                     }
                 }
             }
@@ -414,7 +460,10 @@ impl Sessions {
                 cuts_done: 0,
                 initial_cost: c0,
                 initial_metrics: serde_json::to_string(&m0).map_err(ApiError::internal)?,
-                truth: job.plant.as_ref().map(|_| serde_json::to_string(&start.to_triples()).unwrap_or_default()),
+                truth: job
+                    .plant
+                    .as_ref()
+                    .map(|_| serde_json::to_string(&start.to_triples()).unwrap_or_default()),
                 next_cut,
                 reason,
                 predicted_cost: Some(d.predicted_cost),
@@ -438,7 +487,10 @@ impl Sessions {
         flag: &AtomicBool,
     ) -> Decision {
         let sink = |_: &Progress| {};
-        let steer = Steering { cancel: flag, progress: &sink };
+        let steer = Steering {
+            cancel: flag,
+            progress: &sink,
+        };
         let lambda = job.planner.horizon().lambda;
         let progress = Progress {
             round: cuts_done + 1,
@@ -453,7 +505,10 @@ impl Sessions {
     async fn record(self: &Arc<Self>, id: Uuid) -> Result<SessionRecord, ApiError> {
         let me = self.clone();
         blocking(move || {
-            me.store.session(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("session", id.to_string()))
+            me.store
+                .session(id)
+                .map_err(store_err)?
+                .ok_or_else(|| ApiError::not_found("session", id.to_string()))
         })
         .await
     }
@@ -461,7 +516,11 @@ impl Sessions {
     pub async fn get(self: &Arc<Self>, id: Uuid) -> Result<SessionView, ApiError> {
         let me = self.clone();
         blocking(move || {
-            let rec = me.store.session(id).map_err(store_err)?.ok_or_else(|| ApiError::not_found("session", id.to_string()))?;
+            let rec = me
+                .store
+                .session(id)
+                .map_err(store_err)?
+                .ok_or_else(|| ApiError::not_found("session", id.to_string()))?;
             let steps = me.store.session_steps(id).map_err(store_err)?;
             Ok(session_view(&rec, &steps))
         })
@@ -528,7 +587,11 @@ impl Sessions {
     }
 
     /// An observation's `step` that was recorded already answers that step again.
-    async fn replay(self: &Arc<Self>, rec: &SessionRecord, step: Option<usize>) -> Result<Option<StepView>, ApiError> {
+    async fn replay(
+        self: &Arc<Self>,
+        rec: &SessionRecord,
+        step: Option<usize>,
+    ) -> Result<Option<StepView>, ApiError> {
         let Some(step) = step else { return Ok(None) };
         if step == rec.cuts_done + 1 && rec.reason.is_none() {
             return Ok(None);
@@ -585,7 +648,11 @@ impl Sessions {
             work: d.work,
         };
         let truth = truth.map(|t| serde_json::to_string(&t.to_triples()).unwrap_or_default());
-        if !self.store.record_step(rec.id, rec.cuts_done, &step, truth.as_deref()).map_err(store_err)? {
+        if !self
+            .store
+            .record_step(rec.id, rec.cuts_done, &step, truth.as_deref())
+            .map_err(store_err)?
+        {
             return match self.store.session(rec.id).map_err(store_err)? {
                 None => Err(ApiError::not_found("session", rec.id.to_string())),
                 Some(now) if now.reason.is_some() => Err(done_error(&now)),
@@ -624,5 +691,8 @@ fn done_error(rec: &SessionRecord) -> ApiError {
         .and_then(|r| serde_json::to_value(r).ok())
         .and_then(|v| v.as_str().map(String::from))
         .unwrap_or_else(|| "done".into());
-    ApiError::Conflict(format!("session {} is done ({why}): there is no next cut", rec.id))
+    ApiError::Conflict(format!(
+        "session {} is done ({why}): there is no next cut",
+        rec.id
+    ))
 }

@@ -44,8 +44,13 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [JobState; 5] =
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Cancelled,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -62,7 +67,10 @@ impl JobState {
     }
 
     pub fn is_terminal(self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
     }
 }
 
@@ -296,9 +304,11 @@ pub fn ts(t: DateTime<Utc>) -> String {
 }
 
 fn parse_ts(s: &str) -> rusqlite::Result<DateTime<Utc>> {
-    DateTime::parse_from_rfc3339(s).map(|t| t.with_timezone(&Utc)).map_err(|e| {
-        rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
-    })
+    DateTime::parse_from_rfc3339(s)
+        .map(|t| t.with_timezone(&Utc))
+        .map_err(|e| {
+            rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
+        })
 }
 
 fn parse_json<T: serde::de::DeserializeOwned>(s: &str) -> rusqlite::Result<T> {
@@ -338,7 +348,11 @@ fn job_row(r: &Row) -> rusqlite::Result<JobRecord> {
         created_at: parse_ts(&r.get::<_, String>(5)?)?,
         started_at: opt_ts(r.get(6)?)?,
         finished_at: opt_ts(r.get(7)?)?,
-        progress: r.get::<_, Option<String>>(8)?.as_deref().map(parse_json).transpose()?,
+        progress: r
+            .get::<_, Option<String>>(8)?
+            .as_deref()
+            .map(parse_json)
+            .transpose()?,
         error: r.get(9)?,
         cancel_requested: r.get::<_, i64>(10)? != 0,
         attempts: r.get(11)?,
@@ -355,8 +369,16 @@ fn session_row(r: &Row) -> rusqlite::Result<SessionRecord> {
         initial_cost: r.get(5)?,
         initial_metrics: r.get(6)?,
         truth: r.get(7)?,
-        next_cut: r.get::<_, Option<String>>(8)?.as_deref().map(parse_json).transpose()?,
-        reason: r.get::<_, Option<String>>(9)?.as_deref().map(parse_json).transpose()?,
+        next_cut: r
+            .get::<_, Option<String>>(8)?
+            .as_deref()
+            .map(parse_json)
+            .transpose()?,
+        reason: r
+            .get::<_, Option<String>>(9)?
+            .as_deref()
+            .map(parse_json)
+            .transpose()?,
         predicted_cost: r.get(10)?,
         work: r.get::<_, i64>(11)? as u64,
     })
@@ -369,8 +391,16 @@ fn step_row(r: &Row) -> rusqlite::Result<StepRecord> {
         cut: parse_json(&r.get::<_, String>(2)?)?,
         observed: r.get(3)?,
         metrics: r.get(4)?,
-        next_cut: r.get::<_, Option<String>>(5)?.as_deref().map(parse_json).transpose()?,
-        reason: r.get::<_, Option<String>>(6)?.as_deref().map(parse_json).transpose()?,
+        next_cut: r
+            .get::<_, Option<String>>(5)?
+            .as_deref()
+            .map(parse_json)
+            .transpose()?,
+        reason: r
+            .get::<_, Option<String>>(6)?
+            .as_deref()
+            .map(parse_json)
+            .transpose()?,
         predicted_cost: r.get(7)?,
         work: r.get::<_, i64>(8)? as u64,
     })
@@ -445,11 +475,17 @@ impl Store for SqliteStore {
             let tx = c.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
             if let Some(key) = &job.idempotency_key {
                 let earlier = tx
-                    .prepare_cached(&format!("SELECT {JOB_COLS} FROM jobs WHERE idempotency_key = ?1"))?
+                    .prepare_cached(&format!(
+                        "SELECT {JOB_COLS} FROM jobs WHERE idempotency_key = ?1"
+                    ))?
                     .query_row([key], job_row)
                     .optional()?;
                 if let Some(e) = earlier {
-                    return Ok(if e.body == job.body { Submitted::Replayed(e) } else { Submitted::KeyConflict });
+                    return Ok(if e.body == job.body {
+                        Submitted::Replayed(e)
+                    } else {
+                        Submitted::KeyConflict
+                    });
                 }
             }
             let queued: i64 = tx
@@ -462,7 +498,12 @@ impl Store for SqliteStore {
                 "INSERT INTO jobs (id, state, body, idempotency_key, created_at) \
                  VALUES (?1, 'queued', ?2, ?3, ?4)",
             )?
-            .execute(params![job.id.to_string(), job.body, job.idempotency_key, ts(job.created_at)])?;
+            .execute(params![
+                job.id.to_string(),
+                job.body,
+                job.idempotency_key,
+                ts(job.created_at)
+            ])?;
             let rec = get_job(&tx, job.id)?.ok_or(rusqlite::Error::QueryReturnedNoRows)?;
             tx.commit()?;
             Ok(Submitted::Created(rec))
@@ -494,7 +535,11 @@ impl Store for SqliteStore {
                  ORDER BY seq DESC LIMIT ?3"
             ))?;
             let rows = st.query_map(
-                params![state.map(JobState::as_str), before.unwrap_or(i64::MAX), limit as i64],
+                params![
+                    state.map(JobState::as_str),
+                    before.unwrap_or(i64::MAX),
+                    limit as i64
+                ],
                 job_row,
             )?;
             rows.collect()
@@ -585,7 +630,9 @@ impl Store for SqliteStore {
                 params![
                     max_attempts,
                     ts(now),
-                    format!("the server stopped during each of {max_attempts} attempts to run this job")
+                    format!(
+                        "the server stopped during each of {max_attempts} attempts to run this job"
+                    )
                 ],
             )?;
             let requeued = tx.execute(
@@ -639,9 +686,11 @@ impl Store for SqliteStore {
 
     fn session(&self, id: Uuid) -> StoreResult<Option<SessionRecord>> {
         self.read(|c| {
-            c.prepare_cached(&format!("SELECT {SESSION_COLS} FROM sessions WHERE id = ?1"))?
-                .query_row([id.to_string()], session_row)
-                .optional()
+            c.prepare_cached(&format!(
+                "SELECT {SESSION_COLS} FROM sessions WHERE id = ?1"
+            ))?
+            .query_row([id.to_string()], session_row)
+            .optional()
         })
     }
 
@@ -720,7 +769,10 @@ impl Store for SqliteStore {
     fn delete_session(&self, id: Uuid) -> StoreResult<bool> {
         self.write(|c| {
             let tx = c.transaction()?;
-            tx.execute("DELETE FROM session_steps WHERE session_id = ?1", [id.to_string()])?;
+            tx.execute(
+                "DELETE FROM session_steps WHERE session_id = ?1",
+                [id.to_string()],
+            )?;
             let n = tx.execute("DELETE FROM sessions WHERE id = ?1", [id.to_string()])?;
             tx.commit()?;
             Ok(n == 1)
@@ -733,7 +785,8 @@ impl Store for SqliteStore {
     }
 
     fn ping(&self) -> StoreResult<()> {
-        self.read(|c| c.query_row("SELECT 1", [], |r| r.get::<_, i64>(0))).map(|_| ())
+        self.read(|c| c.query_row("SELECT 1", [], |r| r.get::<_, i64>(0)))
+            .map(|_| ())
     }
 }
 
@@ -754,11 +807,23 @@ mod tests {
     fn queue_claims_oldest_first_and_honours_capacity_and_keys() {
         let dir = tempfile::tempdir().unwrap();
         let s = SqliteStore::open(dir.path()).unwrap();
-        let Submitted::Created(a) = s.submit_job(new_job("{}", Some("k")), 2).unwrap() else { panic!() };
-        assert!(matches!(s.submit_job(new_job("{}", Some("k")), 2).unwrap(), Submitted::Replayed(r) if r.id == a.id));
-        assert!(matches!(s.submit_job(new_job("{\"x\":1}", Some("k")), 2).unwrap(), Submitted::KeyConflict));
-        let Submitted::Created(b) = s.submit_job(new_job("{}", None), 2).unwrap() else { panic!() };
-        assert!(matches!(s.submit_job(new_job("{}", None), 2).unwrap(), Submitted::QueueFull));
+        let Submitted::Created(a) = s.submit_job(new_job("{}", Some("k")), 2).unwrap() else {
+            panic!()
+        };
+        assert!(
+            matches!(s.submit_job(new_job("{}", Some("k")), 2).unwrap(), Submitted::Replayed(r) if r.id == a.id)
+        );
+        assert!(matches!(
+            s.submit_job(new_job("{\"x\":1}", Some("k")), 2).unwrap(),
+            Submitted::KeyConflict
+        ));
+        let Submitted::Created(b) = s.submit_job(new_job("{}", None), 2).unwrap() else {
+            panic!()
+        };
+        assert!(matches!(
+            s.submit_job(new_job("{}", None), 2).unwrap(),
+            Submitted::QueueFull
+        ));
         let c = s.claim_next_job(Utc::now()).unwrap().unwrap();
         assert_eq!((c.id, c.state, c.attempts), (a.id, JobState::Running, 1));
         assert!(s.requeue_job(a.id).unwrap());
@@ -767,7 +832,10 @@ mod tests {
         assert!(s.claim_next_job(Utc::now()).unwrap().is_none());
         let listed = s.list_jobs(None, 1, None).unwrap();
         assert_eq!(listed[0].id, b.id);
-        assert_eq!(s.list_jobs(None, 10, Some(listed[0].seq)).unwrap()[0].id, a.id);
+        assert_eq!(
+            s.list_jobs(None, 10, Some(listed[0].seq)).unwrap()[0].id,
+            a.id
+        );
         assert_eq!(s.recover(3, Utc::now()).unwrap(), (2, 0));
         assert_eq!(s.job_counts().unwrap()[&JobState::Queued], 2);
         drop(s);

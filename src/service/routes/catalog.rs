@@ -25,11 +25,19 @@ pub fn routes(cfg: &Config) -> Routes {
         .add("/v1/scenarios/{name}", &["GET"], get(one).layer(t))
 }
 
-async fn simulate(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<Json<SimulateResult>, ApiError> {
+async fn simulate(
+    State(s): State<AppState>,
+    JsonBody(body): JsonBody,
+) -> Result<Json<SimulateResult>, ApiError> {
     let req: SimulateRequest = from_value(body)?;
     let points = match (&req.problem, &req.scenario) {
-        (Some(p), _) => (p.grid.x.len() as u64).saturating_mul(p.grid.y.as_ref().map_or(1, |y| y.len() as u64)),
-        (None, Some(name)) => scenario::SCENARIOS.iter().find(|i| i.name == name).map_or(0, |i| i.points as u64),
+        (Some(p), _) => {
+            (p.grid.x.len() as u64).saturating_mul(p.grid.y.as_ref().map_or(1, |y| y.len() as u64))
+        }
+        (None, Some(name)) => scenario::SCENARIOS
+            .iter()
+            .find(|i| i.name == name)
+            .map_or(0, |i| i.points as u64),
         (None, None) => 0,
     };
     let work = points.saturating_mul(req.cuts.len() as u64);
@@ -43,7 +51,12 @@ async fn simulate(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result
         )
         .into());
     }
-    let _permit = s.cpu.clone().acquire_owned().await.map_err(ApiError::internal)?;
+    let _permit = s
+        .cpu
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(ApiError::internal)?;
     let r = crate::service::blocking(move || job::simulate(&req).map_err(ApiError::from)).await?;
     Ok(Json(r))
 }

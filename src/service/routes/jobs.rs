@@ -28,20 +28,32 @@ pub const MAX_LIMIT: usize = 500;
 pub fn routes(cfg: &Config) -> Routes {
     let t = timeout(cfg.request_timeout);
     Routes::new()
-        .add("/v1/jobs", &["GET", "POST"], get(list).post(submit).layer(t))
-        .add("/v1/jobs/{id}", &["GET", "DELETE"], get(status).delete(cancel).layer(t))
+        .add(
+            "/v1/jobs",
+            &["GET", "POST"],
+            get(list).post(submit).layer(t),
+        )
+        .add(
+            "/v1/jobs/{id}",
+            &["GET", "DELETE"],
+            get(status).delete(cancel).layer(t),
+        )
         .add("/v1/jobs/{id}/result", &["GET"], get(result).layer(t))
         .add("/v1/jobs/{id}/events", &["GET"], get(events))
 }
 
 fn idempotency_key(h: &HeaderMap) -> Result<Option<String>, ApiError> {
-    let Some(v) = h.get("idempotency-key") else { return Ok(None) };
+    let Some(v) = h.get("idempotency-key") else {
+        return Ok(None);
+    };
     let s = v
         .to_str()
         .ok()
         .map(str::trim)
         .filter(|s| !s.is_empty() && s.len() <= 255)
-        .ok_or_else(|| ApiError::malformed("Idempotency-Key must be 1 to 255 visible ASCII characters"))?;
+        .ok_or_else(|| {
+            ApiError::malformed("Idempotency-Key must be 1 to 255 visible ASCII characters")
+        })?;
     // The structured-field form of the IETF draft quotes the key: accept both.
     Ok(Some(s.trim_matches('"').to_string()))
 }
@@ -57,12 +69,16 @@ async fn submit(
     let mut r = (StatusCode::ACCEPTED, Json(view)).into_response();
     r.headers_mut().insert(header::LOCATION, location);
     if replayed {
-        r.headers_mut().insert("idempotent-replayed", HeaderValue::from_static("true"));
+        r.headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
     }
     Ok(r)
 }
 
-async fn status(State(s): State<AppState>, Path(id): Path<String>) -> Result<Json<JobView>, ApiError> {
+async fn status(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobView>, ApiError> {
     let id = parse_id(&id, "job")?;
     Ok(Json(s.jobs.get(id).await?))
 }
@@ -70,13 +86,24 @@ async fn status(State(s): State<AppState>, Path(id): Path<String>) -> Result<Jso
 async fn result(State(s): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let id = parse_id(&id, "job")?;
     let json = s.jobs.result(id).await?;
-    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json).into_response())
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        json,
+    )
+        .into_response())
 }
 
 async fn cancel(State(s): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let id = parse_id(&id, "job")?;
     let (view, complete) = s.jobs.cancel(id).await?;
-    let code = if complete { StatusCode::OK } else { StatusCode::ACCEPTED };
+    let code = if complete {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
     Ok((code, Json(view)).into_response())
 }
 
@@ -98,23 +125,28 @@ async fn list(
             .parse::<usize>()
             .ok()
             .filter(|n| (1..=MAX_LIMIT).contains(n))
-            .ok_or_else(|| ApiError::malformed(format!("limit must be an integer 1..={MAX_LIMIT}, got {v:?}")))?,
+            .ok_or_else(|| {
+                ApiError::malformed(format!(
+                    "limit must be an integer 1..={MAX_LIMIT}, got {v:?}"
+                ))
+            })?,
     };
     let before = match q.get("cursor").map(String::as_str) {
         None | Some("") => None,
-        Some(v) => Some(
-            v.parse::<i64>()
-                .ok()
-                .filter(|n| *n > 0)
-                .ok_or_else(|| ApiError::malformed(format!("cursor {v:?} is not one this service gave out")))?,
-        ),
+        Some(v) => Some(v.parse::<i64>().ok().filter(|n| *n > 0).ok_or_else(|| {
+            ApiError::malformed(format!("cursor {v:?} is not one this service gave out"))
+        })?),
     };
     Ok(Json(s.jobs.list(state, limit, before).await?))
 }
 
 fn event(kind: &str, n: &mut u64, v: &JobView) -> Event {
     *n += 1;
-    Event::default().event(kind).id(n.to_string()).json_data(v).unwrap_or_else(|_| Event::default().comment("encoding failed"))
+    Event::default()
+        .event(kind)
+        .id(n.to_string())
+        .json_data(v)
+        .unwrap_or_else(|_| Event::default().comment("encoding failed"))
 }
 
 /// `GET /v1/jobs/{id}/events`: `state` events on every change of state (the first one at
@@ -156,7 +188,11 @@ async fn events(
                 },
             };
             let Some(v) = next else { continue };
-            let kind = if v.state != last.state { "state" } else { "progress" };
+            let kind = if v.state != last.state {
+                "state"
+            } else {
+                "progress"
+            };
             if v == last {
                 continue;
             }

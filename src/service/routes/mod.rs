@@ -38,12 +38,20 @@ pub struct Routes {
 
 impl Routes {
     fn new() -> Routes {
-        Routes { router: Router::new(), table: Vec::new() }
+        Routes {
+            router: Router::new(),
+            table: Vec::new(),
+        }
     }
 
     /// Adds `path` answering `methods` with `mr` (the two must agree; the OpenAPI test
     /// checks them against a live server).
-    fn add(mut self, path: &'static str, methods: &[&'static str], mr: MethodRouter<AppState>) -> Routes {
+    fn add(
+        mut self,
+        path: &'static str,
+        methods: &[&'static str],
+        mr: MethodRouter<AppState>,
+    ) -> Routes {
         self.table.extend(methods.iter().map(|m| (*m, path)));
         self.router = self.router.route(path, mr);
         self
@@ -63,7 +71,10 @@ fn timeout(d: Duration) -> TimeoutLayer {
 
 /// The routes behind the API key.
 fn protected(cfg: &Config) -> Routes {
-    jobs::routes(cfg).merge(sessions::routes(cfg)).merge(catalog::routes(cfg)).merge(ops::protected(cfg))
+    jobs::routes(cfg)
+        .merge(sessions::routes(cfg))
+        .merge(catalog::routes(cfg))
+        .merge(ops::protected(cfg))
 }
 
 /// Every (method, path) the service answers, as the router is built for `cfg`.
@@ -73,21 +84,29 @@ pub fn table(cfg: &Config) -> Vec<(&'static str, &'static str)> {
     t
 }
 
-fn cors(cfg: &Config) -> Result<CorsLayer, String> {
+/// CORS for the configured origins; none configured, no CORS layer (same origin only).
+fn cors(cfg: &Config) -> Result<Option<CorsLayer>, String> {
+    if cfg.cors_origins.is_empty() {
+        return Ok(None);
+    }
     let base = CorsLayer::new()
         .allow_methods([Method::GET, Method::POST, Method::DELETE])
-        .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, header::HeaderName::from_static("idempotency-key")])
+        .allow_headers([
+            header::AUTHORIZATION,
+            header::CONTENT_TYPE,
+            header::HeaderName::from_static("idempotency-key"),
+        ])
         .expose_headers([header::LOCATION, header::RETRY_AFTER])
         .max_age(Duration::from_secs(600));
     if cfg.cors_origins.iter().any(|o| o == "*") {
-        return Ok(base.allow_origin(AllowOrigin::any()));
+        return Ok(Some(base.allow_origin(AllowOrigin::any())));
     }
     let origins = cfg
         .cors_origins
         .iter()
         .map(|o| HeaderValue::from_str(o).map_err(|_| format!("bad --cors-origin {o:?}")))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(base.allow_origin(AllowOrigin::list(origins)))
+    Ok(Some(base.allow_origin(AllowOrigin::list(origins))))
 }
 
 /// The whole application: routes, auth, metrics, errors as problem+json, and the
@@ -100,15 +119,19 @@ pub fn app(state: AppState) -> Result<Router, String> {
     let router = api
         .merge(ops::open(&cfg).router)
         .fallback(ops::fallback)
-        .layer(middleware::from_fn_with_state(state.clone(), super::metrics::track))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            super::metrics::track,
+        ))
         .layer(DefaultBodyLimit::max(cfg.body_limit))
         .layer(RequestBodyLimitLayer::new(cfg.body_limit))
         .layer(middleware::from_fn(error::problemize))
-        .layer(CompressionLayer::new())
-        .layer(cors(&cfg)?)
-        .layer(TraceLayer::new_for_http())
-        .with_state(state);
-    Ok(router)
+        .layer(CompressionLayer::new());
+    let router = match cors(&cfg)? {
+        Some(c) => router.layer(c),
+        None => router,
+    };
+    Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
 }
 
 /// `Authorization: Bearer KEY` when an API key is configured.
@@ -145,7 +168,12 @@ pub fn parse_id(s: &str, what: &'static str) -> Result<Uuid, ApiError> {
 pub struct JsonBody(pub Value);
 
 fn is_json(ct: &str) -> bool {
-    let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    let mime = ct
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
     mime == "application/json" || (mime.starts_with("application/") && mime.ends_with("+json"))
 }
 
@@ -153,7 +181,11 @@ impl FromRequest<AppState> for JsonBody {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &AppState) -> Result<Self, ApiError> {
-        let ct = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+        let ct = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
         if !is_json(ct) {
             return Err(ApiError::UnsupportedMediaType(if ct.is_empty() {
                 "send the body as application/json (no Content-Type was given)".into()
@@ -170,7 +202,9 @@ impl FromRequest<AppState> for JsonBody {
             }
         })?;
         if bytes.len() > 256 << 10 {
-            super::blocking(move || parse_json(&bytes)).await.map(JsonBody)
+            super::blocking(move || parse_json(&bytes))
+                .await
+                .map(JsonBody)
         } else {
             parse_json(&bytes).map(JsonBody)
         }
@@ -180,7 +214,9 @@ impl FromRequest<AppState> for JsonBody {
 /// Parses a body, naming the field of an error where there is one.
 pub fn parse_json(bytes: &[u8]) -> Result<Value, ApiError> {
     if bytes.iter().all(u8::is_ascii_whitespace) {
-        return Err(ApiError::malformed("the request body is empty; send a JSON object"));
+        return Err(ApiError::malformed(
+            "the request body is empty; send a JSON object",
+        ));
     }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let v: Result<Value, _> = serde_path_to_error::deserialize(&mut de);
@@ -199,11 +235,15 @@ pub fn parse_json(bytes: &[u8]) -> Result<Value, ApiError> {
                 errors: if field.is_empty() {
                     Vec::new()
                 } else {
-                    vec![crate::model::FieldError { field, message: msg }]
+                    vec![crate::model::FieldError {
+                        field,
+                        message: msg,
+                    }]
                 },
             });
         }
     };
-    de.end().map_err(|e| ApiError::malformed(format!("the body is not valid JSON: {e}")))?;
+    de.end()
+        .map_err(|e| ApiError::malformed(format!("the body is not valid JSON: {e}")))?;
     Ok(v)
 }

@@ -47,8 +47,15 @@ async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, Ap
         return Err(ApiError::Unavailable("the service is shutting down".into()));
     }
     let store = s.store.clone();
-    blocking(move || store.ping().map_err(|e| ApiError::Unavailable(format!("the store does not answer: {e}")))).await?;
-    Ok(Json(json!({"status": "ready", "workers": s.jobs.workers, "workers_busy": s.jobs.busy()})))
+    blocking(move || {
+        store
+            .ping()
+            .map_err(|e| ApiError::Unavailable(format!("the store does not answer: {e}")))
+    })
+    .await?;
+    Ok(Json(
+        json!({"status": "ready", "workers": s.jobs.workers, "workers_busy": s.jobs.busy()}),
+    ))
 }
 
 async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
@@ -66,12 +73,25 @@ async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
         workers_busy: s.jobs.busy(),
         sessions,
     });
-    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"))], text)
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+        )],
+        text,
+    )
         .into_response())
 }
 
 async fn openapi() -> Response {
-    ([(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"))], OPENAPI_YAML).into_response()
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/yaml"),
+        )],
+        OPENAPI_YAML,
+    )
+        .into_response()
 }
 
 /// `static/index.html` from the static directory, else the copy built into the binary.

@@ -18,9 +18,21 @@ pub fn routes(cfg: &Config) -> Routes {
     let step = timeout(cfg.step_timeout);
     Routes::new()
         .add("/v1/sessions", &["POST"], post(create).layer(step))
-        .add("/v1/sessions/{id}", &["GET", "DELETE"], get(show).delete(delete).layer(t))
-        .add("/v1/sessions/{id}/observations", &["POST"], post(observe).layer(step))
-        .add("/v1/sessions/{id}/advance", &["POST"], post(advance).layer(step))
+        .add(
+            "/v1/sessions/{id}",
+            &["GET", "DELETE"],
+            get(show).delete(delete).layer(t),
+        )
+        .add(
+            "/v1/sessions/{id}/observations",
+            &["POST"],
+            post(observe).layer(step),
+        )
+        .add(
+            "/v1/sessions/{id}/advance",
+            &["POST"],
+            post(advance).layer(step),
+        )
 }
 
 async fn create(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
@@ -31,7 +43,10 @@ async fn create(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<R
     Ok(r)
 }
 
-async fn show(State(s): State<AppState>, Path(id): Path<String>) -> Result<Json<SessionView>, ApiError> {
+async fn show(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<SessionView>, ApiError> {
     let id = parse_id(&id, "session")?;
     Ok(Json(s.sessions.get(id).await?))
 }
@@ -52,7 +67,10 @@ async fn observe(
 }
 
 /// Takes no body (any body is ignored).
-async fn advance(State(s): State<AppState>, Path(id): Path<String>) -> Result<Json<StepView>, ApiError> {
+async fn advance(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<StepView>, ApiError> {
     let id = parse_id(&id, "session")?;
     Ok(Json(s.sessions.advance(id).await?))
 }
