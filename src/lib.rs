@@ -14,3 +14,4 @@ pub mod job;
 pub mod control;
 pub mod planner;
 pub mod service;
+pub mod report;

@@ -461,7 +461,17 @@ struct Node {
     cost: f64,
     start: u32,
     len: u32,
+    depth: u32,
+    /// Index into `Tree::checkpoints`, or NO_CHECKPOINT.
+    cp: u32,
 }
+
+const NO_CHECKPOINT: u32 = u32::MAX;
+/// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
+/// walks at most this many levels (a 2-D path touches the same points again and again).
+const CHECKPOINT_EVERY: u32 = 8;
+/// Memory the checkpoints of one round may take, in entries (40 bytes each).
+const CHECKPOINT_BUDGET: usize = 6_000_000;
 
 /// A uniform bucket grid over the root points' (x, y).
 struct BucketIndex {
@@ -635,6 +645,18 @@ impl Scratch {
         let mut cur = node;
         loop {
             let nd = &tree.nodes[cur as usize];
+            if nd.cp != NO_CHECKPOINT {
+                // The checkpoint holds the whole overlay at `cur`: take what is not newer.
+                for en in &tree.checkpoints[nd.cp as usize] {
+                    let i = en.idx as usize;
+                    if self.stamp[i] != self.gen {
+                        self.stamp[i] = self.gen;
+                        self.slot[i] = self.t.len() as u32;
+                        self.t.push(*en);
+                    }
+                }
+                break;
+            }
             for en in &tree.entries[nd.start as usize..(nd.start + nd.len) as usize] {
                 let i = en.idx as usize;
                 if self.stamp[i] != self.gen {
@@ -727,6 +749,8 @@ thread_local! {
 struct Tree {
     nodes: Vec<Node>,
     entries: Vec<Entry>,
+    checkpoints: Vec<Vec<Entry>>,
+    checkpoint_entries: usize,
     fen: Fenwick,
     c_max: f64,
     best: u32,
@@ -742,6 +766,8 @@ struct Child {
     cut: Cut,
     cost: f64,
     entries: Vec<Entry>,
+    /// The child's whole overlay when its depth calls for a checkpoint.
+    checkpoint: Option<Vec<Entry>>,
 }
 
 /// Samples one cut for the node whose overlay is in `sc` and simulates it.
@@ -840,14 +866,34 @@ fn expand(
     if violated || sc.moved.is_empty() {
         return None;
     }
-    let cost = tree.nodes[parent as usize].cost + delta;
+    let pn = &tree.nodes[parent as usize];
+    let cost = pn.cost + delta;
+    let checkpoint = ((pn.depth + 1) % CHECKPOINT_EVERY == 0
+        && tree.checkpoint_entries < CHECKPOINT_BUDGET)
+        .then(|| {
+            // The parent's overlay (in `sc`) with this cut's moves applied on top.
+            let mut all = sc.t.clone();
+            for en in &sc.moved {
+                let i = en.idx as usize;
+                if sc.stamp[i] == sc.gen {
+                    all[sc.slot[i] as usize] = *en;
+                } else {
+                    all.push(*en);
+                }
+            }
+            all
+        });
     Some(Child {
         parent,
         cut,
         cost,
         entries: sc.moved.clone(),
+        checkpoint,
     })
 }
+
+/// Stream bit of the node draw of an expansion (the rest of it draws from stream k).
+const SELECT_STREAM: u64 = 1 << 63;
 
 /// Seed of round `round` of a job seeded `seed` (splitmix64 of both).
 fn round_seed(seed: u64, round: usize) -> u64 {
@@ -908,8 +954,12 @@ pub fn plan_round(
             cost: root_cost,
             start: 0,
             len: 0,
+            depth: 0,
+            cp: NO_CHECKPOINT,
         }],
         entries: Vec::new(),
+        checkpoints: Vec::new(),
+        checkpoint_entries: 0,
         fen: Fenwick::from_weights(&[node_weight(root_cost, root_cost, prm.a, prm.eps_n)]),
         c_max: root_cost,
         best: 0,
@@ -919,8 +969,6 @@ pub fn plan_round(
 
     let rs = round_seed(seed, round);
     let base = ChaCha8Rng::seed_from_u64(rs);
-    let mut select = ChaCha8Rng::seed_from_u64(rs);
-    select.set_stream(u64::MAX);
     let bsize = batch_size(prm.k_f);
     let cap = (prm.k_f as u64).saturating_mul(20);
     let mut expansions: u64 = 0;
@@ -931,12 +979,15 @@ pub fn plan_round(
         && n > 0
     {
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
-        let mut picks: Vec<(u32, u64)> = (0..b)
+        // Node draws, each from its own stream (expansion k: stream k | 2^63), in parallel.
+        let fen = &tree.fen;
+        let mut picks: Vec<(u32, u64)> = (0..b as u64)
+            .into_par_iter()
             .map(|k| {
-                (
-                    tree.fen.sample(select.random::<f64>()) as u32,
-                    expansions + k as u64,
-                )
+                let id = expansions + k;
+                let mut rng = base.clone();
+                rng.set_stream(id | SELECT_STREAM);
+                (fen.sample(rng.random::<f64>()) as u32, id)
             })
             .collect();
         picks.sort_by_key(|&(node, k)| (node, k));
@@ -1021,12 +1072,24 @@ fn insert(tree: &mut Tree, root: &Root, prm: &Resolved, children: Vec<(u64, Chil
         }
         tree.entries.extend_from_slice(&c.entries);
         let id = tree.nodes.len() as u32;
+        // Kept only while the budget allows: decided here, in expansion order, so the
+        // tree is the same whatever the thread count (and plans never depend on it).
+        let cp = match c.checkpoint {
+            Some(all) if tree.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
+                tree.checkpoint_entries += all.len();
+                tree.checkpoints.push(all);
+                (tree.checkpoints.len() - 1) as u32
+            }
+            _ => NO_CHECKPOINT,
+        };
         tree.nodes.push(Node {
             parent: c.parent,
             cut: c.cut,
             cost: c.cost,
             start,
             len: c.entries.len() as u32,
+            depth: tree.nodes[c.parent as usize].depth + 1,
+            cp,
         });
         if c.cost < tree.nodes[tree.best as usize].cost {
             tree.best = id;
@@ -1184,6 +1247,8 @@ mod tests {
                 },
             ],
             entries,
+            checkpoints: vec![],
+            checkpoint_entries: 0,
             fen: Fenwick::from_weights(&[
                 node_weight(c0, c0, 6.0, 1e-6),
                 node_weight(c0, c_child, 6.0, 1e-6),
