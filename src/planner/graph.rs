@@ -1237,6 +1237,8 @@ mod tests {
                     cost: c0,
                     start: 0,
                     len: 0,
+                    depth: 0,
+                    cp: NO_CHECKPOINT,
                 },
                 Node {
                     parent: 0,
@@ -1244,6 +1246,8 @@ mod tests {
                     cost: c_child,
                     start: 0,
                     len: 2,
+                    depth: 1,
+                    cp: NO_CHECKPOINT,
                 },
             ],
             entries,
@@ -1298,12 +1302,14 @@ mod tests {
             cut: Cut::vertical(2.0, 0.0, 9.0),
             cost: 11.0,
             entries: vec![],
+            checkpoint: None,
         };
         let better = Child {
             parent: 1,
             cut: Cut::vertical(2.0, 0.0, 3.0),
             cost: 7.0,
             entries: vec![],
+            checkpoint: None,
         };
         insert(&mut tree, &root, &prm, vec![(0, worse), (1, better)]);
         assert_eq!(tree.c_max, 11.0);
