@@ -14,7 +14,12 @@ fn run(args: &[&str], stdin: &str) -> (i32, String, String) {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
     let out = child.wait_with_output().unwrap();
     (
         out.status.code().unwrap_or(-1),
@@ -35,12 +40,32 @@ fn simulate_writes_points_and_every_metric() {
     assert_eq!(code, 0, "{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["points"].as_array().unwrap().len(), 5);
-    assert!(v["points"][2][2].as_f64().unwrap() < -1.0, "the centre is cut");
+    assert!(
+        v["points"][2][2].as_f64().unwrap() < -1.0,
+        "the centre is cut"
+    );
     assert_eq!(v["points"][0][1], 0.0, "2-D points have y = 0");
-    for k in ["mse", "rmse", "max_abs_error", "cost", "violating_points", "violation_fraction",
-              "original_volume", "remaining_volume", "overcut_volume", "remaining_pct",
-              "overcut_pct", "within_1mm", "within_2mm", "chamfer"] {
-        assert!(v["metrics"][k].is_number(), "metric {k} missing: {}", v["metrics"]);
+    for k in [
+        "mse",
+        "rmse",
+        "max_abs_error",
+        "cost",
+        "violating_points",
+        "violation_fraction",
+        "original_volume",
+        "remaining_volume",
+        "overcut_volume",
+        "remaining_pct",
+        "overcut_pct",
+        "within_1mm",
+        "within_2mm",
+        "chamfer",
+    ] {
+        assert!(
+            v["metrics"][k].is_number(),
+            "metric {k} missing: {}",
+            v["metrics"]
+        );
     }
     assert!(v["metrics"]["histogram"]["edges"].is_array());
     assert!(v["metrics"]["histogram"]["counts"].is_array());
@@ -78,25 +103,110 @@ fn scenario_prints_a_problem_and_lists() {
 fn every_validation_rule_exits_2_naming_the_field() {
     type Edit = Box<dyn Fn(&mut Value)>;
     let cases: Vec<(&str, Edit, &str)> = vec![
-        ("objective length", Box::new(|p| p["objective"] = json!([0.0, 1.0])), "problem.objective"),
-        ("initial length", Box::new(|p| p["initial"] = json!([0.0])), "problem.initial"),
-        ("constraint length", Box::new(|p| p["constraint"] = json!(vec![-1.0; 7])), "problem.constraint"),
-        ("3-D rows", Box::new(|p| { p["grid"]["y"] = json!([0.0, 1.0]); }), "problem.objective"),
-        ("grid not increasing", Box::new(|p| p["grid"]["x"] = json!([-2.0, -1.0, -1.0, 1.0, 2.0])), "problem.grid.x[2]"),
-        ("grid decreasing y", Box::new(|p| { p["grid"]["y"] = json!([1.0, 0.0]); }), "problem.grid.y[1]"),
-        ("grid too small", Box::new(|p| { p["grid"]["x"] = json!([0.0]); p["objective"] = json!([0.0]); }), "problem.grid.x"),
-        ("not a number", Box::new(|p| p["objective"][1] = json!("deep")), "problem.objective[1]"),
-        ("infinite", Box::new(|p| p["objective"][1] = json!(null)), "problem.objective[1]"),
-        ("beta 0", Box::new(|p| p["tissue"]["beta"] = json!(0.0)), "problem.tissue.beta"),
-        ("beta < 0", Box::new(|p| p["tissue"]["beta"] = json!(-3.0)), "problem.tissue.beta"),
-        ("phi < 0", Box::new(|p| p["tissue"]["phi"] = json!(-0.1)), "problem.tissue.phi"),
-        ("w 0", Box::new(|p| p["laser"] = json!({"w": 0.0})), "problem.laser.w"),
-        ("dt < 0", Box::new(|p| p["laser"] = json!({"dt": -1.0})), "problem.laser.dt"),
-        ("max_power 0", Box::new(|p| p["laser"] = json!({"max_power": 0.0})), "problem.laser.max_power"),
-        ("order < 1", Box::new(|p| p["laser"] = json!({"order": 0.9})), "problem.laser.order"),
-        ("constraint above initial", Box::new(|p| p["constraint"][0] = json!(0.1)), "problem.constraint[0]"),
-        ("unknown field", Box::new(|p| p["objectve"] = json!([0.0])), "problem"),
-        ("tissue missing", Box::new(|p| { p.as_object_mut().unwrap().remove("tissue"); }), "problem"),
+        (
+            "objective length",
+            Box::new(|p| p["objective"] = json!([0.0, 1.0])),
+            "problem.objective",
+        ),
+        (
+            "initial length",
+            Box::new(|p| p["initial"] = json!([0.0])),
+            "problem.initial",
+        ),
+        (
+            "constraint length",
+            Box::new(|p| p["constraint"] = json!(vec![-1.0; 7])),
+            "problem.constraint",
+        ),
+        (
+            "3-D rows",
+            Box::new(|p| {
+                p["grid"]["y"] = json!([0.0, 1.0]);
+            }),
+            "problem.objective",
+        ),
+        (
+            "grid not increasing",
+            Box::new(|p| p["grid"]["x"] = json!([-2.0, -1.0, -1.0, 1.0, 2.0])),
+            "problem.grid.x[2]",
+        ),
+        (
+            "grid decreasing y",
+            Box::new(|p| {
+                p["grid"]["y"] = json!([1.0, 0.0]);
+            }),
+            "problem.grid.y[1]",
+        ),
+        (
+            "grid too small",
+            Box::new(|p| {
+                p["grid"]["x"] = json!([0.0]);
+                p["objective"] = json!([0.0]);
+            }),
+            "problem.grid.x",
+        ),
+        (
+            "not a number",
+            Box::new(|p| p["objective"][1] = json!("deep")),
+            "problem.objective[1]",
+        ),
+        (
+            "infinite",
+            Box::new(|p| p["objective"][1] = json!(null)),
+            "problem.objective[1]",
+        ),
+        (
+            "beta 0",
+            Box::new(|p| p["tissue"]["beta"] = json!(0.0)),
+            "problem.tissue.beta",
+        ),
+        (
+            "beta < 0",
+            Box::new(|p| p["tissue"]["beta"] = json!(-3.0)),
+            "problem.tissue.beta",
+        ),
+        (
+            "phi < 0",
+            Box::new(|p| p["tissue"]["phi"] = json!(-0.1)),
+            "problem.tissue.phi",
+        ),
+        (
+            "w 0",
+            Box::new(|p| p["laser"] = json!({"w": 0.0})),
+            "problem.laser.w",
+        ),
+        (
+            "dt < 0",
+            Box::new(|p| p["laser"] = json!({"dt": -1.0})),
+            "problem.laser.dt",
+        ),
+        (
+            "max_power 0",
+            Box::new(|p| p["laser"] = json!({"max_power": 0.0})),
+            "problem.laser.max_power",
+        ),
+        (
+            "order < 1",
+            Box::new(|p| p["laser"] = json!({"order": 0.9})),
+            "problem.laser.order",
+        ),
+        (
+            "constraint above initial",
+            Box::new(|p| p["constraint"][0] = json!(0.1)),
+            "problem.constraint[0]",
+        ),
+        (
+            "unknown field",
+            Box::new(|p| p["objectve"] = json!([0.0])),
+            "problem",
+        ),
+        (
+            "tissue missing",
+            Box::new(|p| {
+                p.as_object_mut().unwrap().remove("tissue");
+            }),
+            "problem",
+        ),
     ];
     for (what, edit, field) in cases {
         let mut p = problem();
@@ -104,7 +214,10 @@ fn every_validation_rule_exits_2_naming_the_field() {
         let req = json!({"problem": p, "cuts": []});
         let (code, out, err) = run(&["simulate"], &req.to_string());
         assert_eq!(code, 2, "{what}: exit {code}, stdout {out}, stderr {err}");
-        assert!(err.contains(field), "{what}: stderr does not name {field}: {err}");
+        assert!(
+            err.contains(field),
+            "{what}: stderr does not name {field}: {err}"
+        );
         assert!(!err.contains("panicked"), "{what}: {err}");
     }
 }
@@ -112,14 +225,24 @@ fn every_validation_rule_exits_2_naming_the_field() {
 #[test]
 fn non_finite_json_numbers_and_malformed_input_are_refused() {
     let text = problem().to_string().replace("-1.5,", "-1e999,");
-    let (code, _, err) = run(&["simulate"], &format!("{{\"problem\": {text}, \"cuts\": []}}"));
+    let (code, _, err) = run(
+        &["simulate"],
+        &format!("{{\"problem\": {text}, \"cuts\": []}}"),
+    );
     assert_eq!(code, 2, "{err}");
     // serde_json keeps keys sorted, so the first -1.5 replaced is constraint[1].
-    assert!(err.contains("problem.constraint[1]") && err.contains("out of range"), "{err}");
+    assert!(
+        err.contains("problem.constraint[1]") && err.contains("out of range"),
+        "{err}"
+    );
     let (code, _, err) = run(&["simulate"], "{\"problem\": ");
     assert_eq!(code, 2, "{err}");
-    let (code, _, err) = run(&["simulate"], &json!({"problem": problem(),
-        "cuts": [{"x": 0.0, "power": -1.0}]}).to_string());
+    let (code, _, err) = run(
+        &["simulate"],
+        &json!({"problem": problem(),
+        "cuts": [{"x": 0.0, "power": -1.0}]})
+        .to_string(),
+    );
     assert_eq!(code, 2);
     assert!(err.contains("cuts[0].power"), "{err}");
 }
@@ -131,13 +254,19 @@ fn more_than_a_million_points_is_refused() {
                      "tissue": {"beta": 1.0, "phi": 1.0}}, "cuts": []});
     let (code, _, err) = run(&["simulate"], &req.to_string());
     assert_eq!(code, 2);
-    assert!(err.contains("problem.grid") && err.contains("1000000"), "{err}");
+    assert!(
+        err.contains("problem.grid") && err.contains("1000000"),
+        "{err}"
+    );
 }
 
 #[test]
 fn a_floor_above_the_objective_is_accepted() {
     let mut p = problem();
     p["constraint"][2] = json!(-0.5); // above the objective (-1.5), below the start (0)
-    let (code, _, err) = run(&["simulate"], &json!({"problem": p, "cuts": []}).to_string());
+    let (code, _, err) = run(
+        &["simulate"],
+        &json!({"problem": p, "cuts": []}).to_string(),
+    );
     assert_eq!(code, 0, "{err}");
 }

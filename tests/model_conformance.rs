@@ -21,7 +21,11 @@ fn every_ablation_case_matches_to_1e9() {
     let f = fixtures();
     let cases = f["cases"].as_array().unwrap();
     let mut checked = 0;
-    for (i, case) in cases.iter().enumerate().filter(|(_, c)| c["kind"] == "ablate") {
+    for (i, case) in cases
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c["kind"] == "ablate")
+    {
         let spec = json!({"grid": case["grid"], "initial": case["initial"],
             "objective": case["initial"], "tissue": case["tissue"], "laser": case["laser"]});
         let problem = from_value::<ProblemSpec>(spec).unwrap().validate().unwrap();
@@ -43,7 +47,12 @@ fn every_ablation_case_matches_to_1e9() {
 #[test]
 fn the_metrics_case_matches_to_1e9() {
     let f = fixtures();
-    let case = f["cases"].as_array().unwrap().iter().find(|c| c["kind"] == "metrics").unwrap();
+    let case = f["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["kind"] == "metrics")
+        .unwrap();
     let name = case["scenario"].as_str().unwrap();
     let problem = scenario::problem(name).unwrap().validate().unwrap();
     let pts: Vec<[f64; 3]> = serde_json::from_value(case["points"].clone()).unwrap();
@@ -66,7 +75,10 @@ fn the_metrics_case_matches_to_1e9() {
 /// stored under tests/data (made by the same command).
 fn reference_scenario(name: &str) -> Value {
     let script = common::shared_dir().join("reference/ablation_reference.py");
-    if let Ok(out) = std::process::Command::new("python3").arg(&script).args(["scenario", name]).output()
+    if let Ok(out) = std::process::Command::new("python3")
+        .arg(&script)
+        .args(["scenario", name])
+        .output()
     {
         if out.status.success() {
             return serde_json::from_slice(&out.stdout).unwrap();
@@ -82,9 +94,10 @@ fn reference_scenario(name: &str) -> Value {
 fn assert_rows_close(a: &Value, b: &Value, what: &str) {
     let flat = |v: &Value| -> Vec<f64> {
         match v {
-            Value::Array(a) if a.first().is_some_and(|x| x.is_array()) => {
-                a.iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect()
-            }
+            Value::Array(a) if a.first().is_some_and(|x| x.is_array()) => a
+                .iter()
+                .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+                .collect(),
             Value::Array(a) => a.iter().map(|x| x.as_f64().unwrap()).collect(),
             _ => panic!("{what}: not an array"),
         }
@@ -105,8 +118,16 @@ fn scenarios_equal_the_reference() {
         if let Some(y) = r.get("y") {
             assert_rows_close(&ours["grid"]["y"], y, &format!("{name} y"));
         }
-        assert_rows_close(&ours["objective"], &r["objective"], &format!("{name} objective"));
-        assert_rows_close(&ours["constraint"], &r["constraint"], &format!("{name} constraint"));
+        assert_rows_close(
+            &ours["objective"],
+            &r["objective"],
+            &format!("{name} objective"),
+        );
+        assert_rows_close(
+            &ours["constraint"],
+            &r["constraint"],
+            &format!("{name} constraint"),
+        );
     }
 }
 
@@ -117,7 +138,11 @@ fn tumour_original_volume_is_the_spec_value() {
     let m = metrics::evaluate(&p, &s, &s, 2.0);
     let r = reference_scenario("tumor-3d");
     let want = r["original_volume"].as_f64().unwrap();
-    assert!((m.original_volume - want).abs() <= 1e-9 * want, "{} vs {want}", m.original_volume);
+    assert!(
+        (m.original_volume - want).abs() <= 1e-9 * want,
+        "{} vs {want}",
+        m.original_volume
+    );
     assert!((m.original_volume - 1848.3).abs() < 0.05);
     assert_eq!(m.violating_points, 0);
 }

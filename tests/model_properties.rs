@@ -18,11 +18,19 @@ fn laser(order: f64) -> Laser {
 /// A random 2-D or 3-D surface on a small uneven grid around the origin.
 fn surface() -> impl Strategy<Value = Surface> {
     (any::<bool>(), prop::collection::vec(-1.5f64..0.5, 64)).prop_map(|(three_d, z)| {
-        let xs: Vec<f64> = (0..8).map(|i| -2.0 + 0.55 * i as f64 + 0.03 * (i * i) as f64).collect();
+        let xs: Vec<f64> = (0..8)
+            .map(|i| -2.0 + 0.55 * i as f64 + 0.03 * (i * i) as f64)
+            .collect();
         let grid = if three_d {
-            Grid { x: xs.clone(), y: Some(xs) }
+            Grid {
+                x: xs.clone(),
+                y: Some(xs),
+            }
         } else {
-            Grid { x: (0..64).map(|i| -3.0 + 6.0 * i as f64 / 63.0).collect(), y: None }
+            Grid {
+                x: (0..64).map(|i| -3.0 + 6.0 * i as f64 / 63.0).collect(),
+                y: None,
+            }
         };
         Surface::from_grid(&grid, &z[..grid.len()])
     })
@@ -33,12 +41,28 @@ fn vertical_cut() -> impl Strategy<Value = Cut> {
 }
 
 fn angled_cut() -> impl Strategy<Value = Cut> {
-    (-1.5f64..1.5, -1.5f64..1.5, -0.35f64..0.35, -0.35f64..0.35, 2.0f64..11.07)
-        .prop_map(|(x, y, tx, ty, power)| Cut { x, y, theta_x: tx, theta_y: ty, power })
+    (
+        -1.5f64..1.5,
+        -1.5f64..1.5,
+        -0.35f64..0.35,
+        -0.35f64..0.35,
+        2.0f64..11.07,
+    )
+        .prop_map(|(x, y, tx, ty, power)| Cut {
+            x,
+            y,
+            theta_x: tx,
+            theta_y: ty,
+            power,
+        })
 }
 
 fn max_diff(a: &Surface, b: &Surface) -> f64 {
-    a.points.iter().zip(&b.points).map(|(p, q)| (p - q).norm()).fold(0.0, f64::max)
+    a.points
+        .iter()
+        .zip(&b.points)
+        .map(|(p, q)| (p - q).norm())
+        .fold(0.0, f64::max)
 }
 
 proptest! {

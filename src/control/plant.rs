@@ -32,12 +32,23 @@ pub struct Plant {
 impl PlantSpec {
     pub fn resolve(&self, problem: &Problem, seed: u64) -> Result<Plant, ValidationError> {
         let mut errors = Vec::new();
-        let mut bad = |f: &str, m: String| errors.push(FieldError { field: f.into(), message: m });
+        let mut bad = |f: &str, m: String| {
+            errors.push(FieldError {
+                field: f.into(),
+                message: m,
+            })
+        };
         if !self.beta.is_finite() || self.beta <= 0.0 {
-            bad("beta", format!("must be a finite number > 0, got {}", self.beta));
+            bad(
+                "beta",
+                format!("must be a finite number > 0, got {}", self.beta),
+            );
         }
         if !self.phi.is_finite() || self.phi < 0.0 {
-            bad("phi", format!("must be a finite number >= 0, got {}", self.phi));
+            bad(
+                "phi",
+                format!("must be a finite number >= 0, got {}", self.phi),
+            );
         }
         if let Some(w) = self.w {
             if !w.is_finite() || w <= 0.0 {
@@ -46,7 +57,10 @@ impl PlantSpec {
         }
         let noise = self.noise_std.unwrap_or(0.0);
         if !noise.is_finite() || noise < 0.0 {
-            bad("noise_std", format!("must be a finite number >= 0, got {noise}"));
+            bad(
+                "noise_std",
+                format!("must be a finite number >= 0, got {noise}"),
+            );
         }
         if !errors.is_empty() {
             return Err(ValidationError { errors });
@@ -56,7 +70,10 @@ impl PlantSpec {
             laser.w = w;
         }
         Ok(Plant {
-            tissue: Tissue { beta: self.beta, phi: self.phi },
+            tissue: Tissue {
+                beta: self.beta,
+                phi: self.phi,
+            },
             laser,
             noise_std: noise,
             seed,
@@ -67,7 +84,12 @@ impl PlantSpec {
 impl Plant {
     /// The nominal model as a plant: no mismatch, no noise.
     pub fn nominal(problem: &Problem, seed: u64) -> Plant {
-        Plant { tissue: problem.tissue, laser: problem.laser.clone(), noise_std: 0.0, seed }
+        Plant {
+            tissue: problem.tissue,
+            laser: problem.laser.clone(),
+            noise_std: 0.0,
+            seed,
+        }
     }
 
     /// The true surface after executing `cut` on `truth`.

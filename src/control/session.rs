@@ -38,19 +38,40 @@ pub fn decide(
 ) -> Decision {
     let h = job.planner.horizon();
     let now = metrics::cost(&job.problem, observed, h.lambda);
-    let done = |r: StopReason| Decision { next: Next::Done(r), work: 0, predicted_cost: now };
+    let done = |r: StopReason| Decision {
+        next: Next::Done(r),
+        work: 0,
+        predicted_cost: now,
+    };
     if cuts_done >= h.max_cuts {
         return done(StopReason::MaxCuts);
     }
     if steer.cancelled() {
         return done(StopReason::Cancelled);
     }
-    let r = job.planner.plan_round(&job.problem, observed, job.seed, cuts_done + 1, steer, progress);
+    let r = job.planner.plan_round(
+        &job.problem,
+        observed,
+        job.seed,
+        cuts_done + 1,
+        steer,
+        progress,
+    );
     if steer.cancelled() {
-        return Decision { work: r.work, ..done(StopReason::Cancelled) };
+        return Decision {
+            work: r.work,
+            ..done(StopReason::Cancelled)
+        };
     }
     if r.cuts.is_empty() || now - r.cost < h.eps_c * initial_cost {
-        return Decision { work: r.work, ..done(StopReason::Converged) };
+        return Decision {
+            work: r.work,
+            ..done(StopReason::Converged)
+        };
     }
-    Decision { next: Next::Cut(r.cuts[0]), work: r.work, predicted_cost: r.cost }
+    Decision {
+        next: Next::Cut(r.cuts[0]),
+        work: r.work,
+        predicted_cost: r.cost,
+    }
 }

@@ -9,7 +9,9 @@ pub fn shared_dir() -> PathBuf {
     if let Ok(d) = std::env::var("ABLATION_SHARED_DIR") {
         return PathBuf::from(d);
     }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shared")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("shared")
 }
 
 pub fn close(a: f64, b: f64, rel: f64) -> bool {
