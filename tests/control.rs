@@ -1,0 +1,126 @@
+//! The receding-horizon loop: budgets, plants, feedback with noise, sessions' decisions.
+
+use ablation_planner::control::session::{decide, Next};
+use ablation_planner::control::{self, PlanJob, StopReason};
+use ablation_planner::metrics;
+use ablation_planner::model::problem::from_value;
+use ablation_planner::model::Tissue;
+use ablation_planner::planner::{unsteered, Progress};
+use serde_json::json;
+
+fn job(v: serde_json::Value) -> PlanJob {
+    from_value(v).expect("valid job")
+}
+
+const GS: &str = r#"{"kind": "graph-search", "k_f": 2000}"#;
+
+fn gs(extra: serde_json::Value) -> serde_json::Value {
+    let mut p: serde_json::Value = serde_json::from_str(GS).unwrap();
+    for (k, v) in extra.as_object().unwrap() {
+        p[k] = v.clone();
+    }
+    p
+}
+
+#[test]
+fn max_cuts_caps_feedforward_and_feedback() {
+    for mode in ["feedforward", "feedback"] {
+        let r = control::plan(&job(json!({"scenario": "square-well",
+            "planner": gs(json!({"max_cuts": 3})), "control": {"mode": mode}})))
+        .unwrap();
+        assert_eq!(r.cuts.len(), 3, "{mode}");
+        assert_eq!(r.stats.stop_reason, StopReason::MaxCuts, "{mode}");
+    }
+}
+
+#[test]
+fn feedforward_with_a_plant_reports_the_plants_surface() {
+    let plant = Tissue {
+        beta: 2.995 * 0.95,
+        phi: 1.939 * 0.95,
+    };
+    let j = job(json!({"scenario": "two-cut", "planner": gs(json!({})),
+        "control": {"plant": {"beta": plant.beta, "phi": plant.phi}}}));
+    let v = j.validate().unwrap();
+    let r = control::plan(&j).unwrap();
+    let mut s = v.problem.initial_surface();
+    s.apply_all(&r.cuts, &plant, &v.problem.laser);
+    assert_eq!(
+        s.to_triples(),
+        r.points,
+        "the cuts executed on the plant's tissue"
+    );
+    let mut nominal = v.problem.initial_surface();
+    nominal.apply_all(&r.cuts, &v.problem.tissue, &v.problem.laser);
+    assert_ne!(nominal.to_triples(), r.points);
+}
+
+#[test]
+fn feedback_with_noise_is_reproducible_by_seed() {
+    let run = |seed: u64| {
+        control::plan(&job(json!({"scenario": "two-cut", "seed": seed,
+            "planner": gs(json!({"max_cuts": 6})),
+            "control": {"mode": "feedback", "plant": {"beta": 2.9, "phi": 1.9, "noise_std": 0.02}}})))
+        .unwrap()
+    };
+    let a = run(11);
+    let b = run(11);
+    assert_eq!(a.cuts, b.cuts);
+    assert_eq!(a.points, b.points);
+    assert_ne!(run(12).cuts, a.cuts);
+}
+
+#[test]
+fn the_nominal_plant_in_feedback_mode_never_violates() {
+    let r = control::plan(&job(json!({"scenario": "sawtooth",
+        "planner": gs(json!({"max_cuts": 15})), "control": {"mode": "feedback"}})))
+    .unwrap();
+    assert_eq!(r.metrics.violating_points, 0);
+    assert!(!r.cuts.is_empty());
+}
+
+#[test]
+fn a_session_decision_is_a_pure_function_of_its_inputs() {
+    let v = job(json!({"scenario": "two-cut", "planner": gs(json!({}))}))
+        .validate()
+        .unwrap();
+    let s0 = v.problem.initial_surface();
+    let c0 = metrics::cost(&v.problem, &s0, 2.0);
+    let d1 = unsteered(|st| decide(&v, &s0, c0, 0, st, Progress::default()));
+    let d2 = unsteered(|st| decide(&v, &s0, c0, 0, st, Progress::default()));
+    assert_eq!(d1.next, d2.next);
+    let Next::Cut(c) = d1.next else {
+        panic!("a fresh problem needs a cut")
+    };
+    assert!(c.power > 0.0);
+    assert!(d1.predicted_cost < c0);
+    // Already at the objective: nothing left to gain.
+    let flat = job(
+        json!({"problem": {"grid": {"x": [0.0, 1.0, 2.0]}, "objective": [0.0, 0.0, 0.0],
+        "tissue": {"beta": 3.0, "phi": 2.0}}, "planner": gs(json!({}))}),
+    )
+    .validate()
+    .unwrap();
+    let s = flat.problem.initial_surface();
+    let d = unsteered(|st| decide(&flat, &s, 0.0, 0, st, Progress::default()));
+    assert_eq!(d.next, Next::Done(StopReason::Converged));
+    // Budget spent.
+    let d = unsteered(|st| decide(&v, &s0, c0, 10_000, st, Progress::default()));
+    assert_eq!(d.next, Next::Done(StopReason::MaxCuts));
+}
+
+#[test]
+fn bad_control_fields_are_named() {
+    let e = job(
+        json!({"scenario": "two-cut", "control": {"mode": "feedback",
+        "plant": {"beta": -1.0, "phi": 1.0, "noise_std": -0.1}}}),
+    )
+    .validate()
+    .unwrap_err();
+    let fields: Vec<_> = e.errors.iter().map(|e| e.field.as_str()).collect();
+    assert!(fields.contains(&"control.plant.beta"), "{fields:?}");
+    assert!(fields.contains(&"control.plant.noise_std"), "{fields:?}");
+    let e = from_value::<PlanJob>(json!({"scenario": "two-cut", "control": {"mode": "sideways"}}))
+        .unwrap_err();
+    assert!(e.errors[0].field.contains("control.mode"), "{e}");
+}
