@@ -1,0 +1,387 @@
+//! The nonlinear-optimisation planner (SPEC.md 5.1): feasibility, improvement, cancel,
+//! determinism. `bench_*` tests are #[ignore]d and print figures (no timing asserts):
+//! `cargo test --release --test planner_nonlinear -- --ignored --nocapture`.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Instant;
+
+use ablation_planner::metrics;
+use ablation_planner::model::problem::from_value;
+use ablation_planner::model::{Problem, ProblemSpec, Surface};
+use ablation_planner::planner::nonlinear::{plan_round, NlpParams};
+use ablation_planner::planner::{unsteered, Progress, RoundPlan, Steering};
+use serde_json::json;
+
+fn scenario(name: &str) -> Problem {
+    ablation_planner::scenario::problem(name)
+        .unwrap()
+        .validate()
+        .unwrap()
+}
+
+fn round(p: &Problem, state: &Surface, params: &NlpParams) -> RoundPlan {
+    unsteered(|s| plan_round(p, state, params, 2.0, s, Progress::default()))
+}
+
+/// Re-simulates the plan's cuts and checks the floor point by point.
+fn check_plan(p: &Problem, state: &Surface, r: &RoundPlan) {
+    let mut s = state.clone();
+    s.apply_all(&r.cuts, &p.tissue, &p.laser);
+    assert_eq!(s, r.state, "returned state is not the forward model's");
+    for (b, a) in state.points.iter().zip(&s.points) {
+        if p.violates(b.x, b.y, b.z) {
+            assert!(a.z >= b.z, "a violating point moved deeper: {b:?} -> {a:?}");
+        } else {
+            assert!(
+                !p.violates(a.x, a.y, a.z),
+                "point violates the floor: {a:?}"
+            );
+        }
+    }
+    for w in r.cuts.windows(2) {
+        assert!(w[0].power >= w[1].power, "cuts not in descending power");
+    }
+    for c in &r.cuts {
+        assert!(c.theta_x == 0.0 && c.theta_y == 0.0);
+        assert!(c.power * p.laser.dt > p.tissue.phi && c.power <= p.laser.max_power);
+    }
+    assert!((r.cost - metrics::cost(p, &r.state, 2.0)).abs() <= 1e-9 * r.cost.max(1.0));
+}
+
+fn mse(p: &Problem, start: &Surface, now: &Surface) -> f64 {
+    metrics::evaluate(p, start, now, 2.0).mse
+}
+
+#[test]
+fn two_d_scenarios_never_violate_and_improve() {
+    for name in ["square-well", "sawtooth", "two-cut"] {
+        let p = scenario(name);
+        let s0 = p.initial_surface();
+        let r = round(&p, &s0, &NlpParams::default());
+        check_plan(&p, &s0, &r);
+        let m0 = mse(&p, &s0, &s0);
+        let m = mse(&p, &s0, &r.state);
+        assert!(!r.cuts.is_empty(), "{name}: no cuts");
+        assert!(m < 0.1 * m0, "{name}: mse {m} vs initial {m0}");
+        assert!(metrics::violating_points(&p, &r.state) == 0);
+        assert!(r.work > 0);
+    }
+}
+
+/// A small amorphous 3-D problem with a floor that cuts into the objective in places.
+fn small_3d() -> Problem {
+    let n = 18;
+    let x: Vec<f64> = (0..n)
+        .map(|i| -3.0 + 6.0 * i as f64 / (n - 1) as f64)
+        .collect();
+    let mut zd = Vec::new();
+    let mut zc = Vec::new();
+    for (iy, &y) in x.iter().enumerate() {
+        let mut rd = Vec::new();
+        let mut rc = Vec::new();
+        for (ix, &xx) in x.iter().enumerate() {
+            let t = (2.5 * (-(xx * xx / 3.0 + (y - 0.3) * (y - 0.3) / 1.5)).exp()
+                + 1.2 * (-((xx - 1.2).powi(2) + (y + 1.0).powi(2))).exp()
+                + 0.1 * ((ix * 7 + iy * 13) % 5) as f64 / 5.0
+                - 0.4)
+                .max(0.0);
+            rd.push(-t);
+            // A ridge of floor rising into the objective along y = 0.8 x.
+            let ridge = -1.0 + 0.9 * (-(y - 0.8 * xx).powi(2) * 4.0).exp();
+            rc.push((-t - 0.3).max(ridge).min(0.0));
+        }
+        zd.push(rd);
+        zc.push(rc);
+    }
+    let spec: ProblemSpec = from_value(json!({
+        "grid": {"x": x, "y": x},
+        "objective": zd,
+        "constraint": zc,
+        "tissue": {"beta": 2.995, "phi": 1.939},
+        "laser": {"w": 0.966, "max_power": 11.07}
+    }))
+    .unwrap();
+    spec.validate().unwrap()
+}
+
+#[test]
+fn small_3d_problem_never_violates_and_improves() {
+    let p = small_3d();
+    let s0 = p.initial_surface();
+    let r = round(&p, &s0, &NlpParams::default());
+    check_plan(&p, &s0, &r);
+    assert!(!r.cuts.is_empty());
+    assert!(mse(&p, &s0, &r.state) < 0.5 * mse(&p, &s0, &s0));
+    // A second round from the predicted state is still safe.
+    let r2 = round(
+        &p,
+        &r.state,
+        &NlpParams {
+            starts: Some(1),
+            ..Default::default()
+        },
+    );
+    check_plan(&p, &r.state, &r2);
+    assert!(r2.cost <= r.cost);
+}
+
+#[test]
+fn no_constraint_problem() {
+    let x: Vec<f64> = (0..60).map(|i| -3.0 + 6.0 * i as f64 / 59.0).collect();
+    let zd: Vec<f64> = x.iter().map(|&x| -1.5 * (-(x * x)).exp()).collect();
+    let spec: ProblemSpec = from_value(json!({
+        "grid": {"x": x}, "objective": zd, "tissue": {"beta": 2.995, "phi": 1.939}
+    }))
+    .unwrap();
+    let p = spec.validate().unwrap();
+    let s0 = p.initial_surface();
+    let r = round(&p, &s0, &NlpParams::default());
+    check_plan(&p, &s0, &r);
+    assert!(mse(&p, &s0, &r.state) < 0.1 * mse(&p, &s0, &s0));
+}
+
+#[test]
+fn floor_above_the_objective_never_violates() {
+    // Square well whose floor rises above the objective (a vessel) in the middle.
+    let x: Vec<f64> = (0..100).map(|i| -5.0 + 10.0 * i as f64 / 99.0).collect();
+    let zd: Vec<f64> = x
+        .iter()
+        .map(|&x| if x.abs() <= 3.0 { -2.0 } else { 0.0 })
+        .collect();
+    let zc: Vec<f64> = x
+        .iter()
+        .zip(&zd)
+        .map(|(&x, &d)| {
+            if x.abs() < 0.8 {
+                -0.7
+            } else {
+                d - 0.05 * x.abs() - 0.2
+            }
+        })
+        .collect();
+    let spec: ProblemSpec = from_value(json!({
+        "grid": {"x": x}, "objective": zd, "constraint": zc,
+        "tissue": {"beta": 2.995, "phi": 1.939}
+    }))
+    .unwrap();
+    let p = spec.validate().unwrap();
+    let s0 = p.initial_surface();
+    let r = round(&p, &s0, &NlpParams::default());
+    check_plan(&p, &s0, &r);
+    assert!(r.cost < metrics::cost(&p, &s0, 2.0));
+    // The vessel region is dug to the floor at most.
+    for q in &r.state.points {
+        if q.x.abs() < 0.8 {
+            assert!(q.z >= -0.7 - 1e-9);
+        }
+    }
+}
+
+#[test]
+fn a_state_that_already_violates_is_not_dug_deeper() {
+    let p = scenario("square-well");
+    let mut s = p.initial_surface();
+    // A plant overcut: a few points already below the floor.
+    for k in [30usize, 31, 60] {
+        let q = &mut s.points[k];
+        q.z = p.zc(q.x, q.y) - 0.1;
+    }
+    let r = round(&p, &s, &NlpParams::default());
+    check_plan(&p, &s, &r);
+    assert!(!r.cuts.is_empty());
+}
+
+#[test]
+fn cancel_before_the_call_returns_an_empty_feasible_plan() {
+    let p = scenario("sawtooth");
+    let s0 = p.initial_surface();
+    let flag = AtomicBool::new(true);
+    let sink = |_: &Progress| {};
+    let r = plan_round(
+        &p,
+        &s0,
+        &NlpParams::default(),
+        2.0,
+        &Steering {
+            cancel: &flag,
+            progress: &sink,
+        },
+        Progress::default(),
+    );
+    check_plan(&p, &s0, &r);
+    assert!(r.cuts.is_empty());
+}
+
+#[test]
+fn cancel_from_progress_returns_promptly_with_a_feasible_plan() {
+    let p = scenario("square-well");
+    let s0 = p.initial_surface();
+    let flag = AtomicBool::new(false);
+    let calls = AtomicUsize::new(0);
+    let sink = |pr: &Progress| {
+        assert_eq!(pr.round, 3);
+        assert!(pr.nodes_expanded > 100);
+        if calls.fetch_add(1, Ordering::Relaxed) >= 3 {
+            flag.store(true, Ordering::Relaxed);
+        }
+    };
+    let done = Progress {
+        round: 3,
+        nodes_expanded: 100,
+        best_cost: 0.0,
+        cuts: 0,
+    };
+    let r = plan_round(
+        &p,
+        &s0,
+        &NlpParams::default(),
+        2.0,
+        &Steering {
+            cancel: &flag,
+            progress: &sink,
+        },
+        done,
+    );
+    check_plan(&p, &s0, &r);
+    // Every start stops at its next poll: a handful of iterations in all.
+    assert!(r.work <= 12, "work {}", r.work);
+    let full = round(&p, &s0, &NlpParams::default());
+    assert!(full.work > r.work);
+}
+
+#[test]
+fn same_input_same_plan() {
+    let p = scenario("two-cut");
+    let s0 = p.initial_surface();
+    let a = round(&p, &s0, &NlpParams::default());
+    let b = round(&p, &s0, &NlpParams::default());
+    assert_eq!(a.cuts, b.cuts);
+    assert_eq!(a.state, b.state);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let c = pool.install(|| round(&p, &s0, &NlpParams::default()));
+    assert_eq!(a.cuts, c.cuts);
+}
+
+#[test]
+fn params_validate_with_field_names() {
+    let p = scenario("two-cut");
+    let bad: NlpParams = from_value(json!({"max_iter": 0, "starts": 9, "tol": -1.0,
+        "floor_margin": -0.1}))
+    .unwrap();
+    let e = bad.validate(&p).unwrap_err();
+    let fields: Vec<&str> = e.errors.iter().map(|e| e.field.as_str()).collect();
+    for f in ["max_iter", "starts", "tol", "floor_margin"] {
+        assert!(fields.contains(&f), "{f} missing in {fields:?}");
+    }
+    assert!(NlpParams::default().validate(&p).is_ok());
+    let tiny: NlpParams = from_value(json!({"max_pairs": 10})).unwrap();
+    let e = tiny.validate(&p).unwrap_err();
+    assert_eq!(e.errors[0].field, "max_pairs");
+    assert!(from_value::<NlpParams>(json!({"bogus": 1})).is_err());
+}
+
+// ---- figures (ignored; run with --ignored --nocapture) ----
+
+fn print_round(name: &str, params: &NlpParams) {
+    let p = scenario(name);
+    let s0 = p.initial_surface();
+    let t = Instant::now();
+    let r = round(&p, &s0, params);
+    let secs = t.elapsed().as_secs_f64();
+    let m = metrics::evaluate(&p, &s0, &r.state, 2.0);
+    println!(
+        "{{\"scenario\": \"{name}\", \"mse\": {}, \"violating\": {}, \"seconds\": {secs:.3}, \
+         \"cuts\": {}, \"iterations\": {}, \"remaining_pct\": {:.3}, \"overcut_pct\": {:.3}, \
+         \"within_1mm\": {:.4}, \"within_2mm\": {:.4}, \"cost\": {:.4}}}",
+        m.mse,
+        m.violating_points,
+        r.cuts.len(),
+        r.work,
+        m.remaining_pct,
+        m.overcut_pct,
+        m.within_1mm,
+        m.within_2mm,
+        r.cost
+    );
+}
+
+#[test]
+#[ignore]
+fn bench_2d_one_round() {
+    for name in ["square-well", "sawtooth", "two-cut"] {
+        print_round(name, &NlpParams::default());
+    }
+    for starts in 1..=5usize {
+        println!("starts = {starts}");
+        for name in ["square-well", "sawtooth", "two-cut"] {
+            print_round(
+                name,
+                &NlpParams {
+                    starts: Some(starts),
+                    ..Default::default()
+                },
+            );
+        }
+    }
+}
+
+#[test]
+#[ignore]
+fn bench_tumor_3d_one_round() {
+    print_round("tumor-3d", &NlpParams::default());
+}
+
+#[test]
+#[ignore]
+fn bench_env() {
+    let starts: usize = std::env::var("STARTS")
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(2);
+    let tol: f64 = std::env::var("TOL")
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(1e-7);
+    let max_iter: usize = std::env::var("MAXIT")
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(200);
+    let names = std::env::var("SCEN").unwrap_or("two-cut,square-well,sawtooth".into());
+    for name in names.split(',') {
+        print_round(
+            name,
+            &NlpParams {
+                starts: Some(starts),
+                tol: Some(tol),
+                max_iter: Some(max_iter),
+                ..Default::default()
+            },
+        );
+    }
+}
+
+#[test]
+#[ignore]
+fn bench_small_3d() {
+    let p = small_3d();
+    let s0 = p.initial_surface();
+    for starts in [1usize, 2] {
+        let t = Instant::now();
+        let r = round(
+            &p,
+            &s0,
+            &NlpParams {
+                starts: Some(starts),
+                ..Default::default()
+            },
+        );
+        println!(
+            "starts {starts}: mse {} -> {}, work {}, cuts {}, {:.3} s",
+            mse(&p, &s0, &s0),
+            mse(&p, &s0, &r.state),
+            r.work,
+            r.cuts.len(),
+            t.elapsed().as_secs_f64()
+        );
+    }
+}
