@@ -30,8 +30,8 @@ use super::store::{
 };
 use super::{blocking, lock};
 use crate::control::{run_plan, PlanJob, PlanResult, StopReason};
-use crate::model::problem::{from_json_str, from_value};
-use crate::planner::{Progress, Steering};
+use crate::model::problem::{from_json_str, from_value, ValidationError};
+use crate::planner::{GraphParams, NlpParams, Progress, Steering};
 
 /// A job left running by this many dead processes is marked failed instead of re-run.
 pub const MAX_ATTEMPTS: u32 = 3;
@@ -212,6 +212,31 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
+/// Parses a request body (a job or a session) with `from_value`, naming the field inside
+/// `planner` when its parameters are wrong: `PlannerSpec` is an internally tagged enum, and
+/// serde buffers those, which loses the path below `planner`.
+pub(crate) fn parse_request<T: serde::de::DeserializeOwned>(
+    body: Value,
+) -> Result<T, ValidationError> {
+    let planner = body.get("planner").cloned();
+    from_value::<T>(body).map_err(|e| {
+        let refined = match (&planner, e.errors.first()) {
+            (Some(Value::Object(p)), Some(f)) if f.field == "planner" => {
+                let mut rest = p.clone();
+                let kind = rest.remove("kind");
+                let rest = Value::Object(rest);
+                match kind.as_ref().and_then(Value::as_str) {
+                    Some("graph-search") => from_value::<GraphParams>(rest).err(),
+                    Some("nonlinear-opt") => from_value::<NlpParams>(rest).err(),
+                    _ => None,
+                }
+            }
+            _ => None,
+        };
+        refined.map_or(e, |r| r.prefixed("planner"))
+    })
+}
+
 /// The plan of a job cancelled before it ran: no cuts, the initial surface, stop reason
 /// `cancelled`. The planner is not called (the cancel flag is set from the start).
 fn empty_plan(body: &str) -> Option<String> {
@@ -292,7 +317,7 @@ impl Jobs {
         let me = self.clone();
         let out = blocking(move || {
             let canonical = serde_json::to_string(&body).map_err(ApiError::internal)?;
-            let job: PlanJob = from_value(body)?;
+            let job: PlanJob = parse_request(body)?;
             job.validate()?;
             let new = NewJob {
                 id: Uuid::new_v4(),

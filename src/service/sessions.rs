@@ -439,7 +439,7 @@ impl Sessions {
         let me = self.clone();
         self.plan(move |flag| {
             let canonical = serde_json::to_string(&body).map_err(ApiError::internal)?;
-            let req: SessionRequest = from_value(body)?;
+            let req: SessionRequest = super::jobs::parse_request(body)?;
             let job = req.job().validate()?;
             let p = &job.problem;
             let lambda = job.planner.horizon().lambda;

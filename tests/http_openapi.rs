@@ -1,0 +1,130 @@
+//! `openapi/openapi.yaml` and the router agree: every documented operation is routed (a
+//! live request does not fall through to "no such route" nor get 405), every route is
+//! documented, and every `$ref` resolves.
+
+#[path = "common/http.rs"]
+mod http;
+
+use std::collections::BTreeSet;
+
+use ablation_planner::service::{routes, Config};
+use http::TestServer;
+use serde_json::Value;
+
+const METHODS: [&str; 5] = ["get", "post", "put", "delete", "patch"];
+
+fn spec() -> Value {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.yaml"))
+            .unwrap();
+    serde_yaml::from_str(&text).unwrap()
+}
+
+fn documented(spec: &Value) -> BTreeSet<(String, String)> {
+    let mut out = BTreeSet::new();
+    for (path, item) in spec["paths"].as_object().unwrap() {
+        for m in METHODS {
+            if item.get(m).is_some() {
+                out.insert((m.to_uppercase(), path.clone()));
+            }
+        }
+    }
+    out
+}
+
+fn routed() -> BTreeSet<(String, String)> {
+    routes::table(&Config::new("unused"))
+        .into_iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect()
+}
+
+#[test]
+fn the_spec_is_openapi_3_1_with_every_ref_resolving() {
+    let s = spec();
+    assert!(
+        s["openapi"].as_str().unwrap().starts_with("3.1"),
+        "{}",
+        s["openapi"]
+    );
+    fn walk(v: &Value, root: &Value, refs: &mut usize) {
+        match v {
+            Value::Object(m) => {
+                if let Some(Value::String(r)) = m.get("$ref") {
+                    let ptr = r
+                        .strip_prefix('#')
+                        .unwrap_or_else(|| panic!("external $ref {r}"));
+                    assert!(root.pointer(ptr).is_some(), "$ref {r} does not resolve");
+                    *refs += 1;
+                }
+                m.values().for_each(|x| walk(x, root, refs));
+            }
+            Value::Array(a) => a.iter().for_each(|x| walk(x, root, refs)),
+            _ => {}
+        }
+    }
+    let mut refs = 0;
+    walk(&s, &s, &mut refs);
+    assert!(refs > 50);
+    // Every operation has an id and documents its success answer.
+    for (path, item) in s["paths"].as_object().unwrap() {
+        for m in METHODS {
+            if let Some(op) = item.get(m) {
+                assert!(op["operationId"].is_string(), "{m} {path}: operationId");
+                let codes: Vec<&String> = op["responses"].as_object().unwrap().keys().collect();
+                assert!(
+                    codes.iter().any(|c| c.starts_with('2')),
+                    "{m} {path}: no 2xx"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn every_route_is_documented_and_every_documented_route_exists() {
+    let (doc, rt) = (documented(&spec()), routed());
+    let undocumented: Vec<_> = rt.difference(&doc).collect();
+    let unrouted: Vec<_> = doc.difference(&rt).collect();
+    assert!(
+        undocumented.is_empty(),
+        "routes missing from openapi.yaml: {undocumented:?}"
+    );
+    assert!(
+        unrouted.is_empty(),
+        "openapi.yaml names routes the router lacks: {unrouted:?}"
+    );
+}
+
+/// Probes a live server with every (method, path) of both lists, so that the route table
+/// cannot drift from the router either.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_answers_on_a_live_server() {
+    let s = TestServer::start(|c| c.workers = 0).await;
+    let all: BTreeSet<_> = documented(&spec()).union(&routed()).cloned().collect();
+    for (method, path) in all {
+        let concrete = path
+            .replace("{id}", "00000000-0000-0000-0000-000000000000")
+            .replace("{name}", "square-well");
+        let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
+        let r = s
+            .client
+            .request(m, s.url(&concrete))
+            .header("content-type", "application/json")
+            .body("{}")
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        let body = r.text().await.unwrap_or_default();
+        assert_ne!(status, 405, "{method} {path}: method not routed");
+        assert!(
+            !body.contains("no-such-route"),
+            "{method} {path}: not routed: {body}"
+        );
+        if path.starts_with("/v1/jobs/{id}") && method != "POST" {
+            assert_eq!(status, 404, "{method} {path}");
+        }
+    }
+    s.stop().await;
+}
