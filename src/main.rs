@@ -104,6 +104,17 @@ fn print_json(v: &impl serde::Serialize) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, None | Some(Command::Serve(_))) {
+        // The service sets up its own logging; the other commands log warnings (RUST_LOG
+        // overrides, e.g. RUST_LOG=debug shows each planning round) to stderr.
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            )
+            .with_writer(std::io::stderr)
+            .try_init();
+    }
     match cli.command {
         None => {
             // `ablation-planner` alone is `ablation-planner serve` with its defaults/env.

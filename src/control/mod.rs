@@ -179,15 +179,15 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
                 }
                 progress.best_cost = cost;
                 progress.cuts = cuts.len();
-                if std::env::var_os("ABLATION_DEBUG").is_some() {
-                    eprintln!(
-                        "round {} cuts {} (+{}) cost {cost} improvement {improvement} work {}",
-                        progress.round,
-                        cuts.len(),
-                        r.cuts.len(),
-                        r.work
-                    );
-                }
+                tracing::debug!(
+                    round = progress.round,
+                    cuts = cuts.len(),
+                    added = r.cuts.len(),
+                    cost,
+                    improvement,
+                    work = r.work,
+                    "feed-forward round"
+                );
                 (steer.progress)(&progress);
                 if steer.cancelled() {
                     stop = StopReason::Cancelled;

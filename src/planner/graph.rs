@@ -76,6 +76,10 @@ pub struct GraphParams {
     /// Stop a round as soon as a node's C* is at or below this.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_cost: Option<f64>,
+    /// Where the beam is aimed: through the sampled surface point (`surface`, default) or
+    /// through that point's (x, y) on the z = 0 plane (`plane`, the paper's code).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aim: Option<Aim>,
     /// Pseudo-constraint (SPEC.md 5.4): plan against the floor raised this fraction of the
     /// way towards the objective, z_c + f (max(z_d, z_c) - z_c); 0 (default) = the true floor,
     /// 1 = never cut below the objective. The true floor is always enforced too.
@@ -87,6 +91,21 @@ pub struct GraphParams {
     pub max_cuts: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_rounds: Option<usize>,
+}
+
+/// How a sampled laser position becomes the cut's (x_L, y_L) on the z = 0 plane.
+///
+/// SPEC.md 5.2 picks "a laser position among that node's surface points". With `surface`
+/// the beam is aimed at that point: x_L = x + z tan theta_x (and y likewise), so a tilted
+/// beam still passes through the point it was chosen for, however deep it lies. With
+/// `plane` the beam passes through (x, y, 0), as the paper's code and peer_graph.py do;
+/// in a deep crater a tilted beam then lands |z| tan theta away from the chosen point.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Aim {
+    #[default]
+    Surface,
+    Plane,
 }
 
 /// Parameters with every default applied.
@@ -102,6 +121,7 @@ pub struct Resolved {
     pub levels: Vec<f64>,
     pub target_cost: f64,
     pub pseudo: f64,
+    pub aim_surface: bool,
 }
 
 impl GraphParams {
@@ -117,6 +137,7 @@ impl GraphParams {
             levels: resolve_levels(problem, &self.power_levels),
             target_cost: self.target_cost.unwrap_or(f64::NEG_INFINITY),
             pseudo: self.pseudo_constraint.unwrap_or(0.0),
+            aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
         }
     }
 
@@ -795,9 +816,16 @@ fn expand(
     let theta_y = if three_d { draw_angle() } else { 0.0 };
     let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
     let powr = power.sample(ep, rng.random::<f64>());
+    // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
+    // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
+    let (ax, ay) = if prm.aim_surface {
+        (pos.z * theta_x.tan(), if three_d { pos.z * theta_y.tan() } else { 0.0 })
+    } else {
+        (0.0, 0.0)
+    };
     let cut = Cut {
-        x: pos.x,
-        y: if three_d { pos.y } else { 0.0 },
+        x: pos.x + ax,
+        y: if three_d { pos.y + ay } else { 0.0 },
         theta_x,
         theta_y,
         power: powr,
@@ -903,15 +931,15 @@ fn round_seed(seed: u64, round: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Expansions per batch: a function of k_F only, never of the thread count.
-fn batch_size(k_f: usize) -> usize {
-    if let Some(b) = std::env::var("ABLATION_BATCH")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        return b;
+/// Expansions per batch: a function of k_F and the dimension only, never of the thread
+/// count. A batch cannot build on its own children, so smaller batches search deeper; 3-D
+/// expansions cost enough that small batches still keep both cores busy.
+fn batch_size(k_f: usize, three_d: bool) -> usize {
+    if three_d {
+        (k_f / 1024).clamp(8, 32)
+    } else {
+        (k_f / 64).clamp(16, 256)
     }
-    (k_f / 128).clamp(8, 256)
 }
 
 /// Plans one round from `state` (Algorithm 1 until the tree holds k_F nodes or the target
@@ -969,7 +997,7 @@ pub fn plan_round(
 
     let rs = round_seed(seed, round);
     let base = ChaCha8Rng::seed_from_u64(rs);
-    let bsize = batch_size(prm.k_f);
+    let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(20);
     let mut expansions: u64 = 0;
     while tree.nodes.len() < prm.k_f
