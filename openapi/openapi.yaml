@@ -18,7 +18,8 @@ info:
       problems.
 
     Units everywhere: lengths mm, angles rad, power W, time s, energy J, beta J/mm^3,
-    phi J/mm^2. Errors are RFC 9457 `application/problem+json`; validation errors name each
+    phi J/mm^2. Real numbers beyond +-1e9 are refused (422) anywhere in a body (seeds and
+    counts excepted): nothing physical comes near, and past it the model overflows. Errors are RFC 9457 `application/problem+json`; validation errors name each
     bad field in `errors`. When the service runs with an API key, every route except
     `/healthz`, `/readyz`, `/openapi.yaml` and `/` needs `Authorization: Bearer KEY`.
   license:
@@ -181,7 +182,17 @@ paths:
           description: An event stream.
           content:
             text/event-stream:
-              schema: {type: string}
+              schema:
+                type: object
+                description: One event; `data` is the job resource as JSON.
+                required: [event, id, data]
+                properties:
+                  event: {enum: [state, progress]}
+                  id: {type: string, pattern: '^[0-9]+$'}
+                  data:
+                    type: string
+                    contentMediaType: application/json
+                    contentSchema: {$ref: '#/components/schemas/Job'}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/NotFound'}
 

@@ -376,3 +376,19 @@ async fn unknown_ids_routes_and_methods_are_problems_too() {
     problem(r, 400).await;
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn numbers_beyond_1e9_are_refused_naming_the_field_but_seeds_are_not() {
+    let s = TestServer::start(|c| c.workers = 0).await;
+    let body = json!({"scenario": "square-well", "cuts": [{"x": 0.0, "power": 8.9e307}]});
+    let v = problem(s.post("/v1/simulate", &body).await, 422).await;
+    assert_eq!(fields(&v), ["cuts[0].power"]);
+    let mut p = good_problem();
+    p["objective"][2] = json!(-5e12);
+    let v = problem(s.post("/v1/jobs", &job(p)).await, 422).await;
+    assert_eq!(fields(&v), ["problem.objective[2]"]);
+    let mut ok = http::fast_job();
+    ok["seed"] = json!(u64::MAX);
+    s.submit(&ok).await;
+    s.stop().await;
+}

@@ -28,7 +28,7 @@ use uuid::Uuid;
 use super::config::Config;
 use super::error::{self, ApiError};
 use super::AppState;
-use crate::model::problem::ValidationError;
+use crate::model::problem::{FieldError, ValidationError};
 
 /// A router and the (method, path) of every route in it.
 pub struct Routes {
@@ -245,5 +245,74 @@ pub fn parse_json(bytes: &[u8]) -> Result<Value, ApiError> {
     };
     de.end()
         .map_err(|e| ApiError::malformed(format!("the body is not valid JSON: {e}")))?;
+    check_magnitudes(&v)?;
     Ok(v)
+}
+
+/// Largest magnitude the service takes for a real-valued field (mm, rad, W, s, J/mm^3...):
+/// nothing physical comes near it, and beyond it sums of squares overflow f64.
+pub const MAX_MAGNITUDE: f64 = 1e9;
+/// Integer fields exempt from [`MAX_MAGNITUDE`] (seeds, counts, budgets).
+const COUNT_FIELDS: [&str; 9] = [
+    "seed",
+    "k_f",
+    "max_cuts",
+    "max_rounds",
+    "max_iter",
+    "starts",
+    "max_pairs",
+    "power_levels",
+    "step",
+];
+
+/// Refuses numbers beyond [`MAX_MAGNITUDE`] anywhere in a body, naming each (422).
+fn check_magnitudes(v: &Value) -> Result<(), ValidationError> {
+    fn walk(v: &Value, path: &mut String, key: Option<&str>, out: &mut Vec<FieldError>) {
+        if out.len() >= 20 {
+            return;
+        }
+        match v {
+            Value::Number(n) => {
+                let count =
+                    key.is_some_and(|k| COUNT_FIELDS.contains(&k)) && (n.is_u64() || n.is_i64());
+                if let Some(x) = n.as_f64() {
+                    if !count && x.abs() > MAX_MAGNITUDE {
+                        out.push(FieldError {
+                            field: path.clone(),
+                            message: format!(
+                                "{x} is beyond the +-{MAX_MAGNITUDE:e} this service accepts"
+                            ),
+                        });
+                    }
+                }
+            }
+            Value::Array(a) => {
+                for (i, x) in a.iter().enumerate() {
+                    let len = path.len();
+                    path.push_str(&format!("[{i}]"));
+                    walk(x, path, key, out);
+                    path.truncate(len);
+                }
+            }
+            Value::Object(m) => {
+                for (k, x) in m {
+                    let len = path.len();
+                    if !path.is_empty() {
+                        path.push('.');
+                    }
+                    path.push_str(k);
+                    walk(x, path, Some(k), out);
+                    path.truncate(len);
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut errors = Vec::new();
+    walk(v, &mut String::new(), None, &mut errors);
+    if errors.is_empty() {
+        Ok(())
+    } else {
+        Err(ValidationError { errors })
+    }
 }
