@@ -27,10 +27,14 @@ pub fn resolve(
                     )
                 })?
                 .validate(),
-            (Some(_), Some(_)) => {
-                Err(ValidationError::one("scenario", "give either problem or scenario, not both"))
-            }
-            (None, None) => Err(ValidationError::one("problem", "required (or give scenario)")),
+            (Some(_), Some(_)) => Err(ValidationError::one(
+                "scenario",
+                "give either problem or scenario, not both",
+            )),
+            (None, None) => Err(ValidationError::one(
+                "problem",
+                "required (or give scenario)",
+            )),
         }
     }
 }
@@ -60,19 +64,38 @@ pub fn validate_cuts(problem: &Problem, cuts: &[Cut], field: &str) -> Result<(),
     let mut errors = Vec::new();
     for (i, c) in cuts.iter().enumerate() {
         let mut bad = |f: &str, m: String| {
-            errors.push(FieldError { field: format!("{field}[{i}].{f}"), message: m })
+            errors.push(FieldError {
+                field: format!("{field}[{i}].{f}"),
+                message: m,
+            })
         };
-        for (name, v) in [("x", c.x), ("y", c.y), ("theta_x", c.theta_x), ("theta_y", c.theta_y)] {
+        let limit = crate::model::problem::MAX_MAGNITUDE;
+        for (name, v) in [("x", c.x), ("y", c.y)] {
+            if !v.is_finite() || v.abs() > limit {
+                bad(
+                    name,
+                    format!("must be finite and within +-{limit:e}, got {v}"),
+                );
+            }
+        }
+        for (name, v) in [("theta_x", c.theta_x), ("theta_y", c.theta_y)] {
             if !v.is_finite() {
                 bad(name, format!("must be finite, got {v}"));
             }
         }
-        if !c.power.is_finite() || c.power < 0.0 {
-            bad("power", format!("must be a finite number >= 0, got {}", c.power));
+        let max = problem.laser.max_power;
+        if !c.power.is_finite() || c.power < 0.0 || c.power > max {
+            bad(
+                "power",
+                format!("must lie in [0, max_power = {max}] W, got {}", c.power),
+            );
         }
         for (name, v) in [("theta_x", c.theta_x), ("theta_y", c.theta_y)] {
             if v.abs() > 1.4 {
-                bad(name, format!("tilt must lie within [-1.4, 1.4] rad, got {v}"));
+                bad(
+                    name,
+                    format!("tilt must lie within [-1.4, 1.4] rad, got {v}"),
+                );
             }
         }
         if !problem.is_3d() {
@@ -97,11 +120,17 @@ pub fn simulate(req: &SimulateRequest) -> Result<SimulateResult, ValidationError
     validate_cuts(&problem, &req.cuts, "cuts")?;
     let lambda = req.lambda.unwrap_or(metrics::DEFAULT_LAMBDA);
     if !lambda.is_finite() || lambda < 1.0 {
-        return Err(ValidationError::one("lambda", format!("must be >= 1, got {lambda}")));
+        return Err(ValidationError::one(
+            "lambda",
+            format!("must be >= 1, got {lambda}"),
+        ));
     }
     let start = problem.initial_surface();
     let mut s = start.clone();
     s.apply_all(&req.cuts, &problem.tissue, &problem.laser);
     let m = metrics::evaluate(&problem, &start, &s, lambda);
-    Ok(SimulateResult { points: s.to_triples(), metrics: m })
+    Ok(SimulateResult {
+        points: s.to_triples(),
+        metrics: m,
+    })
 }

@@ -245,6 +245,32 @@ fn non_finite_json_numbers_and_malformed_input_are_refused() {
     );
     assert_eq!(code, 2);
     assert!(err.contains("cuts[0].power"), "{err}");
+    // Beyond the laser's power, and magnitudes no physical problem has.
+    let (code, _, err) = run(
+        &["simulate"],
+        &json!({"problem": problem(), "cuts": [{"x": 0.0, "power": 50.0}]}).to_string(),
+    );
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("cuts[0].power") && err.contains("max_power"),
+        "{err}"
+    );
+    let mut p = problem();
+    p["objective"][1] = json!(-1e300);
+    let (code, _, err) = run(
+        &["simulate"],
+        &json!({"problem": p, "cuts": []}).to_string(),
+    );
+    assert_eq!(code, 2);
+    assert!(err.contains("problem.objective[1]"), "{err}");
+    let mut p = problem();
+    p["tissue"]["beta"] = json!(1e300);
+    let (code, _, err) = run(
+        &["simulate"],
+        &json!({"problem": p, "cuts": []}).to_string(),
+    );
+    assert_eq!(code, 2);
+    assert!(err.contains("problem.tissue.beta"), "{err}");
 }
 
 #[test]

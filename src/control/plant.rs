@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::model::problem::{FieldError, ValidationError};
+use crate::model::problem::{FieldError, ValidationError, MAX_MAGNITUDE};
 use crate::model::{Cut, Laser, Problem, Surface, Tissue};
 
 /// `control.plant` as sent: true beta and phi, optional beam radius and noise (mm, 1 sigma).
@@ -38,25 +38,25 @@ impl PlantSpec {
                 message: m,
             })
         };
-        if !self.beta.is_finite() || self.beta <= 0.0 {
+        if !self.beta.is_finite() || self.beta <= 0.0 || self.beta > MAX_MAGNITUDE {
             bad(
                 "beta",
                 format!("must be a finite number > 0, got {}", self.beta),
             );
         }
-        if !self.phi.is_finite() || self.phi < 0.0 {
+        if !self.phi.is_finite() || self.phi < 0.0 || self.phi > MAX_MAGNITUDE {
             bad(
                 "phi",
                 format!("must be a finite number >= 0, got {}", self.phi),
             );
         }
         if let Some(w) = self.w {
-            if !w.is_finite() || w <= 0.0 {
+            if !w.is_finite() || w <= 0.0 || w > MAX_MAGNITUDE {
                 bad("w", format!("must be a finite number > 0, got {w}"));
             }
         }
         let noise = self.noise_std.unwrap_or(0.0);
-        if !noise.is_finite() || noise < 0.0 {
+        if !noise.is_finite() || !(0.0..=1e3).contains(&noise) {
             bad(
                 "noise_std",
                 format!("must be a finite number >= 0, got {noise}"),

@@ -13,6 +13,9 @@ use super::surface::Surface;
 
 /// Largest problem accepted: the planners hold a few copies of the state per thread.
 pub const MAX_POINTS: usize = 1_000_000;
+/// Largest magnitude of any length, height, or parameter accepted (mm, W, J/mm^3, ...):
+/// far beyond anything physical, small enough that no product of them overflows.
+pub const MAX_MAGNITUDE: f64 = 1e6;
 /// A point this far below the constraint counts as violating it (SPEC.md section 4).
 pub const VIOLATION_TOL: f64 = 1e-9;
 
@@ -32,7 +35,12 @@ pub struct ValidationError {
 
 impl ValidationError {
     pub fn one(field: impl Into<String>, message: impl Into<String>) -> Self {
-        ValidationError { errors: vec![FieldError { field: field.into(), message: message.into() }] }
+        ValidationError {
+            errors: vec![FieldError {
+                field: field.into(),
+                message: message.into(),
+            }],
+        }
     }
     /// The same errors with `prefix.` put before each field name.
     pub fn prefixed(mut self, prefix: &str) -> Self {
@@ -66,7 +74,8 @@ pub fn from_json_str<T: DeserializeOwned>(text: &str) -> Result<T, ValidationErr
         let field = if path == "." { String::new() } else { path };
         ValidationError::one(field, e.into_inner().to_string())
     })?;
-    de.end().map_err(|e| ValidationError::one("", e.to_string()))?;
+    de.end()
+        .map_err(|e| ValidationError::one("", e.to_string()))?;
     Ok(v)
 }
 
@@ -158,7 +167,9 @@ impl Problem {
     /// Constraint height z_c at (x, y); -infinity where the problem has no floor.
     #[inline]
     pub fn zc(&self, x: f64, y: f64) -> f64 {
-        self.constraint.as_ref().map_or(f64::NEG_INFINITY, |c| c.at(x, y))
+        self.constraint
+            .as_ref()
+            .map_or(f64::NEG_INFINITY, |c| c.at(x, y))
     }
     /// Whether a point at (x, y, z) has cut into the constraint.
     #[inline]
@@ -171,7 +182,10 @@ impl Problem {
 
     /// The same problem with another tissue (a plant whose parameters differ).
     pub fn with_tissue(&self, tissue: Tissue) -> Problem {
-        Problem { tissue, ..self.clone() }
+        Problem {
+            tissue,
+            ..self.clone()
+        }
     }
 }
 
@@ -179,7 +193,12 @@ impl ProblemSpec {
     /// Validates and resolves defaults. Collects every error it can find.
     pub fn validate(&self) -> Result<Problem, ValidationError> {
         let mut errs = Vec::new();
-        let mut push = |f: &str, m: String| errs.push(FieldError { field: f.into(), message: m });
+        let mut push = |f: &str, m: String| {
+            errs.push(FieldError {
+                field: f.into(),
+                message: m,
+            })
+        };
 
         check_axis(&self.grid.x, "grid.x", &mut push);
         if let Some(y) = &self.grid.y {
@@ -190,14 +209,23 @@ impl ProblemSpec {
         if nx.saturating_mul(ny) > MAX_POINTS {
             push(
                 "grid",
-                format!("{nx} x {ny} = {} points, more than the {MAX_POINTS} allowed", nx * ny),
+                format!(
+                    "{nx} x {ny} = {} points, more than the {MAX_POINTS} allowed",
+                    nx * ny
+                ),
             );
         }
 
         let t = &self.tissue;
         positive(t.beta, "tissue.beta", &mut push);
-        if !t.phi.is_finite() || t.phi < 0.0 {
-            push("tissue.phi", format!("must be a finite number >= 0, got {}", t.phi));
+        if !t.phi.is_finite() || t.phi < 0.0 || t.phi > MAX_MAGNITUDE {
+            push(
+                "tissue.phi",
+                format!(
+                    "must be a finite number in [0, {MAX_MAGNITUDE:e}], got {}",
+                    t.phi
+                ),
+            );
         }
         let l = &self.laser;
         let w = l.w.unwrap_or(beam::DEFAULT_W);
@@ -208,23 +236,35 @@ impl ProblemSpec {
         positive(w, "laser.w", &mut push);
         positive(dt, "laser.dt", &mut push);
         positive(max_power, "laser.max_power", &mut push);
-        if !order.is_finite() || order < 1.0 {
-            push("laser.order", format!("must be a finite number >= 1, got {order}"));
+        if !order.is_finite() || !(1.0..=100.0).contains(&order) {
+            push(
+                "laser.order",
+                format!("must be a finite number in [1, 100], got {order}"),
+            );
         }
         if !max_angle.is_finite() || !(0.0..=1.4).contains(&max_angle) {
-            push("laser.max_angle", format!("must lie in [0, 1.4] rad, got {max_angle}"));
+            push(
+                "laser.max_angle",
+                format!("must lie in [0, 1.4] rad, got {max_angle}"),
+            );
         }
         let levels = match &l.power_levels {
             None => Some(beam::DEFAULT_POWER_LEVELS),
             Some(PowerLevels::Count(c)) => {
                 if *c < 1 || *c > 10_000 {
-                    push("laser.power_levels", format!("count must be 1..=10000, got {c}"));
+                    push(
+                        "laser.power_levels",
+                        format!("count must be 1..=10000, got {c}"),
+                    );
                 }
                 Some(*c)
             }
             Some(PowerLevels::List(v)) => {
                 if v.is_empty() || v.len() > 10_000 {
-                    push("laser.power_levels", "list must hold 1..=10000 powers".into());
+                    push(
+                        "laser.power_levels",
+                        "list must hold 1..=10000 powers".into(),
+                    );
                 }
                 for (i, p) in v.iter().enumerate() {
                     if !p.is_finite() || *p <= 0.0 || *p > max_power {
@@ -250,8 +290,10 @@ impl ProblemSpec {
                 None => vec![0.0; nx * ny],
                 Some(v) => heights(v, "initial", nx, ny, is3, &mut errs),
             };
-            constraint =
-                self.constraint.as_ref().map(|v| heights(v, "constraint", nx, ny, is3, &mut errs));
+            constraint = self
+                .constraint
+                .as_ref()
+                .map(|v| heights(v, "constraint", nx, ny, is3, &mut errs));
             if let Some(c) = &constraint {
                 if c.len() == nx * ny && initial.len() == nx * ny {
                     let mut bad = 0usize;
@@ -279,7 +321,10 @@ impl ProblemSpec {
             return Err(ValidationError { errors: errs });
         }
 
-        let grid = Grid { x: self.grid.x.clone(), y: self.grid.y.clone() };
+        let grid = Grid {
+            x: self.grid.x.clone(),
+            y: self.grid.y.clone(),
+        };
         let power_levels = match (&l.power_levels, levels) {
             (Some(PowerLevels::List(v)), _) => {
                 let mut v = v.clone();
@@ -296,7 +341,14 @@ impl ProblemSpec {
             constraint: constraint.map(|c| Field::new(&grid, c)),
             initial,
             tissue: *t,
-            laser: Laser { w, dt, max_power, order, power_levels, max_angle },
+            laser: Laser {
+                w,
+                dt,
+                max_power,
+                order,
+                power_levels,
+                max_angle,
+            },
             cells,
             grid,
         })
@@ -304,8 +356,11 @@ impl ProblemSpec {
 }
 
 fn positive(v: f64, field: &str, push: &mut impl FnMut(&str, String)) {
-    if !v.is_finite() || v <= 0.0 {
-        push(field, format!("must be a finite number > 0, got {v}"));
+    if !v.is_finite() || v <= 0.0 || v > MAX_MAGNITUDE {
+        push(
+            field,
+            format!("must be a finite number in (0, {MAX_MAGNITUDE:e}], got {v}"),
+        );
     }
 }
 
@@ -314,14 +369,27 @@ fn check_axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
         push(field, format!("needs at least 2 points, got {}", a.len()));
         return;
     }
-    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
-        push(&format!("{field}[{i}]"), format!("must be finite, got {}", a[i]));
+    if let Some(i) = a
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > MAX_MAGNITUDE)
+    {
+        push(
+            &format!("{field}[{i}]"),
+            format!(
+                "must be finite and within +-{MAX_MAGNITUDE:e}, got {}",
+                a[i]
+            ),
+        );
         return;
     }
     if let Some(i) = (1..a.len()).find(|&i| a[i] <= a[i - 1]) {
         push(
             &format!("{field}[{i}]"),
-            format!("axis must be strictly increasing: {} follows {}", a[i], a[i - 1]),
+            format!(
+                "axis must be strictly increasing: {} follows {}",
+                a[i],
+                a[i - 1]
+            ),
         );
     }
 }
@@ -344,16 +412,30 @@ fn heights(
     errs: &mut Vec<FieldError>,
 ) -> Vec<f64> {
     let mut out = Vec::with_capacity(nx * ny);
-    let mut err = |f: String, m: String| errs.push(FieldError { field: f, message: m });
+    let mut err = |f: String, m: String| {
+        errs.push(FieldError {
+            field: f,
+            message: m,
+        })
+    };
     let Some(rows) = v.as_array() else {
-        err(name.into(), format!("must be an array of {}", if is3 { "rows" } else { "numbers" }));
+        err(
+            name.into(),
+            format!(
+                "must be an array of {}",
+                if is3 { "rows" } else { "numbers" }
+            ),
+        );
         return out;
     };
     let number = |x: &Value, f: String, err: &mut dyn FnMut(String, String)| -> f64 {
         match x.as_f64() {
-            Some(z) if z.is_finite() => z,
+            Some(z) if z.is_finite() && z.abs() <= MAX_MAGNITUDE => z,
             Some(z) => {
-                err(f, format!("must be finite, got {z}"));
+                err(
+                    f,
+                    format!("must be finite and within +-{MAX_MAGNITUDE:e}, got {z}"),
+                );
                 f64::NAN
             }
             None => {
@@ -364,7 +446,10 @@ fn heights(
     };
     if !is3 {
         if rows.len() != nx {
-            err(name.into(), format!("has {} values but grid.x has {nx}", rows.len()));
+            err(
+                name.into(),
+                format!("has {} values but grid.x has {nx}", rows.len()),
+            );
             return out;
         }
         for (i, x) in rows.iter().enumerate() {
@@ -372,16 +457,25 @@ fn heights(
         }
     } else {
         if rows.len() != ny {
-            err(name.into(), format!("has {} rows but grid.y has {ny}", rows.len()));
+            err(
+                name.into(),
+                format!("has {} rows but grid.y has {ny}", rows.len()),
+            );
             return out;
         }
         for (iy, row) in rows.iter().enumerate() {
             let Some(row) = row.as_array() else {
-                err(format!("{name}[{iy}]"), "must be an array (one row of z[iy][ix])".into());
+                err(
+                    format!("{name}[{iy}]"),
+                    "must be an array (one row of z[iy][ix])".into(),
+                );
                 continue;
             };
             if row.len() != nx {
-                err(format!("{name}[{iy}]"), format!("has {} values but grid.x has {nx}", row.len()));
+                err(
+                    format!("{name}[{iy}]"),
+                    format!("has {} values but grid.x has {nx}", row.len()),
+                );
                 continue;
             }
             for (ix, x) in row.iter().enumerate() {
@@ -424,7 +518,10 @@ mod tests {
 
     #[test]
     fn a_good_problem_takes_the_defaults() {
-        let p = from_value::<ProblemSpec>(base()).unwrap().validate().unwrap();
+        let p = from_value::<ProblemSpec>(base())
+            .unwrap()
+            .validate()
+            .unwrap();
         assert_eq!(p.laser.w, beam::DEFAULT_W);
         assert_eq!(p.laser.power_levels.len(), 100);
         assert_eq!(p.initial, vec![0.0; 3]);
@@ -433,24 +530,48 @@ mod tests {
     #[test]
     fn each_rule_names_its_field() {
         let cases: Vec<(Box<dyn Fn(&mut Value)>, &str)> = vec![
-            (Box::new(|v| v["objective"] = json!([0.0, 1.0])), "objective"),
-            (Box::new(|v| v["grid"]["x"] = json!([0.0, 0.0, 1.0])), "grid.x[1]"),
+            (
+                Box::new(|v| v["objective"] = json!([0.0, 1.0])),
+                "objective",
+            ),
+            (
+                Box::new(|v| v["grid"]["x"] = json!([0.0, 0.0, 1.0])),
+                "grid.x[1]",
+            ),
             (Box::new(|v| v["grid"]["x"] = json!([0.0])), "grid.x"),
-            (Box::new(|v| v["tissue"]["beta"] = json!(0.0)), "tissue.beta"),
+            (
+                Box::new(|v| v["tissue"]["beta"] = json!(0.0)),
+                "tissue.beta",
+            ),
             (Box::new(|v| v["tissue"]["phi"] = json!(-1.0)), "tissue.phi"),
             (Box::new(|v| v["laser"] = json!({"w": -1.0})), "laser.w"),
             (Box::new(|v| v["laser"] = json!({"dt": 0.0})), "laser.dt"),
-            (Box::new(|v| v["laser"] = json!({"max_power": 0.0})), "laser.max_power"),
-            (Box::new(|v| v["laser"] = json!({"order": 0.5})), "laser.order"),
-            (Box::new(|v| v["constraint"] = json!([0.5, -2.0, -0.5])), "constraint[0]"),
-            (Box::new(|v| v["objective"] = json!([0.0, "a", 0.0])), "objective[1]"),
+            (
+                Box::new(|v| v["laser"] = json!({"max_power": 0.0})),
+                "laser.max_power",
+            ),
+            (
+                Box::new(|v| v["laser"] = json!({"order": 0.5})),
+                "laser.order",
+            ),
+            (
+                Box::new(|v| v["constraint"] = json!([0.5, -2.0, -0.5])),
+                "constraint[0]",
+            ),
+            (
+                Box::new(|v| v["objective"] = json!([0.0, "a", 0.0])),
+                "objective[1]",
+            ),
             (Box::new(|v| v["tissue"] = json!({"beta": 1.0})), "tissue"),
         ];
         for (edit, field) in cases {
             let mut v = base();
             edit(&mut v);
             let e = errors(v);
-            assert!(e.iter().any(|e| e.field == field), "expected {field}, got {e:?}");
+            assert!(
+                e.iter().any(|e| e.field == field),
+                "expected {field}, got {e:?}"
+            );
         }
     }
 
@@ -464,8 +585,13 @@ mod tests {
     #[test]
     fn too_many_points_is_refused_before_reading_heights() {
         let x: Vec<f64> = (0..1001).map(|i| i as f64).collect();
-        let v = json!({"grid": {"x": x, "y": x}, "objective": [], "tissue": {"beta": 1.0, "phi": 1.0}});
+        let v =
+            json!({"grid": {"x": x, "y": x}, "objective": [], "tissue": {"beta": 1.0, "phi": 1.0}});
         let e = errors(v);
-        assert!(e.iter().any(|e| e.field == "grid" && e.message.contains("1000000")), "{e:?}");
+        assert!(
+            e.iter()
+                .any(|e| e.field == "grid" && e.message.contains("1000000")),
+            "{e:?}"
+        );
     }
 }
