@@ -180,6 +180,22 @@ impl Doorbell {
     }
 }
 
+/// Counts a busy worker for as long as it lives (also when a run unwinds).
+struct BusyGuard<'a>(&'a AtomicUsize);
+
+impl<'a> BusyGuard<'a> {
+    fn new(n: &'a AtomicUsize) -> Self {
+        n.fetch_add(1, Ordering::Relaxed);
+        BusyGuard(n)
+    }
+}
+
+impl Drop for BusyGuard<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 /// The job side of the service.
 pub struct Jobs {
     store: Arc<dyn Store>,
@@ -550,7 +566,26 @@ impl Jobs {
         while !self.is_stopping() {
             let seen = self.bell.generation();
             match self.store.claim_next_job(Utc::now()) {
-                Ok(Some(rec)) => self.run_job(rec),
+                Ok(Some(rec)) => {
+                    // run_job catches the planner's panics itself; this guards the worker
+                    // thread against anything else, so that the pool never shrinks.
+                    let id = rec.id;
+                    if let Err(p) = catch_unwind(AssertUnwindSafe(|| self.run_job(rec))) {
+                        let msg = format!("the worker failed: {}", panic_message(p.as_ref()));
+                        tracing::error!(job = %id, error = %msg, "worker panic");
+                        let f = Finish {
+                            state: JobState::Failed,
+                            result: None,
+                            error: Some(msg),
+                            progress: None,
+                            finished_at: Utc::now(),
+                        };
+                        let _ = self.store.finish_job(id, &f);
+                        if let Ok(Some(r)) = self.store.job(id) {
+                            self.hub.finish(id, JobView::of(&r, Utc::now()));
+                        }
+                    }
+                }
                 Ok(None) => self.bell.wait_since(seen, Duration::from_millis(500)),
                 Err(e) => {
                     tracing::error!(error = %e, "claiming a job failed");
@@ -572,7 +607,7 @@ impl Jobs {
         if self.is_stopping() {
             live.cancel.store(true, Ordering::SeqCst);
         }
-        self.busy.fetch_add(1, Ordering::Relaxed);
+        let busy = BusyGuard::new(&self.busy);
         tracing::info!(job = %id, attempt = rec.attempts, "job started");
 
         let last_flush = Mutex::new(Instant::now());
@@ -608,7 +643,7 @@ impl Jobs {
                 },
             ))
         }));
-        self.busy.fetch_sub(1, Ordering::Relaxed);
+        drop(busy);
         let took = t0.elapsed();
         let user_cancelled = live.user_cancel.load(Ordering::SeqCst);
         let interrupted = live.cancel.load(Ordering::SeqCst) && !user_cancelled;

@@ -29,7 +29,23 @@ async fn simulate(
     State(s): State<AppState>,
     JsonBody(body): JsonBody,
 ) -> Result<Json<SimulateResult>, ApiError> {
-    let req: SimulateRequest = from_value(body)?;
+    let _permit = s
+        .cpu
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(ApiError::internal)?;
+    let r = crate::service::blocking(move || {
+        let req: SimulateRequest = from_value(body)?;
+        check_work(&req)?;
+        job::simulate(&req).map_err(ApiError::from)
+    })
+    .await?;
+    Ok(Json(r))
+}
+
+/// Refuses more than [`MAX_SIMULATE_WORK`] point updates.
+fn check_work(req: &SimulateRequest) -> Result<(), ValidationError> {
     let points = match (&req.problem, &req.scenario) {
         (Some(p), _) => {
             (p.grid.x.len() as u64).saturating_mul(p.grid.y.as_ref().map_or(1, |y| y.len() as u64))
@@ -48,17 +64,9 @@ async fn simulate(
                 "{} cuts on {points} points is more than one request may simulate ({MAX_SIMULATE_WORK} point updates); split it",
                 req.cuts.len()
             ),
-        )
-        .into());
+        ));
     }
-    let _permit = s
-        .cpu
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(ApiError::internal)?;
-    let r = crate::service::blocking(move || job::simulate(&req).map_err(ApiError::from)).await?;
-    Ok(Json(r))
+    Ok(())
 }
 
 async fn list() -> Json<Value> {
