@@ -896,7 +896,7 @@ fn expand(
     }
     let pn = &tree.nodes[parent as usize];
     let cost = pn.cost + delta;
-    let checkpoint = ((pn.depth + 1) % CHECKPOINT_EVERY == 0
+    let checkpoint = ((pn.depth + 1).is_multiple_of(CHECKPOINT_EVERY)
         && tree.checkpoint_entries < CHECKPOINT_BUDGET)
         .then(|| {
             // The parent's overlay (in `sc`) with this cut's moves applied on top.
