@@ -38,9 +38,14 @@ fn check_plan(p: &Problem, state: &Surface, r: &RoundPlan) {
             );
         }
     }
-    for w in r.cuts.windows(2) {
+    // The lead cut (safe alone under the lead box) first, then descending power.
+    for w in r.cuts.iter().skip(1).collect::<Vec<_>>().windows(2) {
         assert!(w[0].power >= w[1].power, "cuts not in descending power");
     }
+    let mut at: Vec<(f64, f64)> = r.cuts.iter().map(|c| (c.x, c.y)).collect();
+    at.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    at.dedup();
+    assert_eq!(at.len(), r.cuts.len(), "two cuts at one location");
     for c in &r.cuts {
         assert!(c.theta_x == 0.0 && c.theta_y == 0.0);
         assert!(c.power * p.laser.dt > p.tissue.phi && c.power <= p.laser.max_power);
@@ -269,11 +274,11 @@ fn same_input_same_plan() {
 fn params_validate_with_field_names() {
     let p = scenario("two-cut");
     let bad: NlpParams = from_value(json!({"max_iter": 0, "starts": 9, "tol": -1.0,
-        "floor_margin": -0.1}))
+        "pseudo_constraint": 1.5, "robust": 0.7}))
     .unwrap();
     let e = bad.validate(&p).unwrap_err();
     let fields: Vec<&str> = e.errors.iter().map(|e| e.field.as_str()).collect();
-    for f in ["max_iter", "starts", "tol", "floor_margin"] {
+    for f in ["max_iter", "starts", "tol", "pseudo_constraint", "robust"] {
         assert!(fields.contains(&f), "{f} missing in {fields:?}");
     }
     assert!(NlpParams::default().validate(&p).is_ok());
@@ -281,6 +286,81 @@ fn params_validate_with_field_names() {
     let e = tiny.validate(&p).unwrap_err();
     assert_eq!(e.errors[0].field, "max_pairs");
     assert!(from_value::<NlpParams>(json!({"bogus": 1})).is_err());
+}
+
+#[test]
+fn robust_plan_holds_for_the_worst_corner_of_the_box() {
+    use ablation_planner::model::Tissue;
+    let p = scenario("two-cut");
+    let s0 = p.initial_surface();
+    let params = NlpParams {
+        robust: Some(0.05),
+        ..Default::default()
+    };
+    let r = round(&p, &s0, &params);
+    check_plan(&p, &s0, &r);
+    assert!(!r.cuts.is_empty());
+    let worst = Tissue {
+        beta: p.tissue.beta * 0.95,
+        phi: p.tissue.phi * 0.95,
+    };
+    let mut s = s0.clone();
+    s.apply_all(&r.cuts, &worst, &p.laser);
+    assert_eq!(metrics::violating_points(&p, &s), 0);
+    // The nominal plan, by contrast, does violate on that plant.
+    let nominal = round(&p, &s0, &NlpParams::default());
+    let mut s = s0.clone();
+    s.apply_all(&nominal.cuts, &worst, &p.laser);
+    assert!(metrics::violating_points(&p, &s) > 0);
+}
+
+#[test]
+fn the_lead_cut_alone_survives_the_lead_box() {
+    use ablation_planner::model::Tissue;
+    let worst = Tissue {
+        beta: 2.995 * 0.95,
+        phi: 1.939 * 0.95,
+    };
+    for name in ["square-well", "two-cut"] {
+        let p = scenario(name);
+        let s0 = p.initial_surface();
+        let r = round(&p, &s0, &NlpParams::default());
+        check_plan(&p, &s0, &r);
+        let mut s = s0.clone();
+        s.apply(&r.cuts[0], &worst, &p.laser);
+        assert_eq!(metrics::violating_points(&p, &s), 0, "{name}");
+        // Without it the biggest cut goes first (descending power throughout).
+        let plain = round(
+            &p,
+            &s0,
+            &NlpParams {
+                lead_robust: Some(0.0),
+                ..Default::default()
+            },
+        );
+        check_plan(&p, &s0, &plain);
+        assert!(plain.cuts[0].power >= r.cuts[0].power);
+    }
+}
+
+#[test]
+fn feedback_under_mismatch_does_not_violate_where_feedforward_does() {
+    use ablation_planner::control::plan;
+    let run = |mode: &str| {
+        let job = from_value(json!({"scenario": "two-cut",
+            "planner": {"kind": "nonlinear-opt", "max_cuts": 12},
+            "control": {"mode": mode, "plant": {"beta": 2.995 * 0.95, "phi": 1.939 * 0.95}}}))
+        .unwrap();
+        plan(&job).unwrap()
+    };
+    let ff = run("feedforward");
+    let fb = run("feedback");
+    assert!(
+        ff.metrics.violating_points > 0,
+        "the mismatch makes feed-forward overcut"
+    );
+    assert_eq!(fb.metrics.violating_points, 0);
+    assert_eq!(fb.cuts.len(), 12);
 }
 
 // ---- figures (ignored; run with --ignored --nocapture) ----
@@ -383,5 +463,75 @@ fn bench_small_3d() {
             r.cuts.len(),
             t.elapsed().as_secs_f64()
         );
+    }
+}
+
+fn run_job(name: &str, mode: Option<&str>, plant: bool, params: NlpParams) {
+    use ablation_planner::control::{plan, ControlSpec, Mode, PlanJob, PlantSpec};
+    use ablation_planner::planner::PlannerSpec;
+    let control = mode.map(|m| ControlSpec {
+        mode: if m == "feedback" {
+            Mode::Feedback
+        } else {
+            Mode::Feedforward
+        },
+        plant: plant.then_some(PlantSpec {
+            beta: 2.995 * 0.95,
+            phi: 1.939 * 0.95,
+            w: None,
+            noise_std: None,
+        }),
+    });
+    let job = PlanJob {
+        scenario: Some(name.into()),
+        planner: PlannerSpec::NonlinearOpt(params),
+        control,
+        seed: None,
+        problem: None,
+    };
+    let t = Instant::now();
+    let r = plan(&job).unwrap();
+    let m = &r.metrics;
+    println!(
+        "{name} mode={} plant={plant}: mse {:.5} violation_fraction {:.4} violating {} cuts {} \
+         rounds {} work {} stop {:?} remaining {:.2}% overcut {:.2}% {:.2} s",
+        mode.unwrap_or("none"),
+        m.mse,
+        m.violation_fraction,
+        m.violating_points,
+        r.cuts.len(),
+        r.stats.rounds,
+        r.stats.nodes_expanded,
+        r.stats.stop_reason,
+        m.remaining_pct,
+        m.overcut_pct,
+        t.elapsed().as_secs_f64()
+    );
+}
+
+#[test]
+#[ignore]
+fn bench_receding_horizon() {
+    let names = std::env::var("SCEN").unwrap_or("two-cut".into());
+    for name in names.split(',') {
+        if std::env::var("LEAD").is_ok() {
+            let nolead = NlpParams {
+                lead_robust: Some(0.0),
+                ..Default::default()
+            };
+            run_job(name, None, false, nolead.clone());
+            run_job(name, Some("feedback"), true, nolead);
+            continue;
+        }
+        run_job(name, None, false, NlpParams::default());
+        run_job(name, Some("feedforward"), true, NlpParams::default());
+        run_job(name, Some("feedback"), true, NlpParams::default());
+        let robust = NlpParams {
+            robust: Some(0.05),
+            ..Default::default()
+        };
+        run_job(name, None, false, robust.clone());
+        run_job(name, Some("feedforward"), true, robust.clone());
+        run_job(name, Some("feedback"), true, robust);
     }
 }

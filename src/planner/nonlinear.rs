@@ -75,7 +75,7 @@ use super::{Progress, RoundPlan, Steering};
 use crate::metrics::{self, point_cost};
 use crate::model::beam::crater_radius;
 use crate::model::problem::{FieldError, ValidationError};
-use crate::model::{Cut, Problem, Surface};
+use crate::model::{Cut, Problem, Surface, Tissue};
 
 /// Default outer (sequential QP) iterations per start and round.
 pub const DEFAULT_MAX_ITER: usize = 200;
@@ -85,6 +85,8 @@ pub const DEFAULT_TOL: f64 = 1e-6;
 pub const START_COUNT: usize = 5;
 /// Default number of starts run.
 pub const DEFAULT_STARTS: usize = 2;
+/// Default uncertainty under which a plan's first cut alone must be safe.
+pub const DEFAULT_LEAD_ROBUST: f64 = 0.05;
 /// Default cap on the number of beam-point pairs (memory guard: ~50 bytes each).
 pub const DEFAULT_MAX_PAIRS: usize = 20_000_000;
 
@@ -111,10 +113,25 @@ pub struct NlpParams {
     /// value at E = 0, three times running (default 1e-6).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tol: Option<f64>,
-    /// Pseudo-constraint (SPEC.md 5.4): plan against the floor raised by this many mm,
-    /// never above the current surface (default 0). A margin absorbs plant mismatch.
+    /// Pseudo-constraint (SPEC.md 5.4), as in graph search: plan against the floor raised
+    /// this fraction of the way towards the objective, z_c + f (max(z_d, z_c) - z_c);
+    /// 0 (default) = the true floor, 1 = never cut below the objective.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub floor_margin: Option<f64>,
+    pub pseudo_constraint: Option<f64>,
+    /// Robust constraint (SPEC.md 5.4): the relative uncertainty u of the tissue, in
+    /// [0, 0.5). The floor must hold for every beta in [(1-u) beta, beta] and phi in
+    /// [(1-u) phi, phi] (depth grows as both shrink, so the low corner is the worst
+    /// case), so a plant within that box never violates it, in feed-forward or feedback.
+    /// Default 0: the nominal model only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robust: Option<f64>,
+    /// Uncertainty u in [0, 0.5) under which the plan's *first* cut alone must respect
+    /// the floor (default 0.05, the paper's mismatch; 0 = plain descending power). The
+    /// biggest such cut goes first, ahead of bigger ones; if none qualifies the biggest cut
+    /// is lowered until it does. Feedback executes only that cut before re-planning, so a
+    /// plant within the box never violates; feed-forward executes every cut anyway.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lead_robust: Option<f64>,
     /// Largest number of beam-point pairs the planner may hold (default 2e7); a problem
     /// whose beam covers more is refused at validation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -144,26 +161,36 @@ impl NlpParams {
                 bad("tol", format!("must be a finite number >= 0, got {t}"));
             }
         }
-        if let Some(m) = self.floor_margin {
-            if !m.is_finite() || m < 0.0 {
-                bad(
-                    "floor_margin",
-                    format!("must be a finite number >= 0, got {m}"),
-                );
+        if let Some(f) = self.pseudo_constraint {
+            if !f.is_finite() || !(0.0..=1.0).contains(&f) {
+                bad("pseudo_constraint", format!("must lie in [0, 1], got {f}"));
             }
         }
+        let lead = self.lead_robust.unwrap_or(DEFAULT_LEAD_ROBUST);
+        if !lead.is_finite() || !(0.0..0.5).contains(&lead) {
+            bad("lead_robust", format!("must lie in [0, 0.5), got {lead}"));
+        }
+        let robust = self.robust.unwrap_or(0.0);
+        if !robust.is_finite() || !(0.0..0.5).contains(&robust) {
+            bad("robust", format!("must lie in [0, 0.5), got {robust}"));
+        }
+        let u = if (0.0..0.5).contains(&robust) {
+            robust
+        } else {
+            0.0
+        };
         let max = self.max_pairs.unwrap_or(DEFAULT_MAX_PAIRS);
         if max == 0 {
             bad("max_pairs", "must be >= 1".into());
         } else {
-            let est = estimated_pairs(problem);
+            let est = estimated_pairs(problem, u);
             if est > max as f64 {
                 bad(
                     "max_pairs",
                     format!(
                         "the beam (crater radius {:.3} mm at max_power) covers about {est:.3e} \
                          beam-point pairs on this grid, more than max_pairs = {max}",
-                        cut_radius(problem)
+                        cut_radius(problem, u)
                     ),
                 );
             }
@@ -176,11 +203,13 @@ impl NlpParams {
     }
 }
 
-/// Radius beyond which no cut of this problem removes anything. With phi = 0 the support
-/// is unbounded in exact arithmetic; there it is where g underflows to exactly 0.
-fn cut_radius(problem: &Problem) -> f64 {
+/// Radius beyond which no cut of this problem removes anything, for the threshold
+/// (1 - u) phi. With phi = 0 the support is unbounded in exact arithmetic; there it is
+/// where g underflows to exactly 0.
+fn cut_radius(problem: &Problem, u: f64) -> f64 {
     let l = &problem.laser;
-    let r = crater_radius(l.max_power * l.dt, problem.tissue.phi, l.w, l.order);
+    let phi = problem.tissue.phi * (1.0 - u);
+    let r = crater_radius(l.max_power * l.dt, phi, l.w, l.order);
     if r.is_finite() {
         r
     } else {
@@ -189,8 +218,8 @@ fn cut_radius(problem: &Problem) -> f64 {
 }
 
 /// Upper estimate of the number of beam-point pairs (box count on the mean spacing).
-fn estimated_pairs(problem: &Problem) -> f64 {
-    let r = cut_radius(problem);
+fn estimated_pairs(problem: &Problem, u: f64) -> f64 {
+    let r = cut_radius(problem, u);
     let per_axis = |a: &[f64]| -> f64 {
         let n = a.len();
         if n < 2 {
@@ -208,6 +237,7 @@ fn estimated_pairs(problem: &Problem) -> f64 {
 
 /// The superposition data of one round: points, targets, caps, candidate cut locations and
 /// the sparse beam-point coupling, by location (columns) and by point (rows).
+#[derive(Clone)]
 struct Setup {
     /// Horizontal positions of the state's points.
     xy: Vec<(f64, f64)>,
@@ -230,6 +260,9 @@ struct Setup {
     dt: f64,
     phi: f64,
     inv_beta: f64,
+    /// Tissue of the constraint model: nominal, or the robust box's low corner.
+    phi_c: f64,
+    inv_beta_c: f64,
     emax: f64,
     lambda: f64,
 }
@@ -239,6 +272,25 @@ impl Setup {
     #[inline]
     fn term(&self, e: f64, g: f64) -> f64 {
         ((e * self.dt) * g - self.phi).max(0.0) * self.inv_beta
+    }
+
+    /// Depth of one pair in the constraint model.
+    #[inline]
+    fn term_c(&self, e: f64, g: f64) -> f64 {
+        ((e * self.dt) * g - self.phi_c).max(0.0) * self.inv_beta_c
+    }
+
+    fn cdepth_at(&self, e: &[f64], j: usize) -> f64 {
+        let mut s = 0.0;
+        for p in self.row_ptr[j]..self.row_ptr[j + 1] {
+            s += self.term_c(e[self.row_var[p] as usize], self.row_g[p]);
+        }
+        s
+    }
+
+    /// Depths of the constraint model.
+    fn cdepth(&self, e: &[f64]) -> Vec<f64> {
+        (0..self.dd.len()).map(|j| self.cdepth_at(e, j)).collect()
     }
 
     fn nvar(&self) -> usize {
@@ -271,8 +323,9 @@ impl Setup {
             .sum()
     }
 
-    fn feasible(&self, dep: &[f64]) -> bool {
-        dep.iter().zip(&self.cap).all(|(d, c)| d <= c)
+    /// Whether constraint-model depths `cdep` respect every cap.
+    fn feasible(&self, cdep: &[f64]) -> bool {
+        cdep.iter().zip(&self.cap).all(|(d, c)| d <= c)
     }
 
     fn active_cuts(&self, e: &[f64]) -> usize {
@@ -283,7 +336,7 @@ impl Setup {
     /// least half of it (its shape is what picks the basin), otherwise repaired locally
     /// (a few rows, e.g. a vessel above the objective, would shrink everything).
     fn feasible_start(&self, e0: Vec<f64>) -> (Vec<f64>, Vec<f64>) {
-        let dep = self.depth(&e0);
+        let dep = self.cdepth(&e0);
         if self.feasible(&dep) {
             return (e0, dep);
         }
@@ -291,7 +344,7 @@ impl Setup {
         let (mut lo, mut hi) = (0.0, 1.0);
         for _ in 0..50 {
             let mid = 0.5 * (lo + hi);
-            if self.feasible(&self.depth(&scaled(mid))) {
+            if self.feasible(&self.cdepth(&scaled(mid))) {
                 lo = mid;
             } else {
                 hi = mid;
@@ -299,7 +352,7 @@ impl Setup {
         }
         if lo >= 0.5 {
             let e = scaled(lo);
-            let dep = self.depth(&e);
+            let dep = self.cdepth(&e);
             return (e, dep);
         }
         self.repair(&vec![0.0; self.nvar()], e0)
@@ -307,10 +360,10 @@ impl Setup {
 
     /// Moves `e` from `base` (feasible) towards `target` keeping it feasible: the power
     /// increases around rows above their cap are shrunk (bisection per repair pass) until
-    /// no row is. Returns the feasible powers and their depths.
+    /// no row is. Returns the feasible powers and their constraint-model depths.
     fn repair(&self, base: &[f64], target: Vec<f64>) -> (Vec<f64>, Vec<f64>) {
         let mut e = target;
-        let mut dep = self.depth(&e);
+        let mut dep = self.cdepth(&e);
         for _ in 0..8 {
             let bad: Vec<usize> = (0..dep.len()).filter(|&j| dep[j] > self.cap[j]).collect();
             if bad.is_empty() {
@@ -333,7 +386,7 @@ impl Setup {
             let ok = |a: f64| {
                 let mut t = from.clone();
                 at(a, &mut t, &from);
-                bad.iter().all(|&j| self.depth_at(&t, j) <= self.cap[j])
+                bad.iter().all(|&j| self.cdepth_at(&t, j) <= self.cap[j])
             };
             let (mut lo, mut hi) = (0.0, 1.0);
             for _ in 0..60 {
@@ -345,12 +398,12 @@ impl Setup {
                 }
             }
             at(lo, &mut e, &from);
-            dep = self.depth(&e);
+            dep = self.cdepth(&e);
         }
         if self.feasible(&dep) {
             (e, dep)
         } else {
-            (base.to_vec(), self.depth(base))
+            (base.to_vec(), self.cdepth(base))
         }
     }
 }
@@ -359,7 +412,9 @@ impl Setup {
 type Neighbours = (f64, Vec<(u32, f64)>);
 
 /// Builds the round's data from the state.
-fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup {
+fn setup(problem: &Problem, state: &Surface, params: &NlpParams, lambda: f64) -> Setup {
+    let pseudo = params.pseudo_constraint.unwrap_or(0.0).clamp(0.0, 1.0);
+    let u = params.robust.unwrap_or(0.0).clamp(0.0, 0.49);
     let l = &problem.laser;
     let t = &problem.tissue;
     let n = state.len();
@@ -379,7 +434,15 @@ fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup 
             } else if problem.violates(p.x, p.y, p.z) {
                 0.0
             } else {
-                (p.z - zc - margin).max(0.0)
+                let floor = zc + pseudo * (problem.zd(p.x, p.y).max(zc) - zc);
+                // A point within a nanometre of its floor counts as on it: no depth at all
+                // (and no degenerate sub-problem row).
+                let room = p.z - floor;
+                if room < 1e-9 {
+                    0.0
+                } else {
+                    room
+                }
             }
         })
         .collect();
@@ -388,7 +451,8 @@ fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup 
     let emax = l.max_power;
     let inv_w = 1.0 / l.w;
     let order = l.order;
-    let radius = cut_radius(problem) * (1.0 + 1e-9) + 1e-12;
+    let phi_c = phi * (1.0 - u);
+    let radius = cut_radius(problem, u) * (1.0 + 1e-9) + 1e-12;
     let gfun = |d: f64| {
         let r = d * inv_w;
         if order == 1.0 {
@@ -397,7 +461,7 @@ fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup 
             (-2.0 * r.powf(2.0 * order)).exp()
         }
     };
-    let reach = |g: f64| (emax * dt) * g - phi > 0.0;
+    let reach = |g: f64| (emax * dt) * g - phi_c > 0.0;
 
     // Bucket grid with cells of the crater radius.
     let (mut x0, mut y0, mut x1, mut y1) = (
@@ -477,7 +541,7 @@ fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup 
                         }
                         if cap[j] == 0.0 {
                             // The point may not move at all: keep this pair below threshold.
-                            ub = ub.min(phi / (dt * g) * (1.0 - 1e-12));
+                            ub = ub.min(phi_c / (dt * g) * (1.0 - 1e-12));
                         }
                         out.push((j as u32, g));
                     }
@@ -539,6 +603,8 @@ fn setup(problem: &Problem, state: &Surface, margin: f64, lambda: f64) -> Setup 
         dt,
         phi,
         inv_beta: 1.0 / t.beta,
+        phi_c,
+        inv_beta_c: 1.0 / (t.beta * (1.0 - u)),
         emax,
         lambda,
     }
@@ -639,6 +705,14 @@ struct Step {
     slope: Vec<f64>,
 }
 
+/// Why a sub-problem gave no step.
+enum Stall {
+    /// Nothing left to optimise: no cut can change any depth.
+    Nothing,
+    /// The QP solver failed (numerics): retry with a smaller trust region.
+    Solver,
+}
+
 /// Decrease m(0) - m(d) of the sub-problem's model for a step `d`.
 fn model_decrease(s: &Setup, dep: &[f64], slope: &[f64], d: &[f64]) -> f64 {
     let mut gd = vec![0.0; dep.len()];
@@ -666,13 +740,14 @@ fn model_decrease(s: &Setup, dep: &[f64], slope: &[f64], d: &[f64]) -> f64 {
     dec - MU * d.iter().map(|v| v * v).sum::<f64>()
 }
 
-/// The trust-region sub-problem at `e` (true depths `dep`), solved by Clarabel.
+/// The trust-region sub-problem at `e` (nominal depths `dep`, constraint-model depths
+/// `cdep`), solved by Clarabel.
 ///
 /// Variables `[d (moving powers), t (lifted pairs), rho (residuals)]`; minimise
 /// `sum rho^2 + mu |d|^2` subject to `rho = D + J d - D_d` (zero cone), the box
 /// `-min(E, Delta) <= d <= min(ub - E, Delta)`, and for every constraint row the exact
 /// epigraph of its pair terms (nonnegative cone).
-fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
+fn qp_step(s: &Setup, e: &[f64], dep: &[f64], cdep: &[f64], delta: f64) -> Result<Step, Stall> {
     let nv = s.nvar();
     let n = s.dd.len();
     let up: Vec<f64> = (0..nv)
@@ -704,7 +779,7 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         let mut dmax = 0.0;
         for p in s.row_ptr[j]..s.row_ptr[j + 1] {
             let k = s.row_var[p] as usize;
-            dmax += s.term(e[k] + up[k], s.row_g[p]);
+            dmax += s.term_c(e[k] + up[k], s.row_g[p]);
         }
         if dmax > c - 1e-12 {
             cons_rows.push(j);
@@ -729,7 +804,7 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         }
     }
     if vars.is_empty() || rows.is_empty() {
-        return None;
+        return Err(Stall::Nothing);
     }
     let md = vars.len();
     let nr = rows.len();
@@ -740,8 +815,8 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         for p in s.row_ptr[j]..s.row_ptr[j + 1] {
             let k = s.row_var[p] as usize;
             let g = s.row_g[p];
-            let always_on = s.term(e[k] - dn[k], g) > 0.0;
-            if !always_on && s.term(e[k] + up[k], g) > 0.0 {
+            let always_on = s.term_c(e[k] - dn[k], g) > 0.0;
+            if !always_on && s.term_c(e[k] + up[k], g) > 0.0 {
                 lifted.push((j, k, g));
             }
         }
@@ -782,9 +857,9 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
     for (q, &(_, k, g)) in lifted.iter().enumerate() {
         entry(row, md + q, -1.0);
         b.push(0.0);
-        entry(row + 1, col_of[k], s.dt * g * s.inv_beta);
+        entry(row + 1, col_of[k], s.dt * g * s.inv_beta_c);
         entry(row + 1, md + q, -1.0);
-        b.push(-((e[k] * s.dt) * g - s.phi) * s.inv_beta);
+        b.push(-((e[k] * s.dt) * g - s.phi_c) * s.inv_beta_c);
         row += 2;
     }
     // Constraint rows: always-on pairs linearly, lifted pairs through t.
@@ -794,9 +869,9 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         for p in s.row_ptr[j]..s.row_ptr[j + 1] {
             let k = s.row_var[p] as usize;
             let g = s.row_g[p];
-            if s.term(e[k] - dn[k], g) > 0.0 {
-                constant += s.term(e[k], g);
-                entry(row, col_of[k], s.dt * g * s.inv_beta);
+            if s.term_c(e[k] - dn[k], g) > 0.0 {
+                constant += s.term_c(e[k], g);
+                entry(row, col_of[k], s.dt * g * s.inv_beta_c);
             }
         }
         while q < nt && lifted[q].0 == j {
@@ -805,7 +880,7 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         }
         // Aim a hair inside the cap (solver tolerance), never below the current depth,
         // so that d = 0 stays feasible.
-        let target = (s.cap[j] - 1e-9 * s.cap[j].max(1.0)).max(dep[j]);
+        let target = (s.cap[j] - 1e-9 * s.cap[j].max(1.0)).max(cdep[j]);
         b.push(target - constant);
         row += 1;
     }
@@ -833,21 +908,29 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], delta: f64) -> Option<Step> {
         .verbose(false)
         .max_iter(100)
         .build()
-        .ok()?;
-    let mut solver = DefaultSolver::new(&pmat, &qv, &a, &b, &cones, settings).ok()?;
+        .map_err(|_| Stall::Solver)?;
+    let mut solver =
+        DefaultSolver::new(&pmat, &qv, &a, &b, &cones, settings).map_err(|_| Stall::Solver)?;
     solver.solve();
-    if !matches!(
-        solver.solution.status,
-        SolverStatus::Solved | SolverStatus::AlmostSolved
-    ) {
-        return None;
-    }
+    // Any finite primal point will do as a candidate step (it is repaired and then judged
+    // on the true model); only infeasibility certificates and NaNs are refused.
     let x = &solver.solution.x;
+    let certificate = matches!(
+        solver.solution.status,
+        SolverStatus::PrimalInfeasible
+            | SolverStatus::DualInfeasible
+            | SolverStatus::AlmostPrimalInfeasible
+            | SolverStatus::AlmostDualInfeasible
+            | SolverStatus::Unsolved
+    );
+    if certificate || x.iter().any(|v| !v.is_finite()) {
+        return Err(Stall::Solver);
+    }
     let mut d = vec![0.0; nv];
     for (c, &k) in vars.iter().enumerate() {
         d[k] = x[c].clamp(-dn[k], up[k]);
     }
-    Some(Step { d, slope })
+    Ok(Step { d, slope })
 }
 
 /// One start: trust-region SQP from `e0`. Returns the powers and |D - D_d|^2.
@@ -858,27 +941,49 @@ fn solve_from(
     tol: f64,
     shared: &Shared,
 ) -> (Vec<f64>, f64) {
-    let (mut e, mut dep) = s.feasible_start(e0);
+    let (mut e, mut cdep) = s.feasible_start(e0);
+    let mut dep = s.depth(&e);
     let mut f = s.objective(&dep);
     let f_ref: f64 = s.dd.iter().map(|v| v * v).sum::<f64>().max(1e-300);
     let mut delta = 0.25 * s.emax;
     let delta_min = 1e-7 * s.emax;
     let park = s.phi / s.dt * (1.0 - 1e-12);
     let mut small = 0;
+    let mut failures = 0;
     for _ in 0..max_iter {
         if shared.steer.cancelled() {
             break;
         }
-        // Park the off cuts at points still above the objective at their threshold.
+        // Park the off cuts at points still above the objective at their threshold. That
+        // moves nothing nominally; a robust constraint model (lower threshold) does see it,
+        // so there the parking is repaired like a step.
+        let unparked = e.clone();
+        let mut parked = false;
         for (k, ek) in e.iter_mut().enumerate() {
             let j = s.loc[k];
             if *ek < park && dep[j] < s.dd[j] && park <= s.ub[k] {
                 *ek = park;
+                parked = true;
             }
         }
-        let Some(step) = qp_step(s, &e, &dep, delta) else {
-            shared.report(s, &dep, &e);
-            break;
+        if parked && s.phi_c < s.phi {
+            (e, cdep) = s.repair(&unparked, e);
+        }
+        let step = match qp_step(s, &e, &dep, &cdep, delta) {
+            Ok(step) => {
+                failures = 0;
+                step
+            }
+            Err(Stall::Solver) if failures < 4 && delta > delta_min => {
+                failures += 1;
+                delta *= 0.25;
+                shared.report(s, &dep, &e);
+                continue;
+            }
+            Err(_) => {
+                shared.report(s, &dep, &e);
+                break;
+            }
         };
         let dnorm = step.d.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         if dnorm <= 1e-14 {
@@ -888,7 +993,8 @@ fn solve_from(
         let target: Vec<f64> = (0..s.nvar())
             .map(|k| (e[k] + step.d[k]).clamp(0.0, s.ub[k]))
             .collect();
-        let (e_try, dep_try) = s.repair(&e, target);
+        let (e_try, cdep_try) = s.repair(&e, target);
+        let dep_try = s.depth(&e_try);
         let d_true: Vec<f64> = (0..s.nvar()).map(|k| e_try[k] - e[k]).collect();
         let f_try = s.objective(&dep_try);
         let pred = model_decrease(s, &dep, &step.slope, &d_true);
@@ -898,11 +1004,14 @@ fn solve_from(
         if actual > 0.0 && ratio > 1e-3 {
             e = e_try;
             dep = dep_try;
+            cdep = cdep_try;
             f = f_try;
             small = if actual < tol * f_ref { small + 1 } else { 0 };
         }
         if ratio < 0.25 {
-            delta = 0.25 * delta.min(stepnorm.max(delta_min));
+            // Shrink from the sub-problem's step: a step the repair cancelled says
+            // nothing about a good radius.
+            delta = 0.25 * delta.min(dnorm);
         } else if ratio > 0.75 && stepnorm > 0.8 * delta {
             delta = (2.0 * delta).min(s.emax);
         }
@@ -936,7 +1045,7 @@ pub fn plan_round(
     if state.is_empty() || steer.cancelled() {
         return empty(0);
     }
-    let s = setup(problem, state, params.floor_margin.unwrap_or(0.0), lambda);
+    let s = setup(problem, state, params, lambda);
     if s.nvar() == 0 {
         return empty(0);
     }
@@ -956,50 +1065,125 @@ pub fn plan_round(
         .into_par_iter()
         .map(|i| solve_from(&s, start(&s, i), max_iter, tol, &shared))
         .collect();
-    let work = shared.iterations.load(Ordering::Relaxed);
     let mut best = 0;
     for (i, r) in results.iter().enumerate() {
         if r.1 < results[best].1 {
             best = i;
         }
     }
-    let e = &results[best].0;
-    let mut order: Vec<usize> = (0..s.nvar()).filter(|&k| e[k] * s.dt > s.phi).collect();
-    order.sort_by(|&a, &b| e[b].total_cmp(&e[a]).then(a.cmp(&b)));
+    let mut e = results[best].0.clone();
+    let cut_of = |k: usize, power: f64| {
+        let (x, y) = s.xy[s.loc[k]];
+        Cut::vertical(x, y, power)
+    };
+    let descending = |e: &[f64]| {
+        let mut order: Vec<usize> = (0..s.nvar()).filter(|&k| e[k] * s.dt > s.phi).collect();
+        order.sort_by(|&a, &b| e[b].total_cmp(&e[a]).then(a.cmp(&b)));
+        order
+    };
+
+    // The lead cut: the one feedback executes before re-planning (see `lead_robust`).
+    let lead_u = params
+        .lead_robust
+        .unwrap_or(DEFAULT_LEAD_ROBUST)
+        .clamp(0.0, 0.49);
+    let lead_tissue = Tissue {
+        beta: problem.tissue.beta * (1.0 - lead_u),
+        phi: problem.tissue.phi * (1.0 - lead_u),
+    };
+    let alone_safe = |c: &Cut| {
+        let mut next = state.clone();
+        next.apply(c, &lead_tissue, &problem.laser);
+        safe(problem, state, &next)
+    };
+    let mut lead = None;
+    if lead_u > 0.0 && !steer.cancelled() {
+        let order = descending(&e);
+        lead = order
+            .iter()
+            .copied()
+            .find(|&k| alone_safe(&cut_of(k, e[k])));
+        if lead.is_none() {
+            if let Some(&k0) = order.first() {
+                // No cut is safe alone: lower the biggest until it is, then re-optimise the
+                // others around it (one more warm-started run) so feed-forward loses little.
+                let threshold = s.phi / s.dt;
+                let (mut lo, mut hi) = (threshold, e[k0]);
+                for _ in 0..50 {
+                    let mid = 0.5 * (lo + hi);
+                    if alone_safe(&cut_of(k0, mid)) {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                if lo > threshold * (1.0 + 1e-9) && alone_safe(&cut_of(k0, lo)) {
+                    let mut capped = s.clone();
+                    capped.ub[k0] = lo;
+                    let mut e0 = e.clone();
+                    e0[k0] = lo;
+                    e = solve_from(&capped, e0, max_iter, tol, &shared).0;
+                    lead = if e[k0] * s.dt > s.phi {
+                        Some(k0)
+                    } else {
+                        descending(&e)
+                            .into_iter()
+                            .find(|&k| alone_safe(&cut_of(k, e[k])))
+                    };
+                }
+            }
+        }
+    }
+    let work = shared.iterations.load(Ordering::Relaxed);
+    let mut order = descending(&e);
+    if let Some(k) = lead {
+        if let Some(i) = order.iter().position(|&q| q == k) {
+            order.remove(i);
+            order.insert(0, k);
+        }
+    }
     let cuts_at = |scale: f64| -> Vec<Cut> {
         order
             .iter()
-            .map(|&k| {
-                let (x, y) = s.xy[s.loc[k]];
-                Cut::vertical(x, y, e[k] * scale)
-            })
+            .map(|&k| cut_of(k, e[k] * scale))
             .filter(|c| c.power * s.dt > s.phi)
             .collect()
     };
-    let simulate = |cuts: &[Cut]| {
+    let simulate = |cuts: &[Cut], tissue: &Tissue| {
         let mut next = state.clone();
-        next.apply_all(cuts, &problem.tissue, &problem.laser);
+        next.apply_all(cuts, tissue, &problem.laser);
         next
     };
+    // The nominal forward model must respect the floor; with a robust box, so must the
+    // box's worst corner.
+    let u = params.robust.unwrap_or(0.0).clamp(0.0, 0.49);
+    let worst = Tissue {
+        beta: problem.tissue.beta * (1.0 - u),
+        phi: problem.tissue.phi * (1.0 - u),
+    };
+    let passes = |cuts: &[Cut]| {
+        safe(problem, state, &simulate(cuts, &problem.tissue))
+            && (u == 0.0 || safe(problem, state, &simulate(cuts, &worst)))
+    };
     let mut cuts = cuts_at(1.0);
-    let mut next = simulate(&cuts);
-    if !safe(problem, state, &next) {
-        // The forward model disagrees with the planner's (it should not): back off.
+    if !passes(&cuts) {
+        // The forward model disagrees with the planner's (it should not): back off. Scaling
+        // keeps the lead cut safe alone (depth is monotone in power).
         let (mut lo, mut hi) = (0.0, 1.0);
         for _ in 0..40 {
             let mid = 0.5 * (lo + hi);
-            if safe(problem, state, &simulate(&cuts_at(mid))) {
+            if passes(&cuts_at(mid)) {
                 lo = mid;
             } else {
                 hi = mid;
             }
         }
         cuts = cuts_at(lo);
-        next = simulate(&cuts);
-        if !safe(problem, state, &next) {
+        if !passes(&cuts) {
             return empty(work);
         }
     }
+    let next = simulate(&cuts, &problem.tissue);
     let cost = metrics::cost(problem, &next, lambda);
     if cuts.is_empty() || cost >= c_now {
         return empty(work);
