@@ -3,6 +3,12 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
+/// 16 MiB (the flag's default is written `16MiB`).
+pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
+pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
+pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
+
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
@@ -17,7 +23,7 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_WORKERS")]
     pub workers: Option<usize>,
     /// Most jobs waiting in the queue; one more is answered 429.
-    #[arg(long, env = "ABLATION_QUEUE_CAPACITY", default_value_t = 1024)]
+    #[arg(long, env = "ABLATION_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
     pub queue_capacity: usize,
     /// Largest request body: bytes, or with a unit (KiB, MiB, GiB, KB, MB, GB).
     #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
@@ -30,10 +36,10 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_CORS_ORIGIN", value_delimiter = ',')]
     pub cors_origin: Vec<String>,
     /// Timeout of the synchronous routes (simulate, scenarios, job and session reads), s.
-    #[arg(long, env = "ABLATION_REQUEST_TIMEOUT", default_value_t = 30.0)]
+    #[arg(long, env = "ABLATION_REQUEST_TIMEOUT", default_value_t = DEFAULT_REQUEST_TIMEOUT_S)]
     pub request_timeout: f64,
     /// Timeout of a feedback-session step (the planner runs inside the request), s.
-    #[arg(long, env = "ABLATION_STEP_TIMEOUT", default_value_t = 300.0)]
+    #[arg(long, env = "ABLATION_STEP_TIMEOUT", default_value_t = DEFAULT_STEP_TIMEOUT_S)]
     pub step_timeout: f64,
     /// Directory served at `/` (the embedded page is served when it is missing).
     #[arg(long, env = "ABLATION_STATIC_DIR", default_value = "static")]
@@ -67,12 +73,12 @@ impl Config {
         Config {
             data_dir: data_dir.into(),
             workers: cores(),
-            queue_capacity: 1024,
-            body_limit: 16 << 20,
+            queue_capacity: DEFAULT_QUEUE_CAPACITY,
+            body_limit: DEFAULT_BODY_LIMIT,
             api_key: None,
             cors_origins: Vec::new(),
-            request_timeout: Duration::from_secs(30),
-            step_timeout: Duration::from_secs(300),
+            request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
+            step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
             static_dir: PathBuf::from("static"),
             progress_flush: Duration::from_secs(1),
         }
@@ -96,7 +102,6 @@ impl TryFrom<&ServeArgs> for Config {
             return Err("--api-key must not be empty".into());
         }
         Ok(Config {
-            data_dir: a.data_dir.clone(),
             workers: a.workers.unwrap_or_else(cores),
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
@@ -110,7 +115,7 @@ impl TryFrom<&ServeArgs> for Config {
             request_timeout: secs(a.request_timeout, "request-timeout")?,
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
-            progress_flush: Duration::from_secs(1),
+            ..Config::new(&a.data_dir)
         })
     }
 }
@@ -148,7 +153,7 @@ mod tests {
 
     #[test]
     fn sizes_parse_with_units() {
-        assert_eq!(parse_size("16MiB"), Ok(16 << 20));
+        assert_eq!(parse_size("16MiB"), Ok(DEFAULT_BODY_LIMIT));
         assert_eq!(parse_size("512KB"), Ok(512_000));
         assert_eq!(parse_size("1048576"), Ok(1 << 20));
         assert_eq!(parse_size("2 gib"), Ok(2 << 30));

@@ -73,6 +73,13 @@ pub enum ApiError {
     Internal(String),
 }
 
+/// A store that fails is the service's fault: 500 (and logged).
+impl From<super::store::StoreError> for ApiError {
+    fn from(e: super::store::StoreError) -> Self {
+        ApiError::Internal(e.to_string())
+    }
+}
+
 impl ApiError {
     pub fn malformed(detail: impl Into<String>) -> Self {
         ApiError::Malformed {

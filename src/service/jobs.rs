@@ -217,11 +217,8 @@ pub struct JobPage {
     pub next_cursor: Option<String>,
 }
 
-fn store_err(e: StoreError) -> ApiError {
-    ApiError::internal(e)
-}
-
-fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+/// The message of a caught panic.
+pub(crate) fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
     p.downcast_ref::<&str>()
         .map(|s| s.to_string())
         .or_else(|| p.downcast_ref::<String>().cloned())
@@ -341,7 +338,7 @@ impl Jobs {
                 idempotency_key: idempotency_key.clone(),
                 created_at: Utc::now(),
             };
-            match me.store.submit_job(new, me.capacity).map_err(store_err)? {
+            match me.store.submit_job(new, me.capacity)? {
                 Submitted::Created(r) => Ok((JobView::of(&r, Utc::now()), false)),
                 Submitted::Replayed(r) => Ok((me.view_live(&r), true)),
                 Submitted::KeyConflict => Err(ApiError::IdempotencyMismatch(
@@ -380,8 +377,7 @@ impl Jobs {
         let me = self.clone();
         blocking(move || {
             me.store
-                .job(id)
-                .map_err(store_err)?
+                .job(id)?
                 .ok_or_else(|| ApiError::not_found("job", id.to_string()))
         })
         .await
@@ -400,10 +396,7 @@ impl Jobs {
     ) -> Result<JobPage, ApiError> {
         let me = self.clone();
         blocking(move || {
-            let recs = me
-                .store
-                .list_jobs(state, limit, before)
-                .map_err(store_err)?;
+            let recs = me.store.list_jobs(state, limit, before)?;
             let next_cursor = if recs.len() == limit {
                 recs.last().map(|r| r.seq.to_string())
             } else {
@@ -423,8 +416,7 @@ impl Jobs {
         blocking(move || {
             let rec = me
                 .store
-                .job(id)
-                .map_err(store_err)?
+                .job(id)?
                 .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
             match rec.state {
                 JobState::Queued | JobState::Running => Err(ApiError::Conflict(format!(
@@ -436,7 +428,7 @@ impl Jobs {
                     rec.error.unwrap_or_default()
                 ))),
                 JobState::Succeeded | JobState::Cancelled => {
-                    me.store.job_result(id).map_err(store_err)?.ok_or_else(|| {
+                    me.store.job_result(id)?.ok_or_else(|| {
                         ApiError::internal(format!("job {id} finished without a stored result"))
                     })
                 }
@@ -454,21 +446,15 @@ impl Jobs {
             for _ in 0..3 {
                 let rec = me
                     .store
-                    .job(id)
-                    .map_err(store_err)?
+                    .job(id)?
                     .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
                 match rec.state {
                     JobState::Queued => {
                         let result = empty_plan(&rec.body).unwrap_or_else(|| "null".into());
-                        if me
-                            .store
-                            .cancel_queued(id, &result, Utc::now())
-                            .map_err(store_err)?
-                        {
+                        if me.store.cancel_queued(id, &result, Utc::now())? {
                             let rec = me
                                 .store
-                                .job(id)
-                                .map_err(store_err)?
+                                .job(id)?
                                 .ok_or_else(|| ApiError::not_found("job", id.to_string()))?;
                             let v = JobView::of(&rec, Utc::now());
                             me.hub.finish(id, v.clone());
@@ -479,7 +465,7 @@ impl Jobs {
                         // A worker claimed it meanwhile: cancel the run.
                     }
                     JobState::Running => {
-                        if !me.store.request_cancel(id).map_err(store_err)? {
+                        if !me.store.request_cancel(id)? {
                             continue; // it just finished
                         }
                         if let Some(l) = me.hub.get(id) {

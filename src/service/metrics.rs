@@ -12,7 +12,7 @@ use axum::middleware::Next;
 use axum::response::Response;
 
 use super::store::JobState;
-use super::AppState;
+use super::{lock, AppState};
 
 /// Upper bounds (s) of the job duration histogram.
 const JOB_BUCKETS: [f64; 13] = [
@@ -89,10 +89,6 @@ pub struct Gauges {
     pub workers: usize,
     pub workers_busy: usize,
     pub sessions: u64,
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn escape(s: &str) -> String {

@@ -21,7 +21,7 @@ use uuid::Uuid;
 
 use super::error::ApiError;
 use super::metrics::Metrics;
-use super::store::{ts, SessionRecord, StepRecord, Store, StoreError};
+use super::store::{ts, SessionRecord, StepRecord, Store};
 use super::{blocking, lock};
 use crate::control::session::{decide, Decision, Next};
 use crate::control::{ControlSpec, Mode, PlanJob, PlantSpec, StopReason, ValidJob};
@@ -155,10 +155,6 @@ pub struct Sessions {
 }
 
 const CACHE_MAX: usize = 256;
-
-fn store_err(e: StoreError) -> ApiError {
-    ApiError::internal(e)
-}
 
 fn to_value<T: Serialize>(v: &T) -> Result<Value, ApiError> {
     serde_json::to_value(v).map_err(ApiError::internal)
@@ -408,14 +404,10 @@ impl Sessions {
         guard.1 = true;
         match out {
             Ok(Ok(r)) => r,
-            Ok(Err(p)) => {
-                let msg = p
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| p.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
-                Err(ApiError::Internal(format!("the planner failed: {msg}")))
-            }
+            Ok(Err(p)) => Err(ApiError::Internal(format!(
+                "the planner failed: {}",
+                super::jobs::panic_message(p.as_ref())
+            ))),
             Err(e) => Err(ApiError::internal(format!("planner task: {e}"))),
         }
     }
@@ -469,7 +461,7 @@ impl Sessions {
                 predicted_cost: Some(d.predicted_cost),
                 work: d.work,
             };
-            me.store.insert_session(&rec).map_err(store_err)?;
+            me.store.insert_session(&rec)?;
             lock(&me.cache).insert(rec.id, Arc::new(job));
             tracing::info!(session = %rec.id, "session created");
             Ok(session_view(&rec, &[]))
@@ -506,8 +498,7 @@ impl Sessions {
         let me = self.clone();
         blocking(move || {
             me.store
-                .session(id)
-                .map_err(store_err)?
+                .session(id)?
                 .ok_or_else(|| ApiError::not_found("session", id.to_string()))
         })
         .await
@@ -518,10 +509,9 @@ impl Sessions {
         blocking(move || {
             let rec = me
                 .store
-                .session(id)
-                .map_err(store_err)?
+                .session(id)?
                 .ok_or_else(|| ApiError::not_found("session", id.to_string()))?;
-            let steps = me.store.session_steps(id).map_err(store_err)?;
+            let steps = me.store.session_steps(id)?;
             Ok(session_view(&rec, &steps))
         })
         .await
@@ -531,7 +521,7 @@ impl Sessions {
         let me = self.clone();
         blocking(move || {
             lock(&me.cache).remove(&id);
-            if me.store.delete_session(id).map_err(store_err)? {
+            if me.store.delete_session(id)? {
                 Ok(())
             } else {
                 Err(ApiError::not_found("session", id.to_string()))
@@ -599,7 +589,7 @@ impl Sessions {
         if step >= 1 && step <= rec.cuts_done {
             let me = self.clone();
             let id = rec.id;
-            let steps = blocking(move || me.store.session_steps(id).map_err(store_err)).await?;
+            let steps = blocking(move || Ok(me.store.session_steps(id)?)).await?;
             if let Some(s) = steps.iter().find(|s| s.step == step) {
                 return Ok(Some(step_view(id, s)));
             }
@@ -650,10 +640,9 @@ impl Sessions {
         let truth = truth.map(|t| serde_json::to_string(&t.to_triples()).unwrap_or_default());
         if !self
             .store
-            .record_step(rec.id, rec.cuts_done, &step, truth.as_deref())
-            .map_err(store_err)?
+            .record_step(rec.id, rec.cuts_done, &step, truth.as_deref())?
         {
-            return match self.store.session(rec.id).map_err(store_err)? {
+            return match self.store.session(rec.id)? {
                 None => Err(ApiError::not_found("session", rec.id.to_string())),
                 Some(now) if now.reason.is_some() => Err(done_error(&now)),
                 Some(_) => Err(ApiError::Conflict(format!(
