@@ -339,7 +339,9 @@ fn the_lead_cut_alone_survives_the_lead_box() {
             },
         );
         check_plan(&p, &s0, &plain);
-        assert!(plain.cuts[0].power >= r.cuts[0].power);
+        for w in plain.cuts.windows(2) {
+            assert!(w[0].power >= w[1].power);
+        }
     }
 }
 
@@ -417,26 +419,17 @@ fn bench_tumor_3d_one_round() {
 #[test]
 #[ignore]
 fn bench_env() {
-    let starts: usize = std::env::var("STARTS")
-        .map(|s| s.parse().unwrap())
-        .unwrap_or(2);
-    let tol: f64 = std::env::var("TOL")
-        .map(|s| s.parse().unwrap())
-        .unwrap_or(1e-7);
-    let max_iter: usize = std::env::var("MAXIT")
-        .map(|s| s.parse().unwrap())
-        .unwrap_or(200);
-    let names = std::env::var("SCEN").unwrap_or("two-cut,square-well,sawtooth".into());
+    // STARTS, TOL, MAXIT override the defaults; SCEN lists the scenarios.
+    let var = |k: &str| std::env::var(k).ok();
+    let params = NlpParams {
+        starts: var("STARTS").map(|v| v.parse().unwrap()),
+        tol: var("TOL").map(|v| v.parse().unwrap()),
+        max_iter: var("MAXIT").map(|v| v.parse().unwrap()),
+        ..Default::default()
+    };
+    let names = var("SCEN").unwrap_or("square-well,sawtooth,two-cut".into());
     for name in names.split(',') {
-        print_round(
-            name,
-            &NlpParams {
-                starts: Some(starts),
-                tol: Some(tol),
-                max_iter: Some(max_iter),
-                ..Default::default()
-            },
-        );
+        print_round(name, &params);
     }
 }
 

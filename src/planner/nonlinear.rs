@@ -60,6 +60,22 @@
 //! the re-simulation still disagree, scales every power down until it passes (D is
 //! monotone in every E_i and E = 0 moves nothing). A plan that does not lower C* is
 //! returned as no cuts.
+//!
+//! # Model mismatch
+//! - Cut order: descending power, except that the first cut is the biggest one that,
+//!   fired alone on the current state, respects the floor for every tissue in the box
+//!   beta, phi in [(1-u) nominal, nominal], u = `lead_robust` (default 0.05, the paper's
+//!   mismatch). Feedback executes only that cut before re-planning, so with a plant in the
+//!   box it never violates the floor (measured on the canonical 2-D scenarios). When no cut
+//!   qualifies, the biggest is lowered until it does and the rest is re-optimised around
+//!   it; in feed-forward that costs a little (set `lead_robust: 0` for pure descending
+//!   power).
+//! - `robust: u` makes the whole round's plan safe for every tissue in the box (the
+//!   constraint model uses the low corner; the feasible set stays convex), at the price
+//!   of a more conservative plan. It guarantees one round; a multi-round feed-forward plan
+//!   re-plans from the *nominal* prediction, so it does not carry the guarantee over.
+//! - `pseudo_constraint: f` plans against the floor raised towards the objective, as in
+//!   graph search.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -174,11 +190,8 @@ impl NlpParams {
         if !robust.is_finite() || !(0.0..0.5).contains(&robust) {
             bad("robust", format!("must lie in [0, 0.5), got {robust}"));
         }
-        let u = if (0.0..0.5).contains(&robust) {
-            robust
-        } else {
-            0.0
-        };
+        let ok = |v: f64| if (0.0..0.5).contains(&v) { v } else { 0.0 };
+        let u = ok(robust).max(ok(lead));
         let max = self.max_pairs.unwrap_or(DEFAULT_MAX_PAIRS);
         if max == 0 {
             bad("max_pairs", "must be >= 1".into());
@@ -415,6 +428,13 @@ type Neighbours = (f64, Vec<(u32, f64)>);
 fn setup(problem: &Problem, state: &Surface, params: &NlpParams, lambda: f64) -> Setup {
     let pseudo = params.pseudo_constraint.unwrap_or(0.0).clamp(0.0, 1.0);
     let u = params.robust.unwrap_or(0.0).clamp(0.0, 0.49);
+    // Pairs reach as far as the widest crater any model here uses (the lead box's too).
+    let u_reach = u.max(
+        params
+            .lead_robust
+            .unwrap_or(DEFAULT_LEAD_ROBUST)
+            .clamp(0.0, 0.49),
+    );
     let l = &problem.laser;
     let t = &problem.tissue;
     let n = state.len();
@@ -452,7 +472,8 @@ fn setup(problem: &Problem, state: &Surface, params: &NlpParams, lambda: f64) ->
     let inv_w = 1.0 / l.w;
     let order = l.order;
     let phi_c = phi * (1.0 - u);
-    let radius = cut_radius(problem, u) * (1.0 + 1e-9) + 1e-12;
+    let phi_reach = phi * (1.0 - u_reach);
+    let radius = cut_radius(problem, u_reach) * (1.0 + 1e-9) + 1e-12;
     let gfun = |d: f64| {
         let r = d * inv_w;
         if order == 1.0 {
@@ -461,7 +482,7 @@ fn setup(problem: &Problem, state: &Surface, params: &NlpParams, lambda: f64) ->
             (-2.0 * r.powf(2.0 * order)).exp()
         }
     };
-    let reach = |g: f64| (emax * dt) * g - phi_c > 0.0;
+    let reach = |g: f64| (emax * dt) * g - phi_reach > 0.0;
 
     // Bucket grid with cells of the crater radius.
     let (mut x0, mut y0, mut x1, mut y1) = (
@@ -536,7 +557,8 @@ fn setup(problem: &Problem, state: &Surface, params: &NlpParams, lambda: f64) ->
                             continue;
                         }
                         let j = j as usize;
-                        if dd[j] > 0.0 {
+                        // Useful: the nominal crater reaches a point above the objective.
+                        if dd[j] > 0.0 && (emax * dt) * g - phi > 0.0 {
                             useful = true;
                         }
                         if cap[j] == 0.0 {
@@ -1098,37 +1120,71 @@ pub fn plan_round(
     };
     let mut lead = None;
     if lead_u > 0.0 && !steer.cancelled() {
+        // Largest power each location may fire alone under the lead box: every pair's
+        // worst-case depth within the room its point has above the true floor (closed form;
+        // the forward model confirms the choice).
+        let room: Vec<f64> = state
+            .points
+            .iter()
+            .map(|q| {
+                let zc = problem.zc(q.x, q.y);
+                if zc == f64::NEG_INFINITY {
+                    f64::INFINITY
+                } else if problem.violates(q.x, q.y, q.z) {
+                    0.0
+                } else {
+                    (q.z - zc).max(0.0)
+                }
+            })
+            .collect();
+        let e_safe: Vec<f64> = (0..s.nvar())
+            .map(|k| {
+                (s.col_ptr[k]..s.col_ptr[k + 1])
+                    .map(|p| {
+                        let (j, g) = (s.col_pt[p] as usize, s.col_g[p]);
+                        (room[j] * lead_tissue.beta + lead_tissue.phi) / (s.dt * g)
+                    })
+                    .fold(f64::INFINITY, f64::min)
+                    * (1.0 - 1e-9)
+            })
+            .collect();
         let order = descending(&e);
         lead = order
             .iter()
             .copied()
-            .find(|&k| alone_safe(&cut_of(k, e[k])));
+            .find(|&k| e[k] <= e_safe[k] && alone_safe(&cut_of(k, e[k])));
         if lead.is_none() {
-            if let Some(&k0) = order.first() {
-                // No cut is safe alone: lower the biggest until it is, then re-optimise the
-                // others around it (one more warm-started run) so feed-forward loses little.
-                let threshold = s.phi / s.dt;
-                let (mut lo, mut hi) = (threshold, e[k0]);
-                for _ in 0..50 {
-                    let mid = 0.5 * (lo + hi);
-                    if alone_safe(&cut_of(k0, mid)) {
-                        lo = mid;
-                    } else {
-                        hi = mid;
+            // No cut is safe alone: lower the biggest that can stay a cut until it is, then
+            // re-optimise the others around it (one more warm-started run). (Lowering the
+            // one that needs the least lowering instead measured no better.)
+            let threshold = s.phi / s.dt * (1.0 + 1e-9);
+            let pick = order.iter().copied().find(|&k| e_safe[k] > threshold);
+            if let Some(k0) = pick {
+                let mut power = e_safe[k0];
+                if !alone_safe(&cut_of(k0, power)) {
+                    let (mut lo, mut hi) = (s.phi / s.dt, power);
+                    for _ in 0..50 {
+                        let mid = 0.5 * (lo + hi);
+                        if alone_safe(&cut_of(k0, mid)) {
+                            lo = mid;
+                        } else {
+                            hi = mid;
+                        }
                     }
+                    power = lo;
                 }
-                if lo > threshold * (1.0 + 1e-9) && alone_safe(&cut_of(k0, lo)) {
+                if power > threshold && alone_safe(&cut_of(k0, power)) {
                     let mut capped = s.clone();
-                    capped.ub[k0] = lo;
+                    capped.ub[k0] = power;
                     let mut e0 = e.clone();
-                    e0[k0] = lo;
+                    e0[k0] = power;
                     e = solve_from(&capped, e0, max_iter, tol, &shared).0;
                     lead = if e[k0] * s.dt > s.phi {
                         Some(k0)
                     } else {
                         descending(&e)
                             .into_iter()
-                            .find(|&k| alone_safe(&cut_of(k, e[k])))
+                            .find(|&k| e[k] <= e_safe[k] && alone_safe(&cut_of(k, e[k])))
                     };
                 }
             }
