@@ -819,7 +819,10 @@ fn expand(
     // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
     // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
     let (ax, ay) = if prm.aim_surface {
-        (pos.z * theta_x.tan(), if three_d { pos.z * theta_y.tan() } else { 0.0 })
+        (
+            pos.z * theta_x.tan(),
+            if three_d { pos.z * theta_y.tan() } else { 0.0 },
+        )
     } else {
         (0.0, 0.0)
     };
@@ -920,9 +923,6 @@ fn expand(
     })
 }
 
-/// Stream bit of the node draw of an expansion (the rest of it draws from stream k).
-const SELECT_STREAM: u64 = 1 << 63;
-
 /// Seed of round `round` of a job seeded `seed` (splitmix64 of both).
 fn round_seed(seed: u64, round: usize) -> u64 {
     let mut z = seed ^ (round as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -1009,42 +1009,42 @@ pub fn plan_round(
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
         // Node draws, each from its own stream (expansion k: stream k | 2^63), in parallel.
         let fen = &tree.fen;
-        let mut picks: Vec<(u32, u64)> = (0..b as u64)
+        // Expansion k draws everything, its node first, from ChaCha stream k of the round.
+        let mut picks: Vec<(u32, u64, ChaCha8Rng)> = (0..b as u64)
             .into_par_iter()
             .map(|k| {
                 let id = expansions + k;
                 let mut rng = base.clone();
-                rng.set_stream(id | SELECT_STREAM);
-                (fen.sample(rng.random::<f64>()) as u32, id)
+                rng.set_stream(id);
+                (fen.sample(rng.random::<f64>()) as u32, id, rng)
             })
             .collect();
-        picks.sort_by_key(|&(node, k)| (node, k));
-        let mut chunks: Vec<&[(u32, u64)]> = Vec::new();
-        let mut s = 0;
-        while s < picks.len() {
-            let mut t = s + 1;
-            while t < picks.len() && t - s < CHUNK && picks[t].0 == picks[s].0 {
+        picks.sort_by_key(|p| (p.0, p.1));
+        let mut chunks: Vec<&mut [(u32, u64, ChaCha8Rng)]> = Vec::new();
+        let mut rest: &mut [(u32, u64, ChaCha8Rng)] = &mut picks;
+        while !rest.is_empty() {
+            let mut t = 1;
+            while t < rest.len() && t < CHUNK && rest[t].0 == rest[0].0 {
                 t += 1;
             }
-            chunks.push(&picks[s..t]);
-            s = t;
+            let (head, tail) = rest.split_at_mut(t);
+            chunks.push(head);
+            rest = tail;
         }
         let tree_ref = &tree;
         let root_ref = &root;
         let mut children: Vec<(u64, Child)> = chunks
-            .par_iter()
+            .into_par_iter()
             .flat_map_iter(|chunk| {
                 SCRATCH.with(|cell| {
                     let mut sc = cell.borrow_mut();
                     sc.build(tree_ref, root_ref, chunk[0].0, prm.eps_l);
                     let mut out = Vec::with_capacity(chunk.len());
-                    for &(node, k) in chunk.iter() {
-                        let mut rng = base.clone();
-                        rng.set_stream(k);
+                    for (node, k, rng) in chunk.iter_mut() {
                         if let Some(c) =
-                            expand(tree_ref, root_ref, &prm, &power, &mut sc, node, &mut rng)
+                            expand(tree_ref, root_ref, &prm, &power, &mut sc, *node, rng)
                         {
-                            out.push((k, c));
+                            out.push((*k, c));
                         }
                     }
                     out
@@ -1059,7 +1059,7 @@ pub fn plan_round(
             round: done.round,
             nodes_expanded: done.nodes_expanded + expansions,
             best_cost: best,
-            cuts: done.cuts + path(&tree, tree.best).len(),
+            cuts: done.cuts + tree.nodes[tree.best as usize].depth as usize,
         });
     }
 
