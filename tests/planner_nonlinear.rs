@@ -505,8 +505,13 @@ fn run_job(name: &str, mode: Option<&str>, plant: bool, params: NlpParams) {
 #[test]
 #[ignore]
 fn bench_receding_horizon() {
+    // SCEN: scenarios; LEAD: also without the lead cut; NOMINAL: only the nominal plan.
     let names = std::env::var("SCEN").unwrap_or("two-cut".into());
     for name in names.split(',') {
+        if std::env::var("NOMINAL").is_ok() {
+            run_job(name, None, false, NlpParams::default());
+            continue;
+        }
         if std::env::var("LEAD").is_ok() {
             let nolead = NlpParams {
                 lead_robust: Some(0.0),

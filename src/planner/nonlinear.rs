@@ -16,7 +16,7 @@
 //! location only touches the points within `r_max`, found with a bucket grid; nothing is
 //! ever n x n. Locations none of whose neighbours lies above the objective are dropped (a
 //! cut there can only add overcut), and so are locations that cannot cut at all. Memory is
-//! O(pairs): about 0.1 M pairs for `tumor-3d`.
+//! O(pairs): a few 10^4 pairs for `tumor-3d` (peak RSS of a round about 90 MB).
 //!
 //! # Algorithm: trust-region sequential QP, Clarabel sub-problems
 //! Each pair term `max(0, a E_i - phi)` is convex and piecewise linear in E_i, so D is
@@ -41,10 +41,13 @@
 //!   feasibility changes), so that the model sees the slope of switching it on.
 //!
 //! Every iterate is feasible, so a cancelled run returns the best iterate it has.
-//! Deterministic starting guesses (a "locally uniform" guess that inverts the depth of a
-//! uniform neighbourhood, and shallow active cuts at 1.2, 1.05, 1.5 phi / dt where the point
-//! lies above the objective, as in the scipy peer) run in parallel; the best wins, ties
-//! going to the earlier start, so the plan does not depend on the thread count.
+//! Deterministic starting guesses run in parallel (`starts`, default 2 of 5): a "locally
+//! uniform" guess that inverts the depth of a uniform neighbourhood, then shallow active
+//! cuts at 1.2, 1.05, 1.5 phi / dt where the point lies above the objective (as in the scipy
+//! peer), then the uniform guess at 0.7 of the depth. A guess is made feasible by scaling
+//! it as a whole, or locally around the offending rows when that would halve it. The best
+//! result wins, ties going to the earlier start, so the plan does not depend on the thread
+//! count.
 //!
 //! Measured alternatives (see the module tests and the report): a secant model that
 //! anticipates activations over the trust region, a softplus continuation of the threshold
@@ -67,9 +70,9 @@
 //!   beta, phi in [(1-u) nominal, nominal], u = `lead_robust` (default 0.05, the paper's
 //!   mismatch). Feedback executes only that cut before re-planning, so with a plant in the
 //!   box it never violates the floor (measured on the canonical 2-D scenarios). When no cut
-//!   qualifies, the biggest is lowered until it does and the rest is re-optimised around
-//!   it; in feed-forward that costs a little (set `lead_robust: 0` for pure descending
-//!   power).
+//!   qualifies, the biggest one that can is lowered until it does and the rest is
+//!   re-optimised around it; in feed-forward that costs a little (set `lead_robust: 0` for
+//!   pure descending power).
 //! - `robust: u` makes the whole round's plan safe for every tissue in the box (the
 //!   constraint model uses the low corner; the feasible set stays convex), at the price
 //!   of a more conservative plan. It guarantees one round; a multi-round feed-forward plan
