@@ -1266,3 +1266,54 @@ fn safe(problem: &Problem, before: &Surface, after: &Surface) -> bool {
         }
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn two_cut() -> Problem {
+        crate::scenario::problem("two-cut")
+            .unwrap()
+            .validate()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_sparse_model_matches_the_forward_model() {
+        let p = two_cut();
+        let state = p.initial_surface();
+        let s = setup(&p, &state, &NlpParams::default(), 2.0);
+        assert!(s.nvar() > 0 && s.nvar() < state.len());
+        // Deterministic spread of powers, some below threshold.
+        let e: Vec<f64> = (0..s.nvar())
+            .map(|k| (k as f64 * 0.37).sin().abs() * p.laser.max_power)
+            .collect();
+        let dep = s.depth(&e);
+        let cuts: Vec<Cut> = (0..s.nvar())
+            .filter(|&k| e[k] * s.dt > s.phi)
+            .map(|k| Cut::vertical(s.xy[s.loc[k]].0, s.xy[s.loc[k]].1, e[k]))
+            .collect();
+        let mut next = state.clone();
+        next.apply_all(&cuts, &p.tissue, &p.laser);
+        for (j, (a, b)) in state.points.iter().zip(&next.points).enumerate() {
+            assert!(((a.z - b.z) - dep[j]).abs() < 1e-12, "point {j}");
+        }
+    }
+
+    #[test]
+    fn a_sub_problem_step_is_feasible_after_repair() {
+        let p = two_cut();
+        let state = p.initial_surface();
+        let s = setup(&p, &state, &NlpParams::default(), 2.0);
+        let (e, cdep) = s.feasible_start(start(&s, 0));
+        assert!(s.feasible(&cdep));
+        let dep = s.depth(&e);
+        let step = qp_step(&s, &e, &dep, &cdep, 0.25 * s.emax).ok().unwrap();
+        let target: Vec<f64> = (0..s.nvar())
+            .map(|k| (e[k] + step.d[k]).clamp(0.0, s.ub[k]))
+            .collect();
+        let (e2, cdep2) = s.repair(&e, target);
+        assert!(s.feasible(&cdep2));
+        assert!(s.objective(&s.depth(&e2)) < s.objective(&dep));
+    }
+}
