@@ -655,7 +655,8 @@ components:
         theta_max: {type: number, minimum: 0, maximum: 1.4}
         power_levels: {$ref: '#/components/schemas/PowerLevels'}
         target_cost: {type: number, minimum: 0}
-        pseudo_constraint: {type: number, minimum: 0, maximum: 1}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (SPEC 5.4); default 0'}
+        aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}
         max_rounds: {type: integer, minimum: 1}
@@ -672,7 +673,9 @@ components:
         max_iter: {type: integer, minimum: 1}
         starts: {type: integer, minimum: 1, maximum: 5}
         tol: {type: number, minimum: 0}
-        floor_margin: {type: number}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1}
+        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty the whole round must be safe under (default 0)'}
+        lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         max_pairs: {type: integer, minimum: 1}
     Plant:
       type: object

@@ -7,11 +7,11 @@
 //! - [`control`]: receding horizon, plant simulator, feedback sessions (SPEC.md 5.3)
 //! - [`service`]: the HTTP API over all of it
 
+pub mod control;
+pub mod job;
 pub mod metrics;
 pub mod model;
-pub mod scenario;
-pub mod job;
-pub mod control;
 pub mod planner;
-pub mod service;
 pub mod report;
+pub mod scenario;
+pub mod service;

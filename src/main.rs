@@ -153,7 +153,9 @@ fn main() -> ExitCode {
                     return ExitCode::FAILURE;
                 }
             };
-            let job: ablation_planner::control::PlanJob = match from_json_str(&text) {
+            let job = match from_json_str::<serde_json::Value>(&text)
+                .and_then(ablation_planner::control::parse_job)
+            {
                 Ok(j) => j,
                 Err(e) => return bad_input(&e),
             };

@@ -53,17 +53,26 @@ pub fn point_cost(e: f64, lambda: f64) -> f64 {
 
 /// Errors e = z - z_d(x, y) of every point.
 pub fn errors(problem: &Problem, s: &Surface) -> Vec<f64> {
-    s.points.iter().map(|p| p.z - problem.zd(p.x, p.y)).collect()
+    s.points
+        .iter()
+        .map(|p| p.z - problem.zd(p.x, p.y))
+        .collect()
 }
 
 /// C* of a surface.
 pub fn cost(problem: &Problem, s: &Surface, lambda: f64) -> f64 {
-    s.points.iter().map(|p| point_cost(p.z - problem.zd(p.x, p.y), lambda)).sum()
+    s.points
+        .iter()
+        .map(|p| point_cost(p.z - problem.zd(p.x, p.y), lambda))
+        .sum()
 }
 
 /// Number of points that lie below the constraint.
 pub fn violating_points(problem: &Problem, s: &Surface) -> usize {
-    s.points.iter().filter(|p| problem.violates(p.x, p.y, p.z)).count()
+    s.points
+        .iter()
+        .filter(|p| problem.violates(p.x, p.y, p.z))
+        .count()
 }
 
 /// All metrics of `now`, a surface reached from `start` by cuts (same points, same order).
@@ -124,23 +133,28 @@ pub fn objective_points(problem: &Problem) -> Vec<Point3<f64>> {
         .collect()
 }
 
-/// Fixed 0.25 mm bins aligned on multiples of the width (widened past 400 bins).
+/// Fixed 0.25 mm bins aligned on multiples of the width (widened past 400 bins). Non-finite
+/// values are left out; the bin count is computed in f64 so no spread can overflow it.
 pub fn histogram(e: &[f64]) -> Histogram {
-    if e.is_empty() {
-        return Histogram { edges: vec![], counts: vec![] };
+    let finite: Vec<f64> = e.iter().copied().filter(|v| v.is_finite()).collect();
+    if finite.is_empty() {
+        return Histogram {
+            edges: vec![],
+            counts: vec![],
+        };
     }
-    let lo = e.iter().copied().fold(f64::INFINITY, f64::min);
-    let hi = e.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let lo = finite.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = finite.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let mut width = HISTOGRAM_BIN;
-    let bins = |w: f64| ((hi / w).floor() - (lo / w).floor()) as usize + 1;
-    while bins(width) > HISTOGRAM_MAX_BINS {
+    let bins = |w: f64| (hi / w).floor() - (lo / w).floor() + 1.0;
+    while bins(width) > HISTOGRAM_MAX_BINS as f64 {
         width *= 2.0;
     }
     let start = (lo / width).floor() * width;
-    let nb = bins(width);
+    let nb = (bins(width) as usize).clamp(1, HISTOGRAM_MAX_BINS);
     let mut counts = vec![0u64; nb];
-    for &v in e {
-        let i = (((v - start) / width).floor() as usize).min(nb - 1);
+    for &v in &finite {
+        let i = ((v - start) / width).floor().clamp(0.0, (nb - 1) as f64) as usize;
         counts[i] += 1;
     }
     let edges = (0..=nb).map(|i| start + i as f64 * width).collect();
@@ -210,12 +224,24 @@ mod tests {
             .collect();
         let brute = |a: &[Point3<f64>], b: &[Point3<f64>]| -> f64 {
             a.iter()
-                .map(|p| b.iter().map(|q| (p - q).norm()).fold(f64::INFINITY, f64::min))
+                .map(|p| {
+                    b.iter()
+                        .map(|q| (p - q).norm())
+                        .fold(f64::INFINITY, f64::min)
+                })
                 .sum::<f64>()
                 / a.len() as f64
         };
         let want = (brute(&a, &b) + brute(&b, &a)) / 2.0;
         assert!((chamfer(&a, &b) - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn histogram_survives_any_spread() {
+        let h = histogram(&[-1e300, 0.0, 1e300, f64::NAN, f64::INFINITY]);
+        assert_eq!(h.counts.iter().sum::<u64>(), 3);
+        assert!(h.counts.len() <= HISTOGRAM_MAX_BINS);
+        assert_eq!(histogram(&[f64::NAN]).counts.len(), 0);
     }
 
     #[test]

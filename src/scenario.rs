@@ -55,12 +55,27 @@ const CONSTRAINT_A: f64 = 0.05;
 const CONSTRAINT_B: f64 = 0.2;
 const TUMOUR_MARGIN: f64 = 0.5;
 /// (x0, y0, sx, sy, amplitude), mm; depth = max(0, sum - 1).
-const LOBES: [(f64, f64, f64, f64, f64); 3] =
-    [(-2.0, 1.0, 6.5, 4.8, 8.5), (4.0, -3.0, 3.5, 5.0, 6.0), (-5.0, -5.0, 3.0, 3.0, 4.0)];
+const LOBES: [(f64, f64, f64, f64, f64); 3] = [
+    (-2.0, 1.0, 6.5, 4.8, 8.5),
+    (4.0, -3.0, 3.5, 5.0, 6.0),
+    (-5.0, -5.0, 3.0, 3.0, 4.0),
+];
 /// The two cuts whose crater is the two-cut objective.
 pub const TWO_CUT_INPUTS: [Cut; 2] = [
-    Cut { x: -1.0, y: 0.0, theta_x: 0.0, theta_y: 0.0, power: 10.0 },
-    Cut { x: 1.0, y: 0.0, theta_x: 0.3491, theta_y: 0.0, power: 10.0 },
+    Cut {
+        x: -1.0,
+        y: 0.0,
+        theta_x: 0.0,
+        theta_y: 0.0,
+        power: 10.0,
+    },
+    Cut {
+        x: 1.0,
+        y: 0.0,
+        theta_x: 0.3491,
+        theta_y: 0.0,
+        power: 10.0,
+    },
 ];
 
 fn canonical_laser() -> LaserSpec {
@@ -87,7 +102,11 @@ fn canonical_resolved_laser() -> Laser {
 
 fn objective_2d(name: &str, xs: &[f64]) -> Option<Vec<f64>> {
     match name {
-        "square-well" => Some(xs.iter().map(|&x| if x.abs() <= 3.0 { -2.0 } else { 0.0 }).collect()),
+        "square-well" => Some(
+            xs.iter()
+                .map(|&x| if x.abs() <= 3.0 { -2.0 } else { 0.0 })
+                .collect(),
+        ),
         "sawtooth" => Some(
             xs.iter()
                 .map(|&x| {
@@ -100,14 +119,25 @@ fn objective_2d(name: &str, xs: &[f64]) -> Option<Vec<f64>> {
                 .collect(),
         ),
         "two-cut" => {
-            let grid = Grid { x: xs.to_vec(), y: None };
+            let grid = Grid {
+                x: xs.to_vec(),
+                y: None,
+            };
             let mut s = Surface::from_grid(&grid, &vec![0.0; xs.len()]);
-            s.apply_all(&TWO_CUT_INPUTS, &Tissue::default(), &canonical_resolved_laser());
+            s.apply_all(
+                &TWO_CUT_INPUTS,
+                &Tissue::default(),
+                &canonical_resolved_laser(),
+            );
             // The crater's height as a function of x, resampled on the grid.
             let mut pts: Vec<(f64, f64)> = s.points.iter().map(|p| (p.x, p.z)).collect();
             pts.sort_by(|a, b| a.0.total_cmp(&b.0));
             let (px, pz): (Vec<f64>, Vec<f64>) = pts.into_iter().unzip();
-            Some(xs.iter().map(|&x| crate::model::grid::interp1(&px, &pz, x)).collect())
+            Some(
+                xs.iter()
+                    .map(|&x| crate::model::grid::interp1(&px, &pz, x))
+                    .collect(),
+            )
         }
         _ => None,
     }
@@ -129,7 +159,8 @@ fn vessel_top(x: f64, y: f64) -> Option<f64> {
     let (dx, dy) = (x - cx, y - cy);
     let rho = dx.hypot(dy);
     let ang = dy.atan2(dx);
-    let inside = (-std::f64::consts::FRAC_PI_2..=0.0).contains(&ang) && (rho - major).abs() <= minor;
+    let inside =
+        (-std::f64::consts::FRAC_PI_2..=0.0).contains(&ang) && (rho - major).abs() <= minor;
     inside.then(|| cz + (minor * minor - (rho - major).powi(2)).max(0.0).sqrt())
 }
 
@@ -139,7 +170,10 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
     if name == "tumor-3d" {
         let xs = linspace(-24.75, 24.75, 100);
         let ys = xs.clone();
-        let grid = Grid { x: xs.clone(), y: Some(ys.clone()) };
+        let grid = Grid {
+            x: xs.clone(),
+            y: Some(ys.clone()),
+        };
         let mut zd = Vec::with_capacity(grid.len());
         let mut zc = Vec::with_capacity(grid.len());
         for &y in &ys {
@@ -161,8 +195,11 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
     }
     let xs = linspace(-5.0, 5.0, 100);
     let zd = objective_2d(name, &xs)?;
-    let zc: Vec<f64> =
-        zd.iter().zip(&xs).map(|(d, x)| d - CONSTRAINT_A * x.abs() - CONSTRAINT_B).collect();
+    let zc: Vec<f64> = zd
+        .iter()
+        .zip(&xs)
+        .map(|(d, x)| d - CONSTRAINT_A * x.abs() - CONSTRAINT_B)
+        .collect();
     Some(ProblemSpec {
         grid: GridSpec { x: xs, y: None },
         initial: None,
@@ -185,7 +222,10 @@ mod tests {
     fn every_scenario_validates() {
         for name in names() {
             let p = problem(name).unwrap().validate().unwrap();
-            assert_eq!(p.len(), SCENARIOS.iter().find(|s| s.name == name).unwrap().points);
+            assert_eq!(
+                p.len(),
+                SCENARIOS.iter().find(|s| s.name == name).unwrap().points
+            );
         }
         assert!(problem("nope").is_none());
     }

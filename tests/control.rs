@@ -124,3 +124,17 @@ fn bad_control_fields_are_named() {
         .unwrap_err();
     assert!(e.errors[0].field.contains("control.mode"), "{e}");
 }
+
+#[test]
+fn a_bad_planner_field_is_named_exactly() {
+    let e = control::parse_job(json!({"scenario": "two-cut",
+        "planner": {"kind": "graph-search", "k_f": "many"}}))
+    .unwrap_err();
+    assert_eq!(e.errors[0].field, "planner.k_f", "{e}");
+    let e = control::parse_job(json!({"scenario": "two-cut",
+        "planner": {"kind": "nonlinear-opt", "bogus": 1}}))
+    .unwrap_err();
+    assert!(e.errors[0].field.starts_with("planner"), "{e}");
+    assert!(e.to_string().contains("bogus"), "{e}");
+    assert!(control::parse_job(json!({"scenario": "two-cut"})).is_ok());
+}

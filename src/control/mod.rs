@@ -146,6 +146,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let stop;
     let final_surface = match job.mode {
         Mode::Feedforward => {
+            let planner = feedforward_planner(&job.planner);
             // Plan on the nominal model from the predicted state, round after round.
             let mut state = start.clone();
             let mut cost = c0;
@@ -159,9 +160,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
                     break;
                 }
                 progress.round += 1;
-                let r =
-                    job.planner
-                        .plan_round(p, &state, job.seed, progress.round, steer, progress);
+                let r = planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
                 progress.nodes_expanded += r.work;
                 let improvement = cost - r.cost;
                 if !r.cuts.is_empty() && r.cost <= cost {
@@ -267,6 +266,22 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     }
 }
 
+/// The planner as feed-forward runs it. The nonlinear planner's `lead_robust` orders a
+/// plan so that its first cut alone is safe on a mismatched plant: that matters only when
+/// just the first cut is executed (feedback, sessions), so feed-forward turns it off unless
+/// the job sets it.
+fn feedforward_planner(p: &PlannerSpec) -> PlannerSpec {
+    match p {
+        PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
+            PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
+                lead_robust: Some(0.0),
+                ..n.clone()
+            })
+        }
+        other => other.clone(),
+    }
+}
+
 /// Convenience for tests and the CLI: validate and run without cancellation.
 pub fn plan(job: &PlanJob) -> Result<PlanResult, ValidationError> {
     let v = job.validate()?;
@@ -276,4 +291,31 @@ pub fn plan(job: &PlanJob) -> Result<PlanResult, ValidationError> {
 /// A surface from measured heights on the problem's grid (row-major).
 pub fn surface_from_heights(problem: &Problem, z: &[f64]) -> Surface {
     Surface::from_grid(&problem.grid, z)
+}
+
+/// Parses a job, naming the exact field on failure, inside `planner` too (serde's tagged
+/// enums lose the path below the tag, so the planner object is parsed again by kind).
+pub fn parse_job(value: serde_json::Value) -> Result<PlanJob, ValidationError> {
+    use crate::model::problem::from_value;
+    let planner = value.get("planner").cloned();
+    from_value::<PlanJob>(value).map_err(|e| {
+        let at_planner = e.errors.iter().any(|f| f.field == "planner");
+        match (at_planner, planner) {
+            (true, Some(p)) => planner_error(p).unwrap_or(e),
+            _ => e,
+        }
+    })
+}
+
+/// The precise error of a planner object, if its kind is known.
+fn planner_error(mut p: serde_json::Value) -> Option<ValidationError> {
+    use crate::model::problem::from_value;
+    use crate::planner::{GraphParams, NlpParams};
+    let kind = p.as_object_mut()?.remove("kind")?;
+    let err = match kind.as_str()? {
+        "graph-search" => from_value::<GraphParams>(p).err(),
+        "nonlinear-opt" => from_value::<NlpParams>(p).err(),
+        _ => None,
+    }?;
+    Some(err.prefixed("planner"))
 }

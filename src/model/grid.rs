@@ -198,7 +198,10 @@ mod tests {
 
     #[test]
     fn linear_interpolation_is_clamped_and_exact_at_nodes() {
-        let g = Grid { x: vec![0.0, 1.0, 3.0], y: None };
+        let g = Grid {
+            x: vec![0.0, 1.0, 3.0],
+            y: None,
+        };
         let f = Field::new(&g, vec![0.0, 2.0, 6.0]);
         assert_eq!(f.at(-5.0, 0.0), 0.0);
         assert_eq!(f.at(1.0, 0.0), 2.0);
@@ -224,7 +227,10 @@ mod tests {
 
     #[test]
     fn bilinear_reproduces_a_plane() {
-        let g = Grid { x: vec![0.0, 1.0, 2.5], y: Some(vec![-1.0, 0.0, 4.0]) };
+        let g = Grid {
+            x: vec![0.0, 1.0, 2.5],
+            y: Some(vec![-1.0, 0.0, 4.0]),
+        };
         let mut v = Vec::new();
         for &y in g.y.as_ref().unwrap() {
             for &x in &g.x {
@@ -238,7 +244,10 @@ mod tests {
 
     #[test]
     fn cell_sizes_follow_the_spec() {
-        let g = Grid { x: vec![0.0, 1.0, 3.0, 4.0], y: None };
+        let g = Grid {
+            x: vec![0.0, 1.0, 3.0, 4.0],
+            y: None,
+        };
         assert_eq!(g.cell_sizes(), vec![1.0, 1.5, 1.5, 1.0]);
     }
 }

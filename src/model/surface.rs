@@ -61,6 +61,8 @@ impl Surface {
     }
 
     pub fn from_triples(t: &[[f64; 3]]) -> Self {
-        Surface { points: t.iter().map(|a| Point3::new(a[0], a[1], a[2])).collect() }
+        Surface {
+            points: t.iter().map(|a| Point3::new(a[0], a[1], a[2])).collect(),
+        }
     }
 }

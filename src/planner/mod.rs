@@ -47,7 +47,10 @@ impl<'a> Steering<'a> {
 pub fn unsteered<R>(f: impl FnOnce(&Steering) -> R) -> R {
     let flag = AtomicBool::new(false);
     let sink = |_: &Progress| {};
-    f(&Steering { cancel: &flag, progress: &sink })
+    f(&Steering {
+        cancel: &flag,
+        progress: &sink,
+    })
 }
 
 /// What one planning round returns.
@@ -121,10 +124,16 @@ impl PlannerSpec {
         let mut errs = Vec::new();
         let h = self.horizon();
         if !h.lambda.is_finite() || h.lambda < 1.0 {
-            errs.push(("lambda", format!("must be a finite number >= 1, got {}", h.lambda)));
+            errs.push((
+                "lambda",
+                format!("must be a finite number >= 1, got {}", h.lambda),
+            ));
         }
         if !h.eps_c.is_finite() || h.eps_c < 0.0 {
-            errs.push(("eps_c", format!("must be a finite number >= 0, got {}", h.eps_c)));
+            errs.push((
+                "eps_c",
+                format!("must be a finite number >= 0, got {}", h.eps_c),
+            ));
         }
         if h.max_cuts == 0 {
             errs.push(("max_cuts", "must be >= 1".to_string()));
@@ -135,7 +144,10 @@ impl PlannerSpec {
         let mut e = ValidationError {
             errors: errs
                 .into_iter()
-                .map(|(f, m)| crate::model::FieldError { field: f.into(), message: m })
+                .map(|(f, m)| crate::model::FieldError {
+                    field: f.into(),
+                    message: m,
+                })
                 .collect(),
         };
         let more = match self {
@@ -203,7 +215,10 @@ mod tests {
     #[test]
     fn planner_spec_parses_by_kind_and_refuses_unknown_fields() {
         let g: PlannerSpec = from_value(json!({"kind": "graph-search", "k_f": 10})).unwrap();
-        assert!(matches!(g, PlannerSpec::GraphSearch(GraphParams { k_f: Some(10), .. })));
+        assert!(matches!(
+            g,
+            PlannerSpec::GraphSearch(GraphParams { k_f: Some(10), .. })
+        ));
         let n: PlannerSpec = from_value(json!({"kind": "nonlinear-opt", "max_cuts": 5})).unwrap();
         assert_eq!(n.horizon().max_cuts, 5);
         let e = from_value::<PlannerSpec>(json!({"kind": "graph-search", "kf": 10})).unwrap_err();
