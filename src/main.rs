@@ -298,21 +298,34 @@ fn bench(args: BenchArgs) -> ExitCode {
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
     if !args.no_peers {
-        println!("\n== nonlinear optimisation vs scipy SLSQP (peer_nlp.py), full default job ==");
+        println!("\n== nonlinear optimisation vs scipy SLSQP (peer_nlp.py) ==");
         match report::run_peer("peer_nlp.py", &["square-well", "sawtooth", "two-cut"]) {
             Err(e) => println!("peer_nlp.py: {e}"),
             Ok(peers) => {
                 for p in peers {
                     let name = p["scenario"].as_str().unwrap_or("?").to_string();
-                    let job = report::paper_job(&name, "nonlinear-opt", None, 1);
-                    let (r, secs) = report::timed(|| report::run(&job));
                     let ps = p["seconds"].as_f64().unwrap_or(f64::NAN);
+                    let pm = p["mse"].as_f64().unwrap_or(f64::NAN);
                     println!(
-                        "{name:<12} peer mse {:.4e} viol {:.3} {:.3}s | ours mse {:.4e} viol {:.3} {:.3}s | time ratio peer/ours {:.1}x, mse ratio ours/peer {:.3}",
-                        p["mse"].as_f64().unwrap_or(f64::NAN), p["violation_fraction"].as_f64().unwrap_or(f64::NAN), ps,
-                        r.metrics.mse, r.metrics.violation_fraction, secs, ps / secs,
-                        r.metrics.mse / p["mse"].as_f64().unwrap_or(f64::NAN)
+                        "{name:<12} peer (one solve)   mse {pm:.4e} viol {:.3} {ps:.3}s",
+                        p["violation_fraction"].as_f64().unwrap_or(f64::NAN)
                     );
+                    // Like for like (one solve from the initial surface), then the full job.
+                    for (label, rounds) in [("ours, one round", Some(1)), ("ours, full job", None)]
+                    {
+                        let mut j = serde_json::json!({"scenario": name, "seed": 1,
+                            "planner": {"kind": "nonlinear-opt"}});
+                        if let Some(r) = rounds {
+                            j["planner"]["max_rounds"] = serde_json::json!(r);
+                        }
+                        let job: ablation_planner::control::PlanJob =
+                            ablation_planner::model::problem::from_value(j).expect("bench job");
+                        let (r, secs) = report::timed(|| report::run(&job));
+                        println!(
+                            "{name:<12} {label:<17} mse {:.4e} viol {:.3} {secs:.3}s | peer/ours time {:.1}x, mse ours/peer {:.3}",
+                            r.metrics.mse, r.metrics.violation_fraction, ps / secs, r.metrics.mse / pm
+                        );
+                    }
                 }
             }
         }
