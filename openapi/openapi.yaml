@@ -655,7 +655,7 @@ components:
         theta_max: {type: number, minimum: 0, maximum: 1.4}
         power_levels: {$ref: '#/components/schemas/PowerLevels'}
         target_cost: {type: number, minimum: 0}
-        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (SPEC 5.4); default 0'}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (SPEC 5.4); default 1 (never below the objective), 0 = the paper''s algorithm'}
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}

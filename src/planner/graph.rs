@@ -38,6 +38,11 @@ pub const DEFAULT_A: f64 = 6.0;
 pub const DEFAULT_B: f64 = 0.5;
 pub const DEFAULT_EPS_N: f64 = 1e-6;
 pub const DEFAULT_EPS_L: f64 = 1e-8;
+/// Plan against the objective as the floor by default (SPEC 5.4's pseudo-constraint, the
+/// paper's own suggestion): the surgeon's resection boundary is not cut below, and the 2-D
+/// plans are 3-6x better (two-cut 1.6e-4 to 4.3e-4 over seeds 1-5, against 7.5e-4 to
+/// 1.6e-3 at 0). `0` restores the paper's Algorithm 1, which overcuts down to the floor.
+pub const DEFAULT_PSEUDO_CONSTRAINT: f64 = 1.0;
 /// Largest tree accepted per round (memory: about 0.5 KiB per node in 2-D and 3-D).
 pub const MAX_K_F: usize = 5_000_000;
 /// Expansions sharing one overlay build.
@@ -81,8 +86,8 @@ pub struct GraphParams {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aim: Option<Aim>,
     /// Pseudo-constraint (SPEC.md 5.4): plan against the floor raised this fraction of the
-    /// way towards the objective, z_c + f (max(z_d, z_c) - z_c); 0 (default) = the true floor,
-    /// 1 = never cut below the objective. The true floor is always enforced too.
+    /// way towards the objective, z_c + f (max(z_d, z_c) - z_c); 0 = the true floor,
+    /// 1 (default) = never cut below the objective. The true floor is always enforced too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pseudo_constraint: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -136,7 +141,7 @@ impl GraphParams {
             theta_max: self.theta_max.unwrap_or(problem.laser.max_angle),
             levels: resolve_levels(problem, &self.power_levels),
             target_cost: self.target_cost.unwrap_or(f64::NEG_INFINITY),
-            pseudo: self.pseudo_constraint.unwrap_or(0.0),
+            pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
         }
     }
