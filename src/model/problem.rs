@@ -96,6 +96,46 @@ pub enum PowerLevels {
     List(Vec<f64>),
 }
 
+impl PowerLevels {
+    /// Records what is wrong with these levels under `field` (a count of 1..=10000, or a
+    /// list of 1..=10000 powers in (0, max_power]).
+    pub fn check(&self, field: &str, max_power: f64, push: &mut impl FnMut(&str, String)) {
+        match self {
+            PowerLevels::Count(c) => {
+                if !(1..=10_000).contains(c) {
+                    push(field, format!("count must be 1..=10000, got {c}"));
+                }
+            }
+            PowerLevels::List(v) => {
+                if v.is_empty() || v.len() > 10_000 {
+                    push(field, "list must hold 1..=10000 powers".into());
+                }
+                for (i, p) in v.iter().enumerate() {
+                    if !p.is_finite() || *p <= 0.0 || *p > max_power {
+                        push(
+                            &format!("{field}[{i}]"),
+                            format!("must be > 0 and <= max_power ({max_power}), got {p}"),
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The levels in W, ascending: a count spreads evenly from phi/dt to max_power.
+    pub fn resolve(&self, phi: f64, dt: f64, max_power: f64) -> Vec<f64> {
+        match self {
+            PowerLevels::Count(c) => Laser::default_levels(phi, dt, max_power, *c),
+            PowerLevels::List(v) => {
+                let mut v = v.clone();
+                v.sort_by(f64::total_cmp);
+                v.dedup();
+                v
+            }
+        }
+    }
+}
+
 /// Laser fields as sent; each missing one takes the SPEC.md default.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -248,35 +288,11 @@ impl ProblemSpec {
                 format!("must lie in [0, 1.4] rad, got {max_angle}"),
             );
         }
-        let levels = match &l.power_levels {
-            None => Some(beam::DEFAULT_POWER_LEVELS),
-            Some(PowerLevels::Count(c)) => {
-                if *c < 1 || *c > 10_000 {
-                    push(
-                        "laser.power_levels",
-                        format!("count must be 1..=10000, got {c}"),
-                    );
-                }
-                Some(*c)
-            }
-            Some(PowerLevels::List(v)) => {
-                if v.is_empty() || v.len() > 10_000 {
-                    push(
-                        "laser.power_levels",
-                        "list must hold 1..=10000 powers".into(),
-                    );
-                }
-                for (i, p) in v.iter().enumerate() {
-                    if !p.is_finite() || *p <= 0.0 || *p > max_power {
-                        push(
-                            &format!("laser.power_levels[{i}]"),
-                            format!("must be > 0 and <= max_power ({max_power}), got {p}"),
-                        );
-                    }
-                }
-                None
-            }
-        };
+        let levels = l
+            .power_levels
+            .clone()
+            .unwrap_or(PowerLevels::Count(beam::DEFAULT_POWER_LEVELS));
+        levels.check("laser.power_levels", max_power, &mut push);
 
         // Height arrays: only checked against the grid when the grid itself is sound.
         let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
@@ -325,16 +341,7 @@ impl ProblemSpec {
             x: self.grid.x.clone(),
             y: self.grid.y.clone(),
         };
-        let power_levels = match (&l.power_levels, levels) {
-            (Some(PowerLevels::List(v)), _) => {
-                let mut v = v.clone();
-                v.sort_by(f64::total_cmp);
-                v.dedup();
-                v
-            }
-            (_, Some(c)) => Laser::default_levels(t.phi, dt, max_power, c),
-            (_, None) => unreachable!("levels are either a list or a count"),
-        };
+        let power_levels = levels.resolve(t.phi, dt, max_power);
         let cells = grid.cell_sizes();
         Ok(Problem {
             objective: Field::new(&grid, objective),

@@ -215,25 +215,8 @@ impl GraphParams {
                 );
             }
         }
-        match &self.power_levels {
-            Some(PowerLevels::Count(c)) if !(1..=10_000).contains(c) => {
-                bad("power_levels", format!("count must be 1..=10000, got {c}"))
-            }
-            Some(PowerLevels::List(v)) => {
-                if v.is_empty() || v.len() > 10_000 {
-                    bad("power_levels", "list must hold 1..=10000 powers".into());
-                }
-                let max = problem.laser.max_power;
-                for (i, p) in v.iter().enumerate() {
-                    if !p.is_finite() || *p <= 0.0 || *p > max {
-                        bad(
-                            &format!("power_levels[{i}]"),
-                            format!("must be > 0 and <= max_power ({max}), got {p}"),
-                        );
-                    }
-                }
-            }
-            _ => {}
+        if let Some(levels) = &self.power_levels {
+            levels.check("power_levels", problem.laser.max_power, &mut bad);
         }
         if errors.is_empty() {
             Ok(())

@@ -191,18 +191,11 @@ impl PlannerSpec {
 pub fn resolve_levels(problem: &Problem, levels: &Option<PowerLevels>) -> Vec<f64> {
     match levels {
         None => problem.laser.power_levels.clone(),
-        Some(PowerLevels::Count(c)) => crate::model::Laser::default_levels(
+        Some(l) => l.resolve(
             problem.tissue.phi,
             problem.laser.dt,
             problem.laser.max_power,
-            *c,
         ),
-        Some(PowerLevels::List(v)) => {
-            let mut v = v.clone();
-            v.sort_by(f64::total_cmp);
-            v.dedup();
-            v
-        }
     }
 }
 
