@@ -332,18 +332,32 @@ async fn wrong_content_type_is_415_and_a_big_body_is_413() {
         v["type"].as_str().unwrap().ends_with("body-too-large"),
         "{v}"
     );
-    let chunks: Vec<Result<String, std::io::Error>> = (0..100)
-        .map(|_| Ok("[0.0, 1.0, 2.0, 3.0],".repeat(10)))
-        .collect();
-    let r = s
-        .client
-        .post(s.url("/v1/simulate"))
-        .header("content-type", "application/json")
-        .body(reqwest::Body::wrap_stream(stream::iter(chunks)))
-        .send()
-        .await
-        .unwrap();
-    problem(r, 413).await;
+    // The server answers 413 and closes while the client may still be writing; the client
+    // then sometimes sees a broken pipe instead of the answer. Try again (at most 5 times)
+    // until the 413 itself is read.
+    let mut seen = false;
+    for _ in 0..5 {
+        let chunks: Vec<Result<String, std::io::Error>> = (0..100)
+            .map(|_| Ok("[0.0, 1.0, 2.0, 3.0],".repeat(10)))
+            .collect();
+        let sent = s
+            .client
+            .post(s.url("/v1/simulate"))
+            .header("content-type", "application/json")
+            .body(reqwest::Body::wrap_stream(stream::iter(chunks)))
+            .send()
+            .await;
+        match sent {
+            Ok(r) => {
+                problem(r, 413).await;
+                seen = true;
+                break;
+            }
+            Err(e) if e.is_request() => continue,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(seen, "a streamed body past the limit never got its 413");
     s.stop().await;
 }
 
