@@ -929,9 +929,14 @@ fn qp_step(s: &Setup, e: &[f64], dep: &[f64], cdep: &[f64], delta: f64) -> Resul
         SupportedConeT::ZeroConeT(nzero),
         SupportedConeT::NonnegativeConeT(nrow - nzero),
     ];
+    // No iterative refinement: every step is repaired and judged on the true model anyway,
+    // and refinement's extra triangular solves were a third of each round's time (measured:
+    // square-well 0.126 -> 0.081 s, sawtooth 0.120 -> 0.077 s, two-cut 0.088 -> 0.053 s on
+    // one thread, the same MSE to 1e-4 relative or better).
     let settings = DefaultSettingsBuilder::default()
         .verbose(false)
         .max_iter(100)
+        .iterative_refinement_enable(false)
         .build()
         .map_err(|_| Stall::Solver)?;
     let mut solver =
