@@ -196,28 +196,35 @@ fn main() -> ExitCode {
 
 fn reproduce(seed: u64) {
     use ablation_planner::report::{self, PAPER_TABLE_I, PAPER_TABLE_II};
-    let bar = indicatif::ProgressBar::new(10);
+    let bar = indicatif::ProgressBar::new(15);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let mut rows = Vec::new();
     for (name, gmse, gmin, nmse, nmin) in PAPER_TABLE_I {
-        bar.set_message(format!("{name} graph-search"));
-        let g = report::run(&report::paper_job(name, "graph-search", None, seed));
+        bar.set_message(format!("{name} graph-search alone"));
+        let g = report::run(&report::paper_job(name, "graph-search-alone", None, seed));
         bar.inc(1);
         bar.set_message(format!("{name} nonlinear-opt"));
         let n = report::run(&report::paper_job(name, "nonlinear-opt", None, seed));
         bar.inc(1);
-        rows.push((name, gmse, gmin, nmse, nmin, g, n));
+        bar.set_message(format!("{name} graph-search (hybrid default)"));
+        let h = report::run(&report::paper_job(name, "graph-search", None, seed));
+        bar.inc(1);
+        rows.push((name, gmse, gmin, nmse, nmin, g, n, h));
     }
     let mut rows2 = Vec::new();
-    for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().enumerate() {
+    let hybrid = [
+        ("hybrid (default) feed-forward", f64::NAN, f64::NAN, "-"),
+        ("hybrid (default) feedback", f64::NAN, f64::NAN, "-"),
+    ];
+    for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().chain(&hybrid).enumerate() {
         bar.set_message(label.to_string());
-        let planner = if i < 2 {
-            "graph-search"
-        } else {
-            "nonlinear-opt"
+        let planner = match i {
+            0 | 1 => "graph-search-alone",
+            2 | 3 => "nonlinear-opt",
+            _ => "graph-search",
         };
         let mode = if i % 2 == 0 {
             "feedforward"
@@ -230,6 +237,7 @@ fn reproduce(seed: u64) {
     }
     bar.finish_and_clear();
     println!("Table I: open loop, nominal parameters (paper | ours, seed {seed})");
+    println!("GS = graph search alone (debulk: none), the paper's Algorithm 1");
     println!(
         "{:<12} | {:>9} {:>8} | {:>9} {:>7} {:>5} {:>8} | {:>9} {:>8} | {:>9} {:>7} {:>5} {:>8}",
         "",
@@ -246,7 +254,9 @@ fn reproduce(seed: u64) {
         "cuts",
         "NLP s"
     );
-    for (name, gmse, gmin, nmse, nmin, g, n) in rows {
+    let mut hybrid_rows = Vec::new();
+    for (name, gmse, gmin, nmse, nmin, g, n, h) in rows {
+        hybrid_rows.push((name, h));
         println!(
             "{:<12} | {:>9.3e} {:>8} | {:>9.3e} {:>7.1} {:>5} {:>8.2} | {:>9.3e} {:>8} | {:>9.3e} {:>7.1} {:>5} {:>8.2}",
             name, gmse, gmin, g.metrics.mse, 100.0 * g.metrics.violation_fraction, g.cuts.len(),
@@ -255,14 +265,32 @@ fn reproduce(seed: u64) {
         );
     }
     println!();
+    println!("Beyond the paper: graph search with its default nonlinear debulk (SPEC 5.4 hybrid)");
+    for (name, h) in hybrid_rows {
+        println!(
+            "{:<12} | MSE {:>9.3e} viol% {:>5.1} cuts {:>4} {:>7.2} s",
+            name,
+            h.metrics.mse,
+            100.0 * h.metrics.violation_fraction,
+            h.cuts.len(),
+            h.stats.runtime_s
+        );
+    }
+    println!();
     println!("Table II: two-cut, plant beta and phi 5% below nominal (paper | ours)");
     println!(
-        "{:<27} | {:>9} {:>6} {:>8} | {:>9} {:>6} {:>5} {:>9}",
+        "{:<29} | {:>9} {:>6} {:>8} | {:>9} {:>6} {:>5} {:>9}",
         "", "MSE", "viol%", "runtime", "MSE", "viol%", "cuts", "runtime s"
     );
     for (label, mse, viol, rt, r) in rows2 {
+        // The paper has no hybrid rows.
+        let (mse, viol) = if mse.is_nan() {
+            ("-".to_string(), "-".to_string())
+        } else {
+            (format!("{mse:.3e}"), format!("{viol:.0}"))
+        };
         println!(
-            "{:<27} | {:>9.3e} {:>6.0} {:>8} | {:>9.3e} {:>6.1} {:>5} {:>9.2}",
+            "{:<29} | {:>9} {:>6} {:>8} | {:>9.3e} {:>6.1} {:>5} {:>9.2}",
             label,
             mse,
             viol,
@@ -341,7 +369,7 @@ fn bench(args: BenchArgs) -> ExitCode {
                 let p = &peers[0];
                 let job: ablation_planner::control::PlanJob = ablation_planner::model::problem::from_value(
                     serde_json::json!({"scenario": args.scenario, "seed": 1,
-                        "planner": {"kind": "graph-search", "k_f": args.k_f, "max_rounds": args.rounds}}),
+                        "planner": {"kind": "graph-search", "debulk": "none", "k_f": args.k_f, "max_rounds": args.rounds}}),
                 )
                 .expect("bench job");
                 let (r, secs) = report::timed(|| report::run(&job));
@@ -355,12 +383,14 @@ fn bench(args: BenchArgs) -> ExitCode {
             }
         }
     }
-    println!("\n== default 2-D graph-search plans (k_f = 1e5 per round) ==");
-    for name in ["square-well", "sawtooth", "two-cut"] {
-        let (r, secs) =
-            report::timed(|| report::run(&report::paper_job(name, "graph-search", None, 1)));
+    println!("\n== default 2-D graph-search plans (k_f = 1e5 per round): hybrid, then alone ==");
+    for (name, planner) in ["square-well", "sawtooth", "two-cut"]
+        .into_iter()
+        .flat_map(|n| [(n, "graph-search"), (n, "graph-search-alone")])
+    {
+        let (r, secs) = report::timed(|| report::run(&report::paper_job(name, planner, None, 1)));
         println!(
-            "{name:<12} mse {:.4e} viol {} cuts {} rounds {} expansions {} in {:.2}s ({:.0}/s)",
+            "{name:<12} {planner:<18} mse {:.4e} viol {} cuts {} rounds {} expansions {} in {:.2}s ({:.0}/s)",
             r.metrics.mse,
             r.metrics.violating_points,
             r.cuts.len(),
@@ -372,7 +402,7 @@ fn bench(args: BenchArgs) -> ExitCode {
     }
     if !args.no_3d {
         println!("\n== tumor-3d, defaults (own process: peak memory is the plan's) ==");
-        for planner in ["graph-search", "nonlinear-opt"] {
+        for planner in ["graph-search", "graph-search-alone", "nonlinear-opt"] {
             let exe = std::env::current_exe().unwrap_or_else(|_| "ablation-planner".into());
             match std::process::Command::new(exe)
                 .args(["bench", "--tumor-child", planner])

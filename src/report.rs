@@ -24,9 +24,19 @@ pub const PAPER_TABLE_II: [(&str, f64, f64, &str); 4] = [
     ("nonlinear-opt feedback", 1.54e-4, 0.0, "60 min"),
 ];
 
+/// The planner object of a report planner name: `graph-search` (the default, the hybrid
+/// with a nonlinear debulk), `graph-search-alone` (the paper's Algorithm 1 alone,
+/// `debulk: none`) or `nonlinear-opt`.
+pub fn planner_json(planner: &str) -> Value {
+    match planner {
+        "graph-search-alone" => json!({"kind": "graph-search", "debulk": "none"}),
+        kind => json!({"kind": kind}),
+    }
+}
+
 /// The job a reproduction runs: defaults everywhere but the scenario, planner and control.
 pub fn paper_job(scenario: &str, planner: &str, control: Option<&str>, seed: u64) -> PlanJob {
-    let mut j = json!({"scenario": scenario, "planner": {"kind": planner}, "seed": seed});
+    let mut j = json!({"scenario": scenario, "planner": planner_json(planner), "seed": seed});
     if let Some(mode) = control {
         j["control"] = json!({"mode": mode, "plant": {"beta": 2.995 * 0.95, "phi": 1.939 * 0.95}});
     }

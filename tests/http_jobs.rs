@@ -34,7 +34,8 @@ async fn full_job_lifecycle_submit_poll_result_list() {
         c.as_str().unwrap() <= st.as_str().unwrap() && st.as_str().unwrap() <= f.as_str().unwrap()
     );
     let p = &done["progress"];
-    assert_eq!(p["round"], 3);
+    let rounds = p["round"].as_u64().unwrap();
+    assert!((1..=3).contains(&rounds), "max_rounds is 3: {p}");
     assert!(p["nodes_expanded"].as_u64().unwrap() > 0);
     assert!(
         p["best_cost"].as_f64().unwrap() < 240.0,
@@ -47,7 +48,7 @@ async fn full_job_lifecycle_submit_poll_result_list() {
     assert!(!cuts.is_empty());
     assert_eq!(cuts.len() as u64, p["cuts"].as_u64().unwrap());
     assert_eq!(r["points"].as_array().unwrap().len(), 100);
-    assert_eq!(r["stats"]["rounds"], 3);
+    assert_eq!(r["stats"]["rounds"], rounds);
     assert!(matches!(
         r["stats"]["stop_reason"].as_str(),
         Some("max_rounds" | "converged" | "max_cuts")

@@ -54,11 +54,20 @@ fn small_3d() -> serde_json::Value {
 #[test]
 fn nominal_plans_never_violate_the_constraint() {
     for scenario in ["square-well", "sawtooth", "two-cut"] {
-        for pseudo in [0.0, 1.0] {
+        for (pseudo, debulk) in [
+            (0.0, "none"),
+            (1.0, "none"),
+            (0.0, "nonlinear-opt"),
+            (1.0, "nonlinear-opt"),
+        ] {
             let j = job(json!({"scenario": scenario, "seed": 3,
-                "planner": {"kind": "graph-search", "k_f": 3000, "pseudo_constraint": pseudo}}));
+                "planner": {"kind": "graph-search", "k_f": 3000, "pseudo_constraint": pseudo,
+                            "debulk": debulk}}));
             let r = control::plan(&j).unwrap();
-            assert_eq!(r.metrics.violating_points, 0, "{scenario} pseudo {pseudo}");
+            assert_eq!(
+                r.metrics.violating_points, 0,
+                "{scenario} pseudo {pseudo} {debulk}"
+            );
             assert!(!r.cuts.is_empty());
             let start = metrics::cost(
                 &j.validate().unwrap().problem,
@@ -72,14 +81,43 @@ fn nominal_plans_never_violate_the_constraint() {
             );
         }
     }
-    let j = job(json!({"problem": small_3d(), "planner": {"kind": "graph-search", "k_f": 3000}}));
-    let r = control::plan(&j).unwrap();
-    assert_eq!(r.metrics.violating_points, 0);
-    assert!(
-        r.metrics.remaining_pct < 50.0,
-        "{}",
-        r.metrics.remaining_pct
-    );
+    for debulk in ["none", "nonlinear-opt"] {
+        let j = job(json!({"problem": small_3d(),
+                           "planner": {"kind": "graph-search", "k_f": 3000, "debulk": debulk}}));
+        let r = control::plan(&j).unwrap();
+        assert_eq!(r.metrics.violating_points, 0, "{debulk}");
+        assert!(
+            r.metrics.remaining_pct < 50.0,
+            "{debulk}: {}",
+            r.metrics.remaining_pct
+        );
+    }
+}
+
+#[test]
+fn the_default_debulks_and_the_search_then_improves_on_the_nonlinear_plan() {
+    // SPEC.md 5.4's hybrid is the default; the search finishes from the nonlinear plan's
+    // state, so a round is never worse than the nonlinear planner with the same floor.
+    for (scenario, pseudo) in [("square-well", 1.0), ("two-cut", 0.0)] {
+        let hybrid = control::plan(&job(json!({"scenario": scenario, "seed": 2,
+            "planner": {"kind": "graph-search", "k_f": 3000, "max_rounds": 1,
+                        "pseudo_constraint": pseudo}})))
+        .unwrap();
+        let nlp = control::plan(&job(json!({"scenario": scenario,
+            "planner": {"kind": "nonlinear-opt", "max_rounds": 1, "lead_robust": 0.0,
+                        "pseudo_constraint": pseudo}})))
+        .unwrap();
+        assert_eq!(hybrid.metrics.violating_points, 0);
+        assert!(
+            hybrid.metrics.cost < nlp.metrics.cost,
+            "{scenario}: hybrid {} vs nonlinear {}",
+            hybrid.metrics.cost,
+            nlp.metrics.cost
+        );
+        // The nonlinear plan's cuts come first, vertical; the search's may be angled.
+        assert!(hybrid.cuts.len() > nlp.cuts.len());
+        assert_eq!(hybrid.cuts[..nlp.cuts.len()], nlp.cuts[..]);
+    }
 }
 
 #[test]
@@ -100,21 +138,24 @@ fn same_seed_same_plan_for_any_thread_count() {
         json!({"scenario": "sawtooth"}),
         json!({"problem": small_3d()}),
     ] {
-        let mut j = problem.clone();
-        j["planner"] = json!({"kind": "graph-search", "k_f": 4000, "max_rounds": 3});
-        j["seed"] = json!(42);
-        let j = job(j);
-        let one = plan_in_pool(1, &j);
-        let two = plan_in_pool(2, &j);
-        let three = plan_in_pool(3, &j);
-        assert_eq!(one.cuts, two.cuts);
-        assert_eq!(one.cuts, three.cuts);
-        assert_eq!(one.points, two.points);
-        assert_eq!(one.stats.nodes_expanded, two.stats.nodes_expanded);
-        // Another seed gives another plan.
-        let mut other = j.clone();
-        other.seed = Some(43);
-        assert_ne!(plan_in_pool(2, &other).cuts, one.cuts);
+        for debulk in ["none", "nonlinear-opt"] {
+            let mut j = problem.clone();
+            j["planner"] =
+                json!({"kind": "graph-search", "k_f": 4000, "max_rounds": 3, "debulk": debulk});
+            j["seed"] = json!(42);
+            let j = job(j);
+            let one = plan_in_pool(1, &j);
+            let two = plan_in_pool(2, &j);
+            let three = plan_in_pool(3, &j);
+            assert_eq!(one.cuts, two.cuts);
+            assert_eq!(one.cuts, three.cuts);
+            assert_eq!(one.points, two.points);
+            assert_eq!(one.stats.nodes_expanded, two.stats.nodes_expanded);
+            // Another seed gives another plan.
+            let mut other = j.clone();
+            other.seed = Some(43);
+            assert_ne!(plan_in_pool(2, &other).cuts, one.cuts);
+        }
     }
 }
 
@@ -143,47 +184,50 @@ fn same_seed_same_plan_through_the_cli_with_rayon_num_threads() {
 
 #[test]
 fn cancel_stops_promptly_and_keeps_the_best_plan() {
-    let j = job(json!({"scenario": "square-well",
-                       "planner": {"kind": "graph-search", "k_f": 1000000, "max_rounds": 50}}));
-    let v = j.validate().unwrap();
-    let flag = AtomicBool::new(false);
-    let calls = std::sync::atomic::AtomicUsize::new(0);
-    let sink = |p: &Progress| {
-        // Cancel once the first few batches have run.
-        if calls.fetch_add(1, Ordering::SeqCst) == 20 {
-            assert!(p.best_cost.is_finite());
-            flag.store(true, Ordering::SeqCst);
-        }
-    };
-    let r = control::run_plan(
-        &v,
-        &Steering {
-            cancel: &flag,
-            progress: &sink,
-        },
-    );
-    assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
-    // Stopped within a batch of the flag: nowhere near the 1e6-node round.
-    assert!(
-        r.stats.nodes_expanded < 200_000,
-        "{}",
-        r.stats.nodes_expanded
-    );
-    assert!(!r.cuts.is_empty(), "the best plan so far is kept");
-    assert_eq!(r.metrics.violating_points, 0);
-    let c0 = metrics::cost(&v.problem, &v.problem.initial_surface(), 2.0);
-    assert!(r.metrics.cost < c0);
-    // A flag set before the start: nothing is planned, the state is the initial one.
-    let set = AtomicBool::new(true);
-    let r = control::run_plan(
-        &v,
-        &Steering {
-            cancel: &set,
-            progress: &|_| {},
-        },
-    );
-    assert!(r.cuts.is_empty());
-    assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
+    for debulk in ["none", "nonlinear-opt"] {
+        let j = job(json!({"scenario": "square-well",
+                       "planner": {"kind": "graph-search", "k_f": 1000000, "max_rounds": 50,
+                                   "debulk": debulk}}));
+        let v = j.validate().unwrap();
+        let flag = AtomicBool::new(false);
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let sink = |p: &Progress| {
+            // Cancel once the first few batches have run.
+            if calls.fetch_add(1, Ordering::SeqCst) == 20 {
+                assert!(p.best_cost.is_finite());
+                flag.store(true, Ordering::SeqCst);
+            }
+        };
+        let r = control::run_plan(
+            &v,
+            &Steering {
+                cancel: &flag,
+                progress: &sink,
+            },
+        );
+        assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
+        // Stopped within a batch of the flag: nowhere near the 1e6-node round.
+        assert!(
+            r.stats.nodes_expanded < 200_000,
+            "{}",
+            r.stats.nodes_expanded
+        );
+        assert!(!r.cuts.is_empty(), "the best plan so far is kept");
+        assert_eq!(r.metrics.violating_points, 0);
+        let c0 = metrics::cost(&v.problem, &v.problem.initial_surface(), 2.0);
+        assert!(r.metrics.cost < c0);
+        // A flag set before the start: nothing is planned, the state is the initial one.
+        let set = AtomicBool::new(true);
+        let r = control::run_plan(
+            &v,
+            &Steering {
+                cancel: &set,
+                progress: &|_| {},
+            },
+        );
+        assert!(r.cuts.is_empty());
+        assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
+    }
 }
 
 #[test]
@@ -215,24 +259,27 @@ fn ideal_power_cuts_the_chosen_point_exactly_to_the_objective() {
 #[test]
 fn feedback_violates_less_than_feedforward_under_mismatch() {
     let plant = json!({"beta": 2.995 * 0.95, "phi": 1.939 * 0.95});
-    let run = |mode: &str| {
-        control::plan(&job(json!({"scenario": "two-cut", "seed": 5,
-            "planner": {"kind": "graph-search", "k_f": 5000, "pseudo_constraint": 0.0},
+    for debulk in ["none", "nonlinear-opt"] {
+        let run = |mode: &str| {
+            control::plan(&job(json!({"scenario": "two-cut", "seed": 5,
+            "planner": {"kind": "graph-search", "k_f": 5000, "pseudo_constraint": 0.0,
+                        "debulk": debulk},
             "control": {"mode": mode, "plant": plant}})))
-        .unwrap()
-    };
-    let ff = run("feedforward");
-    let fb = run("feedback");
-    assert!(
-        ff.metrics.violating_points > 0,
-        "the mismatch makes feed-forward overcut"
-    );
-    assert!(
-        fb.metrics.violating_points < ff.metrics.violating_points,
-        "feedback {} vs feed-forward {}",
-        fb.metrics.violating_points,
-        ff.metrics.violating_points
-    );
+            .unwrap()
+        };
+        let ff = run("feedforward");
+        let fb = run("feedback");
+        assert!(
+            ff.metrics.violating_points > 0,
+            "the mismatch makes feed-forward overcut"
+        );
+        assert!(
+            fb.metrics.violating_points < ff.metrics.violating_points,
+            "{debulk}: feedback {} vs feed-forward {}",
+            fb.metrics.violating_points,
+            ff.metrics.violating_points
+        );
+    }
 }
 
 #[test]
@@ -276,4 +323,8 @@ fn planner_parameters_are_validated_with_field_names() {
     }
     let spec: PlannerSpec = from_value(json!({"kind": "graph-search"})).unwrap();
     assert_eq!(spec.horizon().lambda, 2.0);
+    let e = control::parse_job(json!({"scenario": "two-cut",
+        "planner": {"kind": "graph-search", "debulk": "magic"}}))
+    .unwrap_err();
+    assert!(e.errors.iter().any(|e| e.field == "planner.debulk"), "{e}");
 }

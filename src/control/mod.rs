@@ -278,6 +278,10 @@ fn feedforward_planner(p: &PlannerSpec) -> PlannerSpec {
                 ..n.clone()
             })
         }
+        PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(crate::planner::GraphParams {
+            debulk_lead_robust: Some(0.0),
+            ..g.clone()
+        }),
         other => other.clone(),
     }
 }

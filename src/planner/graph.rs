@@ -27,8 +27,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::NlpParams;
 use super::{resolve_levels, Progress, RoundPlan, Steering};
-use crate::metrics::{self, point_cost};
+use crate::metrics::{self, point_cost, DEFAULT_LAMBDA};
 use crate::model::beam::CutKernel;
 use crate::model::problem::{FieldError, PowerLevels, ValidationError};
 use crate::model::{Cut, Problem, Surface};
@@ -90,12 +91,34 @@ pub struct GraphParams {
     /// 1 (default) = never cut below the objective. The true floor is always enforced too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pseudo_constraint: Option<f64>,
+    /// The hybrid of SPEC.md 5.4: each round first lets the nonlinear planner debulk with
+    /// vertical cuts, then the graph search finishes from the state it predicts, with
+    /// angled ones. Default `nonlinear-opt` (measured: 2-D MSE 10-80x lower and 2x faster
+    /// than the search alone; tumor-3d 2.0 % remaining instead of 9.4 %, in 10 s instead
+    /// of 120 s); `none` is the paper's Algorithm 1 alone. The default steps aside, to the
+    /// search alone, where the nonlinear planner would refuse the problem (max_pairs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub debulk: Option<Debulk>,
+    /// `lead_robust` of the debulking nonlinear planner; feed-forward sets 0 (see
+    /// `control::feedforward_planner`). Not part of the API.
+    #[serde(skip)]
+    pub debulk_lead_robust: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eps_c: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_cuts: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_rounds: Option<usize>,
+}
+
+/// Whether a graph-search round starts with a nonlinear-optimisation debulk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Debulk {
+    /// The search alone (the paper's Algorithm 1).
+    None,
+    /// The nonlinear planner first, with this search's lambda and pseudo-constraint.
+    NonlinearOpt,
 }
 
 /// How a sampled laser position becomes the cut's (x_L, y_L) on the z = 0 plane.
@@ -218,10 +241,44 @@ impl GraphParams {
         if let Some(levels) = &self.power_levels {
             levels.check("power_levels", problem.laser.max_power, &mut bad);
         }
+        if self.debulk == Some(Debulk::NonlinearOpt) {
+            if let Err(e) = self.debulk_params(DEFAULT_LAMBDA).validate(problem) {
+                for f in e.errors {
+                    bad(
+                        "debulk",
+                        format!("the nonlinear planner cannot debulk: {}", f.message),
+                    );
+                }
+            }
+        }
         if errors.is_empty() {
             Ok(())
         } else {
             Err(ValidationError { errors })
+        }
+    }
+}
+
+impl GraphParams {
+    /// The nonlinear planner's parameters when this search debulks `problem` (see
+    /// `debulk`), else None. The automatic choice also steps aside where the nonlinear
+    /// planner would refuse the problem (too many beam-point pairs).
+    pub fn debulker(&self, problem: &Problem, lambda: f64) -> Option<NlpParams> {
+        let on = match self.debulk {
+            Some(Debulk::None) => false,
+            Some(Debulk::NonlinearOpt) => true,
+            None => true,
+        };
+        let np = self.debulk_params(lambda);
+        (on && (self.debulk.is_some() || np.validate(problem).is_ok())).then_some(np)
+    }
+
+    fn debulk_params(&self, lambda: f64) -> NlpParams {
+        NlpParams {
+            lambda: Some(lambda),
+            pseudo_constraint: Some(self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT)),
+            lead_robust: self.debulk_lead_robust,
+            ..NlpParams::default()
         }
     }
 }

@@ -177,9 +177,38 @@ impl PlannerSpec {
     ) -> RoundPlan {
         let lambda = self.horizon().lambda;
         match self {
-            PlannerSpec::GraphSearch(p) => {
-                graph::plan_round(problem, state, p, lambda, seed, round, steer, done_so_far)
-            }
+            PlannerSpec::GraphSearch(p) => match p.debulker(problem, lambda) {
+                None => {
+                    graph::plan_round(problem, state, p, lambda, seed, round, steer, done_so_far)
+                }
+                Some(np) => {
+                    // SPEC.md 5.4's hybrid: the nonlinear planner debulks, the search
+                    // finishes from the state it predicts; the round is both plans in turn.
+                    let bulk =
+                        nonlinear::plan_round(problem, state, &np, lambda, steer, done_so_far);
+                    let after = Progress {
+                        nodes_expanded: done_so_far.nodes_expanded + bulk.work,
+                        cuts: done_so_far.cuts + bulk.cuts.len(),
+                        best_cost: bulk.cost.min(done_so_far.best_cost),
+                        ..done_so_far
+                    };
+                    let from = if bulk.cuts.is_empty() {
+                        state
+                    } else {
+                        &bulk.state
+                    };
+                    let finish =
+                        graph::plan_round(problem, from, p, lambda, seed, round, steer, after);
+                    let mut cuts = bulk.cuts;
+                    cuts.extend(finish.cuts);
+                    RoundPlan {
+                        cuts,
+                        state: finish.state,
+                        cost: finish.cost,
+                        work: bulk.work + finish.work,
+                    }
+                }
+            },
             PlannerSpec::NonlinearOpt(p) => {
                 nonlinear::plan_round(problem, state, p, lambda, steer, done_so_far)
             }
