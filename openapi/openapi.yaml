@@ -657,7 +657,8 @@ components:
         target_cost: {type: number, minimum: 0}
         pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (SPEC 5.4); default 1 (never below the objective), 0 = the paper''s algorithm'}
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
-        debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt (default): each round the nonlinear planner debulks with vertical cuts, then the search finishes (SPEC 5.4 hybrid; the default falls back to the search alone where the nonlinear planner would refuse the problem); none: the paper''s Algorithm 1 alone'}
+        debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (SPEC 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
+        lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}
         max_rounds: {type: integer, minimum: 1}

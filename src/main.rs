@@ -216,15 +216,15 @@ fn reproduce(seed: u64) {
     }
     let mut rows2 = Vec::new();
     let hybrid = [
-        ("hybrid (default) feed-forward", f64::NAN, f64::NAN, "-"),
-        ("hybrid (default) feedback", f64::NAN, f64::NAN, "-"),
+        ("hybrid feed-forward (default)", f64::NAN, f64::NAN, "-"),
+        ("hybrid feedback", f64::NAN, f64::NAN, "-"),
     ];
     for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().chain(&hybrid).enumerate() {
         bar.set_message(label.to_string());
         let planner = match i {
             0 | 1 => "graph-search-alone",
             2 | 3 => "nonlinear-opt",
-            _ => "graph-search",
+            _ => "graph-search-hybrid",
         };
         let mode = if i % 2 == 0 {
             "feedforward"

@@ -24,12 +24,14 @@ pub const PAPER_TABLE_II: [(&str, f64, f64, &str); 4] = [
     ("nonlinear-opt feedback", 1.54e-4, 0.0, "60 min"),
 ];
 
-/// The planner object of a report planner name: `graph-search` (the default, the hybrid
-/// with a nonlinear debulk), `graph-search-alone` (the paper's Algorithm 1 alone,
-/// `debulk: none`) or `nonlinear-opt`.
+/// The planner object of a report planner name: `graph-search` (the defaults: in
+/// feed-forward the hybrid with a nonlinear debulk, in feedback the search alone),
+/// `graph-search-alone` (the paper's Algorithm 1 alone, `debulk: none`),
+/// `graph-search-hybrid` (`debulk: nonlinear-opt` in every mode) or `nonlinear-opt`.
 pub fn planner_json(planner: &str) -> Value {
     match planner {
         "graph-search-alone" => json!({"kind": "graph-search", "debulk": "none"}),
+        "graph-search-hybrid" => json!({"kind": "graph-search", "debulk": "nonlinear-opt"}),
         kind => json!({"kind": kind}),
     }
 }

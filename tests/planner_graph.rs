@@ -279,7 +279,73 @@ fn feedback_violates_less_than_feedforward_under_mismatch() {
             fb.metrics.violating_points,
             ff.metrics.violating_points
         );
+        if debulk == "none" {
+            // Each executed cut was safe alone for the whole 5 % box (lead_robust).
+            assert_eq!(
+                fb.metrics.violating_points, 0,
+                "the search's lead cut is robust"
+            );
+        }
     }
+    // In feedback the default is the search alone.
+    let default_fb = control::plan(&job(json!({"scenario": "two-cut", "seed": 5,
+        "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 4},
+        "control": {"mode": "feedback", "plant": plant}})))
+    .unwrap();
+    let alone_fb = control::plan(&job(json!({"scenario": "two-cut", "seed": 5,
+        "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 4, "debulk": "none"},
+        "control": {"mode": "feedback", "plant": plant}})))
+    .unwrap();
+    assert_eq!(default_fb.cuts, alone_fb.cuts);
+}
+
+#[test]
+fn a_rounds_first_cut_is_safe_alone_for_the_lead_box() {
+    // lead_robust u: the first cut of a round, fired alone on the state, violates nothing
+    // for the low corner (1 - u) beta, (1 - u) phi, the deepest-cutting tissue of the box.
+    let v = job(json!({"scenario": "two-cut"})).validate().unwrap();
+    let p = &v.problem;
+    let state = p.initial_surface();
+    let low = Tissue {
+        beta: p.tissue.beta * 0.95,
+        phi: p.tissue.phi * 0.95,
+    };
+    let mut unsafe_without = 0;
+    for seed in 1..=12u64 {
+        for (u, pseudo) in [(0.05, 0.0), (0.0, 0.0)] {
+            let params: ablation_planner::planner::GraphParams = from_value(json!({
+                "k_f": 300, "lead_robust": u, "pseudo_constraint": pseudo}))
+            .unwrap();
+            let r = ablation_planner::planner::unsteered(|st| {
+                ablation_planner::planner::graph::plan_round(
+                    p,
+                    &state,
+                    &params,
+                    2.0,
+                    seed,
+                    1,
+                    st,
+                    Progress::default(),
+                )
+            });
+            let first = r.cuts[0];
+            let mut s = state.clone();
+            s.apply(&first, &low, &p.laser);
+            let bad = s
+                .points
+                .iter()
+                .filter(|q| p.violates(q.x, q.y, q.z))
+                .count();
+            if u > 0.0 {
+                assert_eq!(bad, 0, "seed {seed}: {first:?}");
+            } else if bad > 0 {
+                unsafe_without += 1;
+            }
+        }
+    }
+    // Without the box, some first cuts would cut into the floor on the low-corner plant:
+    // the check is what makes the difference.
+    assert!(unsafe_without > 0);
 }
 
 #[test]

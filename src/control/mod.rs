@@ -146,7 +146,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let stop;
     let final_surface = match job.mode {
         Mode::Feedforward => {
-            let planner = feedforward_planner(&job.planner);
+            let planner = feedforward_planner(&job.planner, p);
             // Plan on the nominal model from the predicted state, round after round.
             let mut state = start.clone();
             let mut cost = c0;
@@ -270,7 +270,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
 /// plan so that its first cut alone is safe on a mismatched plant: that matters only when
 /// just the first cut is executed (feedback, sessions), so feed-forward turns it off unless
 /// the job sets it.
-fn feedforward_planner(p: &PlannerSpec) -> PlannerSpec {
+fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
     match p {
         PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
             PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
@@ -278,10 +278,9 @@ fn feedforward_planner(p: &PlannerSpec) -> PlannerSpec {
                 ..n.clone()
             })
         }
-        PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(crate::planner::GraphParams {
-            debulk_lead_robust: Some(0.0),
-            ..g.clone()
-        }),
+        PlannerSpec::GraphSearch(g) => {
+            PlannerSpec::GraphSearch(g.for_feedforward(problem, p.horizon().lambda))
+        }
         other => other.clone(),
     }
 }

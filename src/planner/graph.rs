@@ -32,7 +32,7 @@ use super::{resolve_levels, Progress, RoundPlan, Steering};
 use crate::metrics::{self, point_cost, DEFAULT_LAMBDA};
 use crate::model::beam::CutKernel;
 use crate::model::problem::{FieldError, PowerLevels, ValidationError};
-use crate::model::{Cut, Problem, Surface};
+use crate::model::{Cut, Problem, Surface, Tissue};
 
 pub const DEFAULT_K_F: usize = 100_000;
 pub const DEFAULT_A: f64 = 6.0;
@@ -44,6 +44,8 @@ pub const DEFAULT_EPS_L: f64 = 1e-8;
 /// plans are 3-6x better (two-cut 1.6e-4 to 4.3e-4 over seeds 1-5, against 7.5e-4 to
 /// 1.6e-3 at 0). `0` restores the paper's Algorithm 1, which overcuts down to the floor.
 pub const DEFAULT_PSEUDO_CONSTRAINT: f64 = 1.0;
+/// Default uncertainty the first cut alone must be safe under (the paper's 5 % mismatch).
+pub const DEFAULT_LEAD_ROBUST: f64 = 0.05;
 /// Largest tree accepted per round (memory: about 0.5 KiB per node in 2-D and 3-D).
 pub const MAX_K_F: usize = 5_000_000;
 /// Expansions sharing one overlay build.
@@ -93,16 +95,23 @@ pub struct GraphParams {
     pub pseudo_constraint: Option<f64>,
     /// The hybrid of SPEC.md 5.4: each round first lets the nonlinear planner debulk with
     /// vertical cuts, then the graph search finishes from the state it predicts, with
-    /// angled ones. Default `nonlinear-opt` (measured: 2-D MSE 10-80x lower and 2x faster
-    /// than the search alone; tumor-3d 2.0 % remaining instead of 9.4 %, in 10 s instead
-    /// of 120 s); `none` is the paper's Algorithm 1 alone. The default steps aside, to the
-    /// search alone, where the nonlinear planner would refuse the problem (max_pairs).
+    /// angled ones; `none` is the paper's Algorithm 1 alone. Default: `nonlinear-opt` in
+    /// feed-forward (measured: 2-D MSE 10-80x lower and 2x faster than the search alone;
+    /// tumor-3d 2.0 % remaining instead of 9.4 %, in 10 s instead of 120 s), falling back
+    /// to `none` where the nonlinear planner would refuse the problem (max_pairs); `none`
+    /// in feedback and sessions, where only a plan's first cut is executed and the
+    /// search's first cut does more than the debulk's small safe one (two-cut, plant 5 %
+    /// off: MSE 1.9e-3 in 23 cuts, 0 violating, against 1.1e-2 in 68 cuts, 2 violating).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub debulk: Option<Debulk>,
-    /// `lead_robust` of the debulking nonlinear planner; feed-forward sets 0 (see
-    /// `control::feedforward_planner`). Not part of the API.
-    #[serde(skip)]
-    pub debulk_lead_robust: Option<f64>,
+    /// Uncertainty u in [0, 0.5) under which the plan's *first* cut alone must respect the
+    /// floor (default 0.05, the paper's mismatch), as in the nonlinear planner: a child of
+    /// the root is kept only if it violates nothing for every tissue with beta and phi in
+    /// [(1-u) nominal, nominal] (the low corner cuts deepest). Feedback executes only that
+    /// cut before re-planning, so a plant within the box never cuts into the floor;
+    /// feed-forward sets 0 unless the job sets it. Passed on to the debulk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lead_robust: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eps_c: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -150,6 +159,8 @@ pub struct Resolved {
     pub target_cost: f64,
     pub pseudo: f64,
     pub aim_surface: bool,
+    /// The root's children must be safe for this tissue too (the lead box's low corner).
+    pub lead_tissue: Option<Tissue>,
 }
 
 impl GraphParams {
@@ -166,6 +177,13 @@ impl GraphParams {
             target_cost: self.target_cost.unwrap_or(f64::NEG_INFINITY),
             pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
+            lead_tissue: {
+                let u = self.lead_robust.unwrap_or(DEFAULT_LEAD_ROBUST);
+                (u > 0.0).then(|| Tissue {
+                    beta: problem.tissue.beta * (1.0 - u),
+                    phi: problem.tissue.phi * (1.0 - u),
+                })
+            },
         }
     }
 
@@ -230,6 +248,11 @@ impl GraphParams {
                 bad("pseudo_constraint", format!("must lie in [0, 1], got {f}"));
             }
         }
+        if let Some(u) = self.lead_robust {
+            if !u.is_finite() || !(0.0..0.5).contains(&u) {
+                bad("lead_robust", format!("must lie in [0, 0.5), got {u}"));
+            }
+        }
         if let Some(t) = self.target_cost {
             if !t.is_finite() || t < 0.0 {
                 bad(
@@ -260,24 +283,34 @@ impl GraphParams {
 }
 
 impl GraphParams {
-    /// The nonlinear planner's parameters when this search debulks `problem` (see
-    /// `debulk`), else None. The automatic choice also steps aside where the nonlinear
-    /// planner would refuse the problem (too many beam-point pairs).
-    pub fn debulker(&self, problem: &Problem, lambda: f64) -> Option<NlpParams> {
-        let on = match self.debulk {
-            Some(Debulk::None) => false,
-            Some(Debulk::NonlinearOpt) => true,
-            None => true,
-        };
-        let np = self.debulk_params(lambda);
-        (on && (self.debulk.is_some() || np.validate(problem).is_ok())).then_some(np)
+    /// The nonlinear planner's parameters when a round debulks first (`debulk` set to
+    /// `nonlinear-opt`, explicitly or by [`GraphParams::for_feedforward`]), else None.
+    pub fn debulker(&self, lambda: f64) -> Option<NlpParams> {
+        (self.debulk == Some(Debulk::NonlinearOpt)).then(|| self.debulk_params(lambda))
+    }
+
+    /// These parameters as a feed-forward plan uses them: unless the job says otherwise,
+    /// no lead box (every cut is executed anyway) and the nonlinear debulk, except where
+    /// the nonlinear planner would refuse the problem (too many beam-point pairs).
+    pub fn for_feedforward(&self, problem: &Problem, lambda: f64) -> GraphParams {
+        let mut g = self.clone();
+        g.lead_robust.get_or_insert(0.0);
+        if g.debulk.is_none() {
+            let ok = g.debulk_params(lambda).validate(problem).is_ok();
+            g.debulk = Some(if ok {
+                Debulk::NonlinearOpt
+            } else {
+                Debulk::None
+            });
+        }
+        g
     }
 
     fn debulk_params(&self, lambda: f64) -> NlpParams {
         NlpParams {
             lambda: Some(lambda),
             pseudo_constraint: Some(self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT)),
-            lead_robust: self.debulk_lead_robust,
+            lead_robust: self.lead_robust,
             ..NlpParams::default()
         }
     }
@@ -885,10 +918,34 @@ fn expand(
     // Candidates: the axis crosses heights z_min..z_max at L + (-z) (tan tx, tan ty); a point
     // within R of the axis lies within R sqrt(1 + tan^2 + tan^2) of it horizontally.
     let (tx, ty) = (theta_x.tan(), theta_y.tan());
-    let dil = k.radius * (1.0 + tx * tx + ty * ty).sqrt() + tree.drift + 1e-9;
+    let stretch = (1.0 + tx * tx + ty * ty).sqrt();
+    let dil = k.radius * stretch + tree.drift + 1e-9;
     let (za, zb) = (-root.z_max, -tree.z_min);
     let (xa, xb) = (cut.x + za * tx, cut.x + zb * tx);
     let (ya, yb) = (cut.y + za * ty, cut.y + zb * ty);
+    if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
+        // A first cut must be safe alone for the whole lead box: check its low corner (a
+        // wider, deeper crater) on the root's points.
+        let kl = CutKernel::new(&cut, lo, &p.laser);
+        let dl = kl.radius * stretch + 1e-9;
+        let mut unsafe_ = false;
+        root.index.query(
+            xa.min(xb) - dl,
+            xa.max(xb) + dl,
+            ya.min(yb) - dl,
+            ya.max(yb) + dl,
+            |i| {
+                if !unsafe_ {
+                    if let Some(np) = kl.displaced(&root.pts[i as usize]) {
+                        unsafe_ = p.violates(np.x, np.y, np.z);
+                    }
+                }
+            },
+        );
+        if unsafe_ {
+            return None;
+        }
+    }
     sc.moved.clear();
     let mut delta = 0.0;
     let mut violated = false;

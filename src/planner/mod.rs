@@ -177,7 +177,7 @@ impl PlannerSpec {
     ) -> RoundPlan {
         let lambda = self.horizon().lambda;
         match self {
-            PlannerSpec::GraphSearch(p) => match p.debulker(problem, lambda) {
+            PlannerSpec::GraphSearch(p) => match p.debulker(lambda) {
                 None => {
                     graph::plan_round(problem, state, p, lambda, seed, round, steer, done_so_far)
                 }
@@ -192,13 +192,17 @@ impl PlannerSpec {
                         best_cost: bulk.cost.min(done_so_far.best_cost),
                         ..done_so_far
                     };
-                    let from = if bulk.cuts.is_empty() {
-                        state
+                    // The search's first cut leads the round only when the debulk cut nothing.
+                    let (from, finisher) = if bulk.cuts.is_empty() {
+                        (state, p.clone())
                     } else {
-                        &bulk.state
+                        let mut q = p.clone();
+                        q.lead_robust = Some(0.0);
+                        (&bulk.state, q)
                     };
-                    let finish =
-                        graph::plan_round(problem, from, p, lambda, seed, round, steer, after);
+                    let finish = graph::plan_round(
+                        problem, from, &finisher, lambda, seed, round, steer, after,
+                    );
                     let mut cuts = bulk.cuts;
                     cuts.extend(finish.cuts);
                     RoundPlan {
