@@ -646,6 +646,18 @@ impl BucketIndex {
         }
     }
 
+    /// `query` on the box spanned by the two x and the two y values, widened by `d`.
+    #[inline]
+    fn around(&self, (xa, xb): (f64, f64), (ya, yb): (f64, f64), d: f64, f: impl FnMut(u32)) {
+        self.query(
+            xa.min(xb) - d,
+            xa.max(xb) + d,
+            ya.min(yb) - d,
+            ya.max(yb) + d,
+            f,
+        )
+    }
+
     /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
     #[inline]
     fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
@@ -929,19 +941,13 @@ fn expand(
         let kl = CutKernel::new(&cut, lo, &p.laser);
         let dl = kl.radius * stretch + 1e-9;
         let mut unsafe_ = false;
-        root.index.query(
-            xa.min(xb) - dl,
-            xa.max(xb) + dl,
-            ya.min(yb) - dl,
-            ya.max(yb) + dl,
-            |i| {
-                if !unsafe_ {
-                    if let Some(np) = kl.displaced(&root.pts[i as usize]) {
-                        unsafe_ = p.violates(np.x, np.y, np.z);
-                    }
+        root.index.around((xa, xb), (ya, yb), dl, |i| {
+            if !unsafe_ {
+                if let Some(np) = kl.displaced(&root.pts[i as usize]) {
+                    unsafe_ = p.violates(np.x, np.y, np.z);
                 }
-            },
-        );
+            }
+        });
         if unsafe_ {
             return None;
         }
@@ -953,49 +959,43 @@ fn expand(
     let pseudo = prm.pseudo;
     let moved = &mut sc.moved;
     let (stamp, slot, t, gen) = (&sc.stamp, &sc.slot, &sc.t, sc.gen);
-    root.index.query(
-        xa.min(xb) - dil,
-        xa.max(xb) + dil,
-        ya.min(yb) - dil,
-        ya.max(yb) + dil,
-        |i| {
-            if violated {
+    root.index.around((xa, xb), (ya, yb), dil, |i| {
+        if violated {
+            return;
+        }
+        let iu = i as usize;
+        let (q, e_old) = if stamp[iu] == gen {
+            let en = &t[slot[iu] as usize];
+            (en.pos, en.e)
+        } else {
+            (root.pts[iu], root.e[iu])
+        };
+        if let Some(np) = k.displaced(&q) {
+            if p.violates(np.x, np.y, np.z) {
+                violated = true;
                 return;
             }
-            let iu = i as usize;
-            let (q, e_old) = if stamp[iu] == gen {
-                let en = &t[slot[iu] as usize];
-                (en.pos, en.e)
-            } else {
-                (root.pts[iu], root.e[iu])
-            };
-            if let Some(np) = k.displaced(&q) {
-                if p.violates(np.x, np.y, np.z) {
+            let zd = p.zd(np.x, np.y);
+            if pseudo > 0.0 {
+                let zc = p.zc(np.x, np.y);
+                if zc.is_finite() && np.z < zc + pseudo * (zd.max(zc) - zc) - 1e-9 {
                     violated = true;
                     return;
                 }
-                let zd = p.zd(np.x, np.y);
-                if pseudo > 0.0 {
-                    let zc = p.zc(np.x, np.y);
-                    if zc.is_finite() && np.z < zc + pseudo * (zd.max(zc) - zc) - 1e-9 {
-                        violated = true;
-                        return;
-                    }
-                    if !zc.is_finite() && pseudo >= 1.0 && np.z < zd - 1e-9 {
-                        violated = true;
-                        return;
-                    }
+                if !zc.is_finite() && pseudo >= 1.0 && np.z < zd - 1e-9 {
+                    violated = true;
+                    return;
                 }
-                let e_new = np.z - zd;
-                delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
-                moved.push(Entry {
-                    pos: np,
-                    e: e_new,
-                    idx: i,
-                });
             }
-        },
-    );
+            let e_new = np.z - zd;
+            delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
+            moved.push(Entry {
+                pos: np,
+                e: e_new,
+                idx: i,
+            });
+        }
+    });
     if violated || sc.moved.is_empty() {
         return None;
     }
