@@ -28,6 +28,17 @@ impl Default for Tissue {
     }
 }
 
+impl Tissue {
+    /// The low corner of the uncertainty box beta, phi in [(1-u) nominal, nominal]: the
+    /// tissue that cuts deepest (depth grows as both shrink, SPEC.md 5.4).
+    pub fn low_corner(&self, u: f64) -> Tissue {
+        Tissue {
+            beta: self.beta * (1.0 - u),
+            phi: self.phi * (1.0 - u),
+        }
+    }
+}
+
 /// The laser as the planners see it, every field resolved to a value.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Laser {

@@ -179,10 +179,7 @@ impl GraphParams {
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
             lead_tissue: {
                 let u = self.lead_robust.unwrap_or(DEFAULT_LEAD_ROBUST);
-                (u > 0.0).then_some(Tissue {
-                    beta: problem.tissue.beta * (1.0 - u),
-                    phi: problem.tissue.phi * (1.0 - u),
-                })
+                (u > 0.0).then_some(problem.tissue.low_corner(u))
             },
         }
     }

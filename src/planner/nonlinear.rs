@@ -1117,10 +1117,7 @@ pub fn plan_round(
         .lead_robust
         .unwrap_or(DEFAULT_LEAD_ROBUST)
         .clamp(0.0, 0.49);
-    let lead_tissue = Tissue {
-        beta: problem.tissue.beta * (1.0 - lead_u),
-        phi: problem.tissue.phi * (1.0 - lead_u),
-    };
+    let lead_tissue = problem.tissue.low_corner(lead_u);
     let alone_safe = |c: &Cut| {
         let mut next = state.clone();
         next.apply(c, &lead_tissue, &problem.laser);
@@ -1221,10 +1218,7 @@ pub fn plan_round(
     // The nominal forward model must respect the floor; with a robust box, so must the
     // box's worst corner.
     let u = params.robust.unwrap_or(0.0).clamp(0.0, 0.49);
-    let worst = Tissue {
-        beta: problem.tissue.beta * (1.0 - u),
-        phi: problem.tissue.phi * (1.0 - u),
-    };
+    let worst = problem.tissue.low_corner(u);
     let passes = |cuts: &[Cut]| {
         safe(problem, state, &simulate(cuts, &problem.tissue))
             && (u == 0.0 || safe(problem, state, &simulate(cuts, &worst)))
