@@ -279,13 +279,12 @@ fn feedback_violates_less_than_feedforward_under_mismatch() {
             fb.metrics.violating_points,
             ff.metrics.violating_points
         );
-        if debulk == "none" {
-            // Each executed cut was safe alone for the whole 5 % box (lead_robust).
-            assert_eq!(
-                fb.metrics.violating_points, 0,
-                "the search's lead cut is robust"
-            );
-        }
+        // Each executed cut was safe alone for the whole 5 % box (lead_robust), whichever
+        // planner led the round.
+        assert_eq!(
+            fb.metrics.violating_points, 0,
+            "{debulk}: the lead cut is robust"
+        );
     }
     // In feedback the default is the search alone.
     let default_fb = control::plan(&job(json!({"scenario": "two-cut", "seed": 5,

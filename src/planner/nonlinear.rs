@@ -72,7 +72,8 @@
 //!   box it never violates the floor (measured on the canonical 2-D scenarios). When no cut
 //!   qualifies, the biggest one that can is lowered until it does and the rest is
 //!   re-optimised around it; in feed-forward that costs a little (set `lead_robust: 0` for
-//!   pure descending power).
+//!   pure descending power). When no cut can be made safe alone, the round offers no cuts
+//!   (feedback then stops, or the hybrid's graph search leads with a safe cut of its own).
 //! - `robust: u` makes the whole round's plan safe for every tissue in the box (the
 //!   constraint model uses the low corner; the feasible set stays convex), at the price
 //!   of a more conservative plan. It guarantees one round; a multi-round feed-forward plan
@@ -147,8 +148,9 @@ pub struct NlpParams {
     /// Uncertainty u in [0, 0.5) under which the plan's *first* cut alone must respect
     /// the floor (default 0.05, the paper's mismatch; 0 = plain descending power). The
     /// biggest such cut goes first, ahead of bigger ones; if none qualifies the biggest cut
-    /// is lowered until it does. Feedback executes only that cut before re-planning, so a
-    /// plant within the box never violates; feed-forward executes every cut anyway.
+    /// is lowered until it does; if none can be, the round offers no cuts. Feedback
+    /// executes only that cut before re-planning, so a plant within the box never
+    /// violates; feed-forward executes every cut anyway.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lead_robust: Option<f64>,
     /// Largest number of beam-point pairs the planner may hold (default 2e7); a problem
@@ -1196,6 +1198,11 @@ pub fn plan_round(
         }
     }
     let work = shared.iterations.load(Ordering::Relaxed);
+    if lead_u > 0.0 && lead.is_none() && !steer.cancelled() {
+        // No cut is safe alone for the lead box (every one left would cut into the floor on
+        // some plant in it): offer none rather than a first cut that may violate.
+        return empty(work);
+    }
     let mut order = descending(&e);
     if let Some(k) = lead {
         if let Some(i) = order.iter().position(|&q| q == k) {
