@@ -101,7 +101,7 @@ pub struct GraphParams {
     /// to `none` where the nonlinear planner would refuse the problem (max_pairs); `none`
     /// in feedback and sessions, where only a plan's first cut is executed and the
     /// search's first cut does more than the debulk's small safe one (two-cut, plant 5 %
-    /// off: MSE 1.9e-3 in 23 cuts, 0 violating, against 1.1e-2 in 68 cuts, 2 violating).
+    /// off: MSE 1.9e-3 in 23 cuts and 42 s, against 2.7e-3 in 55 cuts and 84 s).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub debulk: Option<Debulk>,
     /// Uncertainty u in [0, 0.5) under which the plan's *first* cut alone must respect the
