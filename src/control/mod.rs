@@ -266,10 +266,10 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     }
 }
 
-/// The planner as feed-forward runs it. The nonlinear planner's `lead_robust` orders a
-/// plan so that its first cut alone is safe on a mismatched plant: that matters only when
-/// just the first cut is executed (feedback, sessions), so feed-forward turns it off unless
-/// the job sets it.
+/// The planner as feed-forward runs it. `lead_robust` (both planners) makes a plan's first
+/// cut alone safe on a mismatched plant: that matters only when just the first cut is
+/// executed (feedback, sessions), so feed-forward turns it off unless the job sets it.
+/// Graph search also debulks by default in feed-forward only (`GraphParams::debulk`).
 fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
     match p {
         PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {

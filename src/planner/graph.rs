@@ -28,7 +28,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::NlpParams;
-use super::{resolve_levels, Progress, RoundPlan, Steering};
+use super::{check_uncertainty, resolve_levels, Progress, RoundPlan, Steering};
 use crate::metrics::{self, point_cost, DEFAULT_LAMBDA};
 use crate::model::beam::CutKernel;
 use crate::model::problem::{FieldError, PowerLevels, ValidationError};
@@ -246,9 +246,7 @@ impl GraphParams {
             }
         }
         if let Some(u) = self.lead_robust {
-            if !u.is_finite() || !(0.0..0.5).contains(&u) {
-                bad("lead_robust", format!("must lie in [0, 0.5), got {u}"));
-            }
+            check_uncertainty("lead_robust", u, &mut bad);
         }
         if let Some(t) = self.target_cost {
             if !t.is_finite() || t < 0.0 {

@@ -220,6 +220,14 @@ impl PlannerSpec {
     }
 }
 
+/// Checks an uncertainty u of the tissue box (`lead_robust`, `robust`, both planners):
+/// beta and phi may lie down to (1 - u) of nominal, u in [0, 0.5).
+pub(crate) fn check_uncertainty(field: &str, u: f64, bad: &mut impl FnMut(&str, String)) {
+    if !u.is_finite() || !(0.0..0.5).contains(&u) {
+        bad(field, format!("must lie in [0, 0.5), got {u}"));
+    }
+}
+
 /// Resolves a power-level override against the problem's laser.
 pub fn resolve_levels(problem: &Problem, levels: &Option<PowerLevels>) -> Vec<f64> {
     match levels {

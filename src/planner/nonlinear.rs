@@ -91,7 +91,7 @@ use clarabel::solver::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{Progress, RoundPlan, Steering};
+use super::{check_uncertainty, Progress, RoundPlan, Steering};
 use crate::metrics::{self, point_cost};
 use crate::model::beam::crater_radius;
 use crate::model::problem::{FieldError, ValidationError};
@@ -188,13 +188,9 @@ impl NlpParams {
             }
         }
         let lead = self.lead_robust.unwrap_or(DEFAULT_LEAD_ROBUST);
-        if !lead.is_finite() || !(0.0..0.5).contains(&lead) {
-            bad("lead_robust", format!("must lie in [0, 0.5), got {lead}"));
-        }
+        check_uncertainty("lead_robust", lead, &mut bad);
         let robust = self.robust.unwrap_or(0.0);
-        if !robust.is_finite() || !(0.0..0.5).contains(&robust) {
-            bad("robust", format!("must lie in [0, 0.5), got {robust}"));
-        }
+        check_uncertainty("robust", robust, &mut bad);
         let ok = |v: f64| if (0.0..0.5).contains(&v) { v } else { 0.0 };
         let u = ok(robust).max(ok(lead));
         let max = self.max_pairs.unwrap_or(DEFAULT_MAX_PAIRS);
