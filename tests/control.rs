@@ -1,11 +1,11 @@
 //! The receding-horizon loop: budgets, plants, feedback with noise, sessions' decisions.
 
-use ablation_planner::control::session::{decide, Next};
+use ablation_planner::control::feedback::{self, FeedbackState, Next};
 use ablation_planner::control::{self, PlanJob, StopReason};
 use ablation_planner::metrics;
 use ablation_planner::model::problem::from_value;
 use ablation_planner::model::Tissue;
-use ablation_planner::planner::{unsteered, Progress};
+use ablation_planner::planner::unsteered;
 use serde_json::json;
 
 fn job(v: serde_json::Value) -> PlanJob {
@@ -80,20 +80,32 @@ fn the_nominal_plant_in_feedback_mode_never_violates() {
 }
 
 #[test]
-fn a_session_decision_is_a_pure_function_of_its_inputs() {
+fn a_feedback_step_is_a_pure_function_of_its_inputs() {
     let v = job(json!({"scenario": "two-cut", "planner": gs(json!({}))}))
         .validate()
         .unwrap();
     let s0 = v.problem.initial_surface();
     let c0 = metrics::cost(&v.problem, &s0, 2.0);
-    let d1 = unsteered(|st| decide(&v, &s0, c0, 0, st, Progress::default()));
-    let d2 = unsteered(|st| decide(&v, &s0, c0, 0, st, Progress::default()));
-    assert_eq!(d1.next, d2.next);
+    let (st1, d1) = unsteered(|st| feedback::begin(&v, st));
+    let (st2, d2) = unsteered(|st| feedback::begin(&v, st));
+    assert_eq!(d1, d2);
+    assert_eq!(st1, st2);
     let Next::Cut(c) = d1.next else {
         panic!("a fresh problem needs a cut")
     };
     assert!(c.power > 0.0);
     assert!(d1.predicted_cost < c0);
+    assert_eq!((st1.cuts_done, st1.next_cut, st1.rounds), (0, Some(c), 1));
+    // The same state and observation give the same step, also through a stored copy.
+    let mut after = s0.clone();
+    after.apply(&c, &v.problem.tissue, &v.problem.laser);
+    let stored: FeedbackState =
+        serde_json::from_str(&serde_json::to_string(&st1).unwrap()).unwrap();
+    let (a, da) = unsteered(|st| feedback::step(&v, &st1, after.clone(), st));
+    let (b, db) = unsteered(|st| feedback::step(&v, &stored, after.clone(), st));
+    assert_eq!((a.clone(), da), (b, db));
+    assert_eq!(a.cuts_done, 1);
+    assert_eq!(a.belief.surface, after.to_triples());
     // Already at the objective: nothing left to gain.
     let flat = job(
         json!({"problem": {"grid": {"x": [0.0, 1.0, 2.0]}, "objective": [0.0, 0.0, 0.0],
@@ -101,11 +113,22 @@ fn a_session_decision_is_a_pure_function_of_its_inputs() {
     )
     .validate()
     .unwrap();
-    let s = flat.problem.initial_surface();
-    let d = unsteered(|st| decide(&flat, &s, 0.0, 0, st, Progress::default()));
+    let (done, d) = unsteered(|st| feedback::begin(&flat, st));
     assert_eq!(d.next, Next::Done(StopReason::Converged));
+    assert!(done.is_done());
+    // A done state answers done again without planning.
+    let (again, d) =
+        unsteered(|st| feedback::step(&flat, &done, flat.problem.initial_surface(), st));
+    assert_eq!(
+        (again, d.next, d.work),
+        (done, Next::Done(StopReason::Converged), 0)
+    );
     // Budget spent.
-    let d = unsteered(|st| decide(&v, &s0, c0, 10_000, st, Progress::default()));
+    let spent = FeedbackState {
+        cuts_done: 9_999,
+        ..st1
+    };
+    let (_, d) = unsteered(|st| feedback::step(&v, &spent, s0.clone(), st));
     assert_eq!(d.next, Next::Done(StopReason::MaxCuts));
 }
 

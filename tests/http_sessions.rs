@@ -416,3 +416,51 @@ async fn a_3d_session_takes_heights_as_rows_or_row_major() {
     assert!(fields(&p).contains(&"heights[4]".to_string()), "{p}");
     s.stop().await;
 }
+
+/// One feedback step serves both: a feedback job (the receding-horizon loop) and a session
+/// stepped over HTTP, for the same problem, planner, plant and seed, execute the same cuts
+/// and end on the same surface, for a robot's observations and for the simulated plant.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_and_a_feedback_job_make_the_same_cuts() {
+    let s = TestServer::start(|_| {}).await;
+    let plant = json!({"beta": 2.845, "phi": 1.842, "noise_std": 0.01});
+    for planner in [
+        json!({"kind": "graph-search", "k_f": 2000, "max_cuts": 8}),
+        json!({"kind": "nonlinear-opt", "max_cuts": 8}),
+    ] {
+        let job = json!({"scenario": "two-cut", "planner": planner, "seed": 4,
+                         "control": {"mode": "feedback", "plant": plant}});
+        let submitted = s.submit(&job).await;
+        let id = submitted["id"].as_str().unwrap().to_string();
+        let done = s.wait_finished(&id, Duration::from_secs(120)).await;
+        assert_eq!(done["state"], "succeeded", "{done}");
+        let result = s.get_json(&format!("/v1/jobs/{id}/result")).await;
+        let job_cuts = result["cuts"].as_array().unwrap().clone();
+        assert!(!job_cuts.is_empty());
+
+        let req = json!({"scenario": "two-cut", "planner": planner, "seed": 4, "plant": plant});
+        let sess = create(&s, &req).await;
+        let sid = sess["id"].as_str().unwrap().to_string();
+        let mut cuts = vec![sess["next_cut"].clone()];
+        let mut last = sess.clone();
+        while last["next_cut"].is_object() {
+            let r = s
+                .client
+                .post(s.url(&format!("/v1/sessions/{sid}/advance")))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            last = r.json().await.unwrap();
+            if last["next_cut"].is_object() {
+                cuts.push(last["next_cut"].clone());
+            }
+        }
+        assert_eq!(cuts, job_cuts, "{planner}: the session's cuts are the job's");
+        assert_eq!(
+            last["reason"], result["stats"]["stop_reason"],
+            "{planner}: both stop for the same reason"
+        );
+    }
+    s.stop().await;
+}

@@ -1,8 +1,12 @@
-//! Receding-horizon control (SPEC.md 5.3): plan jobs in feed-forward or feedback mode, the
-//! plant simulator, and the step-by-step decision a feedback session makes.
+//! Receding-horizon control (docs/model.md, "Receding horizon"): a job's request and
+//! result, and the two ways to run it: [`feedforward`] (plan everything on the nominal
+//! model, then execute) and [`feedback`] (execute one cut, observe, re-plan: the one step
+//! that the service's sessions call too). [`plant`] is the simulator that stands in for the
+//! robot and its sensor.
 
+pub mod feedback;
+pub mod feedforward;
 pub mod plant;
-pub mod session;
 
 use std::time::Instant;
 
@@ -10,8 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::metrics::{self, Metrics};
 use crate::model::problem::{ProblemSpec, ValidationError};
-use crate::model::{Cut, Problem, Surface};
-use crate::planner::{PlannerSpec, Progress, Steering};
+use crate::model::{Cut, Problem};
+use crate::planner::{PlannerSpec, Steering};
 
 pub use plant::{Plant, PlantSpec};
 
@@ -133,155 +137,28 @@ pub struct PlanResult {
 pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let t0 = Instant::now();
     let p = &job.problem;
-    let h = job.planner.horizon();
-    let start = p.initial_surface();
-    let c0 = metrics::cost(p, &start, h.lambda);
-    let mut progress = Progress {
-        round: 0,
-        nodes_expanded: 0,
-        best_cost: c0,
-        cuts: 0,
-    };
-    let mut cuts: Vec<Cut> = Vec::new();
-    let stop;
-    let final_surface = match job.mode {
+    let (cuts, truth, rounds, work, stop) = match job.mode {
         Mode::Feedforward => {
-            let planner = feedforward_planner(&job.planner, p);
-            // Plan on the nominal model from the predicted state, round after round.
-            let mut state = start.clone();
-            let mut cost = c0;
-            loop {
-                if steer.cancelled() {
-                    stop = StopReason::Cancelled;
-                    break;
-                }
-                if progress.round >= h.max_rounds {
-                    stop = StopReason::MaxRounds;
-                    break;
-                }
-                progress.round += 1;
-                let r = planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
-                progress.nodes_expanded += r.work;
-                let improvement = cost - r.cost;
-                if !r.cuts.is_empty() && r.cost <= cost {
-                    let room = h.max_cuts - cuts.len();
-                    if r.cuts.len() > room {
-                        // Keep the first `room` cuts and re-simulate the state they reach.
-                        cuts.extend_from_slice(&r.cuts[..room]);
-                        state.apply_all(&r.cuts[..room], &p.tissue, &p.laser);
-                        cost = metrics::cost(p, &state, h.lambda);
-                    } else {
-                        cuts.extend_from_slice(&r.cuts);
-                        state = r.state;
-                        cost = r.cost;
-                    }
-                }
-                progress.best_cost = cost;
-                progress.cuts = cuts.len();
-                tracing::debug!(
-                    round = progress.round,
-                    cuts = cuts.len(),
-                    added = r.cuts.len(),
-                    cost,
-                    improvement,
-                    work = r.work,
-                    "feed-forward round"
-                );
-                (steer.progress)(&progress);
-                if steer.cancelled() {
-                    stop = StopReason::Cancelled;
-                    break;
-                }
-                if cuts.len() >= h.max_cuts {
-                    stop = StopReason::MaxCuts;
-                    break;
-                }
-                if improvement < h.eps_c * c0 {
-                    stop = StopReason::Converged;
-                    break;
-                }
-            }
-            match &job.plant {
-                None => state,
-                Some(plant) => {
-                    let mut s = start.clone();
-                    for c in &cuts {
-                        s = plant.execute(p, &s, c);
-                    }
-                    s
-                }
-            }
+            let r = feedforward::run(job, steer);
+            (r.cuts, r.truth, r.rounds, r.work, r.stop)
         }
         Mode::Feedback => {
-            // Execute the first cut of each plan on the plant, observe, re-plan.
-            let nominal = Plant::nominal(p, job.seed);
-            let plant = job.plant.as_ref().unwrap_or(&nominal);
-            let mut truth = start.clone();
-            let mut observed = start.clone();
-            loop {
-                if steer.cancelled() {
-                    stop = StopReason::Cancelled;
-                    break;
-                }
-                if cuts.len() >= h.max_cuts {
-                    stop = StopReason::MaxCuts;
-                    break;
-                }
-                if progress.round >= h.max_rounds {
-                    stop = StopReason::MaxRounds;
-                    break;
-                }
-                let d = session::decide(job, &observed, c0, cuts.len(), steer, progress);
-                progress.round += 1;
-                progress.nodes_expanded += d.work;
-                match d.next {
-                    session::Next::Done(reason) => {
-                        stop = reason;
-                        break;
-                    }
-                    session::Next::Cut(c) => {
-                        truth = plant.execute(p, &truth, &c);
-                        observed = plant.observe(&truth, cuts.len());
-                        cuts.push(c);
-                    }
-                }
-                progress.cuts = cuts.len();
-                progress.best_cost = metrics::cost(p, &observed, h.lambda);
-                (steer.progress)(&progress);
-            }
-            truth
+            let r = feedback::run(job, steer);
+            (r.cuts, r.truth, r.state.rounds, r.state.work, r.stop)
         }
     };
-    let m = metrics::evaluate(p, &start, &final_surface, h.lambda);
+    let lambda = job.planner.horizon().lambda;
+    let m = metrics::evaluate(p, &p.initial_surface(), &truth, lambda);
     PlanResult {
         cuts,
-        points: final_surface.to_triples(),
+        points: truth.to_triples(),
         metrics: m,
         stats: Stats {
-            nodes_expanded: progress.nodes_expanded,
-            rounds: progress.round,
+            nodes_expanded: work,
+            rounds,
             runtime_s: t0.elapsed().as_secs_f64(),
             stop_reason: stop,
         },
-    }
-}
-
-/// The planner as feed-forward runs it. `lead_robust` (both planners) makes a plan's first
-/// cut alone safe on a mismatched plant: that matters only when just the first cut is
-/// executed (feedback, sessions), so feed-forward turns it off unless the job sets it.
-/// Graph search also debulks by default in feed-forward only (`GraphParams::debulk`).
-fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
-    match p {
-        PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
-            PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
-                lead_robust: Some(0.0),
-                ..n.clone()
-            })
-        }
-        PlannerSpec::GraphSearch(g) => {
-            PlannerSpec::GraphSearch(g.for_feedforward(problem, p.horizon().lambda))
-        }
-        other => other.clone(),
     }
 }
 
@@ -289,11 +166,6 @@ fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
 pub fn plan(job: &PlanJob) -> Result<PlanResult, ValidationError> {
     let v = job.validate()?;
     Ok(crate::planner::unsteered(|s| run_plan(&v, s)))
-}
-
-/// A surface from measured heights on the problem's grid (row-major).
-pub fn surface_from_heights(problem: &Problem, z: &[f64]) -> Surface {
-    Surface::from_grid(&problem.grid, z)
 }
 
 /// Parses a job, naming the exact field on failure, inside `planner` too (serde's tagged

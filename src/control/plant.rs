@@ -93,10 +93,18 @@ impl Plant {
     }
 
     /// The true surface after executing `cut` on `truth`.
-    pub fn execute(&self, _problem: &Problem, truth: &Surface, cut: &Cut) -> Surface {
+    pub fn execute(&self, truth: &Surface, cut: &Cut) -> Surface {
         let mut s = truth.clone();
         s.apply(cut, &self.tissue, &self.laser);
         s
+    }
+
+    /// Executes `cut` on the true surface and measures it: (truth, observed). `k`, the cuts
+    /// done before this one, fixes the noise drawn.
+    pub fn step(&self, truth: &Surface, cut: &Cut, k: usize) -> (Surface, Surface) {
+        let t = self.execute(truth, cut);
+        let observed = self.observe(&t, k);
+        (t, observed)
     }
 
     /// What the sensor reports after `step` cuts: the truth with N(0, noise_std^2) on each z,

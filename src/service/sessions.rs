@@ -2,7 +2,7 @@
 //!
 //! A session is its request, the latest observed surface, the cut count and the history;
 //! all of it is in the store, so a restart resumes with the same answers (decisions are
-//! deterministic: `control::session::decide` fixes its random draws by seed and step).
+//! deterministic: `control::feedback::step` fixes its random draws by seed and step).
 //! Each decision runs the planner, on tokio's blocking pool under a semaphore of as many
 //! permits as there are workers, beside the job workers (a robot waiting for its next cut
 //! does not queue behind plan jobs). If the request goes away (client gone, step timeout)
@@ -23,7 +23,7 @@ use super::error::ApiError;
 use super::metrics::Metrics;
 use super::store::{ts, SessionRecord, StepRecord, Store};
 use super::{blocking, lock};
-use crate::control::session::{decide, Decision, Next};
+use crate::control::feedback::{self, Belief, Decision, FeedbackState, Next};
 use crate::control::{ControlSpec, Mode, PlanJob, PlantSpec, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::problem::{from_json_str, from_value, FieldError, ProblemSpec, ValidationError};
@@ -155,6 +155,8 @@ pub struct Sessions {
 }
 
 const CACHE_MAX: usize = 256;
+
+static NO_PROGRESS: fn(&Progress) = |_| {};
 
 fn to_value<T: Serialize>(v: &T) -> Result<Value, ApiError> {
     serde_json::to_value(v).map_err(ApiError::internal)
@@ -438,7 +440,7 @@ impl Sessions {
             let start = p.initial_surface();
             let c0 = metrics::cost(p, &start, lambda);
             let m0 = metrics::evaluate(p, &start, &start, lambda);
-            let d = me.decide(&job, &start, c0, 0, 0, flag);
+            let (_, d) = feedback::begin(&job, &me.steering(flag));
             if flag.load(Ordering::SeqCst) {
                 return Err(abandoned());
             }
@@ -469,29 +471,14 @@ impl Sessions {
         .await
     }
 
-    fn decide(
-        &self,
-        job: &ValidJob,
-        observed: &Surface,
-        c0: f64,
-        cuts_done: usize,
-        work_so_far: u64,
-        flag: &AtomicBool,
-    ) -> Decision {
-        let sink = |_: &Progress| {};
-        let steer = Steering {
-            cancel: flag,
-            progress: &sink,
-        };
-        let lambda = job.planner.horizon().lambda;
-        let progress = Progress {
-            round: cuts_done + 1,
-            nodes_expanded: work_so_far,
-            best_cost: metrics::cost(&job.problem, observed, lambda),
-            cuts: cuts_done,
-        };
+    /// Steering for a step: the request's cancel flag, no progress sink (the answer is the
+    /// progress); counts the step.
+    fn steering<'a>(&self, flag: &'a AtomicBool) -> Steering<'a> {
         self.metrics.session_steps.fetch_add(1, Ordering::Relaxed);
-        decide(job, observed, c0, cuts_done, &steer, progress)
+        Steering {
+            cancel: flag,
+            progress: &NO_PROGRESS,
+        }
     }
 
     async fn record(self: &Arc<Self>, id: Uuid) -> Result<SessionRecord, ApiError> {
@@ -569,8 +556,7 @@ impl Sessions {
                 return Err(done_error(&rec));
             };
             let truth: Vec<[f64; 3]> = serde_json::from_str(&truth).map_err(ApiError::internal)?;
-            let truth = plant.execute(&job.problem, &Surface::from_triples(&truth), &cut);
-            let observed = plant.observe(&truth, rec.cuts_done);
+            let (truth, observed) = plant.step(&Surface::from_triples(&truth), &cut, rec.cuts_done);
             me.step(&rec, &job, observed, Some(truth), flag)
         })
         .await
@@ -620,7 +606,17 @@ impl Sessions {
         let lambda = job.planner.horizon().lambda;
         let m = metrics::evaluate(p, &p.initial_surface(), &observed, lambda);
         let k = rec.cuts_done + 1;
-        let d = self.decide(job, &observed, rec.initial_cost, k, rec.work, flag);
+        let before = FeedbackState {
+            cuts_done: rec.cuts_done,
+            initial_cost: rec.initial_cost,
+            work: rec.work,
+            rounds: 0,
+            belief: Belief::of(&observed),
+            next_cut: rec.next_cut,
+            reason: rec.reason,
+            predicted_cost: rec.predicted_cost.unwrap_or(rec.initial_cost),
+        };
+        let (_, d) = feedback::step(job, &before, observed.clone(), &self.steering(flag));
         if flag.load(Ordering::SeqCst) {
             return Err(abandoned());
         }

@@ -1,0 +1,113 @@
+//! Feed-forward control (docs/model.md, "Receding horizon"): plan on the nominal model from
+//! the predicted state, round after round, until a round gains less than eps_c of the
+//! initial C* or a budget is spent; then execute every planned cut, without correction, on
+//! the plant (the nominal model when the job names none).
+
+use super::{StopReason, ValidJob};
+use crate::metrics;
+use crate::model::{Cut, Problem, Surface};
+use crate::planner::{PlannerSpec, Progress, Steering};
+
+/// What a feed-forward run did.
+pub struct Run {
+    pub cuts: Vec<Cut>,
+    /// The plant's surface after every cut.
+    pub truth: Surface,
+    pub rounds: usize,
+    pub work: u64,
+    pub stop: StopReason,
+}
+
+/// Plans round after round on the nominal model, then executes the plan on the plant.
+pub fn run(job: &ValidJob, steer: &Steering) -> Run {
+    let p = &job.problem;
+    let h = job.planner.horizon();
+    let planner = feedforward_planner(&job.planner, p);
+    let start = p.initial_surface();
+    let c0 = metrics::cost(p, &start, h.lambda);
+    let mut progress = Progress {
+        round: 0,
+        nodes_expanded: 0,
+        best_cost: c0,
+        cuts: 0,
+    };
+    let mut cuts: Vec<Cut> = Vec::new();
+    let mut state = start.clone();
+    let mut cost = c0;
+    let stop = loop {
+        if steer.cancelled() {
+            break StopReason::Cancelled;
+        }
+        if progress.round >= h.max_rounds {
+            break StopReason::MaxRounds;
+        }
+        progress.round += 1;
+        let r = planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
+        progress.nodes_expanded += r.work;
+        let improvement = cost - r.cost;
+        if !r.cuts.is_empty() && r.cost <= cost {
+            let room = h.max_cuts - cuts.len();
+            if r.cuts.len() > room {
+                // Keep the first `room` cuts and re-simulate the state they reach.
+                cuts.extend_from_slice(&r.cuts[..room]);
+                state.apply_all(&r.cuts[..room], &p.tissue, &p.laser);
+                cost = metrics::cost(p, &state, h.lambda);
+            } else {
+                cuts.extend_from_slice(&r.cuts);
+                state = r.state;
+                cost = r.cost;
+            }
+        }
+        progress.best_cost = cost;
+        progress.cuts = cuts.len();
+        tracing::debug!(
+            round = progress.round,
+            cuts = cuts.len(),
+            added = r.cuts.len(),
+            cost,
+            improvement,
+            work = r.work,
+            "feed-forward round"
+        );
+        (steer.progress)(&progress);
+        if steer.cancelled() {
+            break StopReason::Cancelled;
+        }
+        if cuts.len() >= h.max_cuts {
+            break StopReason::MaxCuts;
+        }
+        if improvement < h.eps_c * c0 {
+            break StopReason::Converged;
+        }
+    };
+    let truth = match &job.plant {
+        None => state,
+        Some(plant) => cuts.iter().fold(start, |s, c| plant.execute(&s, c)),
+    };
+    Run {
+        cuts,
+        truth,
+        rounds: progress.round,
+        work: progress.nodes_expanded,
+        stop,
+    }
+}
+
+/// The planner as feed-forward runs it. `lead_robust` (both planners) makes a plan's first
+/// cut alone safe on a mismatched plant: that matters only when just the first cut is
+/// executed (feedback, sessions), so feed-forward turns it off unless the job sets it.
+/// Graph search also debulks by default in feed-forward only.
+fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
+    match p {
+        PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
+            PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
+                lead_robust: Some(0.0),
+                ..n.clone()
+            })
+        }
+        PlannerSpec::GraphSearch(g) => {
+            PlannerSpec::GraphSearch(g.for_feedforward(problem, p.horizon().lambda))
+        }
+        other => other.clone(),
+    }
+}
