@@ -456,7 +456,10 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
                 cuts.push(last["next_cut"].clone());
             }
         }
-        assert_eq!(cuts, job_cuts, "{planner}: the session's cuts are the job's");
+        assert_eq!(
+            cuts, job_cuts,
+            "{planner}: the session's cuts are the job's"
+        );
         assert_eq!(
             last["reason"], result["stats"]["stop_reason"],
             "{planner}: both stop for the same reason"

@@ -1,5 +1,7 @@
-//! Conformance with the reference: every case of shared/fixtures/model-cases.json, and the
-//! canonical scenarios against `ablation_reference.py scenario NAME` (or its stored output).
+//! Conformance with the reference model: every case of `tests/data/model-cases.json`, and the
+//! canonical scenarios against `ablation_reference.py scenario NAME`, run live when the
+//! reference sits beside the checkout (`../shared/reference`, with python3 and numpy), else
+//! its stored output in `tests/data/` (see `tests/data/README.md` for where each came from).
 
 mod common;
 
@@ -10,7 +12,7 @@ use ablation_planner::scenario;
 use serde_json::{json, Value};
 
 fn fixtures() -> Value {
-    let path = common::shared_dir().join("fixtures/model-cases.json");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/model-cases.json");
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     serde_json::from_str(&text).expect("fixtures are JSON")
@@ -75,7 +77,9 @@ fn the_metrics_case_matches_to_1e9() {
 /// stored under tests/data (made by the same command).
 fn reference_scenario(name: &str) -> Value {
     let script = common::shared_dir().join("reference/ablation_reference.py");
-    if let Ok(out) = std::process::Command::new("python3")
+    if !script.exists() {
+        eprintln!("{} is not here: using the stored output", script.display());
+    } else if let Ok(out) = std::process::Command::new("python3")
         .arg(&script)
         .args(["scenario", name])
         .output()
