@@ -1,5 +1,9 @@
-//! `reproduce` and `bench`: the paper's experiments beside ours, and side-by-side timing
-//! against the peers in `shared/peers`. Figures are printed, never asserted.
+//! Reports: [`reproduce`] (the paper's experiments beside ours) and [`bench`] (side-by-side
+//! timing against the peers in `../shared/peers`), and the helpers both use. Figures are
+//! printed, never asserted.
+
+pub mod bench;
+pub mod reproduce;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -67,9 +71,16 @@ pub fn shared_dir() -> PathBuf {
     PathBuf::from("../shared")
 }
 
-/// Runs a peer script and returns its JSON lines.
+/// Runs a peer script and returns its JSON lines; says so when the peers are not here.
 pub fn run_peer(script: &str, args: &[&str]) -> Result<Vec<Value>, String> {
     let path = shared_dir().join("peers").join(script);
+    if !path.is_file() {
+        return Err(format!(
+            "{} is not here, so this comparison is skipped (the peers come with the \
+             project's shared/ folder beside the checkout, or set ABLATION_SHARED_DIR)",
+            path.display()
+        ));
+    }
     let out = Command::new("python3")
         .arg(&path)
         .args(args)
