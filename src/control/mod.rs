@@ -168,12 +168,20 @@ pub fn plan(job: &PlanJob) -> Result<PlanResult, ValidationError> {
     Ok(crate::planner::unsteered(|s| run_plan(&v, s)))
 }
 
-/// Parses a job, naming the exact field on failure, inside `planner` too (serde's tagged
-/// enums lose the path below the tag, so the planner object is parsed again by kind).
+/// Parses a job, naming the exact field on failure (see [`parse_request`]).
 pub fn parse_job(value: serde_json::Value) -> Result<PlanJob, ValidationError> {
+    parse_request(value)
+}
+
+/// Parses a request that holds a `planner` (a job, a session), naming the exact field on
+/// failure, inside `planner` too: serde buffers internally tagged enums, which loses the path
+/// below the tag, so a bad planner object is parsed again by its kind.
+pub fn parse_request<T: serde::de::DeserializeOwned>(
+    value: serde_json::Value,
+) -> Result<T, ValidationError> {
     use crate::model::problem::from_value;
     let planner = value.get("planner").cloned();
-    from_value::<PlanJob>(value).map_err(|e| {
+    from_value::<T>(value).map_err(|e| {
         let at_planner = e.errors.iter().any(|f| f.field == "planner");
         match (at_planner, planner) {
             (true, Some(p)) => planner_error(p).unwrap_or(e),
