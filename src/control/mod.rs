@@ -6,6 +6,7 @@
 
 pub mod feedback;
 pub mod feedforward;
+pub mod identify;
 pub mod plant;
 
 use std::time::Instant;

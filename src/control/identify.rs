@@ -1,0 +1,365 @@
+//! Online identification of the tissue (docs/model.md 5.5): every executed cut that
+//! clearly ablated a point gives one linear equation in theta = (1/beta, phi/beta).
+//!
+//! Where a cut ablates, a point moves along the beam by depth = theta1 a - theta2, with
+//! a = E dt g(d) the energy the beam delivers at the point's distance d from its axis. The
+//! sensor measures heights, so a row is the measured height change against
+//! e_z (a, -1), with e_z the beam direction's z component (negative: cuts go down). Only points
+//! that every tissue in the current box would cut are used: near the crater's rim the depth
+//! is clipped at 0 and the relation is no longer linear.
+//!
+//! The estimator keeps sufficient statistics (sums of h h^T, h y, y^2), not a running
+//! covariance, so that the noise level can be re-estimated from the residuals at any time and
+//! the posterior recomputed exactly; the state is a few numbers and serialises with a
+//! session. The prior is Gaussian in theta, centred on the nominal tissue, with one standard
+//! deviation spanning the prior box beta, phi in [(1 - u), (1 + u)] x nominal.
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::beam::CutKernel;
+use crate::model::{Cut, Laser, Surface, Tissue};
+
+/// Credible boxes are this many posterior standard deviations wide on each side.
+pub const BOX_SDS: f64 = 3.0;
+/// Measurement sd assumed until enough rows exist to estimate it, mm.
+pub const DEFAULT_NOISE_SD: f64 = 0.01;
+/// The noise sd is never taken below this, mm: it stands for the model's own error (a
+/// height map interpolates points that angled cuts moved sideways) and keeps a noiseless
+/// sensor from making the information matrix infinite.
+pub const MIN_NOISE_SD: f64 = 1e-5;
+/// Rows needed before the noise sd is estimated from residuals (when the sensor's is unknown).
+const MIN_ROWS_FOR_NOISE: usize = 8;
+/// A row is used only when every tissue in the box cuts the point at least this deep, mm.
+const MIN_DEPTH: f64 = 1e-6;
+
+/// A closed range of a tissue parameter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Range {
+    pub lo: f64,
+    pub hi: f64,
+}
+
+/// The box of tissues the controller considers possible.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TissueBox {
+    pub beta: Range,
+    pub phi: Range,
+}
+
+impl TissueBox {
+    /// beta and phi within (1 -+ u) of `nominal`.
+    pub fn around(nominal: Tissue, u: f64) -> TissueBox {
+        TissueBox {
+            beta: Range {
+                lo: nominal.beta * (1.0 - u),
+                hi: nominal.beta * (1.0 + u),
+            },
+            phi: Range {
+                lo: nominal.phi * (1.0 - u),
+                hi: nominal.phi * (1.0 + u),
+            },
+        }
+    }
+
+    /// The tissue that cuts deepest: depth grows as beta and phi shrink.
+    pub fn deepest(&self) -> Tissue {
+        Tissue {
+            beta: self.beta.lo,
+            phi: self.phi.lo,
+        }
+    }
+
+    /// The tissue that cuts least.
+    pub fn shallowest(&self) -> Tissue {
+        Tissue {
+            beta: self.beta.hi,
+            phi: self.phi.hi,
+        }
+    }
+
+    pub fn contains(&self, t: Tissue) -> bool {
+        (self.beta.lo..=self.beta.hi).contains(&t.beta)
+            && (self.phi.lo..=self.phi.hi).contains(&t.phi)
+    }
+}
+
+/// The estimate after the rows seen so far.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    pub beta: f64,
+    pub phi: f64,
+    pub beta_sd: f64,
+    pub phi_sd: f64,
+    /// The credible box (BOX_SDS sd each side), never wider than the prior box.
+    pub bounds: TissueBox,
+    /// Measurement sd used, mm (the sensor's when known, else estimated from residuals).
+    pub noise_sd: f64,
+    /// Regression rows used so far.
+    pub rows: usize,
+}
+
+impl Estimate {
+    pub fn tissue(&self) -> Tissue {
+        Tissue {
+            beta: self.beta,
+            phi: self.phi,
+        }
+    }
+}
+
+/// Recursive least squares on theta with a Gaussian prior, as sufficient statistics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Estimator {
+    /// Prior mean of theta = (1/beta, phi/beta).
+    prior_mean: [f64; 2],
+    /// Prior sd of theta.
+    prior_sd: [f64; 2],
+    /// The prior box in tissue space; credible boxes are clipped to it.
+    prior_box: TissueBox,
+    /// The sensor's noise sd when known, mm.
+    sensor_sd: Option<f64>,
+    /// Sums over rows of h h^T (row-major 2 x 2), h y, y^2, and the row count.
+    hh: [f64; 4],
+    hy: [f64; 2],
+    yy: f64,
+    rows: usize,
+}
+
+impl Estimator {
+    /// A prior centred on `nominal` with beta and phi within (1 -+ u) of it; `sensor_sd` is
+    /// the measurement sd when the sensor's is known.
+    pub fn new(nominal: Tissue, u: f64, sensor_sd: Option<f64>) -> Estimator {
+        let b = TissueBox::around(nominal, u);
+        // theta1 = 1/beta spans [1/beta_hi, 1/beta_lo]; theta2 = phi/beta spans
+        // [phi_lo/beta_hi, phi_hi/beta_lo]. One sd is half of each span.
+        let t1 = (1.0 / b.beta.hi, 1.0 / b.beta.lo);
+        let t2 = (b.phi.lo / b.beta.hi, b.phi.hi / b.beta.lo);
+        Estimator {
+            prior_mean: [1.0 / nominal.beta, nominal.phi / nominal.beta],
+            prior_sd: [
+                ((t1.1 - t1.0) / 2.0).max(f64::MIN_POSITIVE),
+                ((t2.1 - t2.0) / 2.0).max(f64::MIN_POSITIVE),
+            ],
+            prior_box: b,
+            sensor_sd: sensor_sd.map(|s| s.max(MIN_NOISE_SD)),
+            hh: [0.0; 4],
+            hy: [0.0; 2],
+            yy: 0.0,
+            rows: 0,
+        }
+    }
+
+    /// Adds the rows of one executed cut: `before` is the surface the cut was fired on (the
+    /// controller's belief), `observed` the measurement after it, point for point.
+    /// `before_rel_sd` is the sd of `before`'s heights relative to the sensor's: 0 for a
+    /// surface known exactly (the initial one), 1 for a raw earlier measurement; a row's
+    /// variance is the sensor's times (1 + before_rel_sd^2). Returns the rows added.
+    pub fn observe_cut(
+        &mut self,
+        before: &Surface,
+        observed: &Surface,
+        cut: &Cut,
+        laser: &Laser,
+        before_rel_sd: f64,
+    ) -> usize {
+        let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
+        let bounds = self.estimate().bounds;
+        // With beta = 1 and phi = 0 the kernel's depth is the delivered energy a = E dt g(d).
+        let unit = Tissue {
+            beta: 1.0,
+            phi: 0.0,
+        };
+        let k = CutKernel::new(cut, &unit, laser);
+        let ez = k.dir.z;
+        let mut added = 0;
+        for (p, q) in before.points.iter().zip(&observed.points) {
+            let a = k.depth_at_distance(k.distance(p));
+            // Shallowest tissue of the box: theta1 = 1/beta_hi, theta2 = phi_hi/beta_hi.
+            let least = (a - bounds.phi.hi) / bounds.beta.hi;
+            if least <= MIN_DEPTH {
+                continue;
+            }
+            self.add_row([scale * ez * a, -scale * ez], scale * (q.z - p.z));
+            added += 1;
+        }
+        added
+    }
+
+    fn add_row(&mut self, h: [f64; 2], y: f64) {
+        self.hh[0] += h[0] * h[0];
+        self.hh[1] += h[0] * h[1];
+        self.hh[2] += h[1] * h[0];
+        self.hh[3] += h[1] * h[1];
+        self.hy[0] += h[0] * y;
+        self.hy[1] += h[1] * y;
+        self.yy += y * y;
+        self.rows += 1;
+    }
+
+    /// The posterior mean and covariance of theta for measurement sd `sd`.
+    fn posterior(&self, sd: f64) -> ([f64; 2], [f64; 4]) {
+        let r = 1.0 / (sd * sd);
+        let p0 = [
+            1.0 / (self.prior_sd[0] * self.prior_sd[0]),
+            1.0 / (self.prior_sd[1] * self.prior_sd[1]),
+        ];
+        let info = [
+            p0[0] + r * self.hh[0],
+            r * self.hh[1],
+            r * self.hh[2],
+            p0[1] + r * self.hh[3],
+        ];
+        let eta = [
+            p0[0] * self.prior_mean[0] + r * self.hy[0],
+            p0[1] * self.prior_mean[1] + r * self.hy[1],
+        ];
+        let det = info[0] * info[3] - info[1] * info[2];
+        let cov = [info[3] / det, -info[1] / det, -info[2] / det, info[0] / det];
+        let m = [
+            cov[0] * eta[0] + cov[1] * eta[1],
+            cov[2] * eta[0] + cov[3] * eta[1],
+        ];
+        (m, cov)
+    }
+
+    /// The measurement sd: the sensor's, else the residuals' once there are enough rows.
+    fn noise_sd(&self) -> f64 {
+        if let Some(s) = self.sensor_sd {
+            return s;
+        }
+        if self.rows < MIN_ROWS_FOR_NOISE {
+            return DEFAULT_NOISE_SD;
+        }
+        // Residuals of the fit made with the default sd (the mean hardly depends on it
+        // once the data dominate the prior).
+        let (m, _) = self.posterior(DEFAULT_NOISE_SD);
+        let fit = m[0] * self.hy[0] + m[1] * self.hy[1];
+        let quad = m[0] * (self.hh[0] * m[0] + self.hh[1] * m[1])
+            + m[1] * (self.hh[2] * m[0] + self.hh[3] * m[1]);
+        let rss = (self.yy - 2.0 * fit + quad).max(0.0);
+        (rss / (self.rows - 2) as f64).sqrt().max(MIN_NOISE_SD)
+    }
+
+    /// The current estimate of beta and phi, their sds (delta method) and the credible box.
+    pub fn estimate(&self) -> Estimate {
+        let sd = self.noise_sd();
+        let (m, c) = self.posterior(sd);
+        // Keep theta physical: beta > 0 and phi >= 0.
+        let t1 = m[0].max(1e-12);
+        let t2 = m[1].max(0.0);
+        let beta = 1.0 / t1;
+        let phi = t2 / t1;
+        // beta = 1/t1: d/dt1 = -1/t1^2. phi = t2/t1: gradient (-t2/t1^2, 1/t1).
+        let beta_sd = (c[0].max(0.0)).sqrt() / (t1 * t1);
+        let g = [-t2 / (t1 * t1), 1.0 / t1];
+        let phi_var = g[0] * (c[0] * g[0] + c[1] * g[1]) + g[1] * (c[2] * g[0] + c[3] * g[1]);
+        let phi_sd = phi_var.max(0.0).sqrt();
+        let clip = |v: f64, s: f64, prior: Range| {
+            let lo = (v - BOX_SDS * s).clamp(prior.lo, prior.hi);
+            let hi = (v + BOX_SDS * s).clamp(prior.lo, prior.hi);
+            Range {
+                lo: lo.min(hi),
+                hi: hi.max(lo),
+            }
+        };
+        Estimate {
+            beta,
+            phi,
+            beta_sd,
+            phi_sd,
+            bounds: TissueBox {
+                beta: clip(beta, beta_sd, self.prior_box.beta),
+                phi: clip(phi, phi_sd, self.prior_box.phi),
+            },
+            noise_sd: sd,
+            rows: self.rows,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::Plant;
+    use crate::model::Problem;
+    use crate::scenario;
+
+    fn two_cut() -> Problem {
+        scenario::problem("two-cut").unwrap().validate().unwrap()
+    }
+
+    /// Fires `cuts` on a plant and feeds the estimator, as the feedback loop does.
+    fn identify(truth: Tissue, noise: f64, seed: u64, cuts: &[Cut], sensor: bool) -> Estimator {
+        let p = two_cut();
+        let plant = Plant {
+            tissue: truth,
+            laser: p.laser.clone(),
+            noise_std: noise,
+            seed,
+        };
+        let mut est = Estimator::new(p.tissue, 0.2, sensor.then_some(noise));
+        let mut t = p.initial_surface();
+        let mut seen = t.clone();
+        for (k, c) in cuts.iter().enumerate() {
+            let (t2, obs) = plant.step(&t, c, k);
+            let rel = if k == 0 { 0.0 } else { 1.0 };
+            est.observe_cut(&seen, &obs, c, &p.laser, rel);
+            t = t2;
+            seen = obs;
+        }
+        est
+    }
+
+    fn cuts() -> Vec<Cut> {
+        (0..6)
+            .map(|i| Cut {
+                x: -2.0 + 0.8 * i as f64,
+                y: 0.0,
+                theta_x: if i % 2 == 0 { 0.0 } else { 0.2 },
+                theta_y: 0.0,
+                power: 4.0 + 1.2 * i as f64,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_noiseless_plant_is_identified_exactly() {
+        let truth = Tissue {
+            beta: 2.995 * 0.85,
+            phi: 1.939 * 1.12,
+        };
+        let e = identify(truth, 0.0, 1, &cuts(), true).estimate();
+        assert!(e.rows > 20, "{e:?}");
+        assert!((e.beta - truth.beta).abs() < 1e-4 * truth.beta, "{e:?}");
+        assert!((e.phi - truth.phi).abs() < 1e-4 * truth.phi, "{e:?}");
+        assert!(e.bounds.contains(truth));
+    }
+
+    #[test]
+    fn without_data_the_box_is_the_prior_box() {
+        let p = two_cut();
+        let e = Estimator::new(p.tissue, 0.2, None).estimate();
+        assert_eq!(e.bounds, TissueBox::around(p.tissue, 0.2));
+        assert!((e.beta - p.tissue.beta).abs() < 1e-12);
+        assert_eq!(e.rows, 0);
+    }
+
+    #[test]
+    fn the_credible_box_holds_the_truth_on_noisy_plants() {
+        let truth = Tissue {
+            beta: 2.995 * 0.95,
+            phi: 1.939 * 0.95,
+        };
+        for sensor in [true, false] {
+            let mut held = 0;
+            for seed in 0..40 {
+                let e = identify(truth, 0.01, seed, &cuts(), sensor).estimate();
+                if e.bounds.contains(truth) {
+                    held += 1;
+                }
+                assert!(e.noise_sd > 0.0);
+            }
+            assert!(held >= 38, "sensor sd known: {sensor}; held {held} of 40");
+        }
+    }
+}
