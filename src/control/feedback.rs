@@ -11,30 +11,11 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use super::belief::Belief;
 use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::{Progress, Steering};
-
-/// What the controller believes about the tissue between cuts. Today that is the latest
-/// observed surface; it is the place where an estimate of the tissue goes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Belief {
-    /// The surface the next re-plan starts from, `[[x, y, z]]` in grid order.
-    pub surface: Vec<[f64; 3]>,
-}
-
-impl Belief {
-    pub fn of(surface: &Surface) -> Belief {
-        Belief {
-            surface: surface.to_triples(),
-        }
-    }
-
-    pub fn surface(&self) -> Surface {
-        Surface::from_triples(&self.surface)
-    }
-}
 
 /// A feedback controller between two cuts: everything the next decision needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

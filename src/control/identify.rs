@@ -240,6 +240,11 @@ impl Estimator {
         (rss / (self.rows - 2) as f64).sqrt().max(MIN_NOISE_SD)
     }
 
+    /// The posterior mean and covariance (row-major 2 x 2) of theta = (1/beta, phi/beta).
+    pub fn theta(&self) -> ([f64; 2], [f64; 4]) {
+        self.posterior(self.noise_sd())
+    }
+
     /// The current estimate of beta and phi, their sds (delta method) and the credible box.
     pub fn estimate(&self) -> Estimate {
         let sd = self.noise_sd();

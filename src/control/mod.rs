@@ -4,6 +4,7 @@
 //! that the service's sessions call too). [`plant`] is the simulator that stands in for the
 //! robot and its sensor.
 
+pub mod belief;
 pub mod feedback;
 pub mod feedforward;
 pub mod identify;
