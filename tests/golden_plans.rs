@@ -49,7 +49,10 @@ fn check(name: &str, job: Value) {
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     let want: Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(want["job"], job, "{name}: the stored job differs from the test's");
+    assert_eq!(
+        want["job"], job,
+        "{name}: the stored job differs from the test's"
+    );
     let cuts: Vec<Cut> = serde_json::from_value(want["cuts"].clone()).unwrap();
     assert_eq!(
         cuts.len(),

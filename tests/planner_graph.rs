@@ -7,7 +7,7 @@ use ablation_planner::metrics;
 use ablation_planner::model::problem::from_value;
 use ablation_planner::model::{Cut, Surface, Tissue};
 use ablation_planner::planner::graph::ideal_power;
-use ablation_planner::planner::{PlannerSpec, Progress, Steering};
+use ablation_planner::planner::{GraphSearch, Planner, PlannerSpec, Progress, Steering};
 use serde_json::json;
 
 fn job(v: serde_json::Value) -> PlanJob {
@@ -315,17 +315,9 @@ fn a_rounds_first_cut_is_safe_alone_for_the_lead_box() {
             let params: ablation_planner::planner::GraphParams = from_value(json!({
                 "k_f": 300, "lead_robust": u, "pseudo_constraint": pseudo}))
             .unwrap();
+            let search = GraphSearch::new(params, 2.0, u);
             let r = ablation_planner::planner::unsteered(|st| {
-                ablation_planner::planner::graph::plan_round(
-                    p,
-                    &state,
-                    &params,
-                    2.0,
-                    seed,
-                    1,
-                    st,
-                    Progress::default(),
-                )
+                search.plan_round(p, &state, seed, 1, st, Progress::default())
             });
             let first = r.cuts[0];
             let mut s = state.clone();

@@ -8,8 +8,9 @@ use std::time::Instant;
 use ablation_planner::metrics;
 use ablation_planner::model::problem::from_value;
 use ablation_planner::model::{Problem, ProblemSpec, Surface};
-use ablation_planner::planner::nonlinear::{plan_round, NlpParams};
-use ablation_planner::planner::{unsteered, Progress, RoundPlan, Steering};
+use ablation_planner::planner::nonlinear::{NlpParams, NonlinearOpt};
+use ablation_planner::planner::policy::{lead_robust, Execution};
+use ablation_planner::planner::{unsteered, Planner, Progress, RoundPlan, Steering};
 use serde_json::json;
 
 fn scenario(name: &str) -> Problem {
@@ -17,6 +18,20 @@ fn scenario(name: &str) -> Problem {
         .unwrap()
         .validate()
         .unwrap()
+}
+
+/// One round of the nonlinear planner as a feedback step runs it: the lead box at its
+/// first-cut default unless `params` sets one.
+fn plan_round(
+    p: &Problem,
+    state: &Surface,
+    params: &NlpParams,
+    lambda: f64,
+    steer: &Steering,
+    done: Progress,
+) -> RoundPlan {
+    let lead = lead_robust(params.lead_robust, Execution::FirstCutOnly);
+    NonlinearOpt::new(params, lambda, lead).plan_round(p, state, 1, done.round, steer, done)
 }
 
 fn round(p: &Problem, state: &Surface, params: &NlpParams) -> RoundPlan {

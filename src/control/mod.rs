@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::metrics::{self, Metrics};
 use crate::model::problem::{ProblemSpec, ValidationError};
 use crate::model::{Cut, Problem, Surface};
+use crate::planner::policy::{self, Execution};
 use crate::planner::{PlannerSpec, Progress, Steering};
 
 pub use plant::{Plant, PlantSpec};
@@ -146,7 +147,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let stop;
     let final_surface = match job.mode {
         Mode::Feedforward => {
-            let planner = feedforward_planner(&job.planner, p);
+            let planner = policy::resolve(&job.planner, p, Execution::AllCuts);
             // Plan on the nominal model from the predicted state, round after round.
             let mut state = start.clone();
             let mut cost = c0;
@@ -263,25 +264,6 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
             runtime_s: t0.elapsed().as_secs_f64(),
             stop_reason: stop,
         },
-    }
-}
-
-/// The planner as feed-forward runs it. `lead_robust` (both planners) makes a plan's first
-/// cut alone safe on a mismatched plant: that matters only when just the first cut is
-/// executed (feedback, sessions), so feed-forward turns it off unless the job sets it.
-/// Graph search also debulks by default in feed-forward only (`GraphParams::debulk`).
-fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
-    match p {
-        PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
-            PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
-                lead_robust: Some(0.0),
-                ..n.clone()
-            })
-        }
-        PlannerSpec::GraphSearch(g) => {
-            PlannerSpec::GraphSearch(g.for_feedforward(problem, p.horizon().lambda))
-        }
-        other => other.clone(),
     }
 }
 

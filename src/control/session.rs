@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::{StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
+use crate::planner::policy::{self, Execution};
 use crate::planner::{Progress, Steering};
 
 /// What to do next.
@@ -49,7 +50,8 @@ pub fn decide(
     if steer.cancelled() {
         return done(StopReason::Cancelled);
     }
-    let r = job.planner.plan_round(
+    let planner = policy::resolve(&job.planner, &job.problem, Execution::FirstCutOnly);
+    let r = planner.plan_round(
         &job.problem,
         observed,
         job.seed,

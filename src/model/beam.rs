@@ -1,7 +1,10 @@
-//! The laser, the tissue and one cut (SPEC.md sections 2-3).
+//! The laser, the tissue and one cut (SPEC.md sections 2-3); the beam equation itself is in
+//! [`super::kernel`].
 
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
+
+use super::kernel::{crater_radius, Ablation, Profile};
 
 /// Canonical tissue and laser values (SPEC.md section 6), fitted on a soft-tissue phantom.
 pub const DEFAULT_BETA: f64 = 2.995;
@@ -111,10 +114,8 @@ pub struct CutKernel {
     pub dir: Vector3<f64>,
     /// E dt
     energy: f64,
-    phi: f64,
-    inv_beta: f64,
-    inv_w: f64,
-    order: f64,
+    profile: Profile,
+    ablation: Ablation,
     /// Points farther than this from the axis are not ablated (depth is exactly 0).
     pub radius: f64,
 }
@@ -126,10 +127,8 @@ impl CutKernel {
             origin: cut.origin(),
             dir: cut.direction(),
             energy,
-            phi: tissue.phi,
-            inv_beta: 1.0 / tissue.beta,
-            inv_w: 1.0 / laser.w,
-            order: laser.order,
+            profile: Profile::new(laser),
+            ablation: Ablation::new(tissue),
             radius: crater_radius(energy, tissue.phi, laser.w, laser.order),
         }
     }
@@ -137,13 +136,7 @@ impl CutKernel {
     /// Depth of ablation at distance `d` from the axis: max(0, E dt g(d) - phi) / beta.
     #[inline]
     pub fn depth_at_distance(&self, d: f64) -> f64 {
-        let r = d * self.inv_w;
-        let g = if self.order == 1.0 {
-            (-2.0 * r * r).exp()
-        } else {
-            (-2.0 * r.powf(2.0 * self.order)).exp()
-        };
-        (self.energy * g - self.phi).max(0.0) * self.inv_beta
+        self.ablation.depth(self.energy, self.profile.g(d))
     }
 
     /// Distance from `p` to the beam axis.
@@ -174,18 +167,6 @@ impl CutKernel {
         let depth = self.depth_at_distance(d);
         (depth > 0.0).then(|| p + depth * self.dir)
     }
-}
-
-/// Radius beyond which a cut of energy `energy` (= E dt) removes nothing:
-/// E dt exp(-2 (d/w)^(2P)) <= phi  <=>  d >= w (ln(E dt / phi) / 2)^(1 / 2P). 0 when E dt <= phi.
-pub fn crater_radius(energy: f64, phi: f64, w: f64, order: f64) -> f64 {
-    if energy <= phi {
-        return 0.0;
-    }
-    if phi <= 0.0 {
-        return f64::INFINITY;
-    }
-    w * ((energy / phi).ln() / 2.0).powf(1.0 / (2.0 * order))
 }
 
 #[cfg(test)]

@@ -2,10 +2,18 @@
 //! Lagrangian point cloud that a cut displaces (SPEC.md sections 1-3).
 //!
 //! Everything here is plain synchronous Rust with no knowledge of planners or HTTP.
+//! - [`grid`]: axes, interpolation of the objective and the constraint
+//! - [`kernel`]: the beam equation g(d) and the ablation depth, written only there
+//! - [`beam`]: the laser, the tissue, one cut and its kernel against many points
+//! - [`surface`]: the Lagrangian points and the cut that moves them
+//! - [`problem`]: the validated problem; the planning floor and the room above it
+//! - [`spatial`]: one bucket grid for "points near this beam"
 
 pub mod beam;
 pub mod grid;
+pub mod kernel;
 pub mod problem;
+pub mod spatial;
 pub mod surface;
 
 pub use beam::{Cut, Laser, Tissue};

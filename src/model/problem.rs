@@ -3,6 +3,7 @@
 //! `ProblemSpec` is the JSON shape users send; `Problem` is the validated, resolved form the
 //! physics and planners work on. Validation never panics and names every bad field.
 
+use nalgebra::Point3;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -220,11 +221,37 @@ impl Problem {
         }
     }
 
-    /// The same problem with another tissue (a plant whose parameters differ).
-    pub fn with_tissue(&self, tissue: Tissue) -> Problem {
-        Problem {
-            tissue,
-            ..self.clone()
+    /// The planning floor at (x, y) for the pseudo-constraint `f` (SPEC.md 5.4): the
+    /// constraint raised the fraction f of the way towards the objective,
+    /// z_c + f (max(z_d, z_c) - z_c). Without a constraint there is no floor (-infinity),
+    /// except at f >= 1, which means "never below the objective", floor or no floor.
+    pub fn planning_floor(&self, x: f64, y: f64, f: f64) -> f64 {
+        Problem::floor_between(self.zc(x, y), self.zd(x, y), f)
+    }
+
+    /// [`Problem::planning_floor`] from z_c and z_d already looked up at one (x, y).
+    #[inline]
+    pub fn floor_between(zc: f64, zd: f64, f: f64) -> f64 {
+        if zc.is_finite() {
+            zc + f * (zd.max(zc) - zc)
+        } else if f >= 1.0 {
+            zd
+        } else {
+            f64::NEG_INFINITY
+        }
+    }
+
+    /// The depth a point at `p` may still lose before it reaches the planning floor for
+    /// `f`: z - floor (negative below the floor); 0 where the point already violates the
+    /// constraint (it may not move deeper); infinite where there is no floor.
+    pub fn room_above_floor(&self, p: &Point3<f64>, f: f64) -> f64 {
+        let floor = self.planning_floor(p.x, p.y, f);
+        if floor == f64::NEG_INFINITY {
+            f64::INFINITY
+        } else if self.violates(p.x, p.y, p.z) {
+            0.0
+        } else {
+            p.z - floor
         }
     }
 }
@@ -581,6 +608,43 @@ mod tests {
                 "expected {field}, got {e:?}"
             );
         }
+    }
+
+    #[test]
+    fn the_planning_floor_rises_towards_the_objective() {
+        // Objective [0, -1, 0], constraint [-0.5, -2, -0.5].
+        let p = from_value::<ProblemSpec>(base())
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert_eq!(p.planning_floor(1.0, 0.0, 0.0), -2.0);
+        assert_eq!(p.planning_floor(1.0, 0.0, 0.5), -1.5);
+        assert_eq!(p.planning_floor(1.0, 0.0, 1.0), -1.0);
+        let q = Point3::new(1.0, 0.0, -0.5);
+        assert_eq!(p.room_above_floor(&q, 0.0), 1.5);
+        assert_eq!(p.room_above_floor(&q, 1.0), 0.5);
+        let below = Point3::new(1.0, 0.0, -1.2);
+        assert!((p.room_above_floor(&below, 1.0) + 0.2).abs() < 1e-12);
+        let violating = Point3::new(1.0, 0.0, -2.5);
+        assert_eq!(p.room_above_floor(&violating, 0.0), 0.0);
+        // A floor above the objective stays where it is.
+        let mut v = base();
+        v["constraint"] = json!([-0.5, 0.5, -0.5]);
+        v["initial"] = json!([1.0, 1.0, 1.0]);
+        let high = from_value::<ProblemSpec>(v).unwrap().validate().unwrap();
+        assert_eq!(high.planning_floor(1.0, 0.0, 1.0), 0.5);
+    }
+
+    #[test]
+    fn without_a_constraint_only_a_full_pseudo_constraint_is_a_floor() {
+        let mut v = base();
+        v.as_object_mut().unwrap().remove("constraint");
+        let p = from_value::<ProblemSpec>(v).unwrap().validate().unwrap();
+        assert_eq!(p.planning_floor(1.0, 0.0, 0.5), f64::NEG_INFINITY);
+        assert_eq!(p.planning_floor(1.0, 0.0, 1.0), -1.0);
+        let q = Point3::new(1.0, 0.0, -0.5);
+        assert_eq!(p.room_above_floor(&q, 0.5), f64::INFINITY);
+        assert_eq!(p.room_above_floor(&q, 1.0), 0.5);
     }
 
     #[test]

@@ -1,0 +1,167 @@
+//! "Which points lie near this beam?": one uniform bucket grid over the points' (x, y),
+//! built once per planning round and queried with boxes. Both planners use it: the graph
+//! search for the points a cut may move, the nonlinear planner for the points within a
+//! crater radius of each cut location.
+//!
+//! A query visits the buckets row by row and, within a row, each bucket's points in index
+//! order; the graph search sums costs in that order, so the order is part of the contract.
+
+use nalgebra::Point3;
+
+/// Points per bucket the grid aims for.
+const POINTS_PER_BUCKET: f64 = 2.0;
+/// Most buckets along one axis (a memory bound for very uneven point sets).
+const MAX_BUCKETS_PER_AXIS: usize = 1 << 12;
+/// Smallest extent and bucket size, mm: keeps a degenerate (single-point) set well-defined.
+const MIN_EXTENT: f64 = 1e-9;
+
+/// A uniform bucket grid over points' (x, y); in 2-D (or a 3-D set built as 2-D) one row.
+#[derive(Debug, Clone)]
+pub struct BucketGrid {
+    x0: f64,
+    y0: f64,
+    inv_h: f64,
+    nx: usize,
+    ny: usize,
+    /// Bucket b holds `items[start[b]..start[b + 1]]`.
+    start: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl BucketGrid {
+    /// The grid of `pts`; `three_d` false ignores y (2-D problems).
+    pub fn new(pts: &[Point3<f64>], three_d: bool) -> Self {
+        let (mut x0, mut x1, mut y0, mut y1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for p in pts {
+            x0 = x0.min(p.x);
+            x1 = x1.max(p.x);
+            y0 = y0.min(p.y);
+            y1 = y1.max(p.y);
+        }
+        let n = pts.len().max(1) as f64;
+        let h = if three_d {
+            (((x1 - x0).max(MIN_EXTENT) * (y1 - y0).max(MIN_EXTENT)) / n * POINTS_PER_BUCKET).sqrt()
+        } else {
+            (x1 - x0).max(MIN_EXTENT) / n * POINTS_PER_BUCKET
+        }
+        .max(MIN_EXTENT);
+        let nx = (((x1 - x0) / h) as usize + 1).min(MAX_BUCKETS_PER_AXIS);
+        let ny = if three_d {
+            (((y1 - y0) / h) as usize + 1).min(MAX_BUCKETS_PER_AXIS)
+        } else {
+            1
+        };
+        let inv_h = 1.0 / h;
+        let cell = |p: &Point3<f64>| -> usize {
+            let ix = (((p.x - x0) * inv_h) as usize).min(nx - 1);
+            let iy = if three_d {
+                (((p.y - y0) * inv_h) as usize).min(ny - 1)
+            } else {
+                0
+            };
+            iy * nx + ix
+        };
+        let mut count = vec![0u32; nx * ny + 1];
+        for p in pts {
+            count[cell(p) + 1] += 1;
+        }
+        for i in 0..nx * ny {
+            count[i + 1] += count[i];
+        }
+        let mut fill = count.clone();
+        let mut items = vec![0u32; pts.len()];
+        for (i, p) in pts.iter().enumerate() {
+            let c = cell(p);
+            items[fill[c] as usize] = i as u32;
+            fill[c] += 1;
+        }
+        BucketGrid {
+            x0,
+            y0,
+            inv_h,
+            nx,
+            ny,
+            start: count,
+            items,
+        }
+    }
+
+    /// [`BucketGrid::query`] on the box spanned by the two x and the two y values, widened
+    /// by `d` on every side.
+    #[inline]
+    pub fn around(&self, (xa, xb): (f64, f64), (ya, yb): (f64, f64), d: f64, f: impl FnMut(u32)) {
+        self.query(
+            xa.min(xb) - d,
+            xa.max(xb) + d,
+            ya.min(yb) - d,
+            ya.max(yb) + d,
+            f,
+        )
+    }
+
+    /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
+    #[inline]
+    pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
+        let clampi = |v: f64, n: usize| -> usize {
+            if v <= 0.0 {
+                0
+            } else {
+                (v as usize).min(n - 1)
+            }
+        };
+        let ix0 = clampi((xmin - self.x0) * self.inv_h, self.nx);
+        let ix1 = clampi((xmax - self.x0) * self.inv_h, self.nx);
+        let (iy0, iy1) = if self.ny == 1 {
+            (0, 0)
+        } else {
+            (
+                clampi((ymin - self.y0) * self.inv_h, self.ny),
+                clampi((ymax - self.y0) * self.inv_h, self.ny),
+            )
+        };
+        for iy in iy0..=iy1 {
+            let row = iy * self.nx;
+            let (a, b) = (
+                self.start[row + ix0] as usize,
+                self.start[row + ix1 + 1] as usize,
+            );
+            for &i in &self.items[a..b] {
+                f(i);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_query_finds_every_point_in_its_box_once() {
+        let pts: Vec<Point3<f64>> = (0..400)
+            .map(|i| {
+                let (a, b) = ((i % 23) as f64, (i / 23) as f64);
+                Point3::new(0.37 * a + 0.01 * b * b, -2.0 + 0.29 * b, 0.0)
+            })
+            .collect();
+        for three_d in [true, false] {
+            let grid = BucketGrid::new(&pts, three_d);
+            for (cx, cy, r) in [(1.0, 0.5, 0.6), (-3.0, 9.0, 1.0), (4.0, 1.0, 2.5)] {
+                let mut seen = vec![0u32; pts.len()];
+                grid.around((cx, cx), (cy, cy), r, |i| seen[i as usize] += 1);
+                for (i, p) in pts.iter().enumerate() {
+                    assert!(seen[i] <= 1, "point {i} visited twice");
+                    let inside = (p.x - cx).abs() <= r && (!three_d || (p.y - cy).abs() <= r);
+                    if inside {
+                        assert_eq!(seen[i], 1, "point {i} missed");
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! One expansion of Algorithm 1: draw a cut for a node (position, tilt, power), simulate it
+//! on the points it can reach, and return the child unless it violates the floor.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::overlay::Scratch;
+use super::params::Settings;
+use super::sampling::{ideal_power, PowerSampler};
+use super::tree::{Child, Entry, Root, Tree, CHECKPOINT_BUDGET, CHECKPOINT_EVERY};
+use crate::metrics::point_cost;
+use crate::model::beam::CutKernel;
+use crate::model::problem::VIOLATION_TOL;
+use crate::model::{Cut, Problem, Tissue};
+
+/// Added to every candidate radius, mm, so that rounding never drops a point on the edge
+/// of a crater.
+const EDGE_MARGIN: f64 = 1e-9;
+
+/// Samples one cut for the node `parent`, whose overlay is in `sc`, and simulates it.
+/// Every random draw comes from `rng`, in a fixed order.
+pub(super) fn expand(
+    tree: &Tree,
+    root: &Root,
+    prm: &Settings,
+    power: &PowerSampler,
+    sc: &mut Scratch,
+    parent: u32,
+    rng: &mut ChaCha8Rng,
+) -> Option<Child> {
+    let p = root.problem;
+    let cut = draw_cut(root, prm, power, sc, rng);
+    let k = CutKernel::new(&cut, &p.tissue, &p.laser);
+    if k.radius <= 0.0 {
+        return None;
+    }
+    let swath = Swath::new(&cut, root.z_max, tree.z_min);
+    if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
+        if !safe_alone(root, &cut, lo, &swath) {
+            return None;
+        }
+    }
+    let reach = k.radius * swath.stretch + tree.drift + EDGE_MARGIN;
+    let delta = simulate(root, prm, sc, &k, &swath, reach)?;
+    let pn = &tree.nodes[parent as usize];
+    Some(Child {
+        parent,
+        cut,
+        cost: pn.cost + delta,
+        entries: sc.moved.clone(),
+        checkpoint: checkpoint(tree, sc, pn.depth + 1),
+    })
+}
+
+/// The cut: a position among the node's points, a tilt uniform in [-theta_max,
+/// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
+/// as `aim` says.
+fn draw_cut(
+    root: &Root,
+    prm: &Settings,
+    power: &PowerSampler,
+    sc: &mut Scratch,
+    rng: &mut ChaCha8Rng,
+) -> Cut {
+    let p = root.problem;
+    let three_d = p.is_3d();
+    let (pos, e) = sc.sample_position(root, rng);
+    let th = prm.theta_max;
+    let mut draw_angle = || {
+        if th > 0.0 {
+            rng.random_range(-th..=th)
+        } else {
+            0.0
+        }
+    };
+    let theta_x = draw_angle();
+    let theta_y = if three_d { draw_angle() } else { 0.0 };
+    let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
+    let powr = power.sample(ep, rng.random::<f64>());
+    // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
+    // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
+    let (ax, ay) = if prm.aim_surface {
+        (
+            pos.z * theta_x.tan(),
+            if three_d { pos.z * theta_y.tan() } else { 0.0 },
+        )
+    } else {
+        (0.0, 0.0)
+    };
+    Cut {
+        x: pos.x + ax,
+        y: if three_d { pos.y + ay } else { 0.0 },
+        theta_x,
+        theta_y,
+        power: powr,
+    }
+}
+
+/// Where a cut's axis crosses the heights the tree's points span: the axis passes
+/// L + (-z) (tan tx, tan ty) at height z, and a point within R of the axis lies within
+/// R `stretch` of it horizontally, stretch = sqrt(1 + tan^2 tx + tan^2 ty).
+struct Swath {
+    xs: (f64, f64),
+    ys: (f64, f64),
+    stretch: f64,
+}
+
+impl Swath {
+    fn new(cut: &Cut, z_top: f64, z_bottom: f64) -> Self {
+        let (tx, ty) = (cut.theta_x.tan(), cut.theta_y.tan());
+        let (za, zb) = (-z_top, -z_bottom);
+        Swath {
+            xs: (cut.x + za * tx, cut.x + zb * tx),
+            ys: (cut.y + za * ty, cut.y + zb * ty),
+            stretch: (1.0 + tx * tx + ty * ty).sqrt(),
+        }
+    }
+}
+
+/// Whether a first cut, fired alone on the root, respects the floor for the lead box's
+/// low corner `lo` (a wider, deeper crater than nominal).
+fn safe_alone(root: &Root, cut: &Cut, lo: &Tissue, swath: &Swath) -> bool {
+    let p = root.problem;
+    let kl = CutKernel::new(cut, lo, &p.laser);
+    let reach = kl.radius * swath.stretch + EDGE_MARGIN;
+    let mut unsafe_ = false;
+    root.index.around(swath.xs, swath.ys, reach, |i| {
+        if !unsafe_ {
+            if let Some(np) = kl.displaced(&root.pts[i as usize]) {
+                unsafe_ = p.violates(np.x, np.y, np.z);
+            }
+        }
+    });
+    !unsafe_
+}
+
+/// Applies the cut to the node's points within `reach` of its swath, collecting the moved
+/// ones in `sc.moved` (in the bucket grid's order) and returning the change of C*; None if
+/// a moved point violates the floor or the planning floor, or nothing moves.
+fn simulate(
+    root: &Root,
+    prm: &Settings,
+    sc: &mut Scratch,
+    k: &CutKernel,
+    swath: &Swath,
+    reach: f64,
+) -> Option<f64> {
+    let p = root.problem;
+    sc.moved.clear();
+    let mut delta = 0.0;
+    let mut violated = false;
+    let lambda = prm.lambda;
+    let pseudo = prm.pseudo;
+    let moved = &mut sc.moved;
+    let (stamp, slot, t, gen) = (&sc.stamp, &sc.slot, &sc.t, sc.gen);
+    root.index.around(swath.xs, swath.ys, reach, |i| {
+        if violated {
+            return;
+        }
+        let iu = i as usize;
+        let (q, e_old) = if stamp[iu] == gen {
+            let en = &t[slot[iu] as usize];
+            (en.pos, en.e)
+        } else {
+            (root.pts[iu], root.e[iu])
+        };
+        if let Some(np) = k.displaced(&q) {
+            if p.violates(np.x, np.y, np.z) {
+                violated = true;
+                return;
+            }
+            let zd = p.zd(np.x, np.y);
+            if pseudo > 0.0 {
+                let floor = Problem::floor_between(p.zc(np.x, np.y), zd, pseudo);
+                if np.z < floor - VIOLATION_TOL {
+                    violated = true;
+                    return;
+                }
+            }
+            let e_new = np.z - zd;
+            delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
+            moved.push(Entry {
+                pos: np,
+                e: e_new,
+                idx: i,
+            });
+        }
+    });
+    (!violated && !sc.moved.is_empty()).then_some(delta)
+}
+
+/// The child's whole overlay, when its depth calls for a checkpoint and the round's budget
+/// has room: the parent's overlay (in `sc`) with the cut's moves applied on top.
+fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
+    if !depth.is_multiple_of(CHECKPOINT_EVERY) || tree.checkpoint_entries >= CHECKPOINT_BUDGET {
+        return None;
+    }
+    let mut all = sc.t.clone();
+    for en in &sc.moved {
+        let i = en.idx as usize;
+        if sc.stamp[i] == sc.gen {
+            all[sc.slot[i] as usize] = *en;
+        } else {
+            all.push(*en);
+        }
+    }
+    Some(all)
+}

@@ -1,0 +1,97 @@
+//! Random-tree graph search (SPEC.md 5.2, paper Algorithm 1), built to scale to 3-D.
+//!
+//! The algorithm is the paper's: pick a node with weight (max C* - C*_i)^a + eps_n, a laser
+//! position among its points with weight max(0, e)^2 + eps_L, a tilt uniformly in
+//! [-theta_max, theta_max] (two tilts in 3-D), a power level with weight
+//! exp(b (max E - |E_k - E_p|)), simulate, keep the child unless it violates the floor.
+//! What makes it fast:
+//! - a cut moves only the points within its finite crater radius, so a node stores just
+//!   the points its cut moved (a *diff*, [`tree`]); a node's state is the root plus the
+//!   diffs on its path, rebuilt into a per-thread overlay (stamp array, [`overlay`]) when
+//!   the node is expanded;
+//! - a child's cost is its parent's plus the change over the moved points ([`expansion`]);
+//! - the candidate points of a cut come from a bucket grid of the root's points
+//!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
+//!   in this tree;
+//! - expansions run in batches on rayon ([`search`]). Nodes of a batch are drawn from the
+//!   tree as it stood before the batch, and expansion k of a round draws from its own
+//!   ChaCha stream (seed, round, k), so the same job and seed give the same plan for any
+//!   thread count.
+//!
+//! Two small departures from the paper, both documented in the API: a cut that moves no
+//! point (power at or below threshold) adds no node, and a round gives up after
+//! `20 k_F` expansions if nearly every child violates the constraint.
+
+mod expansion;
+mod overlay;
+pub mod params;
+pub mod sampling;
+mod search;
+mod tree;
+
+#[cfg(test)]
+mod tests;
+
+pub use params::{
+    resolve_levels, Aim, Debulk, GraphParams, Settings, DEFAULT_A, DEFAULT_B, DEFAULT_EPS_L,
+    DEFAULT_EPS_N, DEFAULT_K_F, DEFAULT_PSEUDO_CONSTRAINT, MAX_K_F,
+};
+pub use sampling::{ideal_power, node_weight, position_weight, Fenwick, PowerSampler};
+
+use super::{Planner, Progress, RoundPlan, Steering};
+use crate::model::{Problem, Surface};
+
+/// The graph search as a planner: the request's parameters with the overcut weight and the
+/// lead box decided ([`crate::planner::policy`]). `params.lead_robust` and `params.debulk`
+/// are the request's and are not read here; the hybrid is [`crate::planner::Hybrid`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GraphSearch {
+    params: GraphParams,
+    lambda: f64,
+    lead_robust: f64,
+}
+
+impl GraphSearch {
+    pub fn new(params: GraphParams, lambda: f64, lead_robust: f64) -> Self {
+        GraphSearch {
+            params,
+            lambda,
+            lead_robust,
+        }
+    }
+
+    /// The same search with another lead box.
+    pub fn with_lead_robust(&self, lead_robust: f64) -> Self {
+        GraphSearch {
+            lead_robust,
+            ..self.clone()
+        }
+    }
+
+    pub fn params(&self) -> &GraphParams {
+        &self.params
+    }
+
+    pub fn lambda(&self) -> f64 {
+        self.lambda
+    }
+
+    pub fn lead_robust(&self) -> f64 {
+        self.lead_robust
+    }
+}
+
+impl Planner for GraphSearch {
+    fn plan_round(
+        &self,
+        problem: &Problem,
+        state: &Surface,
+        seed: u64,
+        round: usize,
+        steer: &Steering,
+        done_so_far: Progress,
+    ) -> RoundPlan {
+        let settings = self.params.settings(problem, self.lambda, self.lead_robust);
+        search::plan_round(problem, state, &settings, seed, round, steer, done_so_far)
+    }
+}

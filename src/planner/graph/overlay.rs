@@ -1,0 +1,180 @@
+//! The per-thread overlay of the node being expanded: which points its path moved and
+//! where they are now, rebuilt from the tree's diffs (or a checkpoint) in a stamp array
+//! that is reset in O(1) per build; and the draw of a laser position among its points.
+
+use std::cell::RefCell;
+
+use nalgebra::Point3;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::sampling::position_weight;
+use super::tree::{Entry, Root, Tree, NO_CHECKPOINT};
+
+/// Rejection draws of a position before the exact (sorted) method takes over.
+const MAX_REJECTIONS: usize = 64;
+
+/// Per-thread scratch: the overlay of the node being expanded.
+pub(super) struct Scratch {
+    /// `stamp[i] == gen`: point i is in the overlay, at `t[slot[i]]`.
+    pub stamp: Vec<u32>,
+    pub slot: Vec<u32>,
+    pub gen: u32,
+    /// The overlay: every point the node's path moved, at its latest position.
+    pub t: Vec<Entry>,
+    /// Cumulative position weights over `t`.
+    tcum: Vec<f64>,
+    /// Sum of the root's position weights over the overlay's points.
+    root_w_t: f64,
+    /// (sorted indices, cumulative root weights) for the exact complement draw.
+    sorted: Option<(Vec<u32>, Vec<f64>)>,
+    /// The points the cut being expanded moves.
+    pub moved: Vec<Entry>,
+}
+
+impl Scratch {
+    pub fn new() -> Self {
+        Scratch {
+            stamp: Vec::new(),
+            slot: Vec::new(),
+            gen: 0,
+            t: Vec::new(),
+            tcum: Vec::new(),
+            root_w_t: 0.0,
+            sorted: None,
+            moved: Vec::new(),
+        }
+    }
+
+    fn ensure(&mut self, n: usize) {
+        if self.stamp.len() != n {
+            self.stamp = vec![0; n];
+            self.slot = vec![0; n];
+            self.gen = 0;
+        }
+    }
+
+    fn next_gen(&mut self) {
+        self.gen = self.gen.wrapping_add(1);
+        if self.gen == 0 {
+            self.stamp.iter_mut().for_each(|s| *s = 0);
+            self.gen = 1;
+        }
+    }
+
+    /// Builds the overlay of `node`: each point its path moved, at its latest position.
+    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32, eps_l: f64) {
+        self.ensure(root.pts.len());
+        self.next_gen();
+        self.t.clear();
+        self.sorted = None;
+        let mut cur = node;
+        loop {
+            let nd = &tree.nodes[cur as usize];
+            if nd.cp != NO_CHECKPOINT {
+                // The checkpoint holds the whole overlay at `cur`: take what is not newer.
+                self.take(&tree.checkpoints[nd.cp as usize]);
+                break;
+            }
+            self.take(&tree.entries[nd.start as usize..(nd.start + nd.len) as usize]);
+            if cur == 0 {
+                break;
+            }
+            cur = nd.parent;
+        }
+        self.tcum.clear();
+        let mut acc = 0.0;
+        let mut rw = 0.0;
+        for en in &self.t {
+            acc += position_weight(en.e, eps_l);
+            self.tcum.push(acc);
+            rw += root.w[en.idx as usize];
+        }
+        self.root_w_t = rw;
+    }
+
+    /// Adds the entries of points not in the overlay yet (walking up the path, the first
+    /// entry met for a point is its latest position).
+    fn take(&mut self, entries: &[Entry]) {
+        for en in entries {
+            let i = en.idx as usize;
+            if self.stamp[i] != self.gen {
+                self.stamp[i] = self.gen;
+                self.slot[i] = self.t.len() as u32;
+                self.t.push(*en);
+            }
+        }
+    }
+
+    #[inline]
+    pub fn current(&self, root: &Root, i: usize) -> (Point3<f64>, f64) {
+        if self.stamp[i] == self.gen {
+            let en = &self.t[self.slot[i] as usize];
+            (en.pos, en.e)
+        } else {
+            (root.pts[i], root.e[i])
+        }
+    }
+
+    /// Draws a laser position among the node's points, weight max(0, e)^2 + eps_L: first
+    /// whether it lies in the overlay (whose weights are the node's own) or outside it
+    /// (the root's weights), then the point.
+    pub fn sample_position(&mut self, root: &Root, rng: &mut ChaCha8Rng) -> (Point3<f64>, f64) {
+        let total_root = root.cum[root.cum.len() - 1];
+        let in_t = self.tcum.last().copied().unwrap_or(0.0);
+        let outside = (total_root - self.root_w_t).max(0.0);
+        let u = rng.random::<f64>() * (in_t + outside);
+        if u < in_t {
+            let k = self.tcum.partition_point(|&c| c <= u).min(self.t.len() - 1);
+            let en = &self.t[k];
+            return (en.pos, en.e);
+        }
+        // Outside the overlay: the root's draw, rejecting overlay points (a few tries unless
+        // the overlay holds most of the root's weight).
+        let n = root.pts.len();
+        for _ in 0..MAX_REJECTIONS {
+            let v = rng.random::<f64>() * total_root;
+            let i = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
+            if self.stamp[i] != self.gen {
+                return (root.pts[i], root.e[i]);
+            }
+        }
+        let i = self.draw_outside(root, rng.random::<f64>() * outside);
+        self.current(root, i)
+    }
+
+    /// Exact draw from the points outside the overlay: C(i) = cum[i+1] - (root weight of
+    /// overlay points <= i) is non-decreasing; the first i with C(i) > v.
+    fn draw_outside(&mut self, root: &Root, v: f64) -> usize {
+        let t = &self.t;
+        let (idx, c) = self.sorted.get_or_insert_with(|| {
+            let mut idx: Vec<u32> = t.iter().map(|e| e.idx).collect();
+            idx.sort_unstable();
+            let mut c = Vec::with_capacity(idx.len());
+            let mut acc = 0.0;
+            for &i in &idx {
+                acc += root.w[i as usize];
+                c.push(acc);
+            }
+            (idx, c)
+        });
+        let comp = |i: usize| -> f64 {
+            let k = idx.partition_point(|&t| (t as usize) <= i);
+            root.cum[i + 1] - if k > 0 { c[k - 1] } else { 0.0 }
+        };
+        let (mut lo, mut hi) = (0usize, root.pts.len() - 1);
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if comp(mid) > v {
+                hi = mid;
+            } else {
+                lo = mid + 1;
+            }
+        }
+        lo
+    }
+}
+
+thread_local! {
+    pub(super) static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::new());
+}

@@ -1,0 +1,162 @@
+//! The tree and the overlay on a hand-built two-node tree.
+
+use nalgebra::Point3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::overlay::Scratch;
+use super::params::GraphParams;
+use super::sampling::{node_weight, position_weight, Fenwick};
+use super::tree::{Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
+use crate::model::spatial::BucketGrid;
+use crate::model::{Cut, Problem, Surface};
+
+fn small_problem() -> Problem {
+    let spec = serde_json::json!({"grid": {"x": [0.0, 0.5, 1.0, 1.5, 2.0, 2.5]},
+        "objective": [0.0, -0.3, -1.0, -0.8, -0.1, 0.0],
+        "tissue": {"beta": 2.995, "phi": 1.939}});
+    crate::model::problem::from_value::<crate::model::ProblemSpec>(spec)
+        .unwrap()
+        .validate()
+        .unwrap()
+}
+
+/// A root, one child that moved points 2 and 3, and the tree holding both.
+fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'static>) {
+    let pts: &'static [Point3<f64>] = Box::leak(s.points.clone().into_boxed_slice());
+    let p: &'static Problem = Box::leak(Box::new(p.clone()));
+    let e: Vec<f64> = pts.iter().map(|q| q.z - p.zd(q.x, q.y)).collect();
+    let w: Vec<f64> = e.iter().map(|&x| position_weight(x, 1e-8)).collect();
+    let mut cum = vec![0.0];
+    for x in &w {
+        cum.push(cum.last().unwrap() + x);
+    }
+    let root = Root {
+        problem: p,
+        pts,
+        e: e.clone(),
+        cum,
+        w,
+        index: BucketGrid::new(pts, false),
+        z_max: 0.0,
+    };
+    let moved = [(2usize, -0.9), (3usize, -0.2)];
+    let entries: Vec<Entry> = moved
+        .iter()
+        .map(|&(i, z)| {
+            let pos = Point3::new(pts[i].x, 0.0, z);
+            Entry {
+                pos,
+                e: z - p.zd(pos.x, 0.0),
+                idx: i as u32,
+            }
+        })
+        .collect();
+    let mut child_e = e.clone();
+    for en in &entries {
+        child_e[en.idx as usize] = en.e;
+    }
+    let c0 = 10.0;
+    let tree = Tree {
+        nodes: vec![
+            Node {
+                parent: 0,
+                cut: Cut::vertical(0.0, 0.0, 0.0),
+                cost: c0,
+                start: 0,
+                len: 0,
+                depth: 0,
+                cp: NO_CHECKPOINT,
+            },
+            Node {
+                parent: 0,
+                cut: Cut::vertical(1.0, 0.0, 5.0),
+                cost: c_child,
+                start: 0,
+                len: 2,
+                depth: 1,
+                cp: NO_CHECKPOINT,
+            },
+        ],
+        entries,
+        checkpoints: vec![],
+        checkpoint_entries: 0,
+        fen: Fenwick::from_weights(&[
+            node_weight(c0, c0, 6.0, 1e-6),
+            node_weight(c0, c_child, 6.0, 1e-6),
+        ]),
+        c_max: c0,
+        best: 1,
+        drift: 0.0,
+        z_min: -0.9,
+    };
+    (child_e, tree, root)
+}
+
+#[test]
+fn positions_are_drawn_with_the_nodes_own_weights() {
+    let p = small_problem();
+    let s = p.initial_surface();
+    let (child_e, tree, root) = small_tree(&p, &s, 7.5);
+    let want: Vec<f64> = child_e.iter().map(|&x| position_weight(x, 1e-8)).collect();
+    let total: f64 = want.iter().sum();
+    let mut sc = Scratch::new();
+    sc.build(&tree, &root, 1, 1e-8);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let m = 100_000;
+    let mut counts = [0usize; 6];
+    for _ in 0..m {
+        let (pos, e) = sc.sample_position(&root, &mut rng);
+        let i = (pos.x / 0.5).round() as usize;
+        assert_eq!(e, child_e[i], "the node's error, not the root's");
+        counts[i] += 1;
+    }
+    for i in 0..6 {
+        let pi = want[i] / total;
+        let got = counts[i] as f64 / m as f64;
+        assert!((got - pi).abs() < 0.01, "point {i}: {got} vs {pi}");
+    }
+}
+
+#[test]
+fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
+    let p = small_problem();
+    let s = p.initial_surface();
+    let (_, mut tree, root) = small_tree(&p, &s, 7.5);
+    let prm = GraphParams::default().settings(&p, 2.0, 0.05);
+    // Add a child worse than the root: it becomes C_max and every weight is rebuilt.
+    let worse = Child {
+        parent: 1,
+        cut: Cut::vertical(2.0, 0.0, 9.0),
+        cost: 11.0,
+        entries: vec![],
+        checkpoint: None,
+    };
+    let better = Child {
+        parent: 1,
+        cut: Cut::vertical(2.0, 0.0, 3.0),
+        cost: 7.0,
+        entries: vec![],
+        checkpoint: None,
+    };
+    tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
+    assert_eq!(tree.c_max, 11.0);
+    assert_eq!(tree.best, 3);
+    let costs = [10.0, 7.5, 11.0, 7.0];
+    let w: Vec<f64> = costs
+        .iter()
+        .map(|&c| (11.0f64 - c).powi(6) + 1e-6)
+        .collect();
+    let total: f64 = w.iter().sum();
+    let m = 200_000;
+    let mut counts = [0usize; 4];
+    for i in 0..m {
+        counts[tree.fen.sample((i as f64 + 0.5) / m as f64)] += 1;
+    }
+    for k in 0..4 {
+        assert!(
+            (counts[k] as f64 / m as f64 - w[k] / total).abs() < 1e-3,
+            "{k}: {counts:?}"
+        );
+    }
+}

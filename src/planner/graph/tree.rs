@@ -1,0 +1,211 @@
+//! The search tree of one round. A node stores only the points its cut moved (a *diff*,
+//! as entries in one shared array); its state is the root plus the diffs on its path.
+//! Every [`CHECKPOINT_EVERY`] levels a node also keeps its whole overlay, so rebuilding a
+//! state walks a bounded number of levels.
+
+use nalgebra::Point3;
+
+use super::params::Settings;
+use super::sampling::{node_weight, position_weight, Fenwick};
+use crate::metrics::point_cost;
+use crate::model::spatial::BucketGrid;
+use crate::model::{Cut, Problem};
+
+/// One moved point of a node: its index, new position and error e = z - z_d there.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Entry {
+    pub pos: Point3<f64>,
+    pub e: f64,
+    pub idx: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Node {
+    pub parent: u32,
+    pub cut: Cut,
+    pub cost: f64,
+    /// The node's diff is `Tree::entries[start..start + len]`.
+    pub start: u32,
+    pub len: u32,
+    pub depth: u32,
+    /// Index into `Tree::checkpoints`, or NO_CHECKPOINT.
+    pub cp: u32,
+}
+
+pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
+/// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
+/// walks at most this many levels (a 2-D path touches the same points again and again).
+pub(super) const CHECKPOINT_EVERY: u32 = 8;
+/// Memory the checkpoints of one round may take, in entries (40 bytes each).
+pub(super) const CHECKPOINT_BUDGET: usize = 6_000_000;
+
+/// What a round knows about its root state.
+pub(super) struct Root<'a> {
+    pub problem: &'a Problem,
+    pub pts: &'a [Point3<f64>],
+    /// Error e = z - z_d of every point.
+    pub e: Vec<f64>,
+    /// Cumulative position weights, len n + 1.
+    pub cum: Vec<f64>,
+    /// Position weight of every point.
+    pub w: Vec<f64>,
+    pub index: BucketGrid,
+    pub z_max: f64,
+}
+
+impl<'a> Root<'a> {
+    pub fn new(problem: &'a Problem, pts: &'a [Point3<f64>], eps_l: f64) -> Self {
+        let n = pts.len();
+        let e: Vec<f64> = pts.iter().map(|p| p.z - problem.zd(p.x, p.y)).collect();
+        let w: Vec<f64> = e.iter().map(|&x| position_weight(x, eps_l)).collect();
+        let mut cum = vec![0.0; n + 1];
+        for i in 0..n {
+            cum[i + 1] = cum[i] + w[i];
+        }
+        Root {
+            problem,
+            pts,
+            cum,
+            w,
+            index: BucketGrid::new(pts, problem.is_3d()),
+            z_max: pts.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max),
+            e,
+        }
+    }
+
+    /// C* of the root state.
+    pub fn cost(&self, lambda: f64) -> f64 {
+        self.e.iter().map(|&x| point_cost(x, lambda)).sum()
+    }
+}
+
+pub(super) struct Tree {
+    pub nodes: Vec<Node>,
+    pub entries: Vec<Entry>,
+    pub checkpoints: Vec<Vec<Entry>>,
+    pub checkpoint_entries: usize,
+    /// Node weights, for drawing the node to expand.
+    pub fen: Fenwick,
+    /// Largest C* of any node.
+    pub c_max: f64,
+    /// The node of lowest C*.
+    pub best: u32,
+    /// Largest horizontal distance of any moved point from its root position.
+    pub drift: f64,
+    /// Lowest z of any point in the tree.
+    pub z_min: f64,
+}
+
+/// A child computed in parallel, inserted later in expansion order.
+pub(super) struct Child {
+    pub parent: u32,
+    pub cut: Cut,
+    pub cost: f64,
+    pub entries: Vec<Entry>,
+    /// The child's whole overlay when its depth calls for a checkpoint.
+    pub checkpoint: Option<Vec<Entry>>,
+}
+
+impl Tree {
+    /// The tree holding only the root, of cost `root_cost`.
+    pub fn new(root: &Root, root_cost: f64, prm: &Settings) -> Self {
+        Tree {
+            nodes: vec![Node {
+                parent: 0,
+                cut: Cut::vertical(0.0, 0.0, 0.0),
+                cost: root_cost,
+                start: 0,
+                len: 0,
+                depth: 0,
+                cp: NO_CHECKPOINT,
+            }],
+            entries: Vec::new(),
+            checkpoints: Vec::new(),
+            checkpoint_entries: 0,
+            fen: Fenwick::from_weights(&[node_weight(root_cost, root_cost, prm.a, prm.eps_n)]),
+            c_max: root_cost,
+            best: 0,
+            drift: 0.0,
+            z_min: root.pts.iter().map(|p| p.z).fold(f64::INFINITY, f64::min),
+        }
+    }
+
+    pub fn best_node(&self) -> &Node {
+        &self.nodes[self.best as usize]
+    }
+
+    /// Adds a batch's children in expansion order. A child above the old C_max changes
+    /// every node's weight: the Fenwick tree is then rebuilt once, after the batch.
+    pub fn insert(&mut self, root: &Root, prm: &Settings, children: Vec<(u64, Child)>) {
+        let old_max = self.c_max;
+        for (_, c) in &children {
+            self.c_max = self.c_max.max(c.cost);
+        }
+        let rebuild = self.c_max > old_max;
+        for (_, c) in children {
+            self.push(root, c);
+            if !rebuild {
+                let cost = self.nodes[self.nodes.len() - 1].cost;
+                self.fen
+                    .push(node_weight(self.c_max, cost, prm.a, prm.eps_n));
+            }
+        }
+        if rebuild {
+            let w: Vec<f64> = self
+                .nodes
+                .iter()
+                .map(|nd| node_weight(self.c_max, nd.cost, prm.a, prm.eps_n))
+                .collect();
+            self.fen = Fenwick::from_weights(&w);
+        }
+    }
+
+    /// Appends one child's node, diff and checkpoint; tracks drift, z_min and the best.
+    fn push(&mut self, root: &Root, c: Child) {
+        let start = self.entries.len() as u32;
+        for en in &c.entries {
+            let r = &root.pts[en.idx as usize];
+            let dx = en.pos.x - r.x;
+            let dy = en.pos.y - r.y;
+            self.drift = self.drift.max((dx * dx + dy * dy).sqrt());
+            self.z_min = self.z_min.min(en.pos.z);
+        }
+        self.entries.extend_from_slice(&c.entries);
+        let id = self.nodes.len() as u32;
+        // Kept only while the budget allows: decided here, in expansion order, so the
+        // tree is the same whatever the thread count (and plans never depend on it).
+        let cp = match c.checkpoint {
+            Some(all) if self.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
+                self.checkpoint_entries += all.len();
+                self.checkpoints.push(all);
+                (self.checkpoints.len() - 1) as u32
+            }
+            _ => NO_CHECKPOINT,
+        };
+        self.nodes.push(Node {
+            parent: c.parent,
+            cut: c.cut,
+            cost: c.cost,
+            start,
+            len: c.entries.len() as u32,
+            depth: self.nodes[c.parent as usize].depth + 1,
+            cp,
+        });
+        if c.cost < self.best_node().cost {
+            self.best = id;
+        }
+    }
+
+    /// Cuts on the path from the root to `node`, in execution order.
+    pub fn path(&self, node: u32) -> Vec<Cut> {
+        let mut cuts = Vec::new();
+        let mut cur = node;
+        while cur != 0 {
+            let nd = &self.nodes[cur as usize];
+            cuts.push(nd.cut);
+            cur = nd.parent;
+        }
+        cuts.reverse();
+        cuts
+    }
+}

@@ -1,0 +1,109 @@
+//! SPEC.md 5.4's hybrid: each round the nonlinear planner debulks with vertical cuts, then
+//! the graph search finishes from the state the debulk predicts, with angled ones. The
+//! round is both plans in turn. It is what `{"kind": "graph-search", "debulk":
+//! "nonlinear-opt"}` runs.
+
+use super::graph::{GraphParams, GraphSearch, DEFAULT_PSEUDO_CONSTRAINT};
+use super::nonlinear::{NlpParams, NonlinearOpt};
+use super::{Planner, Progress, RoundPlan, Steering};
+use crate::metrics::DEFAULT_LAMBDA;
+use crate::model::{FieldError, Problem, Surface};
+
+/// The nonlinear planner's parameters when it debulks for a search with `params`: the
+/// search's lambda, pseudo-constraint and lead box, every other setting at its default.
+pub fn debulk_params(params: &GraphParams, lambda: f64, lead_robust: Option<f64>) -> NlpParams {
+    NlpParams {
+        lambda: Some(lambda),
+        pseudo_constraint: Some(
+            params
+                .pseudo_constraint
+                .unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
+        ),
+        lead_robust,
+        ..NlpParams::default()
+    }
+}
+
+/// Why a search that asks for `debulk: nonlinear-opt` cannot have it on `problem` (the
+/// nonlinear planner would refuse it), under the field `debulk`.
+pub fn debulk_errors(params: &GraphParams, problem: &Problem) -> Vec<FieldError> {
+    if params.debulk != Some(super::graph::Debulk::NonlinearOpt) {
+        return Vec::new();
+    }
+    match debulk_params(params, DEFAULT_LAMBDA, params.lead_robust).validate(problem) {
+        Ok(()) => Vec::new(),
+        Err(e) => e
+            .errors
+            .into_iter()
+            .map(|f| FieldError {
+                field: "debulk".into(),
+                message: format!("the nonlinear planner cannot debulk: {}", f.message),
+            })
+            .collect(),
+    }
+}
+
+/// The nonlinear planner, then the graph search, every round.
+pub struct Hybrid {
+    debulk: NonlinearOpt,
+    finish: GraphSearch,
+}
+
+impl Hybrid {
+    /// The hybrid that `search` finishes: the debulk takes the search's lambda,
+    /// pseudo-constraint and lead box.
+    pub fn new(search: GraphSearch) -> Self {
+        let lambda = search.lambda();
+        let lead = search.lead_robust();
+        let nlp = debulk_params(search.params(), lambda, Some(lead));
+        Hybrid {
+            debulk: NonlinearOpt::new(&nlp, lambda, lead),
+            finish: search,
+        }
+    }
+}
+
+impl Planner for Hybrid {
+    fn plan_round(
+        &self,
+        problem: &Problem,
+        state: &Surface,
+        seed: u64,
+        round: usize,
+        steer: &Steering,
+        done_so_far: Progress,
+    ) -> RoundPlan {
+        let bulk = self
+            .debulk
+            .plan_round(problem, state, seed, round, steer, done_so_far);
+        let after = Progress {
+            nodes_expanded: done_so_far.nodes_expanded + bulk.work,
+            cuts: done_so_far.cuts + bulk.cuts.len(),
+            best_cost: bulk.cost.min(done_so_far.best_cost),
+            ..done_so_far
+        };
+        // The search's first cut leads the round only when the debulk cut nothing; after a
+        // debulk, the debulk's first cut is the one the lead box guards.
+        let finish = if bulk.cuts.is_empty() {
+            self.finish
+                .plan_round(problem, state, seed, round, steer, after)
+        } else {
+            self.finish.with_lead_robust(0.0).plan_round(
+                problem,
+                &bulk.state,
+                seed,
+                round,
+                steer,
+                after,
+            )
+        };
+        let mut cuts = bulk.cuts;
+        cuts.extend(finish.cuts);
+        RoundPlan {
+            cuts,
+            state: finish.state,
+            cost: finish.cost,
+            work: bulk.work + finish.work,
+        }
+    }
+}

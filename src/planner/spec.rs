@@ -1,0 +1,163 @@
+//! The request's `planner` object: `{"kind": "graph-search" | "nonlinear-opt", ...}`, the
+//! receding-horizon settings every kind shares, and validation. Turning a spec into a
+//! planner is [`super::policy::resolve`]'s job.
+
+use serde::{Deserialize, Serialize};
+
+use super::graph::GraphParams;
+use super::nonlinear::NlpParams;
+use crate::metrics::DEFAULT_LAMBDA;
+use crate::model::problem::ValidationError;
+use crate::model::{FieldError, Problem};
+
+pub const DEFAULT_EPS_C: f64 = 1e-3;
+pub const DEFAULT_MAX_CUTS: usize = 10_000;
+pub const DEFAULT_MAX_ROUNDS: usize = 500;
+
+/// The planner of a job: `{"kind": "graph-search" | "nonlinear-opt", ...parameters}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum PlannerSpec {
+    GraphSearch(GraphParams),
+    NonlinearOpt(NlpParams),
+}
+
+impl Default for PlannerSpec {
+    fn default() -> Self {
+        PlannerSpec::GraphSearch(GraphParams::default())
+    }
+}
+
+/// Receding-horizon settings common to every planner, resolved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Horizon {
+    /// Overcut weight of C*.
+    pub lambda: f64,
+    /// Stop once a round improves C* by less than eps_c * (initial C*).
+    pub eps_c: f64,
+    /// Cut budget of the whole plan.
+    pub max_cuts: usize,
+    /// Round budget of the whole plan.
+    pub max_rounds: usize,
+}
+
+impl Horizon {
+    /// The settings as a request gives them, each missing one at its default.
+    pub fn with_defaults(
+        lambda: Option<f64>,
+        eps_c: Option<f64>,
+        max_cuts: Option<usize>,
+        max_rounds: Option<usize>,
+    ) -> Horizon {
+        Horizon {
+            lambda: lambda.unwrap_or(DEFAULT_LAMBDA),
+            eps_c: eps_c.unwrap_or(DEFAULT_EPS_C),
+            max_cuts: max_cuts.unwrap_or(DEFAULT_MAX_CUTS),
+            max_rounds: max_rounds.unwrap_or(DEFAULT_MAX_ROUNDS),
+        }
+    }
+}
+
+/// What a spec needs of every planner's parameters, so that it matches on its kind once.
+pub trait PlannerParams {
+    /// The `kind` tag the request names the planner by.
+    fn kind(&self) -> &'static str;
+    /// The receding-horizon settings, defaults applied.
+    fn horizon(&self) -> Horizon;
+    /// Checks the planner's own parameters against `problem`; field names are relative
+    /// (`k_f`), the spec prefixes `planner.`.
+    fn validate(&self, problem: &Problem) -> Result<(), ValidationError>;
+}
+
+impl PlannerSpec {
+    /// The parameters of whichever kind this is: the one match on the kind, besides
+    /// [`super::policy::resolve`]'s.
+    pub fn params(&self) -> &dyn PlannerParams {
+        match self {
+            PlannerSpec::GraphSearch(p) => p,
+            PlannerSpec::NonlinearOpt(p) => p,
+        }
+    }
+
+    pub fn kind(&self) -> &'static str {
+        self.params().kind()
+    }
+
+    /// The horizon settings of either kind, with defaults.
+    pub fn horizon(&self) -> Horizon {
+        self.params().horizon()
+    }
+
+    /// Checks every parameter against `problem`; field names are prefixed `planner.`.
+    pub fn validate(&self, problem: &Problem) -> Result<(), ValidationError> {
+        let mut errors = horizon_errors(&self.horizon());
+        if let Err(m) = self.params().validate(problem) {
+            errors.extend(m.errors);
+        }
+        if errors.is_empty() {
+            Ok(())
+        } else {
+            Err(ValidationError { errors }.prefixed("planner"))
+        }
+    }
+}
+
+fn horizon_errors(h: &Horizon) -> Vec<FieldError> {
+    let mut errs = Vec::new();
+    if !h.lambda.is_finite() || h.lambda < 1.0 {
+        errs.push((
+            "lambda",
+            format!("must be a finite number >= 1, got {}", h.lambda),
+        ));
+    }
+    if !h.eps_c.is_finite() || h.eps_c < 0.0 {
+        errs.push((
+            "eps_c",
+            format!("must be a finite number >= 0, got {}", h.eps_c),
+        ));
+    }
+    if h.max_cuts == 0 {
+        errs.push(("max_cuts", "must be >= 1".to_string()));
+    }
+    if h.max_rounds == 0 {
+        errs.push(("max_rounds", "must be >= 1".to_string()));
+    }
+    errs.into_iter()
+        .map(|(f, m)| FieldError {
+            field: f.into(),
+            message: m,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::problem::from_value;
+    use serde_json::json;
+
+    #[test]
+    fn planner_spec_parses_by_kind_and_refuses_unknown_fields() {
+        let g: PlannerSpec = from_value(json!({"kind": "graph-search", "k_f": 10})).unwrap();
+        assert!(matches!(
+            g,
+            PlannerSpec::GraphSearch(GraphParams { k_f: Some(10), .. })
+        ));
+        let n: PlannerSpec = from_value(json!({"kind": "nonlinear-opt", "max_cuts": 5})).unwrap();
+        assert_eq!(n.horizon().max_cuts, 5);
+        let e = from_value::<PlannerSpec>(json!({"kind": "graph-search", "kf": 10})).unwrap_err();
+        assert!(e.to_string().contains("kf"), "{e}");
+        assert!(from_value::<PlannerSpec>(json!({"kind": "magic"})).is_err());
+    }
+
+    #[test]
+    fn kind_is_the_serde_tag() {
+        for spec in [
+            PlannerSpec::default(),
+            PlannerSpec::NonlinearOpt(NlpParams::default()),
+        ] {
+            let v = serde_json::to_value(&spec).unwrap();
+            assert_eq!(v["kind"], json!(spec.kind()));
+        }
+    }
+}
