@@ -256,6 +256,13 @@ impl Problem {
     }
 }
 
+/// Heights read from a problem, row-major; empty where they could not be read.
+struct Heights {
+    objective: Vec<f64>,
+    initial: Vec<f64>,
+    constraint: Option<Vec<f64>>,
+}
+
 impl ProblemSpec {
     /// Validates and resolves defaults. Collects every error it can find.
     pub fn validate(&self) -> Result<Problem, ValidationError> {
@@ -266,10 +273,44 @@ impl ProblemSpec {
                 message: m,
             })
         };
+        self.check_grid(&mut push);
+        self.check_tissue(&mut push);
+        let laser = self.laser.check(&mut push);
+        // Height arrays: only checked against the grid when the grid itself is sound.
+        let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
+        let heights = if grid_ok {
+            self.read_heights(&mut errs)
+        } else {
+            Heights {
+                objective: Vec::new(),
+                initial: Vec::new(),
+                constraint: None,
+            }
+        };
+        if !errs.is_empty() {
+            return Err(ValidationError { errors: errs });
+        }
 
-        check_axis(&self.grid.x, "grid.x", &mut push);
+        let grid = Grid {
+            x: self.grid.x.clone(),
+            y: self.grid.y.clone(),
+        };
+        let cells = grid.cell_sizes();
+        Ok(Problem {
+            objective: Field::new(&grid, heights.objective),
+            constraint: heights.constraint.map(|c| Field::new(&grid, c)),
+            initial: heights.initial,
+            tissue: self.tissue,
+            laser: laser.resolve(self.tissue.phi),
+            cells,
+            grid,
+        })
+    }
+
+    fn check_grid(&self, push: &mut impl FnMut(&str, String)) {
+        check_axis(&self.grid.x, "grid.x", push);
         if let Some(y) = &self.grid.y {
-            check_axis(y, "grid.y", &mut push);
+            check_axis(y, "grid.y", push);
         }
         let nx = self.grid.x.len();
         let ny = self.grid.y.as_ref().map_or(1, |y| y.len());
@@ -282,9 +323,11 @@ impl ProblemSpec {
                 ),
             );
         }
+    }
 
+    fn check_tissue(&self, push: &mut impl FnMut(&str, String)) {
         let t = &self.tissue;
-        positive(t.beta, "tissue.beta", &mut push);
+        positive(t.beta, "tissue.beta", push);
         if !t.phi.is_finite() || t.phi < 0.0 || t.phi > MAX_MAGNITUDE {
             push(
                 "tissue.phi",
@@ -294,15 +337,70 @@ impl ProblemSpec {
                 ),
             );
         }
-        let l = &self.laser;
-        let w = l.w.unwrap_or(beam::DEFAULT_W);
-        let dt = l.dt.unwrap_or(beam::DEFAULT_DT);
-        let max_power = l.max_power.unwrap_or(beam::DEFAULT_MAX_POWER);
-        let order = l.order.unwrap_or(1.0);
-        let max_angle = l.max_angle.unwrap_or(beam::DEFAULT_MAX_ANGLE);
-        positive(w, "laser.w", &mut push);
-        positive(dt, "laser.dt", &mut push);
-        positive(max_power, "laser.max_power", &mut push);
+    }
+
+    /// Reads the height arrays against a sound grid, and checks that the start does not
+    /// already lie below the constraint.
+    fn read_heights(&self, errs: &mut Vec<FieldError>) -> Heights {
+        let nx = self.grid.x.len();
+        let ny = self.grid.y.as_ref().map_or(1, |y| y.len());
+        let is3 = self.grid.y.is_some();
+        let objective = heights(&self.objective, "objective", nx, ny, is3, errs);
+        let initial = match &self.initial {
+            None => vec![0.0; nx * ny],
+            Some(v) => heights(v, "initial", nx, ny, is3, errs),
+        };
+        let constraint = self
+            .constraint
+            .as_ref()
+            .map(|v| heights(v, "constraint", nx, ny, is3, errs));
+        if let Some(c) = &constraint {
+            if c.len() == nx * ny && initial.len() == nx * ny {
+                check_start_above(c, &initial, nx, is3, errs);
+            }
+        }
+        Heights {
+            objective,
+            initial,
+            constraint,
+        }
+    }
+}
+
+/// The laser's fields with their defaults, checked but not yet resolved.
+struct LaserFields {
+    w: f64,
+    dt: f64,
+    max_power: f64,
+    order: f64,
+    max_angle: f64,
+    levels: PowerLevels,
+}
+
+impl LaserFields {
+    fn resolve(self, phi: f64) -> Laser {
+        Laser {
+            w: self.w,
+            dt: self.dt,
+            max_power: self.max_power,
+            order: self.order,
+            power_levels: self.levels.resolve(phi, self.dt, self.max_power),
+            max_angle: self.max_angle,
+        }
+    }
+}
+
+impl LaserSpec {
+    /// The fields with SPEC.md defaults, each bad one recorded.
+    fn check(&self, push: &mut impl FnMut(&str, String)) -> LaserFields {
+        let w = self.w.unwrap_or(beam::DEFAULT_W);
+        let dt = self.dt.unwrap_or(beam::DEFAULT_DT);
+        let max_power = self.max_power.unwrap_or(beam::DEFAULT_MAX_POWER);
+        let order = self.order.unwrap_or(1.0);
+        let max_angle = self.max_angle.unwrap_or(beam::DEFAULT_MAX_ANGLE);
+        positive(w, "laser.w", push);
+        positive(dt, "laser.dt", push);
+        positive(max_power, "laser.max_power", push);
         if !order.is_finite() || !(1.0..=100.0).contains(&order) {
             push(
                 "laser.order",
@@ -315,77 +413,42 @@ impl ProblemSpec {
                 format!("must lie in [0, 1.4] rad, got {max_angle}"),
             );
         }
-        let levels = l
+        let levels = self
             .power_levels
             .clone()
             .unwrap_or(PowerLevels::Count(beam::DEFAULT_POWER_LEVELS));
-        levels.check("laser.power_levels", max_power, &mut push);
-
-        // Height arrays: only checked against the grid when the grid itself is sound.
-        let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
-        let mut objective = Vec::new();
-        let mut initial = Vec::new();
-        let mut constraint = None;
-        if grid_ok {
-            let is3 = self.grid.y.is_some();
-            objective = heights(&self.objective, "objective", nx, ny, is3, &mut errs);
-            initial = match &self.initial {
-                None => vec![0.0; nx * ny],
-                Some(v) => heights(v, "initial", nx, ny, is3, &mut errs),
-            };
-            constraint = self
-                .constraint
-                .as_ref()
-                .map(|v| heights(v, "constraint", nx, ny, is3, &mut errs));
-            if let Some(c) = &constraint {
-                if c.len() == nx * ny && initial.len() == nx * ny {
-                    let mut bad = 0usize;
-                    let mut first = None;
-                    for k in 0..nx * ny {
-                        if c[k] > initial[k] + VIOLATION_TOL {
-                            bad += 1;
-                            first.get_or_insert(k);
-                        }
-                    }
-                    if let Some(k) = first {
-                        let at = index_name("constraint", k, nx, is3);
-                        errs.push(FieldError {
-                            field: at,
-                            message: format!(
-                                "constraint {} lies above the initial surface {} ({bad} grid point(s) do): the start would already violate it",
-                                c[k], initial[k]
-                            ),
-                        });
-                    }
-                }
-            }
+        levels.check("laser.power_levels", max_power, push);
+        LaserFields {
+            w,
+            dt,
+            max_power,
+            order,
+            max_angle,
+            levels,
         }
-        if !errs.is_empty() {
-            return Err(ValidationError { errors: errs });
-        }
+    }
+}
 
-        let grid = Grid {
-            x: self.grid.x.clone(),
-            y: self.grid.y.clone(),
-        };
-        let power_levels = levels.resolve(t.phi, dt, max_power);
-        let cells = grid.cell_sizes();
-        Ok(Problem {
-            objective: Field::new(&grid, objective),
-            constraint: constraint.map(|c| Field::new(&grid, c)),
-            initial,
-            tissue: *t,
-            laser: Laser {
-                w,
-                dt,
-                max_power,
-                order,
-                power_levels,
-                max_angle,
-            },
-            cells,
-            grid,
-        })
+/// Records the first grid point where the constraint lies above the initial surface (and
+/// how many do): the start would already violate it.
+fn check_start_above(c: &[f64], initial: &[f64], nx: usize, is3: bool, errs: &mut Vec<FieldError>) {
+    let mut bad = 0usize;
+    let mut first = None;
+    for k in 0..c.len() {
+        if c[k] > initial[k] + VIOLATION_TOL {
+            bad += 1;
+            first.get_or_insert(k);
+        }
+    }
+    if let Some(k) = first {
+        let at = index_name("constraint", k, nx, is3);
+        errs.push(FieldError {
+            field: at,
+            message: format!(
+                "constraint {} lies above the initial surface {} ({bad} grid point(s) do): the start would already violate it",
+                c[k], initial[k]
+            ),
+        });
     }
 }
 

@@ -15,8 +15,8 @@ pub const DEFAULT_EPS_N: f64 = 1e-6;
 pub const DEFAULT_EPS_L: f64 = 1e-8;
 /// Plan against the objective as the floor by default (SPEC 5.4's pseudo-constraint, the
 /// paper's own suggestion): the surgeon's resection boundary is not cut below, and the
-/// plans come out several times better than at 0 (see README's measured table). `0`
-/// restores the paper's Algorithm 1, which overcuts down to the floor.
+/// 2-D plans come out several times better than at 0, which lets the search overcut down
+/// to the floor. `0` restores the paper's Algorithm 1.
 pub const DEFAULT_PSEUDO_CONSTRAINT: f64 = 1.0;
 /// Largest tree accepted per round: a bound on a round's memory (every node holds the
 /// points its cut moved).

@@ -84,7 +84,8 @@ impl PowerSampler {
         }
     }
 
-    /// The exact weights of every level for E_p = `ep` (for tests and the direct path).
+    /// The exact weights of every level for E_p = `ep`, as SPEC.md writes them.
+    #[cfg(test)]
     pub fn weights(&self, ep: f64) -> Vec<f64> {
         let emax = self.levels[self.levels.len() - 1];
         self.levels

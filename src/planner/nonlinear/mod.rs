@@ -116,10 +116,6 @@ impl NonlinearOpt {
             settings: Settings::new(params, lambda, lead_robust),
         }
     }
-
-    pub fn settings(&self) -> &Settings {
-        &self.settings
-    }
 }
 
 impl Planner for NonlinearOpt {

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use super::setup::Setup;
-use super::subproblem::{model_decrease, qp_step, Stall};
+use super::subproblem::{model_decrease, qp_step, Stall, Step};
 use crate::planner::{Progress, Steering};
 
 /// Trust-region radius at the start, as a fraction of E_max.
@@ -87,6 +87,41 @@ struct Iterate {
     f: f64,
 }
 
+/// A sub-problem's step as the true model sees it, once repaired.
+struct Trial {
+    next: Iterate,
+    /// Actual decrease of the objective.
+    actual: f64,
+    /// Actual over predicted decrease (-1 when the model predicts none).
+    ratio: f64,
+    /// Largest component of the repaired step.
+    stepnorm: f64,
+}
+
+/// The box trust region |E - E^k|_inf <= delta.
+struct Region {
+    delta: f64,
+    min: f64,
+    max: f64,
+}
+
+impl Region {
+    /// Shrinks after a poor step (from the sub-problem's step length `dnorm`: a step the
+    /// repair cancelled says nothing about a good radius), grows after a good one that
+    /// reached the edge.
+    fn update(&mut self, t: &Trial, dnorm: f64) {
+        if t.ratio < POOR_RATIO {
+            self.delta = SHRINK * self.delta.min(dnorm);
+        } else if t.ratio > GOOD_RATIO && t.stepnorm > EDGE * self.delta {
+            self.delta = (GROW * self.delta).min(self.max);
+        }
+    }
+
+    fn collapsed(&self) -> bool {
+        self.delta < self.min
+    }
+}
+
 /// One start: trust-region SQP from `e0`. Returns the powers and |D - D_d|^2.
 pub(super) fn solve_from(
     s: &Setup,
@@ -100,8 +135,11 @@ pub(super) fn solve_from(
     let f = s.objective(&dep);
     let mut it = Iterate { e, dep, cdep, f };
     let f_ref: f64 = s.dd.iter().map(|v| v * v).sum::<f64>().max(MIN_REFERENCE);
-    let mut delta = INITIAL_RADIUS * s.emax;
-    let delta_min = MIN_RADIUS * s.emax;
+    let mut region = Region {
+        delta: INITIAL_RADIUS * s.emax,
+        min: MIN_RADIUS * s.emax,
+        max: s.emax,
+    };
     let mut small = 0;
     let mut failures = 0;
     for _ in 0..max_iter {
@@ -109,14 +147,14 @@ pub(super) fn solve_from(
             break;
         }
         park(s, &mut it);
-        let step = match qp_step(s, &it.e, &it.dep, &it.cdep, delta) {
+        let step = match qp_step(s, &it.e, &it.dep, &it.cdep, region.delta) {
             Ok(step) => {
                 failures = 0;
                 step
             }
-            Err(Stall::Solver) if failures < SOLVER_RETRIES && delta > delta_min => {
+            Err(Stall::Solver) if failures < SOLVER_RETRIES && region.delta > region.min => {
                 failures += 1;
-                delta *= SHRINK;
+                region.delta *= SHRINK;
                 shared.report(s, &it.dep, &it.e);
                 continue;
             }
@@ -130,39 +168,43 @@ pub(super) fn solve_from(
             shared.report(s, &it.dep, &it.e);
             break;
         }
-        let target: Vec<f64> = (0..s.nvar())
-            .map(|k| (it.e[k] + step.d[k]).clamp(0.0, s.ub[k]))
-            .collect();
-        let (e_try, cdep_try) = s.repair(&it.e, target);
-        let dep_try = s.depth(&e_try);
-        let d_true: Vec<f64> = (0..s.nvar()).map(|k| e_try[k] - it.e[k]).collect();
-        let f_try = s.objective(&dep_try);
-        let pred = model_decrease(s, &it.dep, &step.slope, &d_true);
-        let actual = it.f - f_try;
-        let ratio = if pred > 0.0 { actual / pred } else { -1.0 };
-        let stepnorm = max_abs(&d_true);
-        if actual > 0.0 && ratio > ACCEPT_RATIO {
-            it = Iterate {
-                e: e_try,
-                dep: dep_try,
-                cdep: cdep_try,
-                f: f_try,
-            };
-            small = if actual < tol * f_ref { small + 1 } else { 0 };
-        }
-        if ratio < POOR_RATIO {
-            // Shrink from the sub-problem's step: a step the repair cancelled says
-            // nothing about a good radius.
-            delta = SHRINK * delta.min(dnorm);
-        } else if ratio > GOOD_RATIO && stepnorm > EDGE * delta {
-            delta = (GROW * delta).min(s.emax);
+        let t = trial(s, &it, &step);
+        region.update(&t, dnorm);
+        if t.actual > 0.0 && t.ratio > ACCEPT_RATIO {
+            small = if t.actual < tol * f_ref { small + 1 } else { 0 };
+            it = t.next;
         }
         shared.report(s, &it.dep, &it.e);
-        if small >= STALLED_STEPS || delta < delta_min {
+        if small >= STALLED_STEPS || region.collapsed() {
             break;
         }
     }
     (it.e, it.f)
+}
+
+/// Takes the sub-problem's step, clipped to the power bounds and repaired to feasibility,
+/// and judges it on the true model.
+fn trial(s: &Setup, it: &Iterate, step: &Step) -> Trial {
+    let target: Vec<f64> = (0..s.nvar())
+        .map(|k| (it.e[k] + step.d[k]).clamp(0.0, s.ub[k]))
+        .collect();
+    let (e_try, cdep_try) = s.repair(&it.e, target);
+    let dep_try = s.depth(&e_try);
+    let d_true: Vec<f64> = (0..s.nvar()).map(|k| e_try[k] - it.e[k]).collect();
+    let f_try = s.objective(&dep_try);
+    let pred = model_decrease(s, &it.dep, &step.slope, &d_true);
+    let actual = it.f - f_try;
+    Trial {
+        next: Iterate {
+            e: e_try,
+            dep: dep_try,
+            cdep: cdep_try,
+            f: f_try,
+        },
+        actual,
+        ratio: if pred > 0.0 { actual / pred } else { -1.0 },
+        stepnorm: max_abs(&d_true),
+    }
 }
 
 /// Parks the off cuts at points still above the objective at their threshold, so that the

@@ -211,69 +211,87 @@ impl Constraints {
         self.b.len()
     }
 
+    /// Every block in the order of the cones: residual definitions (zero cone), then the
+    /// step box, the lifted pairs and the capped rows (nonnegative cone).
     fn assemble(s: &Setup, e: &[f64], dep: &[f64], cdep: &[f64], l: &Layout) -> Constraints {
-        let md = l.vars.len();
-        let nt = l.lifted.len();
-        let nr = l.rows.len();
         let mut c = Constraints {
             ci: Vec::new(),
             cj: Vec::new(),
             cv: Vec::new(),
             b: Vec::new(),
-            nzero: nr,
+            nzero: l.rows.len(),
         };
-        // Zero cone: rho_r - J d = D - D_d.
+        c.residuals(s, dep, l);
+        c.step_box(l);
+        c.lifted(s, e, l);
+        c.caps(s, e, cdep, l);
+        c
+    }
+
+    /// Zero cone: rho_r - J d = D - D_d.
+    fn residuals(&mut self, s: &Setup, dep: &[f64], l: &Layout) {
+        let (md, nt) = (l.vars.len(), l.lifted.len());
         for (r, &j) in l.rows.iter().enumerate() {
-            c.entry(r, md + nt + r, 1.0);
-            c.b.push(dep[j] - s.dd[j]);
+            self.entry(r, md + nt + r, 1.0);
+            self.b.push(dep[j] - s.dd[j]);
         }
         for &k in &l.vars {
             for p in s.col_ptr[k]..s.col_ptr[k + 1] {
                 if l.slope[p] > 0.0 {
-                    c.entry(l.obj_row[s.col_pt[p] as usize], l.col_of[k], -l.slope[p]);
+                    self.entry(l.obj_row[s.col_pt[p] as usize], l.col_of[k], -l.slope[p]);
                 }
             }
         }
-        // Box on d.
+    }
+
+    /// The box -dn <= d <= up.
+    fn step_box(&mut self, l: &Layout) {
         for (col, &k) in l.vars.iter().enumerate() {
-            let row = c.rows();
-            c.entry(row, col, 1.0);
-            c.b.push(l.up[k]);
-            c.entry(row + 1, col, -1.0);
-            c.b.push(l.dn[k]);
+            let row = self.rows();
+            self.entry(row, col, 1.0);
+            self.b.push(l.up[k]);
+            self.entry(row + 1, col, -1.0);
+            self.b.push(l.dn[k]);
         }
-        // Lifted pairs: t >= 0 and t >= (a (E + d) - phi) / beta.
+    }
+
+    /// Lifted pairs: t >= 0 and t >= (a (E + d) - phi) / beta.
+    fn lifted(&mut self, s: &Setup, e: &[f64], l: &Layout) {
+        let md = l.vars.len();
         for (q, &(_, k, g)) in l.lifted.iter().enumerate() {
-            let row = c.rows();
-            c.entry(row, md + q, -1.0);
-            c.b.push(0.0);
-            c.entry(row + 1, l.col_of[k], s.constraint.slope(s.dt, g));
-            c.entry(row + 1, md + q, -1.0);
-            c.b.push(-s.constraint.linear_depth(e[k] * s.dt, g));
+            let row = self.rows();
+            self.entry(row, md + q, -1.0);
+            self.b.push(0.0);
+            self.entry(row + 1, l.col_of[k], s.constraint.slope(s.dt, g));
+            self.entry(row + 1, md + q, -1.0);
+            self.b.push(-s.constraint.linear_depth(e[k] * s.dt, g));
         }
-        // Constraint rows: always-on pairs linearly, lifted pairs through t.
+    }
+
+    /// Constraint rows: always-on pairs linearly, lifted pairs through t, below the cap.
+    fn caps(&mut self, s: &Setup, e: &[f64], cdep: &[f64], l: &Layout) {
+        let (md, nt) = (l.vars.len(), l.lifted.len());
         let mut q = 0usize;
         for &j in &l.cons_rows {
-            let row = c.rows();
+            let row = self.rows();
             let mut constant = 0.0;
             for p in s.row_ptr[j]..s.row_ptr[j + 1] {
                 let k = s.row_var[p] as usize;
                 let g = s.row_g[p];
                 if s.term_c(e[k] - l.dn[k], g) > 0.0 {
                     constant += s.term_c(e[k], g);
-                    c.entry(row, l.col_of[k], s.constraint.slope(s.dt, g));
+                    self.entry(row, l.col_of[k], s.constraint.slope(s.dt, g));
                 }
             }
             while q < nt && l.lifted[q].0 == j {
-                c.entry(row, md + q, 1.0);
+                self.entry(row, md + q, 1.0);
                 q += 1;
             }
             // Aim a hair inside the cap (solver tolerance), never below the current depth,
             // so that d = 0 stays feasible.
             let target = (s.cap[j] - CAP_MARGIN * s.cap[j].max(1.0)).max(cdep[j]);
-            c.b.push(target - constant);
+            self.b.push(target - constant);
         }
-        c
     }
 }
 
@@ -327,7 +345,7 @@ fn solve(l: &Layout, c: Constraints) -> Result<Vec<f64>, Stall> {
     ];
     // No iterative refinement: every step is repaired and judged on the true model anyway,
     // and refinement's extra triangular solves cost a large share of a round's time
-    // without changing the plans' quality (see README's measured table).
+    // without changing the plans' quality.
     let settings = DefaultSettingsBuilder::default()
         .verbose(false)
         .max_iter(QP_MAX_ITER)
