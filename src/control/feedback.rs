@@ -15,6 +15,7 @@ pub use super::belief::Belief;
 use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
+use crate::planner::policy::{self, Execution};
 use crate::planner::{Progress, Steering};
 
 /// A feedback controller between two cuts: everything the next decision needs.
@@ -153,7 +154,8 @@ fn decide(
         best_cost: cost_now,
         cuts: state.cuts_done,
     };
-    let r = job.planner.plan_round(
+    let planner = policy::resolve(&job.planner, &job.problem, Execution::FirstCutOnly);
+    let r = planner.plan_round(
         &job.problem,
         now,
         job.seed,

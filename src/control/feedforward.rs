@@ -5,8 +5,9 @@
 
 use super::{StopReason, ValidJob};
 use crate::metrics;
-use crate::model::{Cut, Problem, Surface};
-use crate::planner::{PlannerSpec, Progress, Steering};
+use crate::model::{Cut, Surface};
+use crate::planner::policy::{self, Execution};
+use crate::planner::{Progress, Steering};
 
 /// What a feed-forward run did.
 pub struct Run {
@@ -22,7 +23,7 @@ pub struct Run {
 pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let p = &job.problem;
     let h = job.planner.horizon();
-    let planner = feedforward_planner(&job.planner, p);
+    let planner = policy::resolve(&job.planner, p, Execution::AllCuts);
     let start = p.initial_surface();
     let c0 = metrics::cost(p, &start, h.lambda);
     let mut progress = Progress {
@@ -90,24 +91,5 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         rounds: progress.round,
         work: progress.nodes_expanded,
         stop,
-    }
-}
-
-/// The planner as feed-forward runs it. `lead_robust` (both planners) makes a plan's first
-/// cut alone safe on a mismatched plant: that matters only when just the first cut is
-/// executed (feedback, sessions), so feed-forward turns it off unless the job sets it.
-/// Graph search also debulks by default in feed-forward only.
-fn feedforward_planner(p: &PlannerSpec, problem: &Problem) -> PlannerSpec {
-    match p {
-        PlannerSpec::NonlinearOpt(n) if n.lead_robust.is_none() => {
-            PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
-                lead_robust: Some(0.0),
-                ..n.clone()
-            })
-        }
-        PlannerSpec::GraphSearch(g) => {
-            PlannerSpec::GraphSearch(g.for_feedforward(problem, p.horizon().lambda))
-        }
-        other => other.clone(),
     }
 }
