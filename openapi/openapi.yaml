@@ -718,7 +718,7 @@ components:
       format: date-time
     Job:
       type: object
-      required: [id, state, created_at, started_at, finished_at, progress, cancel_requested, links]
+      required: [id, state, created_at, started_at, finished_at, progress, cancel_requested, attempts, links]
       properties:
         id: {type: string, format: uuid}
         state: {$ref: '#/components/schemas/JobState'}
@@ -728,8 +728,9 @@ components:
         finished_at:
           oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
         progress: {$ref: '#/components/schemas/JobProgress'}
-        error: {type: string, description: Why a failed job failed.}
+        error: {type: string, description: 'Why a failed job failed (or why a job cancelled before it ran has no result).'}
         cancel_requested: {type: boolean}
+        attempts: {type: integer, minimum: 0, description: 'How many times a worker has claimed the job (a run whose process died counts; one handed back at shutdown does not).'}
         links:
           type: object
           required: [self, result, events]

@@ -426,7 +426,7 @@ async fn a_job_that_cannot_run_is_failed_with_its_error_not_a_crash() {
     let id = uuid::Uuid::new_v4();
     {
         let store = SqliteStore::open(dir.path()).unwrap();
-        let body = r#"{"scenario":"no-such-scenario"}"#.to_string();
+        let body = json!({"scenario": "no-such-scenario"});
         store
             .submit_job(
                 NewJob {

@@ -7,7 +7,8 @@ mod http;
 
 use std::collections::BTreeSet;
 
-use ablation_planner::service::{routes, Config};
+use ablation_planner::service::http::routes;
+use ablation_planner::service::Config;
 use http::TestServer;
 use serde_json::Value;
 

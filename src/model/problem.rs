@@ -505,6 +505,35 @@ pub fn heights_value(grid: &Grid, z: &[f64]) -> Value {
     }
 }
 
+/// Reads measured heights on `grid` (a session's observation) by the rules of the problem's
+/// own height arrays; in 3-D one row-major array of every point is taken as well as rows.
+pub fn parse_heights(grid: &Grid, v: &Value, field: &str) -> Result<Vec<f64>, ValidationError> {
+    let (nx, ny, is3) = (grid.nx(), grid.ny(), grid.is_3d());
+    let flat = v
+        .as_array()
+        .filter(|a| is3 && !a.first().is_some_and(Value::is_array));
+    let mut errors = Vec::new();
+    let z = match flat {
+        Some(a) if a.len() != nx * ny => {
+            return Err(ValidationError::one(
+                field,
+                format!(
+                    "has {} values but the grid has {} points (row-major)",
+                    a.len(),
+                    nx * ny
+                ),
+            ))
+        }
+        Some(_) => heights(v, field, nx * ny, 1, false, &mut errors),
+        None => heights(v, field, nx, ny, is3, &mut errors),
+    };
+    if errors.is_empty() {
+        Ok(z)
+    } else {
+        Err(ValidationError { errors })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,6 +8,7 @@ pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
 pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
+pub const DEFAULT_LEASE_S: f64 = 30.0;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -44,6 +45,10 @@ pub struct ServeArgs {
     /// Directory served at `/` (the embedded page is served when it is missing).
     #[arg(long, env = "ABLATION_STATIC_DIR", default_value = "static")]
     pub static_dir: PathBuf,
+    /// How long a claim on a running job lasts unless renewed, s. The running instance
+    /// renews it a few times per period; a job whose owner died runs again once it expires.
+    #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
+    pub lease_s: f64,
 }
 
 /// The resolved configuration of a running service.
@@ -60,6 +65,8 @@ pub struct Config {
     pub static_dir: PathBuf,
     /// How often a running job's progress is written to the store.
     pub progress_flush: Duration,
+    /// How long a claim on a running job lasts unless renewed.
+    pub lease: Duration,
 }
 
 /// The number of cores, the default worker count.
@@ -81,6 +88,7 @@ impl Config {
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
             static_dir: PathBuf::from("static"),
             progress_flush: Duration::from_secs(1),
+            lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
         }
     }
 }
@@ -115,6 +123,7 @@ impl TryFrom<&ServeArgs> for Config {
             request_timeout: secs(a.request_timeout, "request-timeout")?,
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
+            lease: secs(a.lease_s, "lease-s")?,
             ..Config::new(&a.data_dir)
         })
     }

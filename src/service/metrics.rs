@@ -1,5 +1,5 @@
-//! `GET /metrics`: Prometheus text exposition, written by hand. Counters and histograms kept
-//! here; job counts by state come from the store when scraped.
+//! The service's counters and histograms, and their Prometheus text exposition (written by
+//! hand; `GET /metrics` serves it). Job counts by state come from the store when scraped.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
@@ -7,12 +7,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use axum::extract::{MatchedPath, Request, State};
-use axum::middleware::Next;
-use axum::response::Response;
-
+use super::lock;
 use super::store::JobState;
-use super::{lock, AppState};
 
 /// Upper bounds (s) of the job duration histogram.
 const JOB_BUCKETS: [f64; 13] = [
@@ -186,22 +182,4 @@ impl Metrics {
         }
         out
     }
-}
-
-/// Middleware: counts every request by its route template (`/v1/jobs/{id}`, not the id).
-pub async fn track(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(|| "fallback".to_string(), |p| p.as_str().to_string());
-    let method = req.method().clone();
-    let t0 = Instant::now();
-    let resp = next.run(req).await;
-    state.metrics.record_http(
-        method.as_str(),
-        &route,
-        resp.status().as_u16(),
-        t0.elapsed(),
-    );
-    resp
 }

@@ -1,22 +1,20 @@
-//! The HTTP service (issue #4): plan jobs on a worker pool, step-by-step feedback sessions,
-//! the forward model and the scenarios over HTTP, with every accepted job persisted.
+//! The service: plan jobs on a worker pool, step-by-step feedback sessions, the forward
+//! model and the scenarios over HTTP, with every accepted job persisted.
 //!
-//! - [`config`]: flags and environment, resolved into [`Config`]
-//! - [`routes`]: one router per area (jobs, sessions, catalog, ops), assembled with the
-//!   tower-http layers in [`routes::app`]
-//! - [`jobs`]: queue, worker threads, cancel flags, live progress
-//! - [`sessions`]: feedback sessions
-//! - [`store`]: the [`store::Store`] trait and the embedded SQLite store
-//! - [`error`]: problem+json errors; [`metrics`]: Prometheus text
+//! Three layers, each calling only the one below it:
+//! - [`http`]: routes, extractors, views, SSE and problem+json; thin
+//! - [`app`]: jobs, the queue and its workers, live progress, sessions, the CPU budget;
+//!   plain Rust with its own error, no HTTP in it
+//! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded
 //!
-//! Tests start the service on a listener of their own with [`serve`].
+//! beside [`config`] (flags and environment, resolved into [`Config`]) and [`metrics`]
+//! (the counters behind `GET /metrics`). Tests start the service on a listener of their own
+//! with [`serve`].
 
+pub mod app;
 pub mod config;
-pub mod error;
-pub mod jobs;
+pub mod http;
 pub mod metrics;
-pub mod routes;
-pub mod sessions;
 pub mod store;
 
 use std::future::Future;
@@ -25,27 +23,11 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::watch;
 
+use app::{App, JobsConfig};
 pub use config::{Config, ServeArgs};
-use error::ApiError;
-use jobs::Jobs;
-use sessions::Sessions;
 use store::{SqliteStore, Store, StoreError};
-
-/// What the handlers share.
-#[derive(Clone)]
-pub struct AppState {
-    pub cfg: Arc<Config>,
-    pub store: Arc<dyn Store>,
-    pub jobs: Arc<Jobs>,
-    pub sessions: Arc<Sessions>,
-    pub metrics: Arc<metrics::Metrics>,
-    /// Bounds the synchronous CPU work of `/v1/simulate`.
-    pub cpu: Arc<Semaphore>,
-    /// Turns true when the service begins to shut down (ends SSE streams).
-    pub shutdown: watch::Receiver<bool>,
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
@@ -59,15 +41,6 @@ pub enum ServiceError {
 
 pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Runs blocking work (the store, validation, the forward model) off the async threads.
-pub(crate) async fn blocking<T: Send + 'static>(
-    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
-) -> Result<T, ApiError> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ApiError::internal(format!("blocking task failed: {e}")))?
 }
 
 /// Opens the store in `cfg.data_dir`, starts the workers and serves HTTP on `listener`
@@ -94,49 +67,35 @@ pub async fn serve_with_store(
     store: Arc<dyn Store>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
-    let metrics = Arc::new(metrics::Metrics::default());
     let (stop_tx, stop_rx) = watch::channel(false);
-    let jobs = {
-        let store = store.clone();
-        let metrics = metrics.clone();
-        let (w, c, f) = (cfg.workers, cfg.queue_capacity, cfg.progress_flush);
-        tokio::task::spawn_blocking(move || Jobs::start(store, w, c, f, metrics))
-            .await
-            .map_err(|e| ServiceError::Config(e.to_string()))??
+    let jobs = JobsConfig {
+        workers: cfg.workers,
+        capacity: cfg.queue_capacity,
+        progress_flush: cfg.progress_flush,
+        lease: cfg.lease,
     };
-    let permits = cfg.workers.max(1);
-    let sessions = Arc::new(Sessions::new(
-        store.clone(),
-        permits,
-        metrics.clone(),
-        stop_rx.clone(),
-    ));
-    let state = AppState {
-        cpu: Arc::new(Semaphore::new(config::cores())),
+    let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
+    let state = http::ApiState {
         cfg: Arc::new(cfg),
-        store,
-        jobs: jobs.clone(),
-        sessions,
-        metrics,
+        app: app.clone(),
         shutdown: stop_rx,
     };
-    let app = routes::app(state).map_err(ServiceError::Config)?;
-    tracing::info!(addr = %listener.local_addr()?, workers = jobs.workers, "serving");
+    let router = http::app(state).map_err(ServiceError::Config)?;
+    tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, "serving");
     let on_stop = {
-        let jobs = jobs.clone();
+        let app = app.clone();
         async move {
             shutdown.await;
             tracing::info!("shutting down: draining requests, interrupting running jobs");
-            jobs.begin_shutdown();
+            app.begin_shutdown();
             let _ = stop_tx.send(true);
         }
     };
-    let served = axum::serve(listener, app)
+    let served = axum::serve(listener, router)
         .with_graceful_shutdown(on_stop)
         .await;
-    jobs.begin_shutdown();
-    let j = jobs.clone();
-    let _ = tokio::task::spawn_blocking(move || j.join(Duration::from_secs(10))).await;
+    app.begin_shutdown();
+    app.join(Duration::from_secs(10)).await;
     tracing::info!("stopped");
     served.map_err(ServiceError::Io)
 }

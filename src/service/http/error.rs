@@ -1,6 +1,7 @@
-//! Errors as RFC 9457 `application/problem+json`: one [`ApiError`] enum for the handlers, and
-//! [`problemize`], a middleware that rewrites any other error response (405 from the router,
-//! 413 from the body limit, 503 from a timeout) into the same shape.
+//! Errors as RFC 9457 `application/problem+json`: [`ApiError`], the application's
+//! [`AppError`] and the errors only HTTP knows, each with its status, problem type and
+//! title; and [`problemize`], a middleware that rewrites any other error response (405 from
+//! the router, 413 from the body limit, 503 from a timeout) into the same shape.
 
 use axum::body::Body;
 use axum::extract::Request;
@@ -10,6 +11,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use crate::model::problem::{FieldError, ValidationError};
+use crate::service::app::AppError;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
@@ -41,7 +43,8 @@ pub struct Problem {
     pub errors: Option<Vec<FieldError>>,
 }
 
-/// Everything a handler can answer besides success.
+/// Everything a handler can answer besides success: the application's errors, and those
+/// only HTTP knows (the body, the media type, the key).
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
     /// Not JSON, or not the JSON of the expected shape at the top level (400).
@@ -50,33 +53,19 @@ pub enum ApiError {
         detail: String,
         errors: Vec<FieldError>,
     },
-    /// Well-formed but invalid: every bad field named (422).
-    #[error("{0}")]
-    Validation(#[from] ValidationError),
-    #[error("{what} {id:?} not found")]
-    NotFound { what: &'static str, id: String },
-    #[error("{0}")]
-    Conflict(String),
-    #[error("Idempotency-Key {0:?} was used before with another request body")]
-    IdempotencyMismatch(String),
-    #[error("the job queue is full ({capacity} jobs waiting); retry later")]
-    QueueFull { capacity: usize, retry_after_s: u64 },
     #[error("missing or wrong API key: send `Authorization: Bearer KEY`")]
     Unauthorized,
     #[error("request body larger than the limit of {0} bytes")]
     TooLarge(usize),
     #[error("{0}")]
     UnsupportedMediaType(String),
-    #[error("{0}")]
-    Unavailable(String),
-    #[error("{0}")]
-    Internal(String),
+    #[error(transparent)]
+    App(#[from] AppError),
 }
 
-/// A store that fails is the service's fault: 500 (and logged).
-impl From<super::store::StoreError> for ApiError {
-    fn from(e: super::store::StoreError) -> Self {
-        ApiError::Internal(e.to_string())
+impl From<ValidationError> for ApiError {
+    fn from(e: ValidationError) -> Self {
+        ApiError::App(AppError::Validation(e))
     }
 }
 
@@ -88,48 +77,49 @@ impl ApiError {
         }
     }
     pub fn not_found(what: &'static str, id: impl Into<String>) -> Self {
-        ApiError::NotFound {
-            what,
-            id: id.into(),
-        }
+        ApiError::App(AppError::not_found(what, id))
     }
     pub fn internal(e: impl std::fmt::Display) -> Self {
-        ApiError::Internal(e.to_string())
+        ApiError::App(AppError::internal(e))
     }
 
     pub fn status(&self) -> StatusCode {
         match self {
             ApiError::Malformed { .. } => StatusCode::BAD_REQUEST,
-            ApiError::Validation(_) | ApiError::IdempotencyMismatch(_) => {
-                StatusCode::UNPROCESSABLE_ENTITY
-            }
-            ApiError::NotFound { .. } => StatusCode::NOT_FOUND,
-            ApiError::Conflict(_) => StatusCode::CONFLICT,
-            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::App(e) => match e {
+                AppError::Validation(_) | AppError::IdempotencyMismatch(_) => {
+                    StatusCode::UNPROCESSABLE_ENTITY
+                }
+                AppError::NotFound { .. } => StatusCode::NOT_FOUND,
+                AppError::Conflict(_) => StatusCode::CONFLICT,
+                AppError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+                AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+                AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            },
         }
     }
 
     pub fn problem(&self) -> Problem {
         let (kind, title) = match self {
             ApiError::Malformed { .. } => (types::MALFORMED, "Malformed request"),
-            ApiError::Validation(_) => (types::VALIDATION, "Invalid request"),
-            ApiError::NotFound { .. } => (types::NOT_FOUND, "Not found"),
-            ApiError::Conflict(_) => (types::CONFLICT, "Conflict"),
-            ApiError::IdempotencyMismatch(_) => (types::IDEMPOTENCY, "Idempotency key reused"),
-            ApiError::QueueFull { .. } => (types::QUEUE_FULL, "Queue full"),
             ApiError::Unauthorized => (types::UNAUTHORIZED, "Unauthorized"),
             ApiError::TooLarge(_) => (types::TOO_LARGE, "Request body too large"),
             ApiError::UnsupportedMediaType(_) => (types::MEDIA_TYPE, "Unsupported media type"),
-            ApiError::Unavailable(_) => (types::UNAVAILABLE, "Service unavailable"),
-            ApiError::Internal(_) => (types::INTERNAL, "Internal error"),
+            ApiError::App(e) => match e {
+                AppError::Validation(_) => (types::VALIDATION, "Invalid request"),
+                AppError::NotFound { .. } => (types::NOT_FOUND, "Not found"),
+                AppError::Conflict(_) => (types::CONFLICT, "Conflict"),
+                AppError::IdempotencyMismatch(_) => (types::IDEMPOTENCY, "Idempotency key reused"),
+                AppError::QueueFull { .. } => (types::QUEUE_FULL, "Queue full"),
+                AppError::Unavailable(_) => (types::UNAVAILABLE, "Service unavailable"),
+                AppError::Internal(_) => (types::INTERNAL, "Internal error"),
+            },
         };
         let errors = match self {
-            ApiError::Validation(v) => Some(v.errors.clone()),
+            ApiError::App(AppError::Validation(v)) => Some(v.errors.clone()),
             ApiError::Malformed { errors, .. } if !errors.is_empty() => Some(errors.clone()),
             _ => None,
         };
@@ -156,15 +146,17 @@ impl Problem {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if matches!(self, ApiError::Internal(_)) {
+        if matches!(self, ApiError::App(AppError::Internal(_))) {
             tracing::error!(error = %self, "internal error");
         }
         let status = self.status();
         let mut r = self.problem().into_response_with(status);
         match &self {
-            ApiError::QueueFull { retry_after_s, .. } => {
-                r.headers_mut()
-                    .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+            ApiError::App(AppError::QueueFull { retry_after, .. }) => {
+                r.headers_mut().insert(
+                    header::RETRY_AFTER,
+                    HeaderValue::from(retry_after.as_secs()),
+                );
             }
             ApiError::Unauthorized => {
                 r.headers_mut().insert(
@@ -172,7 +164,7 @@ impl IntoResponse for ApiError {
                     HeaderValue::from_static("Bearer realm=\"ablation-planner\""),
                 );
             }
-            ApiError::Unavailable(_) => {
+            ApiError::App(AppError::Unavailable(_)) => {
                 r.headers_mut()
                     .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
             }

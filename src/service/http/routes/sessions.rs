@@ -6,11 +6,12 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
 
-use super::{parse_id, timeout, JsonBody, Routes};
+use super::{timeout, Routes};
 use crate::service::config::Config;
-use crate::service::error::ApiError;
-use crate::service::sessions::{SessionView, StepView};
-use crate::service::AppState;
+use crate::service::http::error::ApiError;
+use crate::service::http::extract::{parse_id, JsonBody};
+use crate::service::http::views::{SessionView, StepView};
+use crate::service::http::ApiState;
 
 pub fn routes(cfg: &Config) -> Routes {
     let t = timeout(cfg.request_timeout);
@@ -35,8 +36,8 @@ pub fn routes(cfg: &Config) -> Routes {
         )
 }
 
-async fn create(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
-    let view = s.sessions.create(body).await?;
+async fn create(State(s): State<ApiState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+    let view = SessionView::from(&s.app.sessions.create(body).await?);
     let location = HeaderValue::from_str(&view.links.self_).map_err(ApiError::internal)?;
     let mut r = (StatusCode::CREATED, Json(view)).into_response();
     r.headers_mut().insert(header::LOCATION, location);
@@ -44,33 +45,36 @@ async fn create(State(s): State<AppState>, JsonBody(body): JsonBody) -> Result<R
 }
 
 async fn show(
-    State(s): State<AppState>,
+    State(s): State<ApiState>,
     Path(id): Path<String>,
 ) -> Result<Json<SessionView>, ApiError> {
     let id = parse_id(&id, "session")?;
-    Ok(Json(s.sessions.get(id).await?))
+    Ok(Json(SessionView::from(&s.app.sessions.get(id).await?)))
 }
 
-async fn delete(State(s): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+async fn delete(State(s): State<ApiState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
     let id = parse_id(&id, "session")?;
-    s.sessions.delete(id).await?;
+    s.app.sessions.delete(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 async fn observe(
-    State(s): State<AppState>,
+    State(s): State<ApiState>,
     Path(id): Path<String>,
     JsonBody(body): JsonBody,
 ) -> Result<Json<StepView>, ApiError> {
     let id = parse_id(&id, "session")?;
-    Ok(Json(s.sessions.observe(id, body).await?))
+    Ok(Json(StepView::of(
+        id,
+        &s.app.sessions.observe(id, body).await?,
+    )))
 }
 
 /// Takes no body (any body is ignored).
 async fn advance(
-    State(s): State<AppState>,
+    State(s): State<ApiState>,
     Path(id): Path<String>,
 ) -> Result<Json<StepView>, ApiError> {
     let id = parse_id(&id, "session")?;
-    Ok(Json(s.sessions.advance(id).await?))
+    Ok(Json(StepView::of(id, &s.app.sessions.advance(id).await?)))
 }

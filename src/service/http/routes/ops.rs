@@ -13,14 +13,13 @@ use tower_http::services::ServeDir;
 
 use super::Routes;
 use crate::service::config::Config;
-use crate::service::error::{self, ApiError};
-use crate::service::metrics::Gauges;
-use crate::service::{blocking, AppState};
+use crate::service::http::error::{self, ApiError};
+use crate::service::http::ApiState;
 
 /// The OpenAPI 3.1 description of this service.
-pub const OPENAPI_YAML: &str = include_str!("../../../openapi/openapi.yaml");
+pub const OPENAPI_YAML: &str = include_str!("../../../../openapi/openapi.yaml");
 /// The page served at `/` when the static directory is missing.
-pub const INDEX_HTML: &str = include_str!("../../../static/index.html");
+pub const INDEX_HTML: &str = include_str!("../../../../static/index.html");
 
 /// Routes open without the API key.
 pub fn open(_cfg: &Config) -> Routes {
@@ -42,37 +41,15 @@ async fn healthz() -> Json<serde_json::Value> {
 }
 
 /// Readiness: the store answers and the service is not shutting down.
-async fn readyz(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
-    if s.jobs.is_stopping() {
-        return Err(ApiError::Unavailable("the service is shutting down".into()));
-    }
-    let store = s.store.clone();
-    blocking(move || {
-        store
-            .ping()
-            .map_err(|e| ApiError::Unavailable(format!("the store does not answer: {e}")))
-    })
-    .await?;
+async fn readyz(State(s): State<ApiState>) -> Result<Json<serde_json::Value>, ApiError> {
+    let r = s.app.ready().await?;
     Ok(Json(
-        json!({"status": "ready", "workers": s.jobs.workers, "workers_busy": s.jobs.busy()}),
+        json!({"status": "ready", "workers": r.workers, "workers_busy": r.workers_busy}),
     ))
 }
 
-async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
-    let store = s.store.clone();
-    let (jobs, sessions) = blocking(move || {
-        let jobs = store.job_counts().map_err(ApiError::internal)?;
-        let sessions = store.session_count().map_err(ApiError::internal)?;
-        Ok((jobs, sessions))
-    })
-    .await?;
-    let text = s.metrics.render(&Gauges {
-        jobs,
-        queue_capacity: s.jobs.capacity,
-        workers: s.jobs.workers,
-        workers_busy: s.jobs.busy(),
-        sessions,
-    });
+async fn metrics(State(s): State<ApiState>) -> Result<Response, ApiError> {
+    let text = s.app.metrics.render(&s.app.gauges().await?);
     Ok((
         [(
             header::CONTENT_TYPE,
@@ -95,7 +72,7 @@ async fn openapi() -> Response {
 }
 
 /// `static/index.html` from the static directory, else the copy built into the binary.
-async fn index(State(s): State<AppState>) -> Response {
+async fn index(State(s): State<ApiState>) -> Response {
     let path = s.cfg.static_dir.join("index.html");
     match tokio::fs::read_to_string(&path).await {
         Ok(text) => Html(text).into_response(),
@@ -105,7 +82,7 @@ async fn index(State(s): State<AppState>) -> Response {
 
 /// The fallback: the other files of the static directory; anything else is a
 /// problem+json 404.
-pub async fn fallback(State(s): State<AppState>, req: Request) -> Response {
+pub async fn fallback(State(s): State<ApiState>, req: Request) -> Response {
     let (method, path) = (req.method().clone(), req.uri().path().to_string());
     if method == Method::GET || method == Method::HEAD {
         let dir = ServeDir::new(&s.cfg.static_dir).append_index_html_on_directories(false);

@@ -1,0 +1,166 @@
+//! The application: plan jobs on a worker pool, feedback sessions, the forward model, and
+//! what readiness and metrics report. Plain Rust over the store and the control layer: no
+//! HTTP type, URL or status code here; every failure is an [`AppError`].
+//!
+//! - [`jobs`]: submission, reads, cancellation, watching; [`workers`]: the pool that runs
+//!   them under a lease; [`live`]: live progress and cancel flags
+//! - [`sessions`]: feedback sessions, one [`crate::control::feedback::step`] per cut
+//! - [`catalog`]: the forward model (under the CPU budget) and the scenarios
+
+pub mod catalog;
+pub mod error;
+pub mod jobs;
+pub mod live;
+pub mod sessions;
+pub mod workers;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde_json::Value;
+use tokio::sync::{watch, Semaphore};
+
+pub use error::{AppError, AppResult};
+pub use jobs::{Job, JobList, Jobs, JobsConfig};
+pub use sessions::{Session, Sessions, Summary};
+
+/// The store's records and formats the application hands out as they are.
+pub use crate::service::store::{ts, JobState, ProgressSnapshot, SessionRecord, StepRecord};
+
+use crate::model::problem::{from_value, ValidationError};
+use crate::planner::{GraphParams, NlpParams};
+use crate::service::metrics::{Gauges, Metrics};
+use crate::service::store::{Store, StoreError};
+
+/// The application a server (or a test) drives.
+pub struct App {
+    pub jobs: Arc<Jobs>,
+    pub sessions: Arc<Sessions>,
+    pub metrics: Arc<Metrics>,
+    store: Arc<dyn Store>,
+    /// Bounds the synchronous CPU work of the forward model.
+    cpu: Arc<Semaphore>,
+}
+
+/// What readiness reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Readiness {
+    pub workers: usize,
+    pub workers_busy: usize,
+}
+
+impl App {
+    /// Recovers expired jobs and starts the workers over `store`; sessions stop their
+    /// planners when `shutdown` turns true.
+    pub async fn start(
+        store: Arc<dyn Store>,
+        cfg: JobsConfig,
+        shutdown: watch::Receiver<bool>,
+    ) -> Result<App, StoreError> {
+        let metrics = Arc::new(Metrics::default());
+        let jobs = {
+            let (store, metrics) = (store.clone(), metrics.clone());
+            tokio::task::spawn_blocking(move || Jobs::start(store, cfg, metrics))
+                .await
+                .map_err(|e| StoreError::Backend(format!("starting the workers: {e}")))??
+        };
+        let sessions = Arc::new(Sessions::new(
+            store.clone(),
+            cfg.workers.max(1),
+            metrics.clone(),
+            shutdown,
+        ));
+        Ok(App {
+            jobs,
+            sessions,
+            metrics,
+            store,
+            cpu: Arc::new(Semaphore::new(crate::service::config::cores())),
+        })
+    }
+
+    /// Stops taking jobs and interrupts the running ones (they go back to the queue).
+    pub fn begin_shutdown(&self) {
+        self.jobs.begin_shutdown();
+    }
+
+    /// Waits (at most `timeout`) for the workers, then hands back what they still run.
+    pub async fn join(&self, timeout: Duration) {
+        let jobs = self.jobs.clone();
+        let _ = tokio::task::spawn_blocking(move || jobs.join(timeout)).await;
+    }
+
+    /// Ready: not shutting down, and the store answers.
+    pub async fn ready(&self) -> AppResult<Readiness> {
+        if self.jobs.is_stopping() {
+            return Err(AppError::Unavailable("the service is shutting down".into()));
+        }
+        let store = self.store.clone();
+        blocking(move || {
+            store
+                .ping()
+                .map_err(|e| AppError::Unavailable(format!("the store does not answer: {e}")))
+        })
+        .await?;
+        Ok(Readiness {
+            workers: self.jobs.workers(),
+            workers_busy: self.jobs.busy(),
+        })
+    }
+
+    /// The gauges of a metrics scrape.
+    pub async fn gauges(&self) -> AppResult<Gauges> {
+        let store = self.store.clone();
+        let (jobs, sessions) =
+            blocking(move || Ok((store.job_counts()?, store.session_count()?))).await?;
+        Ok(Gauges {
+            jobs,
+            queue_capacity: self.jobs.capacity(),
+            workers: self.jobs.workers(),
+            workers_busy: self.jobs.busy(),
+            sessions,
+        })
+    }
+}
+
+/// Runs blocking work (the store, validation, the forward model) off the async threads.
+pub(crate) async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> AppResult<T> + Send + 'static,
+) -> AppResult<T> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| AppError::internal(format!("blocking task failed: {e}")))?
+}
+
+/// The message of a caught panic.
+pub(crate) fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
+/// Parses a request body (a job or a session) with `from_value`, naming the field inside
+/// `planner` when its parameters are wrong: `PlannerSpec` is an internally tagged enum, and
+/// serde buffers those, which loses the path below `planner`.
+pub(crate) fn parse_request<T: serde::de::DeserializeOwned>(
+    body: Value,
+) -> Result<T, ValidationError> {
+    let planner = body.get("planner").cloned();
+    from_value::<T>(body).map_err(|e| {
+        let refined = match (&planner, e.errors.first()) {
+            (Some(Value::Object(p)), Some(f)) if f.field == "planner" => {
+                let mut rest = p.clone();
+                let kind = rest.remove("kind");
+                let rest = Value::Object(rest);
+                match kind.as_ref().and_then(Value::as_str) {
+                    Some("graph-search") => from_value::<GraphParams>(rest).err(),
+                    Some("nonlinear-opt") => from_value::<NlpParams>(rest).err(),
+                    _ => None,
+                }
+            }
+            _ => None,
+        };
+        refined.map_or(e, |r| r.prefixed("planner"))
+    })
+}

@@ -1,0 +1,507 @@
+//! Feedback sessions: the step-by-step interface a robot drives (docs/model.md, "Receding
+//! horizon").
+//!
+//! A session is its request and the state of its feedback controller
+//! ([`FeedbackState`]) plus the history of its steps, all in the store, so a restart
+//! resumes with the same answers: a step is load the record, [`feedback::step`], record
+//! it, and the step fixes its random draws by seed and step number. Recording is
+//! optimistic: it holds only if the session still has the cut count the step started from.
+//!
+//! Each decision runs the planner, on tokio's blocking pool under a semaphore of as many
+//! permits as there are workers, beside the job workers (a robot waiting for its next cut
+//! does not queue behind plan jobs). If the request goes away (client gone, step timeout)
+//! or the service shuts down, the planner is cancelled and nothing is recorded.
+
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use chrono::Utc;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use tokio::sync::{watch, Semaphore};
+use uuid::Uuid;
+
+use super::{blocking, panic_message, parse_request, AppError, AppResult};
+use crate::control::feedback::{self, Belief, FeedbackState};
+use crate::control::{ControlSpec, Mode, PlanJob, PlantSpec, ValidJob, DEFAULT_SEED};
+use crate::metrics;
+use crate::model::problem::{from_value, parse_heights, ProblemSpec, ValidationError};
+use crate::model::{Problem, Surface};
+use crate::planner::{PlannerSpec, Progress, Steering};
+use crate::service::lock;
+use crate::service::metrics::Metrics;
+use crate::service::store::{NewStep, SessionRecord, StepRecord, Store};
+
+/// `POST /v1/sessions`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionRequest {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<ProblemSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<String>,
+    #[serde(default)]
+    pub planner: PlannerSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// A simulated plant (true tissue parameters, noise): the session is then stepped with
+    /// [`Sessions::advance`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant: Option<PlantSpec>,
+}
+
+impl SessionRequest {
+    fn job(&self) -> PlanJob {
+        PlanJob {
+            problem: self.problem.clone(),
+            scenario: self.scenario.clone(),
+            planner: self.planner.clone(),
+            control: Some(ControlSpec {
+                mode: Mode::Feedback,
+                plant: self.plant.clone(),
+            }),
+            seed: self.seed,
+        }
+    }
+}
+
+/// The measured surface after the last `next_cut`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Observation {
+    /// Heights on the problem's grid: row-major, or rows `z[iy][ix]` in 3-D.
+    #[serde(default)]
+    pub heights: Option<Value>,
+    /// The surface points `[[x, y, z]]`, one per grid point, in grid order.
+    #[serde(default)]
+    pub points: Option<Vec<[f64; 3]>>,
+    /// Cuts executed including the one observed (cuts_done + 1). With it, a retried post
+    /// of the same step answers the recorded step instead of counting the cut twice.
+    #[serde(default)]
+    pub step: Option<usize>,
+}
+
+/// What a session's request says about it, for its reader.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    pub scenario: Option<String>,
+    /// The planner's kind.
+    pub planner: String,
+    pub seed: u64,
+    /// Whether a simulated plant executes the cuts.
+    pub plant: bool,
+}
+
+/// A session with its history.
+#[derive(Debug, Clone)]
+pub struct Session {
+    pub record: SessionRecord,
+    pub summary: Summary,
+    pub steps: Vec<StepRecord>,
+}
+
+/// The fields of a stored request a reader is shown.
+#[derive(Deserialize)]
+struct StoredSummary {
+    #[serde(default)]
+    scenario: Option<String>,
+    #[serde(default)]
+    seed: Option<u64>,
+    #[serde(default)]
+    planner: Option<StoredPlanner>,
+    #[serde(default)]
+    plant: Option<Value>,
+}
+
+#[derive(Deserialize)]
+struct StoredPlanner {
+    #[serde(default)]
+    kind: Option<String>,
+}
+
+fn summary(rec: &SessionRecord) -> AppResult<Summary> {
+    let s = StoredSummary::deserialize(&rec.body).map_err(|e| {
+        AppError::internal(format!(
+            "session {}: the stored request is corrupt: {e}",
+            rec.id
+        ))
+    })?;
+    Ok(Summary {
+        scenario: s.scenario,
+        planner: s
+            .planner
+            .and_then(|p| p.kind)
+            .unwrap_or_else(|| PlannerSpec::default().kind().to_string()),
+        seed: s.seed.unwrap_or(DEFAULT_SEED),
+        plant: s.plant.is_some(),
+    })
+}
+
+pub struct Sessions {
+    store: Arc<dyn Store>,
+    permits: Arc<Semaphore>,
+    metrics: Arc<Metrics>,
+    shutdown: watch::Receiver<bool>,
+    /// Validated jobs of recent sessions (re-validating a 3-D problem per step is waste).
+    cache: Mutex<HashMap<Uuid, Arc<ValidJob>>>,
+}
+
+const CACHE_MAX: usize = 256;
+
+static NO_PROGRESS: fn(&Progress) = |_| {};
+
+fn to_value<T: Serialize>(v: &T) -> AppResult<Value> {
+    serde_json::to_value(v).map_err(AppError::internal)
+}
+
+/// Reads an observation into a surface of the problem's points.
+fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, ValidationError> {
+    match (&obs.heights, &obs.points) {
+        (Some(_), Some(_)) => Err(ValidationError::one(
+            "points",
+            "give either heights or points, not both",
+        )),
+        (None, None) => Err(ValidationError::one(
+            "heights",
+            "required (or give points [[x, y, z]])",
+        )),
+        (None, Some(pts)) => {
+            let n = problem.len();
+            if pts.len() != n {
+                return Err(ValidationError::one(
+                    "points",
+                    format!(
+                        "has {} points but the problem has {n} (one per grid point, in grid order)",
+                        pts.len()
+                    ),
+                ));
+            }
+            let errors: Vec<_> = pts
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| p.iter().any(|v| !v.is_finite()))
+                .map(|(i, _)| crate::model::FieldError {
+                    field: format!("points[{i}]"),
+                    message: "must be finite".into(),
+                })
+                .collect();
+            if errors.is_empty() {
+                Ok(Surface::from_triples(pts))
+            } else {
+                Err(ValidationError { errors })
+            }
+        }
+        (Some(h), None) => {
+            let z = parse_heights(&problem.grid, h, "heights")?;
+            Ok(Surface::from_grid(&problem.grid, &z))
+        }
+    }
+}
+
+/// Sets the flag when dropped unless disarmed: a request that goes away cancels its step.
+struct CancelOnDrop(Arc<AtomicBool>, bool);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        if !self.1 {
+            self.0.store(true, Ordering::SeqCst);
+        }
+    }
+}
+
+fn abandoned() -> AppError {
+    AppError::Unavailable("the step was abandoned before it finished; nothing was recorded".into())
+}
+
+fn done_error(rec: &SessionRecord) -> AppError {
+    let why = rec
+        .reason
+        .and_then(|r| serde_json::to_value(r).ok())
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_else(|| "done".into());
+    AppError::Conflict(format!(
+        "session {} is done ({why}): there is no next cut",
+        rec.id
+    ))
+}
+
+impl Sessions {
+    pub fn new(
+        store: Arc<dyn Store>,
+        permits: usize,
+        metrics: Arc<Metrics>,
+        shutdown: watch::Receiver<bool>,
+    ) -> Sessions {
+        Sessions {
+            store,
+            permits: Arc::new(Semaphore::new(permits.max(1))),
+            metrics,
+            shutdown,
+            cache: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// Runs planner work `f` on the blocking pool under a permit; cancels it when the
+    /// caller goes away or the service shuts down, and turns a panic into an error.
+    async fn plan<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&AtomicBool) -> AppResult<T> + Send + 'static,
+    ) -> AppResult<T> {
+        let permit = self
+            .permits
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| AppError::Unavailable("the service is shutting down".into()))?;
+        let flag = Arc::new(AtomicBool::new(false));
+        let mut guard = CancelOnDrop(flag.clone(), false);
+        let inner = flag.clone();
+        let mut handle = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            catch_unwind(AssertUnwindSafe(|| f(&inner)))
+        });
+        let mut shutdown = self.shutdown.clone();
+        let out = tokio::select! {
+            r = &mut handle => r,
+            _ = async move {
+                if shutdown.wait_for(|v| *v).await.is_err() {
+                    std::future::pending::<()>().await;
+                }
+            } => {
+                // Shutting down: stop the planner, record nothing.
+                flag.store(true, Ordering::SeqCst);
+                handle.await
+            }
+        };
+        guard.1 = true;
+        match out {
+            Ok(Ok(r)) => r,
+            Ok(Err(p)) => Err(AppError::Internal(format!(
+                "the planner failed: {}",
+                panic_message(p.as_ref())
+            ))),
+            Err(e) => Err(AppError::internal(format!("planner task: {e}"))),
+        }
+    }
+
+    /// Steering for a decision: the request's cancel flag, no progress sink (the answer is
+    /// the progress); counts the decision.
+    fn steering<'a>(&self, flag: &'a AtomicBool) -> Steering<'a> {
+        self.metrics.session_steps.fetch_add(1, Ordering::Relaxed);
+        Steering {
+            cancel: flag,
+            progress: &NO_PROGRESS,
+        }
+    }
+
+    fn cached_job(&self, rec: &SessionRecord) -> AppResult<Arc<ValidJob>> {
+        if let Some(j) = lock(&self.cache).get(&rec.id) {
+            return Ok(j.clone());
+        }
+        let req: SessionRequest = from_value(rec.body.clone())?;
+        let job = Arc::new(req.job().validate()?);
+        let mut c = lock(&self.cache);
+        if c.len() >= CACHE_MAX {
+            c.clear();
+        }
+        c.insert(rec.id, job.clone());
+        Ok(job)
+    }
+
+    /// Validates, decides the first cut, stores the session.
+    pub async fn create(self: &Arc<Self>, body: Value) -> AppResult<Session> {
+        let me = self.clone();
+        self.plan(move |flag| {
+            let req: SessionRequest = parse_request(body.clone())?;
+            let job = req.job().validate()?;
+            let p = &job.problem;
+            let start = p.initial_surface();
+            let m0 = metrics::evaluate(p, &start, &start, job.planner.horizon().lambda);
+            let (state, _) = feedback::begin(&job, &me.steering(flag));
+            if flag.load(Ordering::SeqCst) {
+                return Err(abandoned());
+            }
+            let truth = job.plant.as_ref().map(|_| start.to_triples());
+            let rec = SessionRecord::new(
+                Uuid::new_v4(),
+                body,
+                Utc::now(),
+                to_value(&m0)?,
+                state,
+                truth,
+            );
+            me.store.insert_session(&rec)?;
+            lock(&me.cache).insert(rec.id, Arc::new(job));
+            tracing::info!(session = %rec.id, "session created");
+            Ok(Session {
+                summary: summary(&rec)?,
+                record: rec,
+                steps: Vec::new(),
+            })
+        })
+        .await
+    }
+
+    fn record(&self, id: Uuid) -> AppResult<SessionRecord> {
+        self.store
+            .session(id)?
+            .ok_or_else(|| AppError::not_found("session", id.to_string()))
+    }
+
+    pub async fn get(self: &Arc<Self>, id: Uuid) -> AppResult<Session> {
+        let me = self.clone();
+        blocking(move || {
+            let record = me.record(id)?;
+            let steps = me.store.session_steps(id)?;
+            Ok(Session {
+                summary: summary(&record)?,
+                record,
+                steps,
+            })
+        })
+        .await
+    }
+
+    pub async fn delete(self: &Arc<Self>, id: Uuid) -> AppResult<()> {
+        let me = self.clone();
+        blocking(move || {
+            lock(&me.cache).remove(&id);
+            if me.store.delete_session(id)? {
+                Ok(())
+            } else {
+                Err(AppError::not_found("session", id.to_string()))
+            }
+        })
+        .await
+    }
+
+    /// The measured surface after the last cut: metrics, and the next cut or done.
+    pub async fn observe(self: &Arc<Self>, id: Uuid, body: Value) -> AppResult<StepRecord> {
+        let obs: Observation = from_value(body)?;
+        let me = self.clone();
+        let rec = blocking(move || me.record(id)).await?;
+        if rec.truth.is_some() {
+            return Err(AppError::Conflict(format!(
+                "session {id} is driven by its simulated plant: step it with POST /v1/sessions/{id}/advance"
+            )));
+        }
+        if let Some(replay) = self.replay(&rec, obs.step).await? {
+            return Ok(replay);
+        }
+        let me = self.clone();
+        self.plan(move |flag| {
+            let job = me.cached_job(&rec)?;
+            let observed = observed_surface(&job.problem, &obs)?;
+            me.step(&rec, &job, observed, None, flag)
+        })
+        .await
+    }
+
+    /// Executes the next cut on the session's plant and decides the one after.
+    pub async fn advance(self: &Arc<Self>, id: Uuid) -> AppResult<StepRecord> {
+        let me = self.clone();
+        let rec = blocking(move || me.record(id)).await?;
+        let Some(truth) = rec.truth.clone() else {
+            return Err(AppError::Conflict(format!(
+                "session {id} has no simulated plant: post the measured surface to /v1/sessions/{id}/observations"
+            )));
+        };
+        let me = self.clone();
+        self.plan(move |flag| {
+            let job = me.cached_job(&rec)?;
+            let Some(plant) = &job.plant else {
+                return Err(AppError::internal("plant session without a plant"));
+            };
+            let Some(cut) = rec.next_cut else {
+                return Err(done_error(&rec));
+            };
+            let (truth, observed) = plant.step(&Surface::from_triples(&truth), &cut, rec.cuts_done);
+            me.step(&rec, &job, observed, Some(truth), flag)
+        })
+        .await
+    }
+
+    /// An observation's `step` that was recorded already answers that step again.
+    async fn replay(
+        self: &Arc<Self>,
+        rec: &SessionRecord,
+        step: Option<usize>,
+    ) -> AppResult<Option<StepRecord>> {
+        let Some(step) = step else { return Ok(None) };
+        if step == rec.cuts_done + 1 && rec.reason.is_none() {
+            return Ok(None);
+        }
+        if step >= 1 && step <= rec.cuts_done {
+            let me = self.clone();
+            let id = rec.id;
+            let steps = blocking(move || Ok(me.store.session_steps(id)?)).await?;
+            if let Some(s) = steps.into_iter().find(|s| s.step == step) {
+                return Ok(Some(s));
+            }
+        }
+        if rec.reason.is_some() {
+            return Err(done_error(rec));
+        }
+        Err(AppError::Conflict(format!(
+            "step {step} does not follow: the session has {} cut(s) done, so the next observation is step {}",
+            rec.cuts_done,
+            rec.cuts_done + 1
+        )))
+    }
+
+    /// Metrics of the observed surface, the next decision, and the record of both.
+    fn step(
+        &self,
+        rec: &SessionRecord,
+        job: &ValidJob,
+        observed: Surface,
+        truth: Option<Surface>,
+        flag: &AtomicBool,
+    ) -> AppResult<StepRecord> {
+        let Some(cut) = rec.next_cut else {
+            return Err(done_error(rec));
+        };
+        let p = &job.problem;
+        let m = metrics::evaluate(
+            p,
+            &p.initial_surface(),
+            &observed,
+            job.planner.horizon().lambda,
+        );
+        let before: FeedbackState = rec.feedback_state(|| Belief::of(&p.initial_surface()));
+        let triples = observed.to_triples();
+        let (state, d) = feedback::step(job, &before, observed, &self.steering(flag));
+        if flag.load(Ordering::SeqCst) {
+            return Err(abandoned());
+        }
+        let step = StepRecord {
+            step: state.cuts_done,
+            at: Utc::now(),
+            cut,
+            observed: triples,
+            metrics: to_value(&m)?,
+            next_cut: state.next_cut,
+            reason: state.reason,
+            predicted_cost: d.predicted_cost,
+            work: d.work,
+        };
+        let new = NewStep {
+            step,
+            state,
+            truth: truth.map(|t| t.to_triples()),
+        };
+        if !self.store.record_step(rec.id, rec.cuts_done, &new)? {
+            return match self.store.session(rec.id)? {
+                None => Err(AppError::not_found("session", rec.id.to_string())),
+                Some(now) if now.reason.is_some() => Err(done_error(&now)),
+                Some(_) => Err(AppError::Conflict(format!(
+                    "session {} recorded another step meanwhile; fetch it and retry",
+                    rec.id
+                ))),
+            };
+        }
+        Ok(new.step)
+    }
+}

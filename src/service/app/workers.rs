@@ -1,0 +1,365 @@
+//! The worker pool: a fixed number of std threads claim the oldest queued job
+//! (`Store::claim_next_job`) and run the planner there, never on tokio's threads. A
+//! doorbell (condvar) wakes an idle worker when a job arrives; workers also poll the store
+//! every half second, which is what a shared queue needs.
+//!
+//! Each claim is a lease for this instance. Progress writes renew it, and a lease keeper
+//! thread renews every lease this instance holds a few times per lease period (a planner
+//! may go quiet for longer than one) and takes back the jobs of other owners whose lease
+//! has run out. A shutdown hands the running jobs back at once.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use chrono::Utc;
+
+use super::jobs::{Job, Jobs, MAX_ATTEMPTS};
+use super::panic_message;
+use crate::control::{run_plan, PlanJob, PlanResult, StopReason};
+use crate::model::problem::from_value;
+use crate::planner::{Progress, Steering};
+use crate::service::lock;
+use crate::service::store::{
+    Finish, JobRecord, JobState, Lease, ProgressSnapshot, Renewal, StoreError,
+};
+
+/// Wakes idle workers. The generation counter closes the gap between "the queue looked
+/// empty" and "went to sleep".
+#[derive(Default)]
+pub struct Doorbell {
+    generation: Mutex<u64>,
+    cv: Condvar,
+}
+
+impl Doorbell {
+    fn generation(&self) -> u64 {
+        *lock(&self.generation)
+    }
+    pub fn ring(&self, all: bool) {
+        *lock(&self.generation) += 1;
+        if all {
+            self.cv.notify_all();
+        } else {
+            self.cv.notify_one();
+        }
+    }
+    fn wait_since(&self, seen: u64, timeout: Duration) {
+        let g = lock(&self.generation);
+        let _ = self.cv.wait_timeout_while(g, timeout, |n| *n == seen);
+    }
+}
+
+/// A stop signal a sleeping thread can wait on (the lease keeper's; the doorbell is the
+/// workers').
+#[derive(Default)]
+pub struct Stop {
+    stopped: Mutex<bool>,
+    cv: Condvar,
+}
+
+impl Stop {
+    fn set(&self) {
+        *lock(&self.stopped) = true;
+        self.cv.notify_all();
+    }
+    /// Sleeps `timeout` or until stopped; true once stopped.
+    fn wait(&self, timeout: Duration) -> bool {
+        let g = lock(&self.stopped);
+        let g = self
+            .cv
+            .wait_timeout_while(g, timeout, |s| !*s)
+            .map_or_else(|e| e.into_inner().0, |r| r.0);
+        *g
+    }
+}
+
+/// Counts a busy worker for as long as it lives (also when a run unwinds).
+struct BusyGuard<'a>(&'a AtomicUsize);
+
+impl<'a> BusyGuard<'a> {
+    fn new(n: &'a AtomicUsize) -> Self {
+        n.fetch_add(1, Ordering::Relaxed);
+        BusyGuard(n)
+    }
+}
+
+impl Drop for BusyGuard<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+impl Jobs {
+    pub(super) fn spawn_threads(self: &Arc<Self>) -> Result<(), StoreError> {
+        let mut threads = lock(&self.threads);
+        for n in 0..self.cfg.workers {
+            let j = self.clone();
+            let h = std::thread::Builder::new()
+                .name(format!("planner-{n}"))
+                .spawn(move || j.worker_loop())?;
+            threads.push(h);
+        }
+        let j = self.clone();
+        let h = std::thread::Builder::new()
+            .name("lease-keeper".into())
+            .spawn(move || j.keeper_loop())?;
+        threads.push(h);
+        Ok(())
+    }
+
+    /// A lease for this instance from now on.
+    fn lease(&self) -> Lease {
+        Lease {
+            owner: self.instance,
+            until: Utc::now() + self.cfg.lease,
+        }
+    }
+
+    /// Stops taking jobs and interrupts the running ones (they go back to the queue).
+    pub fn begin_shutdown(&self) {
+        self.stopping.store(true, Ordering::SeqCst);
+        for l in self.hub.all() {
+            if l.running_here.load(Ordering::SeqCst) {
+                l.cancel.store(true, Ordering::SeqCst);
+            }
+        }
+        self.bell.ring(true);
+        self.stop.set();
+    }
+
+    /// Waits (at most `timeout`) for the threads to exit, then hands back to the queue any
+    /// job a worker still runs, so that another instance or the next start need not wait
+    /// for its lease to run out.
+    pub fn join(&self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        let mut threads = std::mem::take(&mut *lock(&self.threads));
+        while !threads.is_empty() && Instant::now() < deadline {
+            threads.retain(|t| !t.is_finished());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let all = threads.is_empty();
+        if !all {
+            tracing::warn!(
+                left = threads.len(),
+                "workers still running at shutdown; their jobs go back to the queue"
+            );
+        }
+        match self.store.release_all(self.instance) {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(jobs = n, "running jobs handed back to the queue"),
+            Err(e) => tracing::error!(error = %e, "handing back the running jobs failed"),
+        }
+        all
+    }
+
+    fn worker_loop(self: Arc<Self>) {
+        while !self.is_stopping() {
+            let seen = self.bell.generation();
+            match self.store.claim_next_job(self.lease(), Utc::now()) {
+                Ok(Some(rec)) => {
+                    // run_job catches the planner's panics itself; this guards the worker
+                    // thread against anything else, so that the pool never shrinks.
+                    let id = rec.id;
+                    if let Err(p) = catch_unwind(AssertUnwindSafe(|| self.run_job(rec))) {
+                        let msg = format!("the worker failed: {}", panic_message(p.as_ref()));
+                        tracing::error!(job = %id, error = %msg, "worker panic");
+                        let f = Finish {
+                            state: JobState::Failed,
+                            result: None,
+                            error: Some(msg),
+                            progress: None,
+                            finished_at: Utc::now(),
+                        };
+                        let _ = self.store.finish_job(id, self.instance, &f);
+                        if let Ok(Some(r)) = self.store.job(id) {
+                            self.hub.finish(id, Job::of(&r, Utc::now()));
+                        }
+                    }
+                }
+                Ok(None) => self.bell.wait_since(seen, Duration::from_millis(500)),
+                Err(e) => {
+                    tracing::error!(error = %e, "claiming a job failed");
+                    self.bell.wait_since(seen, Duration::from_secs(1));
+                }
+            }
+        }
+    }
+
+    /// Renews this instance's leases and takes back expired ones, a few times per lease.
+    fn keeper_loop(self: Arc<Self>) {
+        let every = (self.cfg.lease / 3).clamp(Duration::from_millis(50), Duration::from_secs(10));
+        while !self.is_stopping() {
+            if let Err(e) = self.store.renew_leases(self.lease()) {
+                tracing::warn!(error = %e, "renewing the leases failed");
+            }
+            match self.store.recover_expired(MAX_ATTEMPTS, Utc::now()) {
+                Ok(r) if r.requeued + r.failed > 0 => {
+                    tracing::info!(
+                        requeued = r.requeued,
+                        failed = r.failed,
+                        "took back jobs whose owner's lease had expired"
+                    );
+                    self.bell.ring(true);
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!(error = %e, "recovering expired jobs failed"),
+            }
+            if self.stop.wait(every) {
+                break;
+            }
+        }
+    }
+
+    fn run_job(&self, rec: JobRecord) {
+        let id = rec.id;
+        let t0 = Instant::now();
+        let live = self.hub.entry(id, || Job::of(&rec, Utc::now()));
+        live.running_here.store(true, Ordering::SeqCst);
+        live.tx.send_replace(Job::of(&rec, Utc::now()));
+        if rec.cancel_requested {
+            live.cancel_by_user();
+        }
+        if self.is_stopping() {
+            live.cancel.store(true, Ordering::SeqCst);
+        }
+        let busy = BusyGuard::new(&self.busy);
+        tracing::info!(job = %id, attempt = rec.attempts, "job started");
+
+        let last_flush = Mutex::new(Instant::now());
+        let on_progress = |p: &Progress| {
+            let snap = ProgressSnapshot {
+                round: p.round,
+                nodes_expanded: p.nodes_expanded,
+                best_cost: Some(p.best_cost),
+                cuts: p.cuts,
+                elapsed_s: t0.elapsed().as_secs_f64(),
+            };
+            live.tx.send_modify(|v| v.progress = snap);
+            let mut lf = lock(&last_flush);
+            if lf.elapsed() >= self.cfg.progress_flush {
+                *lf = Instant::now();
+                drop(lf);
+                match self.store.update_progress(id, self.lease(), &snap) {
+                    // Cancelled through the store (another instance, or a restart).
+                    Ok(Renewal::Held {
+                        cancel_requested: true,
+                    }) => live.cancel_by_user(),
+                    Ok(Renewal::Held { .. }) => {}
+                    Ok(Renewal::Lost) => live.lose(),
+                    Err(e) => tracing::warn!(job = %id, error = %e, "progress flush failed"),
+                }
+            }
+        };
+        let outcome = catch_unwind(AssertUnwindSafe(|| -> Result<PlanResult, String> {
+            let job: PlanJob =
+                from_value(rec.body.clone()).map_err(|e| format!("invalid job: {e}"))?;
+            let valid = job.validate().map_err(|e| format!("invalid job: {e}"))?;
+            Ok(run_plan(
+                &valid,
+                &Steering {
+                    cancel: &live.cancel,
+                    progress: &on_progress,
+                },
+            ))
+        }));
+        drop(busy);
+        let took = t0.elapsed();
+        let user_cancelled = live.user_cancel.load(Ordering::SeqCst);
+        let interrupted = live.cancel.load(Ordering::SeqCst) && !user_cancelled;
+
+        if live.lost.load(Ordering::SeqCst) {
+            // Another run owns the job now: this one records nothing.
+            tracing::warn!(job = %id, "the job's lease was lost during the run; its result is dropped");
+            live.running_here.store(false, Ordering::SeqCst);
+            if let Ok(Some(r)) = self.store.job(id) {
+                self.hub.finish(id, Job::of(&r, Utc::now()));
+            }
+            return;
+        }
+        let finish = match outcome {
+            Ok(Ok(r)) if interrupted && r.stats.stop_reason == StopReason::Cancelled => {
+                // Shutdown: the job runs again from the start at the next start-up
+                // (plans are deterministic by seed).
+                match self.store.release_job(id, self.instance) {
+                    Ok(true) => tracing::info!(job = %id, "job interrupted by shutdown; requeued"),
+                    Ok(false) => {
+                        tracing::warn!(job = %id, "job interrupted by shutdown was no longer ours")
+                    }
+                    Err(e) => {
+                        tracing::error!(job = %id, error = %e, "requeueing an interrupted job failed")
+                    }
+                }
+                live.running_here.store(false, Ordering::SeqCst);
+                return;
+            }
+            Ok(Ok(r)) => finish_of(&r, took),
+            Ok(Err(msg)) => failed(msg),
+            Err(p) => {
+                let msg = format!("the planner failed: {}", panic_message(p.as_ref()));
+                tracing::error!(job = %id, error = %msg, "job failed");
+                failed(msg)
+            }
+        };
+        let state = finish.state;
+        match self.store.finish_job(id, self.instance, &finish) {
+            Ok(true) => {}
+            Ok(false) => {
+                tracing::warn!(job = %id, "job was no longer ours when it finished; its result is dropped")
+            }
+            Err(e) => tracing::error!(job = %id, error = %e, "storing a job's end failed"),
+        }
+        self.metrics.record_job(state, took);
+        tracing::info!(job = %id, state = state.as_str(), seconds = took.as_secs_f64(), "job finished");
+        let job = match self.store.job(id) {
+            Ok(Some(r)) => Job::of(&r, Utc::now()),
+            _ => {
+                let mut v = live.tx.borrow().clone();
+                v.state = state;
+                v
+            }
+        };
+        live.running_here.store(false, Ordering::SeqCst);
+        self.hub.finish(id, job);
+    }
+}
+
+fn failed(msg: String) -> Finish {
+    Finish {
+        state: JobState::Failed,
+        result: None,
+        error: Some(msg),
+        progress: None,
+        finished_at: Utc::now(),
+    }
+}
+
+/// The end of a run that returned a plan: succeeded, or cancelled by its user.
+fn finish_of(r: &PlanResult, took: Duration) -> Finish {
+    let state = if r.stats.stop_reason == StopReason::Cancelled {
+        JobState::Cancelled
+    } else {
+        JobState::Succeeded
+    };
+    let progress = ProgressSnapshot {
+        round: r.stats.rounds,
+        nodes_expanded: r.stats.nodes_expanded,
+        best_cost: Some(r.metrics.cost),
+        cuts: r.cuts.len(),
+        elapsed_s: took.as_secs_f64(),
+    };
+    match serde_json::to_string(r) {
+        Ok(json) => Finish {
+            state,
+            result: Some(json),
+            error: None,
+            progress: Some(progress),
+            finished_at: Utc::now(),
+        },
+        Err(e) => Finish {
+            progress: Some(progress),
+            ..failed(format!("the result could not be encoded: {e}"))
+        },
+    }
+}

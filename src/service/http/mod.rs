@@ -1,0 +1,130 @@
+//! The HTTP layer: parse the request, call the application, render the answer. Nothing
+//! here decides anything about jobs or sessions.
+//!
+//! - [`routes`]: one router per area (jobs, sessions, catalog, ops), assembled with the
+//!   tower-http layers in [`app`]
+//! - [`extract`]: path ids and JSON bodies; [`views`]: the JSON shapes and their links
+//! - [`sse`]: a job's server-sent events
+//! - [`error`]: problem+json, including the mapping of the application's errors
+
+pub mod error;
+pub mod extract;
+pub mod routes;
+pub mod sse;
+pub mod views;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, HeaderValue, Method};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::Router;
+use tokio::sync::watch;
+use tower_http::compression::CompressionLayer;
+use tower_http::cors::{AllowOrigin, CorsLayer};
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::trace::TraceLayer;
+
+use super::app::App;
+use super::config::Config;
+use error::ApiError;
+
+/// What the handlers share.
+#[derive(Clone)]
+pub struct ApiState {
+    pub cfg: Arc<Config>,
+    pub app: Arc<App>,
+    /// Turns true when the service begins to shut down (ends SSE streams).
+    pub shutdown: watch::Receiver<bool>,
+}
+
+/// CORS for the configured origins; none configured, no CORS layer (same origin only).
+fn cors(cfg: &Config) -> Result<Option<CorsLayer>, String> {
+    if cfg.cors_origins.is_empty() {
+        return Ok(None);
+    }
+    let base = CorsLayer::new()
+        .allow_methods([Method::GET, Method::POST, Method::DELETE])
+        .allow_headers([
+            header::AUTHORIZATION,
+            header::CONTENT_TYPE,
+            header::HeaderName::from_static("idempotency-key"),
+        ])
+        .expose_headers([header::LOCATION, header::RETRY_AFTER])
+        .max_age(Duration::from_secs(600));
+    if cfg.cors_origins.iter().any(|o| o == "*") {
+        return Ok(Some(base.allow_origin(AllowOrigin::any())));
+    }
+    let origins = cfg
+        .cors_origins
+        .iter()
+        .map(|o| HeaderValue::from_str(o).map_err(|_| format!("bad --cors-origin {o:?}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Some(base.allow_origin(AllowOrigin::list(origins))))
+}
+
+/// The whole application over HTTP: routes, auth, metrics, errors as problem+json, and
+/// the tower-http layers (tracing, CORS, compression, body limit; timeouts per route).
+pub fn app(state: ApiState) -> Result<Router, String> {
+    let cfg = state.cfg.clone();
+    let api = routes::protected(&cfg)
+        .router
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+    let router = api
+        .merge(routes::open(&cfg).router)
+        .fallback(routes::ops::fallback)
+        .layer(middleware::from_fn_with_state(state.clone(), track))
+        .layer(DefaultBodyLimit::max(cfg.body_limit))
+        .layer(RequestBodyLimitLayer::new(cfg.body_limit))
+        .layer(middleware::from_fn(error::problemize))
+        .layer(CompressionLayer::new());
+    let router = match cors(&cfg)? {
+        Some(c) => router.layer(c),
+        None => router,
+    };
+    Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
+}
+
+/// `Authorization: Bearer KEY` when an API key is configured.
+async fn require_key(State(s): State<ApiState>, req: Request, next: Next) -> Response {
+    if let Some(key) = &s.cfg.api_key {
+        let given = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.split_once(' '))
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+            .map(|(_, token)| token.trim());
+        if !given.is_some_and(|t| constant_time_eq(t.as_bytes(), key.as_bytes())) {
+            return ApiError::Unauthorized.into_response();
+        }
+    }
+    next.run(req).await
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Counts every request by its route template (`/v1/jobs/{id}`, not the id).
+async fn track(State(state): State<ApiState>, req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "fallback".to_string(), |p| p.as_str().to_string());
+    let method = req.method().clone();
+    let t0 = Instant::now();
+    let resp = next.run(req).await;
+    state.app.metrics.record_http(
+        method.as_str(),
+        &route,
+        resp.status().as_u16(),
+        t0.elapsed(),
+    );
+    resp
+}

@@ -1,0 +1,139 @@
+//! `/v1/jobs`: submit, status, result, list, cancel, server-sent events.
+
+use std::collections::HashMap;
+
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Json;
+
+use super::{timeout, Routes};
+use crate::service::app::JobState;
+use crate::service::config::Config;
+use crate::service::http::error::ApiError;
+use crate::service::http::extract::{parse_id, JsonBody};
+use crate::service::http::sse::events;
+use crate::service::http::views::{JobPage, JobView};
+use crate::service::http::ApiState;
+
+pub const DEFAULT_LIMIT: usize = 50;
+pub const MAX_LIMIT: usize = 500;
+
+pub fn routes(cfg: &Config) -> Routes {
+    let t = timeout(cfg.request_timeout);
+    Routes::new()
+        .add(
+            "/v1/jobs",
+            &["GET", "POST"],
+            get(list).post(submit).layer(t),
+        )
+        .add(
+            "/v1/jobs/{id}",
+            &["GET", "DELETE"],
+            get(status).delete(cancel).layer(t),
+        )
+        .add("/v1/jobs/{id}/result", &["GET"], get(result).layer(t))
+        .add("/v1/jobs/{id}/events", &["GET"], get(events))
+}
+
+fn idempotency_key(h: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = h.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let s = v
+        .to_str()
+        .ok()
+        .map(str::trim)
+        .filter(|s| !s.is_empty() && s.len() <= 255)
+        .ok_or_else(|| {
+            ApiError::malformed("Idempotency-Key must be 1 to 255 visible ASCII characters")
+        })?;
+    // The structured-field form of the IETF draft quotes the key: accept both.
+    Ok(Some(s.trim_matches('"').to_string()))
+}
+
+async fn submit(
+    State(s): State<ApiState>,
+    headers: HeaderMap,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ApiError> {
+    let key = idempotency_key(&headers)?;
+    let (job, replayed) = s.app.jobs.submit(body, key).await?;
+    let view = JobView::from(&job);
+    let location = HeaderValue::from_str(&view.links.self_).map_err(ApiError::internal)?;
+    let mut r = (StatusCode::ACCEPTED, Json(view)).into_response();
+    r.headers_mut().insert(header::LOCATION, location);
+    if replayed {
+        r.headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
+    }
+    Ok(r)
+}
+
+async fn status(
+    State(s): State<ApiState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobView>, ApiError> {
+    let id = parse_id(&id, "job")?;
+    Ok(Json(JobView::from(&s.app.jobs.get(id).await?)))
+}
+
+async fn result(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let id = parse_id(&id, "job")?;
+    let json = s.app.jobs.result(id).await?;
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        json,
+    )
+        .into_response())
+}
+
+async fn cancel(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let id = parse_id(&id, "job")?;
+    let (job, complete) = s.app.jobs.cancel(id).await?;
+    let code = if complete {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    Ok((code, Json(JobView::from(&job))).into_response())
+}
+
+async fn list(
+    State(s): State<ApiState>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<JobPage>, ApiError> {
+    let state = match q.get("state").map(String::as_str) {
+        None | Some("") => None,
+        Some(v) => Some(JobState::parse(v).ok_or_else(|| {
+            ApiError::malformed(format!(
+                "state must be one of queued, running, succeeded, failed, cancelled; got {v:?}"
+            ))
+        })?),
+    };
+    let limit = match q.get("limit") {
+        None => DEFAULT_LIMIT,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_LIMIT).contains(n))
+            .ok_or_else(|| {
+                ApiError::malformed(format!(
+                    "limit must be an integer 1..={MAX_LIMIT}, got {v:?}"
+                ))
+            })?,
+    };
+    let before = match q.get("cursor").map(String::as_str) {
+        None | Some("") => None,
+        Some(v) => Some(v.parse::<i64>().ok().filter(|n| *n > 0).ok_or_else(|| {
+            ApiError::malformed(format!("cursor {v:?} is not one this service gave out"))
+        })?),
+    };
+    Ok(Json(JobPage::from(
+        &s.app.jobs.list(state, limit, before).await?,
+    )))
+}

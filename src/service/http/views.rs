@@ -1,0 +1,184 @@
+//! The JSON shapes of the API's resources (`openapi/openapi.yaml` describes each) and
+//! their links, made from what the application returns.
+
+use serde::Serialize;
+use serde_json::Value;
+use uuid::Uuid;
+
+use crate::control::StopReason;
+use crate::model::Cut;
+use crate::service::app::{ts, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord};
+
+/// Links of a job resource.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobLinks {
+    #[serde(rename = "self")]
+    pub self_: String,
+    pub result: String,
+    pub events: String,
+}
+
+/// The job resource.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobView {
+    pub id: Uuid,
+    pub state: JobState,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    pub progress: ProgressSnapshot,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub cancel_requested: bool,
+    /// How many times a worker has claimed the job.
+    pub attempts: u32,
+    pub links: JobLinks,
+}
+
+/// The URL of a job.
+pub fn job_url(id: Uuid) -> String {
+    format!("/v1/jobs/{id}")
+}
+
+impl From<&Job> for JobView {
+    fn from(j: &Job) -> JobView {
+        let base = job_url(j.id);
+        JobView {
+            id: j.id,
+            state: j.state,
+            created_at: ts(j.created_at),
+            started_at: j.started_at.map(ts),
+            finished_at: j.finished_at.map(ts),
+            progress: j.progress,
+            error: j.error.clone(),
+            cancel_requested: j.cancel_requested,
+            attempts: j.attempts,
+            links: JobLinks {
+                result: format!("{base}/result"),
+                events: format!("{base}/events"),
+                self_: base,
+            },
+        }
+    }
+}
+
+/// A page of `GET /v1/jobs`.
+#[derive(Debug, Serialize)]
+pub struct JobPage {
+    pub jobs: Vec<JobView>,
+    pub next_cursor: Option<String>,
+}
+
+impl From<&JobList> for JobPage {
+    fn from(l: &JobList) -> JobPage {
+        JobPage {
+            jobs: l.jobs.iter().map(JobView::from).collect(),
+            next_cursor: l.next_cursor.map(|s| s.to_string()),
+        }
+    }
+}
+
+/// One step of a session (also the answer to an observation).
+#[derive(Debug, Clone, Serialize)]
+pub struct StepView {
+    pub session_id: Uuid,
+    pub step: usize,
+    pub at: String,
+    /// The cut executed.
+    pub cut: Cut,
+    /// The observed surface `[[x, y, z]]`.
+    pub observed: Vec<[f64; 3]>,
+    /// Metrics of the observed surface.
+    pub metrics: Value,
+    pub done: bool,
+    pub reason: Option<StopReason>,
+    pub next_cut: Option<Cut>,
+    /// C* the nominal model predicts if the whole re-plan were executed.
+    pub predicted_cost: f64,
+    /// Planner work spent on this decision.
+    pub work: u64,
+}
+
+impl StepView {
+    pub fn of(session_id: Uuid, s: &StepRecord) -> StepView {
+        StepView {
+            session_id,
+            step: s.step,
+            at: ts(s.at),
+            cut: s.cut,
+            observed: s.observed.clone(),
+            metrics: s.metrics.clone(),
+            done: s.reason.is_some(),
+            reason: s.reason,
+            next_cut: s.next_cut,
+            predicted_cost: s.predicted_cost,
+            work: s.work,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionLinks {
+    #[serde(rename = "self")]
+    pub self_: String,
+    pub observations: String,
+    pub advance: String,
+}
+
+/// The session resource.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionView {
+    pub id: Uuid,
+    /// `active` or `done`.
+    pub state: &'static str,
+    pub created_at: String,
+    pub updated_at: String,
+    pub scenario: Option<String>,
+    pub planner: String,
+    pub seed: u64,
+    /// Whether a simulated plant executes the cuts (`/advance`).
+    pub plant: bool,
+    pub cuts_done: usize,
+    pub next_cut: Option<Cut>,
+    pub done: bool,
+    pub reason: Option<StopReason>,
+    pub predicted_cost: Option<f64>,
+    pub work: u64,
+    pub initial_metrics: Value,
+    pub history: Vec<StepView>,
+    pub links: SessionLinks,
+}
+
+impl From<&Session> for SessionView {
+    fn from(s: &Session) -> SessionView {
+        let (rec, sum) = (&s.record, &s.summary);
+        let base = format!("/v1/sessions/{}", rec.id);
+        SessionView {
+            id: rec.id,
+            state: if rec.reason.is_some() {
+                "done"
+            } else {
+                "active"
+            },
+            created_at: ts(rec.created_at),
+            updated_at: ts(rec.updated_at),
+            scenario: sum.scenario.clone(),
+            planner: sum.planner.clone(),
+            seed: sum.seed,
+            plant: sum.plant,
+            cuts_done: rec.cuts_done,
+            next_cut: rec.next_cut,
+            done: rec.reason.is_some(),
+            reason: rec.reason,
+            predicted_cost: Some(rec.predicted_cost),
+            work: rec.work,
+            initial_metrics: rec.initial_metrics.clone(),
+            history: s.steps.iter().map(|st| StepView::of(rec.id, st)).collect(),
+            links: SessionLinks {
+                observations: format!("{base}/observations"),
+                advance: format!("{base}/advance"),
+                self_: base,
+            },
+        }
+    }
+}

@@ -1,0 +1,794 @@
+//! The behaviour every [`Store`] backend must show, written once over `Arc<dyn Store>`:
+//! [`suite`] holds the checks, each a function of a maker of fresh, empty stores, and each
+//! backend runs all of them through [`backend_tests!`] (a PostgreSQL backend adds one
+//! `mod` below). Times are passed explicitly, so lease expiry needs no sleeping.
+//!
+//! Beside the suite, SQLite's own checks: the data-directory lock, corrupt rows named, and
+//! the upgrade in place of a database the first release wrote.
+
+use std::any::Any;
+use std::sync::Arc;
+
+use ablation_planner::control::feedback::{Belief, FeedbackState};
+use ablation_planner::control::StopReason;
+use ablation_planner::model::Cut;
+use ablation_planner::service::store::{
+    Finish, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord, StepRecord,
+    Store, StoreError, Submitted,
+};
+use chrono::{DateTime, Duration, TimeZone, Utc};
+use serde_json::{json, Value};
+use uuid::Uuid;
+
+/// A fresh store and whatever must live as long as it (a temporary directory).
+pub struct Fixture {
+    pub store: Arc<dyn Store>,
+    pub _keep: Box<dyn Any>,
+}
+
+pub type Make<'a> = &'a dyn Fn() -> Fixture;
+
+/// Runs every check of [`suite`] against the backend `make` gives.
+macro_rules! backend_tests {
+    ($make:path; $($check:ident),* $(,)?) => {
+        $(
+            #[test]
+            fn $check() {
+                super::suite::$check(&$make);
+            }
+        )*
+    };
+}
+
+fn t0() -> DateTime<Utc> {
+    Utc.with_ymd_and_hms(2030, 1, 1, 12, 0, 0).unwrap()
+}
+
+fn new_job(body: Value, key: Option<&str>) -> NewJob {
+    NewJob {
+        id: Uuid::new_v4(),
+        body,
+        idempotency_key: key.map(String::from),
+        created_at: t0(),
+    }
+}
+
+fn submit(s: &dyn Store, body: Value) -> Uuid {
+    match s.submit_job(new_job(body, None), 100).unwrap() {
+        Submitted::Created(r) => r.id,
+        other => panic!("not created: {other:?}"),
+    }
+}
+
+fn lease(owner: Uuid, until: DateTime<Utc>) -> Lease {
+    Lease { owner, until }
+}
+
+fn finish(state: JobState, result: Option<&str>) -> Finish {
+    Finish {
+        state,
+        result: result.map(String::from),
+        error: None,
+        progress: Some(ProgressSnapshot {
+            round: 2,
+            nodes_expanded: 40,
+            best_cost: Some(1.5),
+            cuts: 3,
+            elapsed_s: 0.25,
+        }),
+        finished_at: t0() + Duration::seconds(5),
+    }
+}
+
+fn cut(x: f64) -> Cut {
+    Cut {
+        x,
+        y: 0.0,
+        theta_x: 0.1,
+        theta_y: 0.0,
+        power: 3.0,
+    }
+}
+
+fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> FeedbackState {
+    FeedbackState {
+        cuts_done,
+        initial_cost: 12.5,
+        work: 100 * (cuts_done as u64 + 1),
+        rounds: cuts_done + 1,
+        belief: Belief {
+            surface: vec![[0.0, 0.0, -0.1 * cuts_done as f64], [0.5, 0.0, 0.1]],
+        },
+        next_cut: next,
+        reason,
+        predicted_cost: 3.25,
+    }
+}
+
+fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep {
+    let st = state(k, next, reason);
+    NewStep {
+        step: StepRecord {
+            step: k,
+            at: t0() + Duration::seconds(k as i64),
+            cut: cut(k as f64),
+            observed: st.belief.surface.clone(),
+            metrics: json!({"cost": 1.0 / k as f64, "mse": null}),
+            next_cut: st.next_cut,
+            reason: st.reason,
+            predicted_cost: st.predicted_cost,
+            work: 100,
+        },
+        state: st,
+        truth: Some(vec![[0.0, 0.0, -(k as f64)]]),
+    }
+}
+
+fn new_session() -> SessionRecord {
+    SessionRecord::new(
+        Uuid::new_v4(),
+        json!({"scenario": "square-well", "plant": {"beta": 3.0, "phi": 2.0}}),
+        t0(),
+        json!({"cost": 12.5, "histogram": {"edges": [0.0], "counts": []}}),
+        state(0, Some(cut(0.0)), None),
+        Some(vec![[0.0, 0.0, 0.0]]),
+    )
+}
+
+pub mod suite {
+    use super::*;
+
+    /// The oldest queued job is claimed first, once, with its attempt counted and the
+    /// lease set; nothing is left to claim after the last.
+    pub fn claims_oldest_first(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (a, b) = (submit(s, json!({"n": 1})), submit(s, json!({"n": 2})));
+        let owner = Uuid::new_v4();
+        let l = lease(owner, t0() + Duration::seconds(30));
+        let c = s.claim_next_job(l, t0()).unwrap().unwrap();
+        assert_eq!(
+            (c.id, c.state, c.attempts, c.owner, c.lease_until),
+            (a, JobState::Running, 1, Some(owner), Some(l.until))
+        );
+        assert_eq!(c.started_at, Some(t0()));
+        assert_eq!(c.body, json!({"n": 1}));
+        assert_eq!(s.claim_next_job(l, t0()).unwrap().unwrap().id, b);
+        assert!(s.claim_next_job(l, t0()).unwrap().is_none());
+        let counts = s.job_counts().unwrap();
+        assert_eq!(counts[&JobState::Running], 2);
+        assert!(!counts.contains_key(&JobState::Queued));
+    }
+
+    /// A queue with `capacity` jobs waiting refuses one more; running ones do not count.
+    pub fn honours_capacity(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        for n in 0..2 {
+            assert!(matches!(
+                s.submit_job(new_job(json!({ "n": n }), None), 2).unwrap(),
+                Submitted::Created(_)
+            ));
+        }
+        assert!(matches!(
+            s.submit_job(new_job(json!({}), None), 2).unwrap(),
+            Submitted::QueueFull
+        ));
+        s.claim_next_job(lease(Uuid::new_v4(), t0()), t0())
+            .unwrap()
+            .unwrap();
+        assert!(matches!(
+            s.submit_job(new_job(json!({}), None), 2).unwrap(),
+            Submitted::Created(_)
+        ));
+    }
+
+    /// The same key and body replay the first job; the same key with another body is a
+    /// conflict; neither inserts anything.
+    pub fn idempotency_keys(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let body = json!({"scenario": "two-cut", "seed": 4, "planner": {"k_f": 0.1}});
+        let Submitted::Created(a) = s.submit_job(new_job(body.clone(), Some("k")), 10).unwrap()
+        else {
+            panic!("first submission")
+        };
+        assert_eq!(a.idempotency_key.as_deref(), Some("k"));
+        match s.submit_job(new_job(body, Some("k")), 10).unwrap() {
+            Submitted::Replayed(r) => assert_eq!(r, a),
+            other => panic!("not a replay: {other:?}"),
+        }
+        assert!(matches!(
+            s.submit_job(new_job(json!({"scenario": "two-cut"}), Some("k")), 10)
+                .unwrap(),
+            Submitted::KeyConflict
+        ));
+        assert_eq!(s.list_jobs(None, 10, None).unwrap().len(), 1);
+    }
+
+    /// Newest first, pages by seq cursor, filtered by state.
+    pub fn lists_pages_and_filters(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let ids: Vec<Uuid> = (0..3).map(|n| submit(s, json!({ "n": n }))).collect();
+        s.claim_next_job(lease(Uuid::new_v4(), t0()), t0())
+            .unwrap()
+            .unwrap();
+        let page = s.list_jobs(None, 2, None).unwrap();
+        assert_eq!(
+            page.iter().map(|r| r.id).collect::<Vec<_>>(),
+            [ids[2], ids[1]]
+        );
+        let rest = s.list_jobs(None, 2, Some(page[1].seq)).unwrap();
+        assert_eq!(rest.iter().map(|r| r.id).collect::<Vec<_>>(), [ids[0]]);
+        let running = s.list_jobs(Some(JobState::Running), 10, None).unwrap();
+        assert_eq!(running.iter().map(|r| r.id).collect::<Vec<_>>(), [ids[0]]);
+        assert!(s.job(Uuid::new_v4()).unwrap().is_none());
+    }
+
+    /// Progress writes store the snapshot and renew the lease; the lease keeper renews
+    /// every lease of its owner and none of another's.
+    pub fn progress_renews_the_lease(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (a, b) = (submit(s, json!({"n": 1})), submit(s, json!({"n": 2})));
+        let (me, other) = (Uuid::new_v4(), Uuid::new_v4());
+        s.claim_next_job(lease(me, t0() + Duration::seconds(30)), t0())
+            .unwrap();
+        s.claim_next_job(lease(other, t0() + Duration::seconds(30)), t0())
+            .unwrap();
+        let p = ProgressSnapshot {
+            round: 1,
+            nodes_expanded: 7,
+            best_cost: None,
+            cuts: 0,
+            elapsed_s: 1.0,
+        };
+        let later = t0() + Duration::seconds(50);
+        assert_eq!(
+            s.update_progress(a, lease(me, later), &p).unwrap(),
+            Renewal::Held {
+                cancel_requested: false
+            }
+        );
+        let rec = s.job(a).unwrap().unwrap();
+        assert_eq!((rec.progress, rec.lease_until), (Some(p), Some(later)));
+        let much_later = t0() + Duration::seconds(90);
+        assert_eq!(s.renew_leases(lease(me, much_later)).unwrap(), 1);
+        assert_eq!(s.job(a).unwrap().unwrap().lease_until, Some(much_later));
+        assert_eq!(
+            s.job(b).unwrap().unwrap().lease_until,
+            Some(t0() + Duration::seconds(30))
+        );
+        // Expiry is per lease: at +60 s only `other`'s job is taken back.
+        let r = s.recover_expired(3, t0() + Duration::seconds(60)).unwrap();
+        assert_eq!((r.requeued, r.failed), (1, 0));
+        assert_eq!(s.job(a).unwrap().unwrap().state, JobState::Running);
+        assert_eq!(s.job(b).unwrap().unwrap().state, JobState::Queued);
+    }
+
+    /// A job whose lease expired goes back to the queue (not before), keeps its attempt,
+    /// and fails once claimed `max_attempts` times.
+    pub fn expired_leases_requeue_then_fail(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let id = submit(s, json!({}));
+        let mut now = t0();
+        for attempt in 1..=3u32 {
+            let owner = Uuid::new_v4();
+            let c = s
+                .claim_next_job(lease(owner, now + Duration::seconds(30)), now)
+                .unwrap()
+                .unwrap();
+            assert_eq!((c.id, c.attempts), (id, attempt));
+            let early = s.recover_expired(3, now + Duration::seconds(29)).unwrap();
+            assert_eq!((early.requeued, early.failed), (0, 0), "lease still held");
+            now += Duration::seconds(31);
+            let r = s.recover_expired(3, now).unwrap();
+            let rec = s.job(id).unwrap().unwrap();
+            if attempt < 3 {
+                assert_eq!((r.requeued, r.failed), (1, 0));
+                assert_eq!(rec.state, JobState::Queued);
+                assert_eq!(
+                    (rec.owner, rec.lease_until, rec.started_at),
+                    (None, None, None)
+                );
+                assert_eq!(rec.attempts, attempt);
+            } else {
+                assert_eq!((r.requeued, r.failed), (0, 1));
+                assert_eq!(rec.state, JobState::Failed);
+                assert_eq!(rec.finished_at, Some(now));
+                assert!(rec.error.unwrap().contains("3 attempts"));
+            }
+        }
+    }
+
+    /// An owner that lost its job (lease expired, taken back, claimed by another) can
+    /// neither renew, nor finish, nor hand it back; the new owner can.
+    pub fn a_stale_owner_is_refused(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let id = submit(s, json!({}));
+        let (old, new) = (Uuid::new_v4(), Uuid::new_v4());
+        s.claim_next_job(lease(old, t0() + Duration::seconds(30)), t0())
+            .unwrap();
+        let later = t0() + Duration::seconds(31);
+        assert_eq!(s.recover_expired(3, later).unwrap().requeued, 1);
+        // Taken back, not yet claimed: the old owner's finish is refused already.
+        assert!(!s
+            .finish_job(id, old, &finish(JobState::Succeeded, Some("{}")))
+            .unwrap());
+        let c = s
+            .claim_next_job(lease(new, later + Duration::seconds(30)), later)
+            .unwrap()
+            .unwrap();
+        assert_eq!((c.owner, c.attempts), (Some(new), 2));
+        let p = ProgressSnapshot::default();
+        assert_eq!(
+            s.update_progress(id, lease(old, later), &p).unwrap(),
+            Renewal::Lost
+        );
+        assert!(!s
+            .finish_job(id, old, &finish(JobState::Succeeded, Some("{\"old\":1}")))
+            .unwrap());
+        assert!(!s.release_job(id, old).unwrap());
+        assert_eq!(s.release_all(old).unwrap(), 0);
+        assert!(s
+            .finish_job(id, new, &finish(JobState::Succeeded, Some("{\"new\":1}")))
+            .unwrap());
+        let rec = s.job(id).unwrap().unwrap();
+        assert_eq!(rec.state, JobState::Succeeded);
+        assert_eq!((rec.owner, rec.lease_until), (None, None));
+        assert_eq!(rec.progress, finish(JobState::Succeeded, None).progress);
+        assert_eq!(s.job_result(id).unwrap().as_deref(), Some("{\"new\":1}"));
+        // Finished: nobody finishes it again.
+        assert!(!s
+            .finish_job(id, new, &finish(JobState::Failed, None))
+            .unwrap());
+    }
+
+    /// A shutdown hands a run back at once: queued again, lease released, the attempt not
+    /// counted; `release_all` does it for every job of one owner.
+    pub fn release_hands_jobs_back(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (a, b, c) = (
+            submit(s, json!({})),
+            submit(s, json!({})),
+            submit(s, json!({})),
+        );
+        let (me, other) = (Uuid::new_v4(), Uuid::new_v4());
+        let until = t0() + Duration::seconds(30);
+        s.claim_next_job(lease(me, until), t0()).unwrap();
+        s.claim_next_job(lease(me, until), t0()).unwrap();
+        s.claim_next_job(lease(other, until), t0()).unwrap();
+        assert!(s.release_job(a, me).unwrap());
+        let rec = s.job(a).unwrap().unwrap();
+        assert_eq!(
+            (rec.state, rec.attempts, rec.owner, rec.lease_until),
+            (JobState::Queued, 0, None, None)
+        );
+        assert!(!s.release_job(a, me).unwrap(), "queued already");
+        assert_eq!(s.release_all(me).unwrap(), 1);
+        assert_eq!(s.job(b).unwrap().unwrap().state, JobState::Queued);
+        assert_eq!(s.job(c).unwrap().unwrap().state, JobState::Running);
+    }
+
+    /// Cancelling: a queued job at once (with its result, or without one and why); a
+    /// running one by its flag, which its owner's next progress write sees.
+    pub fn cancels_queued_and_running_jobs(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (a, b, c) = (
+            submit(s, json!({})),
+            submit(s, json!({})),
+            submit(s, json!({})),
+        );
+        let now = t0() + Duration::seconds(1);
+        assert!(!s.request_cancel(a).unwrap(), "not running");
+        assert!(s
+            .cancel_queued(a, Some("{\"cuts\":[]}"), None, now)
+            .unwrap());
+        let rec = s.job(a).unwrap().unwrap();
+        assert_eq!(
+            (rec.state, rec.cancel_requested, rec.finished_at),
+            (JobState::Cancelled, true, Some(now))
+        );
+        assert_eq!(s.job_result(a).unwrap().as_deref(), Some("{\"cuts\":[]}"));
+        assert!(!s.cancel_queued(a, Some("{}"), None, now).unwrap());
+        assert!(s
+            .cancel_queued(b, None, Some("cannot be planned"), now)
+            .unwrap());
+        let rec = s.job(b).unwrap().unwrap();
+        assert_eq!(rec.error.as_deref(), Some("cannot be planned"));
+        assert_eq!(s.job_result(b).unwrap(), None);
+
+        let owner = Uuid::new_v4();
+        let l = lease(owner, t0() + Duration::seconds(30));
+        assert_eq!(s.claim_next_job(l, t0()).unwrap().unwrap().id, c);
+        assert!(
+            !s.cancel_queued(c, Some("{}"), None, now).unwrap(),
+            "running"
+        );
+        assert!(s.request_cancel(c).unwrap());
+        assert!(s.job(c).unwrap().unwrap().cancel_requested);
+        assert_eq!(
+            s.update_progress(c, l, &ProgressSnapshot::default())
+                .unwrap(),
+            Renewal::Held {
+                cancel_requested: true
+            }
+        );
+        assert!(s
+            .finish_job(c, owner, &finish(JobState::Cancelled, Some("{\"best\":1}")))
+            .unwrap());
+        assert_eq!(s.job(c).unwrap().unwrap().state, JobState::Cancelled);
+        assert!(!s.request_cancel(c).unwrap(), "finished");
+    }
+
+    /// Sessions round-trip; a step is recorded only from the cut count it started from and
+    /// only while the session goes on (optimistic concurrency).
+    pub fn sessions_record_steps_optimistically(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let rec = new_session();
+        s.insert_session(&rec).unwrap();
+        assert_eq!(s.session(rec.id).unwrap().as_ref(), Some(&rec));
+        assert_eq!(
+            rec.feedback_state(|| unreachable!()),
+            state(0, Some(cut(0.0)), None)
+        );
+        assert!(s.session(Uuid::new_v4()).unwrap().is_none());
+
+        let one = new_step(1, Some(cut(1.0)), None);
+        assert!(s.record_step(rec.id, 0, &one).unwrap());
+        assert!(
+            !s.record_step(rec.id, 0, &one).unwrap(),
+            "a stale cuts_done is refused"
+        );
+        let now = s.session(rec.id).unwrap().unwrap();
+        assert_eq!(now.feedback_state(|| unreachable!()), one.state);
+        assert_eq!(now.updated_at, one.step.at);
+        assert_eq!(now.truth, one.truth);
+        assert_eq!(now.created_at, rec.created_at);
+
+        let two = new_step(2, None, Some(StopReason::Converged));
+        let two = NewStep { truth: None, ..two };
+        assert!(s.record_step(rec.id, 1, &two).unwrap());
+        let done = s.session(rec.id).unwrap().unwrap();
+        assert_eq!(done.reason, Some(StopReason::Converged));
+        assert_eq!(done.truth, one.truth, "no truth given: the last one stays");
+        let three = new_step(3, None, Some(StopReason::MaxCuts));
+        assert!(
+            !s.record_step(rec.id, 2, &three).unwrap(),
+            "a done session takes no step"
+        );
+        assert_eq!(s.session_steps(rec.id).unwrap(), [one.step, two.step]);
+
+        assert_eq!(s.session_count().unwrap(), 1);
+        assert!(s.delete_session(rec.id).unwrap());
+        assert!(!s.delete_session(rec.id).unwrap());
+        assert!(s.session_steps(rec.id).unwrap().is_empty());
+        assert_eq!(s.session_count().unwrap(), 0);
+        s.ping().unwrap();
+    }
+}
+
+mod sqlite {
+    use super::*;
+    use ablation_planner::service::store::SqliteStore;
+
+    fn make() -> Fixture {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(dir.path()).unwrap();
+        Fixture {
+            store: Arc::new(store),
+            _keep: Box::new(dir),
+        }
+    }
+
+    backend_tests!(make;
+        claims_oldest_first,
+        honours_capacity,
+        idempotency_keys,
+        lists_pages_and_filters,
+        progress_renews_the_lease,
+        expired_leases_requeue_then_fail,
+        a_stale_owner_is_refused,
+        release_hands_jobs_back,
+        cancels_queued_and_running_jobs,
+        sessions_record_steps_optimistically,
+    );
+
+    #[test]
+    fn everything_is_there_after_a_reopen_and_one_process_holds_the_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStore::open(dir.path()).unwrap();
+        let id = submit(&s, json!({"a": [1.5, 2]}));
+        let err = SqliteStore::open(dir.path())
+            .err()
+            .expect("the directory is locked");
+        assert!(matches!(err, StoreError::Conflict(_)), "{err}");
+        assert!(err.to_string().contains("in use"), "{err}");
+        let before = s.job(id).unwrap();
+        drop(s);
+        let s = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(s.job(id).unwrap(), before);
+    }
+
+    #[test]
+    fn a_corrupt_row_is_an_error_naming_it_not_a_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStore::open(dir.path()).unwrap();
+        let id = submit(&s, json!({}));
+        let c = rusqlite::Connection::open(dir.path().join("ablation.db")).unwrap();
+        c.execute(
+            "UPDATE jobs SET progress = 'not json' WHERE id = ?1",
+            [id.to_string()],
+        )
+        .unwrap();
+        match s.job(id) {
+            Err(StoreError::Corrupt { what, detail }) => {
+                assert!(what.contains(&id.to_string()), "{what}");
+                assert!(detail.contains("progress"), "{detail}");
+            }
+            other => panic!("not corrupt: {other:?}"),
+        }
+        // A queued row that does not decode fails at its claim instead of blocking the queue.
+        let next = submit(&s, json!({}));
+        c.execute(
+            "UPDATE jobs SET body = '{' WHERE id = ?1",
+            [next.to_string()],
+        )
+        .unwrap();
+        c.execute("DELETE FROM jobs WHERE id = ?1", [id.to_string()])
+            .unwrap();
+        let l = lease(Uuid::new_v4(), t0());
+        assert!(matches!(
+            s.claim_next_job(l, t0()),
+            Err(StoreError::Corrupt { .. })
+        ));
+        let state: String = c
+            .query_row(
+                "SELECT state FROM jobs WHERE id = ?1",
+                [next.to_string()],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(state, "failed");
+        assert!(s.claim_next_job(l, t0()).unwrap().is_none());
+    }
+
+    /// The schema of the first release, as it created it.
+    const RELEASED_SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    state TEXT NOT NULL,
+    body TEXT NOT NULL,
+    idempotency_key TEXT UNIQUE,
+    created_at TEXT NOT NULL,
+    started_at TEXT,
+    finished_at TEXT,
+    progress TEXT,
+    result TEXT,
+    error TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    attempts INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, seq);
+CREATE TABLE IF NOT EXISTS sessions (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    body TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL,
+    cuts_done INTEGER NOT NULL,
+    initial_cost REAL NOT NULL,
+    initial_metrics TEXT NOT NULL,
+    truth TEXT,
+    next_cut TEXT,
+    reason TEXT,
+    predicted_cost REAL,
+    work INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS session_steps (
+    session_id TEXT NOT NULL,
+    step INTEGER NOT NULL,
+    at TEXT NOT NULL,
+    cut TEXT NOT NULL,
+    observed TEXT NOT NULL,
+    metrics TEXT NOT NULL,
+    next_cut TEXT,
+    reason TEXT,
+    predicted_cost REAL NOT NULL,
+    work INTEGER NOT NULL,
+    PRIMARY KEY (session_id, step)
+);
+";
+
+    #[test]
+    fn migration_1_is_the_released_schema() {
+        let m1 = include_str!("../src/service/store/migrations/0001_initial.sql");
+        let sql: String = m1
+            .lines()
+            .filter(|l| !l.starts_with("--"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert_eq!(sql.trim(), RELEASED_SCHEMA.trim());
+    }
+
+    /// A database the first release wrote (its schema, its rows, as it encoded them) opens
+    /// with everything there, upgraded in place; its running job is taken back at once.
+    #[test]
+    fn a_database_of_the_first_release_upgrades_in_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let (queued, running, done) = (Uuid::new_v4(), Uuid::new_v4(), Uuid::new_v4());
+        let (stepped, fresh) = (Uuid::new_v4(), Uuid::new_v4());
+        let observed = vec![[0.0, 0.0, -0.123456789012345_f64], [0.25, 0.0, 1e-17]];
+        let progress = r#"{"round":3,"nodes_expanded":900,"best_cost":0.1234567890123,"cuts":4,"elapsed_s":1.5}"#;
+        let cut_json = serde_json::to_string(&cut(0.3)).unwrap();
+        let initial_cost = 12.345678901234567_f64;
+        {
+            let c = rusqlite::Connection::open(dir.path().join("ablation.db")).unwrap();
+            c.execute_batch(RELEASED_SCHEMA).unwrap();
+            let job = |id: Uuid, state: &str, body: &str, result: Option<&str>, attempts: i64| {
+                c.execute(
+                    "INSERT INTO jobs (id, state, body, idempotency_key, created_at, started_at, \
+                     progress, result, attempts) VALUES (?1, ?2, ?3, ?4, '2025-03-01T10:00:00.000Z', \
+                     '2025-03-01T10:00:01.000Z', ?5, ?6, ?7)",
+                    rusqlite::params![
+                        id.to_string(),
+                        state,
+                        body,
+                        (state == "queued").then_some("key-1"),
+                        (state != "queued").then_some(progress),
+                        result,
+                        attempts
+                    ],
+                )
+                .unwrap();
+            };
+            job(
+                queued,
+                "queued",
+                r#"{"scenario":"two-cut","seed":4}"#,
+                None,
+                0,
+            );
+            job(running, "running", r#"{"scenario":"square-well"}"#, None, 1);
+            job(
+                done,
+                "succeeded",
+                r#"{"scenario":"sawtooth"}"#,
+                Some(r#"{"cuts":[]}"#),
+                1,
+            );
+            for (id, cuts_done, next) in [(stepped, 2, None), (fresh, 0, Some(&cut_json))] {
+                c.execute(
+                    "INSERT INTO sessions (id, body, created_at, updated_at, cuts_done, \
+                     initial_cost, initial_metrics, truth, next_cut, reason, predicted_cost, work) \
+                     VALUES (?1, '{\"scenario\":\"two-cut\"}', '2025-03-01T10:00:00.000Z', \
+                     '2025-03-01T10:05:00.000Z', ?2, ?3, '{\"cost\":12.3}', NULL, ?4, ?5, 0.5, 4200)",
+                    rusqlite::params![
+                        id.to_string(),
+                        cuts_done,
+                        initial_cost,
+                        next,
+                        next.is_none().then_some("\"max_cuts\"")
+                    ],
+                )
+                .unwrap();
+            }
+            for k in 1..=2i64 {
+                let z = -(k as f64) * 0.1;
+                let obs = if k == 2 {
+                    observed.clone()
+                } else {
+                    vec![[0.0, 0.0, z]]
+                };
+                c.execute(
+                    "INSERT INTO session_steps (session_id, step, at, cut, observed, metrics, \
+                     next_cut, reason, predicted_cost, work) VALUES (?1, ?2, \
+                     '2025-03-01T10:01:00.000Z', ?3, ?4, '{\"cost\":1.0}', ?5, ?6, 0.5, 2100)",
+                    rusqlite::params![
+                        stepped.to_string(),
+                        k,
+                        cut_json,
+                        serde_json::to_string(&obs).unwrap(),
+                        (k == 1).then_some(&cut_json),
+                        (k == 2).then_some("\"max_cuts\"")
+                    ],
+                )
+                .unwrap();
+            }
+        }
+
+        let s = SqliteStore::open(dir.path()).unwrap();
+        let q = s.job(queued).unwrap().unwrap();
+        assert_eq!(q.state, JobState::Queued);
+        assert_eq!(q.body, json!({"scenario": "two-cut", "seed": 4}));
+        assert_eq!(q.created_at.to_rfc3339(), "2025-03-01T10:00:00+00:00");
+        assert_eq!((q.owner, q.lease_until), (None, None));
+        // The idempotency key still replays (compared as the text the release stored).
+        match s
+            .submit_job(
+                new_job(json!({"seed": 4, "scenario": "two-cut"}), Some("key-1")),
+                10,
+            )
+            .unwrap()
+        {
+            Submitted::Replayed(r) => assert_eq!(r.id, queued),
+            other => panic!("not a replay: {other:?}"),
+        }
+        let d = s.job(done).unwrap().unwrap();
+        assert_eq!(d.state, JobState::Succeeded);
+        assert_eq!(d.progress.unwrap().best_cost, Some(0.1234567890123));
+        assert_eq!(
+            s.job_result(done).unwrap().as_deref(),
+            Some(r#"{"cuts":[]}"#)
+        );
+        // The release's running job has no lease: the first recovery takes it back.
+        let r = s.job(running).unwrap().unwrap();
+        assert_eq!(
+            (r.state, r.attempts, r.lease_until),
+            (JobState::Running, 1, None)
+        );
+        let back = s.recover_expired(3, Utc::now()).unwrap();
+        assert_eq!((back.requeued, back.failed), (1, 0));
+        assert_eq!(s.job(running).unwrap().unwrap().state, JobState::Queued);
+
+        let st = s.session(stepped).unwrap().unwrap();
+        assert_eq!(st.cuts_done, 2);
+        assert_eq!(st.initial_cost, initial_cost);
+        assert_eq!((st.work, st.rounds), (4200, 0));
+        assert_eq!(st.reason, Some(StopReason::MaxCuts));
+        assert_eq!(st.initial_metrics, json!({"cost": 12.3}));
+        assert_eq!(
+            st.belief,
+            Some(Belief {
+                surface: observed.clone()
+            }),
+            "the belief is the latest observation, to the bit"
+        );
+        let steps = s.session_steps(stepped).unwrap();
+        assert_eq!(steps.len(), 2);
+        assert_eq!(steps[1].observed, observed);
+        assert_eq!(steps[0].next_cut, Some(cut(0.3)));
+        let f = s.session(fresh).unwrap().unwrap();
+        assert_eq!(
+            (f.cuts_done, f.next_cut, f.belief.clone()),
+            (0, Some(cut(0.3)), None)
+        );
+        let initial = Belief {
+            surface: vec![[9.0, 9.0, 9.0]],
+        };
+        assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
+        // The migrated session takes its next step.
+        assert!(s
+            .record_step(fresh, 0, &new_step(1, Some(cut(1.0)), None))
+            .unwrap());
+        drop(s);
+
+        // Migrations ran once: a second open changes nothing.
+        let s = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(s.session(fresh).unwrap().unwrap().cuts_done, 1);
+        drop(s);
+        let c = rusqlite::Connection::open(dir.path().join("ablation.db")).unwrap();
+        let v: u32 = c
+            .pragma_query_value(None, "user_version", |r| r.get(0))
+            .unwrap();
+        assert_eq!(v, 2);
+    }
+
+    #[test]
+    fn a_database_of_a_newer_release_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        drop(SqliteStore::open(dir.path()).unwrap());
+        let c = rusqlite::Connection::open(dir.path().join("ablation.db")).unwrap();
+        c.pragma_update(None, "user_version", 99).unwrap();
+        drop(c);
+        let err = SqliteStore::open(dir.path()).err().expect("refused");
+        assert!(err.to_string().contains("newer release"), "{err}");
+    }
+}
