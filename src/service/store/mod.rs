@@ -1,5 +1,5 @@
 //! Persistence of jobs and sessions behind one interface, [`Store`], with typed records and
-//! an error that names no backend; [`sqlite`] is the embedded default.
+//! an error that names no backend; [`SqliteStore`] is the embedded default.
 //!
 //! The trait is synchronous (SQLite is): async callers go through `spawn_blocking`, the
 //! worker threads call it directly. Every accepted job is committed before the 202 leaves,

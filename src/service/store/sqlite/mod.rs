@@ -32,7 +32,7 @@ const MIGRATIONS: [&str; 2] = [
 ];
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: u32 = MIGRATIONS.len() as u32;
+const SCHEMA_VERSION: u32 = MIGRATIONS.len() as u32;
 
 const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, started_at, \
                         finished_at, progress, error, cancel_requested, attempts, owner, \
