@@ -109,6 +109,14 @@ impl TryFrom<&ServeArgs> for Config {
         if a.api_key.as_deref() == Some("") {
             return Err("--api-key must not be empty".into());
         }
+        // The keeper renews a few times per lease; below a second a slow store write could
+        // outlast one and a live run would be taken back.
+        if a.lease_s < 1.0 {
+            return Err(format!(
+                "--lease-s must be at least 1 second, got {}",
+                a.lease_s
+            ));
+        }
         Ok(Config {
             workers: a.workers.unwrap_or_else(cores),
             queue_capacity: a.queue_capacity,
