@@ -98,6 +98,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         rounds: cuts_done + 1,
         belief: Belief {
             surface: vec![[0.0, 0.0, -0.1 * cuts_done as f64], [0.5, 0.0, 0.1]],
+            var: vec![0.0, 1e-4 * cuts_done as f64],
         },
         next_cut: next,
         reason,
@@ -747,7 +748,8 @@ CREATE TABLE IF NOT EXISTS session_steps (
         assert_eq!(
             st.belief,
             Some(Belief {
-                surface: observed.clone()
+                surface: observed.clone(),
+                var: Vec::new(),
             }),
             "the belief is the latest observation, to the bit"
         );
@@ -762,6 +764,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         );
         let initial = Belief {
             surface: vec![[9.0, 9.0, 9.0]],
+            var: Vec::new(),
         };
         assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
         // The migrated session takes its next step.

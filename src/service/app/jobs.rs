@@ -19,8 +19,8 @@ use uuid::Uuid;
 
 use super::live::Hub;
 use super::workers::{Doorbell, Stop};
-use super::{blocking, parse_request, AppError, AppResult};
-use crate::control::{run_plan, PlanJob};
+use super::{blocking, AppError, AppResult};
+use crate::control::{parse_request, run_plan, PlanJob};
 use crate::model::problem::from_value;
 use crate::planner::{Progress, Steering};
 use crate::service::metrics::Metrics;

@@ -17,7 +17,6 @@ pub mod workers;
 use std::sync::Arc;
 use std::time::Duration;
 
-use serde_json::Value;
 use tokio::sync::{watch, Semaphore};
 
 pub use error::{AppError, AppResult};
@@ -27,8 +26,6 @@ pub use sessions::{Session, Sessions, Summary};
 /// The store's records and formats the application hands out as they are.
 pub use crate::service::store::{ts, JobState, ProgressSnapshot, SessionRecord, StepRecord};
 
-use crate::model::problem::{from_value, ValidationError};
-use crate::planner::{GraphParams, NlpParams};
 use crate::service::metrics::{Gauges, Metrics};
 use crate::service::store::{Store, StoreError};
 
@@ -138,29 +135,4 @@ pub(crate) fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
         .map(|s| s.to_string())
         .or_else(|| p.downcast_ref::<String>().cloned())
         .unwrap_or_else(|| "unknown panic".into())
-}
-
-/// Parses a request body (a job or a session) with `from_value`, naming the field inside
-/// `planner` when its parameters are wrong: `PlannerSpec` is an internally tagged enum, and
-/// serde buffers those, which loses the path below `planner`.
-pub(crate) fn parse_request<T: serde::de::DeserializeOwned>(
-    body: Value,
-) -> Result<T, ValidationError> {
-    let planner = body.get("planner").cloned();
-    from_value::<T>(body).map_err(|e| {
-        let refined = match (&planner, e.errors.first()) {
-            (Some(Value::Object(p)), Some(f)) if f.field == "planner" => {
-                let mut rest = p.clone();
-                let kind = rest.remove("kind");
-                let rest = Value::Object(rest);
-                match kind.as_ref().and_then(Value::as_str) {
-                    Some("graph-search") => from_value::<GraphParams>(rest).err(),
-                    Some("nonlinear-opt") => from_value::<NlpParams>(rest).err(),
-                    _ => None,
-                }
-            }
-            _ => None,
-        };
-        refined.map_or(e, |r| r.prefixed("planner"))
-    })
 }

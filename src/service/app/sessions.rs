@@ -23,9 +23,11 @@ use serde_json::Value;
 use tokio::sync::{watch, Semaphore};
 use uuid::Uuid;
 
-use super::{blocking, panic_message, parse_request, AppError, AppResult};
+use super::{blocking, panic_message, AppError, AppResult};
 use crate::control::feedback::{self, Belief, FeedbackState};
-use crate::control::{ControlSpec, Mode, PlanJob, PlantSpec, ValidJob, DEFAULT_SEED};
+use crate::control::{
+    parse_request, ControlSpec, Mode, PlanJob, PlantSpec, ValidJob, DEFAULT_SEED,
+};
 use crate::metrics;
 use crate::model::problem::{from_value, parse_heights, ProblemSpec, ValidationError};
 use crate::model::{Problem, Surface};
