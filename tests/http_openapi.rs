@@ -7,7 +7,8 @@ mod http;
 
 use std::collections::BTreeSet;
 
-use ablation_planner::service::{routes, Config};
+use ablation_planner::service::http::routes;
+use ablation_planner::service::Config;
 use http::TestServer;
 use serde_json::Value;
 
@@ -17,7 +18,7 @@ fn spec() -> Value {
     let text =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.yaml"))
             .unwrap();
-    serde_yaml::from_str(&text).unwrap()
+    serde_yaml_ng::from_str(&text).unwrap()
 }
 
 fn documented(spec: &Value) -> BTreeSet<(String, String)> {
