@@ -6,14 +6,14 @@
 //! exp(b (max E - |E_k - E_p|)), simulate, keep the child unless it violates the floor.
 //! What makes it fast:
 //! - a cut moves only the points within its finite crater radius, so a node stores just
-//!   the points its cut moved (a *diff*, [`tree`]); a node's state is the root plus the
-//!   diffs on its path, rebuilt into a per-thread overlay (stamp array, [`overlay`]) when
+//!   the points its cut moved (a *diff*, `tree`); a node's state is the root plus the
+//!   diffs on its path, rebuilt into a per-thread overlay (stamp array, `overlay`) when
 //!   the node is expanded;
-//! - a child's cost is its parent's plus the change over the moved points ([`expansion`]);
+//! - a child's cost is its parent's plus the change over the moved points (`expansion`);
 //! - the candidate points of a cut come from a bucket grid of the root's points
 //!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
 //!   in this tree;
-//! - expansions run in batches on rayon ([`search`]). Nodes of a batch are drawn from the
+//! - expansions run in batches on rayon (`search`). Nodes of a batch are drawn from the
 //!   tree as it stood before the batch, and expansion k of a round draws from its own
 //!   ChaCha stream (seed, round, k), so the same job and seed give the same plan for any
 //!   thread count.

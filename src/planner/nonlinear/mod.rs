@@ -14,16 +14,17 @@
 //! # Sparsity
 //! `g(r) E_max dt <= phi` beyond `r_max = crater_radius(E_max dt, phi, w, P)`, so every
 //! location only touches the points within `r_max`, found with the bucket grid of
-//! [`crate::model::spatial`]; nothing is ever n x n ([`setup`]). Locations none of whose neighbours lies above the objective are dropped (a
-//! cut there can only add overcut), and so are locations that cannot cut at all. Memory is
-//! O(pairs), and validation refuses a problem whose beam would cover more than `max_pairs`.
+//! [`crate::model::spatial`]; nothing is ever n x n (`setup`). Locations none of whose
+//! neighbours lies above the objective are dropped (a cut there can only add overcut), and
+//! so are locations that cannot cut at all. Memory is O(pairs), and validation refuses a
+//! problem whose beam would cover more than `max_pairs`.
 //!
 //! # Algorithm: trust-region sequential QP, Clarabel sub-problems
 //! Each pair term `max(0, a E_i - phi)` is convex and piecewise linear in E_i, so D is
 //! convex, the feasible set `{E : D(E) <= D_c}` is convex, and within one activation
 //! pattern D is affine and |D - D_d|^2 an exact quadratic. At an iterate E^k, with a box
 //! trust region |E - E^k|_inf <= Delta, the sub-problem is a sparse convex QP that
-//! Clarabel (interior point) solves ([`subproblem`]; the loop around it is [`solve`]):
+//! Clarabel (interior point) solves (`subproblem`; the loop around it is `solve`):
 //! - objective: the Gauss-Newton model |D(E^k) + J d - D_d|^2 + mu |d|^2, J the right
 //!   derivative of D (pairs active or exactly at their threshold). It is exact as long as
 //!   the step keeps the activation pattern; the trust region handles the rest.
@@ -41,10 +42,10 @@
 //!   feasibility changes), so that the model sees the slope of switching it on.
 //!
 //! Every iterate is feasible, so a cancelled run returns the best iterate it has.
-//! Deterministic starting guesses ([`starts`]) run in parallel (`starts`, default 2 of 5): a "locally
-//! uniform" guess that inverts the depth of a uniform neighbourhood, then shallow active
-//! cuts at 1.2, 1.05, 1.5 phi / dt where the point lies above the objective (as in the scipy
-//! peer), then the uniform guess at 0.7 of the depth. A guess is made feasible by scaling
+//! Deterministic starting guesses run in parallel (`starts`, default 2 of 5, module
+//! `starts`): a "locally uniform" guess that inverts the depth of a uniform neighbourhood,
+//! then shallow active cuts at 1.2, 1.05, 1.5 phi / dt where the point lies above the
+//! objective (as in the scipy peer), then the uniform guess at 0.7 of the depth. A guess is made feasible by scaling
 //! it as a whole, or locally around the offending rows when that would halve it. The best
 //! result wins, ties going to the earlier start, so the plan does not depend on the thread
 //! count.
@@ -70,7 +71,7 @@
 //!   [`crate::planner::policy`]: the paper's 5 % mismatch where only the first cut runs,
 //!   0 where every cut does). Feedback executes only that cut before re-planning, so with
 //!   a plant in the box it never violates the floor. When no cut qualifies, the biggest one
-//!   that can is lowered until it does and the rest is re-optimised around it ([`lead`]).
+//!   that can is lowered until it does and the rest is re-optimised around it (`lead`).
 //!   When no cut can be made safe alone, the round offers no cuts (feedback then stops, or
 //!   the hybrid's graph search leads with a safe cut of its own).
 //! - `robust: u` makes the whole round's plan safe for every tissue in the box (the
@@ -78,7 +79,8 @@
 //!   of a more conservative plan. It guarantees one round; a multi-round feed-forward plan
 //!   re-plans from the *nominal* prediction, so it does not carry the guarantee over.
 //! - `pseudo_constraint: f` plans against the floor raised towards the objective, as in
-//!   graph search.
+//!   graph search ([`Problem::planning_floor`]). Unlike the search, a problem without a
+//!   constraint has no cap rows at all, even at f = 1: the objective is only the target.
 
 mod lead;
 pub mod params;
