@@ -6,11 +6,13 @@
 //! - [`kernel`]: the beam equation g(d) and the ablation depth, written only there
 //! - [`beam`]: the laser, the tissue, one cut and its kernel against many points
 //! - [`surface`]: the Lagrangian points and the cut that moves them
-//! - [`problem`]: the validated problem; the planning floor and the room above it
+//! - [`problem`]: the validated problem; the planning floor and the room above it (its
+//!   height arrays are read in `heights`)
 //! - [`spatial`]: one bucket grid for "points near this beam"
 
 pub mod beam;
 pub mod grid;
+mod heights;
 pub mod kernel;
 pub mod problem;
 pub mod spatial;

@@ -10,6 +10,8 @@ use serde_json::Value;
 
 use super::beam::{self, Laser, Tissue};
 use super::grid::{Field, Grid};
+pub use super::heights::heights_value;
+use super::heights::{check_start_above, heights};
 use super::surface::Surface;
 
 /// Largest problem accepted: the planners hold a few copies of the state per thread.
@@ -429,29 +431,6 @@ impl LaserSpec {
     }
 }
 
-/// Records the first grid point where the constraint lies above the initial surface (and
-/// how many do): the start would already violate it.
-fn check_start_above(c: &[f64], initial: &[f64], nx: usize, is3: bool, errs: &mut Vec<FieldError>) {
-    let mut bad = 0usize;
-    let mut first = None;
-    for k in 0..c.len() {
-        if c[k] > initial[k] + VIOLATION_TOL {
-            bad += 1;
-            first.get_or_insert(k);
-        }
-    }
-    if let Some(k) = first {
-        let at = index_name("constraint", k, nx, is3);
-        errs.push(FieldError {
-            field: at,
-            message: format!(
-                "constraint {} lies above the initial surface {} ({bad} grid point(s) do): the start would already violate it",
-                c[k], initial[k]
-            ),
-        });
-    }
-}
-
 fn positive(v: f64, field: &str, push: &mut impl FnMut(&str, String)) {
     if !v.is_finite() || v <= 0.0 || v > MAX_MAGNITUDE {
         push(
@@ -488,110 +467,6 @@ fn check_axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
                 a[i - 1]
             ),
         );
-    }
-}
-
-fn index_name(name: &str, k: usize, nx: usize, is3: bool) -> String {
-    if is3 {
-        format!("{name}[{}][{}]", k / nx, k % nx)
-    } else {
-        format!("{name}[{k}]")
-    }
-}
-
-/// Reads a height array of the grid's shape into row-major order, recording each problem.
-fn heights(
-    v: &Value,
-    name: &str,
-    nx: usize,
-    ny: usize,
-    is3: bool,
-    errs: &mut Vec<FieldError>,
-) -> Vec<f64> {
-    let mut out = Vec::with_capacity(nx * ny);
-    let mut err = |f: String, m: String| {
-        errs.push(FieldError {
-            field: f,
-            message: m,
-        })
-    };
-    let Some(rows) = v.as_array() else {
-        err(
-            name.into(),
-            format!(
-                "must be an array of {}",
-                if is3 { "rows" } else { "numbers" }
-            ),
-        );
-        return out;
-    };
-    let number = |x: &Value, f: String, err: &mut dyn FnMut(String, String)| -> f64 {
-        match x.as_f64() {
-            Some(z) if z.is_finite() && z.abs() <= MAX_MAGNITUDE => z,
-            Some(z) => {
-                err(
-                    f,
-                    format!("must be finite and within +-{MAX_MAGNITUDE:e}, got {z}"),
-                );
-                f64::NAN
-            }
-            None => {
-                err(f, format!("must be a number, got {x}"));
-                f64::NAN
-            }
-        }
-    };
-    if !is3 {
-        if rows.len() != nx {
-            err(
-                name.into(),
-                format!("has {} values but grid.x has {nx}", rows.len()),
-            );
-            return out;
-        }
-        for (i, x) in rows.iter().enumerate() {
-            out.push(number(x, format!("{name}[{i}]"), &mut err));
-        }
-    } else {
-        if rows.len() != ny {
-            err(
-                name.into(),
-                format!("has {} rows but grid.y has {ny}", rows.len()),
-            );
-            return out;
-        }
-        for (iy, row) in rows.iter().enumerate() {
-            let Some(row) = row.as_array() else {
-                err(
-                    format!("{name}[{iy}]"),
-                    "must be an array (one row of z[iy][ix])".into(),
-                );
-                continue;
-            };
-            if row.len() != nx {
-                err(
-                    format!("{name}[{iy}]"),
-                    format!("has {} values but grid.x has {nx}", row.len()),
-                );
-                continue;
-            }
-            for (ix, x) in row.iter().enumerate() {
-                out.push(number(x, format!("{name}[{iy}][{ix}]"), &mut err));
-            }
-        }
-    }
-    if errs.iter().any(|e| e.field.starts_with(name)) {
-        out.clear();
-    }
-    out
-}
-
-/// Height rows of a problem for JSON output: 1-D in 2-D, `z[iy][ix]` in 3-D.
-pub fn heights_value(grid: &Grid, z: &[f64]) -> Value {
-    if grid.is_3d() {
-        Value::Array(z.chunks(grid.nx()).map(|r| serde_json::json!(r)).collect())
-    } else {
-        serde_json::json!(z)
     }
 }
 
