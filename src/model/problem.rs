@@ -10,8 +10,8 @@ use serde_json::Value;
 
 use super::beam::{self, Laser, Tissue};
 use super::grid::{Field, Grid};
-pub use super::heights::{heights_value, parse_heights};
 use super::heights::{check_start_above, heights};
+pub use super::heights::{heights_value, parse_heights};
 use super::surface::Surface;
 
 /// Largest problem accepted: the planners hold a few copies of the state per thread.
