@@ -631,7 +631,7 @@ components:
           items: {type: number, exclusiveMinimum: 0}
 
     Planner:
-      description: The planner and its parameters; every parameter optional (SPEC.md defaults).
+      description: The planner and its parameters; every parameter optional (docs/model.md defaults).
       oneOf:
         - $ref: '#/components/schemas/GraphSearch'
         - $ref: '#/components/schemas/NonlinearOpt'
@@ -655,9 +655,9 @@ components:
         theta_max: {type: number, minimum: 0, maximum: 1.4}
         power_levels: {$ref: '#/components/schemas/PowerLevels'}
         target_cost: {type: number, minimum: 0}
-        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (SPEC 5.4); default 1 (never below the objective), 0 = the paper''s algorithm'}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (docs/model.md 5.4); default 1 (never below the objective), 0 = the paper''s algorithm'}
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
-        debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (SPEC 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
+        debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (docs/model.md 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}
@@ -784,7 +784,7 @@ components:
           items: {type: integer, minimum: 0}
     Metrics:
       type: object
-      description: SPEC.md section 4.
+      description: docs/model.md section 4.
       required: [mse, rmse, max_abs_error, cost, violating_points, violation_fraction, original_volume,
                  remaining_volume, overcut_volume, remaining_pct, overcut_pct, within_1mm, within_2mm,
                  chamfer, histogram]

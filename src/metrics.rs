@@ -1,4 +1,4 @@
-//! Plan quality metrics (SPEC.md section 4): errors against the objective, the constraint,
+//! Plan quality metrics (docs/model.md section 4): errors against the objective, the constraint,
 //! volumes, tolerance bands, an error histogram and the chamfer distance.
 
 use nalgebra::Point3;
@@ -21,7 +21,7 @@ pub struct Histogram {
     pub counts: Vec<u64>,
 }
 
-/// Every metric of SPEC.md section 4 for one surface.
+/// Every metric of docs/model.md section 4 for one surface.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     pub mse: f64,

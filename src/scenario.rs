@@ -1,4 +1,4 @@
-//! The canonical scenarios of SPEC.md section 6, built exactly as the reference builds them.
+//! The canonical scenarios of docs/model.md section 6, built exactly as the reference builds them.
 
 use serde::Serialize;
 use serde_json::json;

@@ -1,4 +1,4 @@
-//! Property tests of the point-ablation model's invariants (SPEC.md section 3).
+//! Property tests of the point-ablation model's invariants (docs/model.md section 3).
 
 use ablation_planner::model::beam::{Laser, Tissue};
 use ablation_planner::model::{Cut, Grid, Surface};

@@ -96,7 +96,7 @@ fn nominal_plans_never_violate_the_constraint() {
 
 #[test]
 fn the_default_debulks_and_the_search_then_improves_on_the_nonlinear_plan() {
-    // SPEC.md 5.4's hybrid is the default; the search finishes from the nonlinear plan's
+    // docs/model.md 5.4's hybrid is the default; the search finishes from the nonlinear plan's
     // state, so a round is never worse than the nonlinear planner with the same floor.
     for (scenario, pseudo) in [("square-well", 1.0), ("two-cut", 0.0)] {
         let hybrid = control::plan(&job(json!({"scenario": scenario, "seed": 2,

@@ -1,4 +1,4 @@
-//! The laser, the tissue and one cut (SPEC.md sections 2-3); the beam equation itself is in
+//! The laser, the tissue and one cut (docs/model.md sections 2-3); the beam equation itself is in
 //! [`super::kernel`].
 
 use nalgebra::{Point3, Vector3};
@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::kernel::{crater_radius, Ablation, Profile};
 
-/// Canonical tissue and laser values (SPEC.md section 6), fitted on a soft-tissue phantom.
+/// Canonical tissue and laser values (docs/model.md section 6), fitted on a soft-tissue phantom.
 pub const DEFAULT_BETA: f64 = 2.995;
 pub const DEFAULT_PHI: f64 = 1.939;
 pub const DEFAULT_W: f64 = 0.966;
@@ -33,7 +33,7 @@ impl Default for Tissue {
 
 impl Tissue {
     /// The low corner of the uncertainty box beta, phi in [(1-u) nominal, nominal]: the
-    /// tissue that cuts deepest (depth grows as both shrink, SPEC.md 5.4).
+    /// tissue that cuts deepest (depth grows as both shrink, docs/model.md 5.4).
     pub fn low_corner(&self, u: f64) -> Tissue {
         Tissue {
             beta: self.beta * (1.0 - u),
@@ -60,7 +60,7 @@ pub struct Laser {
 }
 
 impl Laser {
-    /// SPEC.md default levels: `count` values evenly from phi/dt to E_max.
+    /// The default levels (docs/model.md, "Defaults"): `count` values evenly from phi/dt to E_max.
     pub fn default_levels(phi: f64, dt: f64, max_power: f64, count: usize) -> Vec<f64> {
         let lo = phi / dt;
         if count <= 1 {

@@ -32,7 +32,7 @@ impl Grid {
         let y = self.y.as_ref().map_or(0.0, |y| y[k / nx]);
         (self.x[k % nx], y)
     }
-    /// Cell size of every grid point (SPEC.md section 1): width (x[i+1] - x[i-1]) / 2 inside,
+    /// Cell size of every grid point (docs/model.md section 1): width (x[i+1] - x[i-1]) / 2 inside,
     /// the neighbouring spacing at the ends; in 3-D the product of both widths.
     pub fn cell_sizes(&self) -> Vec<f64> {
         let wx = axis_widths(&self.x);
@@ -119,7 +119,7 @@ impl Axis {
 }
 
 /// Heights given on a grid and evaluated anywhere by linear (2-D) or bilinear (3-D)
-/// interpolation, clamped at the edges (SPEC.md section 4).
+/// interpolation, clamped at the edges (docs/model.md section 4).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Field {
     ax: Axis,

@@ -1,4 +1,4 @@
-//! The beam equation (SPEC.md 2-3), written once: the beam's relative intensity g(d) at a
+//! The beam equation (docs/model.md 2-3), written once: the beam's relative intensity g(d) at a
 //! distance d from its axis, and the depth a cut ablates there,
 //!
 //! ```text

@@ -1,5 +1,5 @@
 //! The physics: grids and interpolated surfaces, the laser beam and the tissue, and the
-//! Lagrangian point cloud that a cut displaces (SPEC.md sections 1-3).
+//! Lagrangian point cloud that a cut displaces (docs/model.md sections 1-3).
 //!
 //! Everything here is plain synchronous Rust with no knowledge of planners or HTTP.
 //! - [`grid`]: axes, interpolation of the objective and the constraint

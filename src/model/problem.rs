@@ -19,7 +19,7 @@ pub const MAX_POINTS: usize = 1_000_000;
 /// Largest magnitude of any length, height, or parameter accepted (mm, W, J/mm^3, ...):
 /// far beyond anything physical, small enough that no product of them overflows.
 pub const MAX_MAGNITUDE: f64 = 1e6;
-/// A point this far below the constraint counts as violating it (SPEC.md section 4).
+/// A point this far below the constraint counts as violating it (docs/model.md section 4).
 pub const VIOLATION_TOL: f64 = 1e-9;
 
 /// One bad field: `field` is a JSON path such as `laser.w` or `objective[3][7]`.
@@ -139,7 +139,7 @@ impl PowerLevels {
     }
 }
 
-/// Laser fields as sent; each missing one takes the SPEC.md default.
+/// Laser fields as sent; each missing one takes the docs/model.md default.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LaserSpec {
@@ -223,7 +223,7 @@ impl Problem {
         }
     }
 
-    /// The planning floor at (x, y) for the pseudo-constraint `f` (SPEC.md 5.4): the
+    /// The planning floor at (x, y) for the pseudo-constraint `f` (docs/model.md 5.4): the
     /// constraint raised the fraction f of the way towards the objective,
     /// z_c + f (max(z_d, z_c) - z_c). Without a constraint there is no floor (-infinity),
     /// except at f >= 1, which means "never below the objective", floor or no floor.
@@ -393,7 +393,7 @@ impl LaserFields {
 }
 
 impl LaserSpec {
-    /// The fields with SPEC.md defaults, each bad one recorded.
+    /// The fields with docs/model.md defaults, each bad one recorded.
     fn check(&self, push: &mut impl FnMut(&str, String)) -> LaserFields {
         let w = self.w.unwrap_or(beam::DEFAULT_W);
         let dt = self.dt.unwrap_or(beam::DEFAULT_DT);

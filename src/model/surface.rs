@@ -1,4 +1,4 @@
-//! The tissue surface as a Lagrangian point cloud (SPEC.md section 1) and the cut that moves it.
+//! The tissue surface as a Lagrangian point cloud (docs/model.md section 1) and the cut that moves it.
 
 use nalgebra::Point3;
 

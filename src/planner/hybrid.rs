@@ -1,4 +1,4 @@
-//! SPEC.md 5.4's hybrid: each round the nonlinear planner debulks with vertical cuts, then
+//! docs/model.md 5.4's hybrid: each round the nonlinear planner debulks with vertical cuts, then
 //! the graph search finishes from the state the debulk predicts, with angled ones. The
 //! round is both plans in turn. It is what `{"kind": "graph-search", "debulk":
 //! "nonlinear-opt"}` runs.

@@ -1,4 +1,4 @@
-//! The planners (SPEC.md 5.1-5.2, 5.4). Each plans one *round*: from a given state, a
+//! The planners (docs/model.md 5.1-5.2, 5.4). Each plans one *round*: from a given state, a
 //! sequence of cuts and the state the nominal model predicts after them. The receding-horizon
 //! loop in [`crate::control`] calls rounds repeatedly. Planners are synchronous, take a cancel
 //! flag and report progress through a callback; they know nothing of HTTP or threads beyond

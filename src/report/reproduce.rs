@@ -74,7 +74,7 @@ pub fn reproduce(seed: u64) {
         );
     }
     println!();
-    println!("Beyond the paper: graph search with its default nonlinear debulk (SPEC 5.4 hybrid)");
+    println!("Beyond the paper: graph search with its default nonlinear debulk (docs/model.md 5.4 hybrid)");
     for (name, h) in hybrid_rows {
         println!(
             "{:<12} | MSE {:>9.3e} viol% {:>5.1} cuts {:>4} {:>7.2} s",

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-/// The `shared/` folder beside the checkout (SPEC.md, fixtures, reference, peers).
+/// The `shared/` folder beside the checkout (the spec, fixtures, reference, peers).
 /// `ABLATION_SHARED_DIR` overrides it.
 pub fn shared_dir() -> PathBuf {
     if let Ok(d) = std::env::var("ABLATION_SHARED_DIR") {

@@ -1,4 +1,4 @@
-//! Random-tree graph search (SPEC.md 5.2, paper Algorithm 1), built to scale to 3-D.
+//! Random-tree graph search (docs/model.md 5.2, paper Algorithm 1), built to scale to 3-D.
 //!
 //! The algorithm is the paper's: pick a node with weight (max C* - C*_i)^a + eps_n, a laser
 //! position among its points with weight max(0, e)^2 + eps_L, a tilt uniformly in

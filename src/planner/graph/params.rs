@@ -13,7 +13,7 @@ pub const DEFAULT_A: f64 = 6.0;
 pub const DEFAULT_B: f64 = 0.5;
 pub const DEFAULT_EPS_N: f64 = 1e-6;
 pub const DEFAULT_EPS_L: f64 = 1e-8;
-/// Plan against the objective as the floor by default (SPEC 5.4's pseudo-constraint, the
+/// Plan against the objective as the floor by default (docs/model.md 5.4's pseudo-constraint, the
 /// paper's own suggestion): the surgeon's resection boundary is not cut below, and the
 /// 2-D plans come out several times better than at 0, which lets the search overcut down
 /// to the floor. `0` restores the paper's Algorithm 1.
@@ -26,7 +26,7 @@ const MAX_A: f64 = 64.0;
 /// Largest `theta_max` accepted, rad (as the laser's own `max_angle`).
 const MAX_THETA: f64 = 1.4;
 
-/// Parameters of `{"kind": "graph-search", ...}`; every field optional (SPEC.md defaults).
+/// Parameters of `{"kind": "graph-search", ...}`; every field optional (docs/model.md defaults).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GraphParams {
@@ -61,12 +61,12 @@ pub struct GraphParams {
     /// through that point's (x, y) on the z = 0 plane (`plane`, the paper's code).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aim: Option<Aim>,
-    /// Pseudo-constraint (SPEC.md 5.4): plan against the floor raised this fraction of the
+    /// Pseudo-constraint (docs/model.md 5.4): plan against the floor raised this fraction of the
     /// way towards the objective, z_c + f (max(z_d, z_c) - z_c); 0 = the true floor,
     /// 1 (default) = never cut below the objective. The true floor is always enforced too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pseudo_constraint: Option<f64>,
-    /// The hybrid of SPEC.md 5.4 ([`crate::planner::hybrid`]): each round first lets the
+    /// The hybrid of docs/model.md 5.4 ([`crate::planner::hybrid`]): each round first lets the
     /// nonlinear planner debulk with vertical cuts, then the graph search finishes from the
     /// state it predicts, with angled ones; `none` is the paper's Algorithm 1 alone.
     /// Default ([`crate::planner::policy`]): `nonlinear-opt` where every planned cut runs
@@ -106,7 +106,7 @@ pub enum Debulk {
 
 /// How a sampled laser position becomes the cut's (x_L, y_L) on the z = 0 plane.
 ///
-/// SPEC.md 5.2 picks "a laser position among that node's surface points". With `surface`
+/// docs/model.md 5.2 picks "a laser position among that node's surface points". With `surface`
 /// the beam is aimed at that point: x_L = x + z tan theta_x (and y likewise), so a tilted
 /// beam still passes through the point it was chosen for, however deep it lies. With
 /// `plane` the beam passes through (x, y, 0), as the paper's code and peer_graph.py do;

@@ -84,7 +84,7 @@ impl PowerSampler {
         }
     }
 
-    /// The exact weights of every level for E_p = `ep`, as SPEC.md writes them.
+    /// The exact weights of every level for E_p = `ep`, as docs/model.md writes them.
     #[cfg(test)]
     pub fn weights(&self, ep: f64) -> Vec<f64> {
         let emax = self.levels[self.levels.len() - 1];

@@ -1,4 +1,4 @@
-//! Nonlinear optimisation planner (SPEC.md 5.1, paper II-B).
+//! Nonlinear optimisation planner (docs/model.md 5.1, paper II-B).
 //!
 //! # Problem
 //! One vertical cut per location, the locations being the current state's points

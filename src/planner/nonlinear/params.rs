@@ -48,12 +48,12 @@ pub struct NlpParams {
     /// value at E = 0, three times running (default 1e-6).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tol: Option<f64>,
-    /// Pseudo-constraint (SPEC.md 5.4), as in graph search: plan against the floor raised
+    /// Pseudo-constraint (docs/model.md 5.4), as in graph search: plan against the floor raised
     /// this fraction of the way towards the objective, z_c + f (max(z_d, z_c) - z_c);
     /// 0 (default) = the true floor, 1 = never cut below the objective.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pseudo_constraint: Option<f64>,
-    /// Robust constraint (SPEC.md 5.4): the relative uncertainty u of the tissue, in
+    /// Robust constraint (docs/model.md 5.4): the relative uncertainty u of the tissue, in
     /// [0, 0.5). The floor must hold for every beta in [(1-u) beta, beta] and phi in
     /// [(1-u) phi, phi] (depth grows as both shrink, so the low corner is the worst
     /// case), so a plant within that box never violates it, in feed-forward or feedback.
