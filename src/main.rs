@@ -1,11 +1,14 @@
 //! The `ablation-planner` command line: `serve` (default), `simulate`, `plan`, `scenario`,
-//! `reproduce`, `bench`. A thin shell over the library: read JSON, call, write JSON.
+//! `import`, `export`, `reproduce`, `bench`. A thin shell over the library: read JSON, call,
+//! write JSON.
 
 use std::io::Read;
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use ablation_planner::imaging::{self, ImagingError, ImportOptions};
 use ablation_planner::job;
 use ablation_planner::model::problem::from_json_str;
 use ablation_planner::model::ValidationError;
@@ -41,6 +44,26 @@ enum Command {
     /// Side-by-side benchmark against the peers in ../shared/peers (python3 with numpy and
     /// scipy), and the 3-D tumour's time and peak memory. Prints figures and ratios.
     Bench(ablation_planner::report::bench::BenchArgs),
+    /// Imports a NIfTI-1 label map (.nii, .nii.gz) or a DICOM RT Structure Set as a planning
+    /// problem and writes {"problem", "import"} (the import report).
+    Import {
+        /// Options JSON file: {"target", "avoid"?, "frame"?, "grid"?, "floor_margin"?,
+        /// "avoid_margin"?, "tissue"?, "laser"?}.
+        #[arg(long)]
+        options: PathBuf,
+        /// The label map or structure set.
+        file: PathBuf,
+    },
+    /// Writes a plan's result as a NIfTI-1 label volume on the planning frame (1 removed,
+    /// 2 target left, 3 overcut); reads {"problem", "result"} on stdin.
+    Export {
+        /// Where to write the .nii.gz.
+        #[arg(long)]
+        out: PathBuf,
+        /// Voxel height along the laser axis, mm (default: the grid's x cell size).
+        #[arg(long)]
+        dz: Option<f64>,
+    },
     /// Prints a canonical scenario's problem JSON.
     Scenario {
         /// square-well, sawtooth, two-cut or tumor-3d
@@ -65,6 +88,53 @@ fn read_stdin() -> Result<String, String> {
 fn bad_input(e: &ValidationError) -> ExitCode {
     eprintln!("invalid input: {e}");
     ExitCode::from(EXIT_BAD_INPUT)
+}
+
+fn bad_image(e: &ImagingError) -> ExitCode {
+    eprintln!("invalid input: {e}");
+    ExitCode::from(EXIT_BAD_INPUT)
+}
+
+/// `import`: the options file and the image in, `{problem, import}` out.
+fn import(options: &PathBuf, file: &PathBuf) -> ExitCode {
+    let opts = match std::fs::read_to_string(options) {
+        Ok(t) => ImportOptions::from_json_str(&t),
+        Err(e) => Err(ImagingError::invalid(
+            "options",
+            format!("cannot read the options file: {e}"),
+        )),
+    };
+    let bytes = std::fs::read(file)
+        .map_err(|e| ImagingError::invalid("file", format!("cannot read the image file: {e}")));
+    match opts
+        .and_then(|o| bytes.map(|b| (o, b)))
+        .and_then(|(o, b)| imaging::import(&b, &o))
+    {
+        Ok(r) => print_json(&r),
+        Err(e) => bad_image(&e),
+    }
+}
+
+/// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
+fn export(out: &PathBuf, dz: Option<f64>) -> ExitCode {
+    let text = match read_stdin() {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("{e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export(dz)) {
+        Ok(b) => b,
+        Err(e) => return bad_image(&e),
+    };
+    match std::fs::write(out, bytes) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: writing {}: {e}", out.display());
+            ExitCode::FAILURE
+        }
+    }
 }
 
 fn print_json(v: &impl serde::Serialize) -> ExitCode {
@@ -142,6 +212,8 @@ fn main() -> ExitCode {
                 Err(e) => bad_input(&e),
             }
         }
+        Some(Command::Import { options, file }) => import(&options, &file),
+        Some(Command::Export { out, dz }) => export(&out, dz),
         Some(Command::Reproduce { seed }) => {
             ablation_planner::report::reproduce::reproduce(seed);
             ExitCode::SUCCESS

@@ -191,6 +191,7 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
             constraint: Some(heights_value(&grid, &zc)),
             tissue,
             laser: canonical_laser(),
+            frame: None,
         });
     }
     let xs = linspace(-5.0, 5.0, 100);
@@ -207,6 +208,7 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
         constraint: Some(json!(zc)),
         tissue,
         laser: canonical_laser(),
+        frame: None,
     })
 }
 

@@ -170,6 +170,76 @@ pub struct ProblemSpec {
     pub tissue: Tissue,
     #[serde(default)]
     pub laser: LaserSpec,
+    /// Where the problem sits in the patient (imaging import writes it, export reads it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<Frame>,
+}
+
+/// Largest deviation from orthonormal accepted in a frame's `u` and `v`.
+pub const FRAME_TOL: f64 = 1e-6;
+
+/// The planning frame in patient space (LPS mm): the problem's point (x, y, z) is the patient
+/// point `origin + x u + y v + z w` with `w = u x v`, so the laser comes from +w. The physics
+/// never reads it; it is carried so that a plan can go back into the patient's images.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Frame {
+    pub origin: [f64; 3],
+    pub u: [f64; 3],
+    pub v: [f64; 3],
+}
+
+impl Frame {
+    /// `w = u x v`, the direction the laser comes from.
+    pub fn w(&self) -> [f64; 3] {
+        let (u, v) = (self.u, self.v);
+        [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ]
+    }
+
+    /// The patient point of frame point (x, y, z).
+    pub fn to_patient(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
+        let w = self.w();
+        std::array::from_fn(|a| self.origin[a] + x * self.u[a] + y * self.v[a] + z * w[a])
+    }
+
+    /// Records what is wrong with this frame under `field`: non-finite or huge numbers, and
+    /// `u`, `v` that are not orthonormal (within [`FRAME_TOL`]).
+    pub fn check(&self, field: &str, push: &mut impl FnMut(&str, String)) {
+        let mut finite = true;
+        for (name, a) in [("origin", self.origin), ("u", self.u), ("v", self.v)] {
+            if a.iter().any(|c| !c.is_finite() || c.abs() > MAX_MAGNITUDE) {
+                push(
+                    &format!("{field}.{name}"),
+                    format!("must hold 3 finite numbers within +-{MAX_MAGNITUDE:e}, got {a:?}"),
+                );
+                finite = false;
+            }
+        }
+        if !finite {
+            return;
+        }
+        let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        for (name, a) in [("u", self.u), ("v", self.v)] {
+            let n = dot(a, a).sqrt();
+            if (n - 1.0).abs() > FRAME_TOL {
+                push(
+                    &format!("{field}.{name}"),
+                    format!("must be a unit vector (u and v orthonormal), got length {n}"),
+                );
+            }
+        }
+        let uv = dot(self.u, self.v);
+        if uv.abs() > FRAME_TOL {
+            push(
+                &format!("{field}.v"),
+                format!("must be orthogonal to u (u and v orthonormal), got u.v = {uv}"),
+            );
+        }
+    }
 }
 
 /// A validated problem: every array matches the grid, every number is finite and in range.
@@ -184,6 +254,8 @@ pub struct Problem {
     pub laser: Laser,
     /// Cell size (length in 2-D, area in 3-D) of each point, for volumes.
     pub cells: Vec<f64>,
+    /// Where the problem sits in the patient, when it came from images.
+    pub frame: Option<Frame>,
 }
 
 impl Problem {
@@ -293,6 +365,9 @@ impl ProblemSpec {
             .clone()
             .unwrap_or(PowerLevels::Count(beam::DEFAULT_POWER_LEVELS));
         levels.check("laser.power_levels", max_power, &mut push);
+        if let Some(f) = &self.frame {
+            f.check("frame", &mut push);
+        }
 
         // Height arrays: only checked against the grid when the grid itself is sound.
         let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
@@ -358,6 +433,7 @@ impl ProblemSpec {
             },
             cells,
             grid,
+            frame: self.frame,
         })
     }
 }
@@ -601,5 +677,27 @@ mod tests {
                 .any(|e| e.field == "grid" && e.message.contains("1000000")),
             "{e:?}"
         );
+    }
+
+    #[test]
+    fn a_frame_is_carried_and_must_be_orthonormal() {
+        let mut v = base();
+        v["frame"] =
+            json!({"origin": [1.0, 2.0, 3.0], "u": [0.0, 1.0, 0.0], "v": [-1.0, 0.0, 0.0]});
+        let spec = from_value::<ProblemSpec>(v.clone()).unwrap();
+        let p = spec.validate().unwrap();
+        let f = p.frame.unwrap();
+        assert_eq!(f.w(), [0.0, 0.0, 1.0]);
+        assert_eq!(f.to_patient(1.0, 1.0, -1.0), [0.0, 3.0, 2.0]);
+        assert_eq!(serde_json::to_value(&spec).unwrap()["frame"], v["frame"]);
+        assert!(
+            serde_json::to_value(from_value::<ProblemSpec>(base()).unwrap())
+                .unwrap()
+                .get("frame")
+                .is_none()
+        );
+        v["frame"]["v"] = json!([0.0, 0.9, 0.1]);
+        let e = errors(v);
+        assert!(e.iter().any(|e| e.field == "frame.v"), "{e:?}");
     }
 }

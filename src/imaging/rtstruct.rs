@@ -1,0 +1,727 @@
+//! DICOM RT Structure Sets read into a label oracle (docs/model.md 7).
+//!
+//! An ROI is a set of CLOSED_PLANAR contours in patient coordinates (POINT and OPEN_PLANAR
+//! ones are skipped). Contours are grouped into planes (same normal, same offset); on each
+//! plane the ROI is the even-odd interior of all the plane's contours, so a contour inside
+//! another makes a hole; that interior is extruded +-s/2 along the normal, with s the
+//! plane's ContourSlabThickness or else the median gap between the ROI's planes; the ROI is
+//! the union of its slabs. Only the ROI tags are read: patient identifiers are never touched.
+
+use dicom_dictionary_std::tags;
+use dicom_object::InMemDicomObject;
+use nalgebra::{Vector2, Vector3};
+use serde::Serialize;
+
+use super::columns::{Anatomy, Region};
+use super::error::ImagingError;
+use super::options::{LabelRef, Labels};
+
+/// Contours whose offsets along the normal differ by less than this share a plane, mm.
+const PLANE_TOL: f64 = 1e-3;
+/// Largest distance of a contour point from its contour's plane, mm.
+const PLANARITY_TOL: f64 = 0.1;
+/// (3006,0044) Contour Slab Thickness: retired from the standard, still written by some
+/// planning systems, and the thickness docs/model.md 7 takes first.
+const CONTOUR_SLAB_THICKNESS: dicom_core::Tag = dicom_core::Tag(0x3006, 0x0044);
+/// Slab thickness of a lone plane with no ContourSlabThickness, mm.
+const LONE_PLANE_SLAB: f64 = 1.0;
+
+/// One contour plane of an ROI: its offset along the stack's normal, slab thickness, and
+/// contours in the stack's in-plane coordinates.
+#[derive(Debug, Clone)]
+struct Plane {
+    d: f64,
+    s: f64,
+    contours: Vec<Vec<Vector2<f64>>>,
+    /// (min, max) of the contours' in-plane coordinates.
+    lo: Vector2<f64>,
+    hi: Vector2<f64>,
+}
+
+impl Plane {
+    /// Even-odd over all of the plane's contours.
+    fn inside(&self, p: &Vector2<f64>) -> bool {
+        if p.x < self.lo.x || p.y < self.lo.y || p.x > self.hi.x || p.y > self.hi.y {
+            return false;
+        }
+        let mut odd = false;
+        for c in &self.contours {
+            odd ^= polygon_parity(c, p);
+        }
+        odd
+    }
+
+    /// Area of the even-odd interior (nested contours alternate between solid and hole).
+    fn area(&self) -> f64 {
+        self.contours
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let depth = self
+                    .contours
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, o)| *j != i && polygon_parity(o, &c[0]))
+                    .count();
+                let a = shoelace(c).abs();
+                if depth % 2 == 0 {
+                    a
+                } else {
+                    -a
+                }
+            })
+            .sum::<f64>()
+            .max(0.0)
+    }
+}
+
+/// Whether `p` is inside polygon `c` by the even-odd rule (a ray towards +x).
+fn polygon_parity(c: &[Vector2<f64>], p: &Vector2<f64>) -> bool {
+    let mut odd = false;
+    let n = c.len();
+    for i in 0..n {
+        let (a, b) = (c[i], c[(i + 1) % n]);
+        if (a.y > p.y) != (b.y > p.y) {
+            let x = a.x + (p.y - a.y) * (b.x - a.x) / (b.y - a.y);
+            if p.x < x {
+                odd = !odd;
+            }
+        }
+    }
+    odd
+}
+
+fn shoelace(c: &[Vector2<f64>]) -> f64 {
+    let n = c.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (c[i], c[(i + 1) % n]);
+            a.x * b.y - b.x * a.y
+        })
+        .sum::<f64>()
+        / 2.0
+}
+
+/// Planes of one normal: `n` and the in-plane axes `e1`, `e2`.
+#[derive(Debug, Clone)]
+struct Stack {
+    n: Vector3<f64>,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    planes: Vec<Plane>,
+}
+
+impl Stack {
+    fn new(n: Vector3<f64>) -> Stack {
+        let seed = if n.z.abs() > 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::z()
+        };
+        let e1 = (seed - n * seed.dot(&n)).normalize();
+        Stack {
+            n,
+            e1,
+            e2: n.cross(&e1),
+            planes: Vec::new(),
+        }
+    }
+
+    fn contains(&self, p: &Vector3<f64>) -> bool {
+        let off = self.n.dot(p);
+        let q = Vector2::new(self.e1.dot(p), self.e2.dot(p));
+        self.planes
+            .iter()
+            .any(|pl| (off - pl.d).abs() <= pl.s / 2.0 && pl.inside(&q))
+    }
+
+    /// The sub-intervals of `[t_lo, 0]` where `o + t w` is inside, as (lowest, highest).
+    fn span(&self, o: &Vector3<f64>, w: &Vector3<f64>, t_lo: f64) -> Option<(f64, f64)> {
+        let (no, nw) = (self.n.dot(o), self.n.dot(w));
+        let a = Vector2::new(self.e1.dot(o), self.e2.dot(o));
+        let c = Vector2::new(self.e1.dot(w), self.e2.dot(w));
+        let mut best: Option<(f64, f64)> = None;
+        let mut keep = |lo: f64, hi: f64| {
+            best = Some(best.map_or((lo, hi), |(l, h)| (l.min(lo), h.max(hi))));
+        };
+        for pl in &self.planes {
+            let (t0, t1) = if nw.abs() > 1e-12 {
+                let x = (pl.d - pl.s / 2.0 - no) / nw;
+                let y = (pl.d + pl.s / 2.0 - no) / nw;
+                (x.min(y).max(t_lo), x.max(y).min(0.0))
+            } else if (no - pl.d).abs() <= pl.s / 2.0 {
+                (t_lo, 0.0)
+            } else {
+                continue;
+            };
+            if t0 > t1 {
+                continue;
+            }
+            if c.norm() < 1e-12 {
+                if pl.inside(&a) {
+                    keep(t0, t1);
+                }
+                continue;
+            }
+            // The column crosses the plane's contours: split [t0, t1] where it crosses an
+            // edge, and test each piece at its middle.
+            let (p0, p1) = (a + c * t0, a + c * t1);
+            let (lo, hi) = (p0.inf(&p1), p0.sup(&p1));
+            if hi.x < pl.lo.x || hi.y < pl.lo.y || lo.x > pl.hi.x || lo.y > pl.hi.y {
+                continue;
+            }
+            let mut cuts = vec![t0, t1];
+            for con in &pl.contours {
+                for i in 0..con.len() {
+                    let (p, q) = (con[i], con[(i + 1) % con.len()]);
+                    let e = q - p;
+                    let den = c.perp(&e);
+                    if den.abs() < 1e-15 {
+                        continue;
+                    }
+                    let t = (p - a).perp(&e) / den;
+                    let lam = (p - a).perp(&c) / den;
+                    if (0.0..=1.0).contains(&lam) && t > t0 && t < t1 {
+                        cuts.push(t);
+                    }
+                }
+            }
+            cuts.sort_by(f64::total_cmp);
+            for s in cuts.windows(2) {
+                if s[1] > s[0] && pl.inside(&(a + c * ((s[0] + s[1]) / 2.0))) {
+                    keep(s[0], s[1]);
+                }
+            }
+        }
+        best
+    }
+}
+
+/// An ROI as the import report lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RoiInfo {
+    pub number: i64,
+    pub name: String,
+    pub planes: usize,
+    /// Slab thickness of its planes (the largest, when they differ), mm.
+    pub slab_thickness: f64,
+    /// Volume: the even-odd area of each plane times its slab thickness, mm^3.
+    pub volume: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Roi {
+    info: RoiInfo,
+    stacks: Vec<Stack>,
+}
+
+/// What the import report says about a structure set.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RtstructInfo {
+    pub target: Vec<RoiInfo>,
+    pub avoid: Vec<RoiInfo>,
+}
+
+/// The selected ROIs of a structure set, ready to answer column queries.
+pub struct StructureSet {
+    target: Vec<Roi>,
+    avoid: Vec<Roi>,
+    pub info: RtstructInfo,
+    pub warnings: Vec<String>,
+    /// Sum of the target ROIs' volumes, mm^3.
+    pub target_volume: f64,
+    /// The thickest slab of any selected ROI, mm.
+    pub coarsest_slab: f64,
+}
+
+/// One ROI's raw contours, before they are grouped.
+struct RawRoi {
+    number: i64,
+    name: String,
+    /// (points, ContourSlabThickness)
+    closed: Vec<(Vec<Vector3<f64>>, Option<f64>)>,
+    points: usize,
+    open: usize,
+}
+
+fn corrupt_field(what: &str) -> ImagingError {
+    ImagingError::corrupt(format!("RT Structure Set: {what}"))
+}
+
+/// Reads a structure set and selects the target and avoid ROIs.
+pub fn read(
+    obj: &InMemDicomObject,
+    target: &Labels,
+    avoid: &Labels,
+) -> Result<StructureSet, ImagingError> {
+    let rois = raw_rois(obj)?;
+    if rois.iter().all(|r| r.closed.is_empty()) {
+        return Err(ImagingError::invalid(
+            "file",
+            "the RT Structure Set holds no CLOSED_PLANAR contours (POINT and OPEN_PLANAR contours are ignored)",
+        ));
+    }
+    let mut warnings = Vec::new();
+    let mut pick = |labels: &Labels, field: &str| -> Result<Vec<Roi>, ImagingError> {
+        let mut out: Vec<Roi> = Vec::new();
+        for (i, l) in labels.0.iter().enumerate() {
+            let r = find(&rois, l).ok_or_else(|| {
+                ImagingError::invalid(
+                    format!("{field}[{i}]"),
+                    format!(
+                        "no ROI {} in the file; it holds {}",
+                        describe(l),
+                        listing(&rois)
+                    ),
+                )
+            })?;
+            if out.iter().any(|o| o.info.number == r.number) {
+                continue;
+            }
+            if r.closed.is_empty() {
+                return Err(ImagingError::invalid(
+                    format!("{field}[{i}]"),
+                    format!(
+                        "ROI {} {:?} has no CLOSED_PLANAR contours ({} POINT, {} OPEN_PLANAR ignored)",
+                        r.number, r.name, r.points, r.open
+                    ),
+                ));
+            }
+            if r.points + r.open > 0 {
+                warnings.push(format!(
+                    "ROI {:?}: {} POINT and {} OPEN_PLANAR contours ignored",
+                    r.name, r.points, r.open
+                ));
+            }
+            out.push(build(r, &mut warnings)?);
+        }
+        Ok(out)
+    };
+    let target = pick(target, "target")?;
+    let avoid = pick(avoid, "avoid")?;
+    if let Some(r) = avoid
+        .iter()
+        .find(|a| target.iter().any(|t| t.info.number == a.info.number))
+    {
+        return Err(ImagingError::invalid(
+            "avoid",
+            format!(
+                "ROI {:?} is also a target: a region cannot be both",
+                r.info.name
+            ),
+        ));
+    }
+    let target_volume = target.iter().map(|r| r.info.volume).sum();
+    let coarsest_slab = target
+        .iter()
+        .chain(&avoid)
+        .map(|r| r.info.slab_thickness)
+        .fold(0.0, f64::max);
+    Ok(StructureSet {
+        info: RtstructInfo {
+            target: target.iter().map(|r| r.info.clone()).collect(),
+            avoid: avoid.iter().map(|r| r.info.clone()).collect(),
+        },
+        target,
+        avoid,
+        warnings,
+        target_volume,
+        coarsest_slab,
+    })
+}
+
+fn describe(l: &LabelRef) -> String {
+    match l {
+        LabelRef::Number(n) => format!("number {n}"),
+        LabelRef::Name(s) => format!("named {s:?}"),
+    }
+}
+
+fn listing(rois: &[RawRoi]) -> String {
+    if rois.is_empty() {
+        return "none".into();
+    }
+    rois.iter()
+        .map(|r| format!("{} {:?}", r.number, r.name))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// An ROI by number, by exact name, by name ignoring case, or by a name that is a number.
+fn find<'a>(rois: &'a [RawRoi], l: &LabelRef) -> Option<&'a RawRoi> {
+    match l {
+        LabelRef::Number(n) => rois.iter().find(|r| r.number == *n),
+        LabelRef::Name(s) => {
+            let s = s.trim();
+            rois.iter()
+                .find(|r| r.name == s)
+                .or_else(|| {
+                    let m: Vec<_> = rois
+                        .iter()
+                        .filter(|r| r.name.eq_ignore_ascii_case(s))
+                        .collect();
+                    (m.len() == 1).then(|| m[0])
+                })
+                .or_else(|| {
+                    let n: i64 = s.parse().ok()?;
+                    rois.iter().find(|r| r.number == n)
+                })
+        }
+    }
+}
+
+fn seq(o: &InMemDicomObject, tag: dicom_core::Tag) -> &[InMemDicomObject] {
+    o.get(tag).and_then(|e| e.items()).unwrap_or(&[])
+}
+
+/// The ROI names and contours of the file; nothing else is read from it.
+fn raw_rois(obj: &InMemDicomObject) -> Result<Vec<RawRoi>, ImagingError> {
+    let set = seq(obj, tags::STRUCTURE_SET_ROI_SEQUENCE);
+    let contours = seq(obj, tags::ROI_CONTOUR_SEQUENCE);
+    if set.is_empty() && contours.is_empty() {
+        let modality = obj
+            .get(tags::MODALITY)
+            .and_then(|e| e.to_str().ok())
+            .map(|s| s.trim().to_string())
+            .unwrap_or_default();
+        return Err(ImagingError::unsupported(if modality.is_empty() {
+            "a DICOM file that is not an RT Structure Set (no Structure Set ROI Sequence)"
+                .to_string()
+        } else {
+            format!("a DICOM {modality} file, not an RT Structure Set (RTSTRUCT)")
+        }));
+    }
+    let mut rois: Vec<RawRoi> = Vec::new();
+    for item in set {
+        let number = item
+            .get(tags::ROI_NUMBER)
+            .and_then(|e| e.to_int::<i64>().ok())
+            .ok_or_else(|| corrupt_field("an ROI without a readable ROI Number"))?;
+        let name = item
+            .get(tags::ROI_NAME)
+            .and_then(|e| e.to_str().ok())
+            .map(|s| s.trim().to_string())
+            .unwrap_or_default();
+        rois.push(RawRoi {
+            number,
+            name,
+            closed: Vec::new(),
+            points: 0,
+            open: 0,
+        });
+    }
+    for rc in contours {
+        let number = rc
+            .get(tags::REFERENCED_ROI_NUMBER)
+            .and_then(|e| e.to_int::<i64>().ok())
+            .ok_or_else(|| corrupt_field("an ROI Contour without a Referenced ROI Number"))?;
+        let idx = match rois.iter().position(|r| r.number == number) {
+            Some(i) => i,
+            None => {
+                rois.push(RawRoi {
+                    number,
+                    name: format!("ROI {number}"),
+                    closed: Vec::new(),
+                    points: 0,
+                    open: 0,
+                });
+                rois.len() - 1
+            }
+        };
+        for (ci, c) in seq(rc, tags::CONTOUR_SEQUENCE).iter().enumerate() {
+            let kind = c
+                .get(tags::CONTOUR_GEOMETRIC_TYPE)
+                .and_then(|e| e.to_str().ok())
+                .map(|s| s.trim().to_ascii_uppercase())
+                .unwrap_or_default();
+            let r = &mut rois[idx];
+            match kind.as_str() {
+                "CLOSED_PLANAR" => {}
+                "POINT" => {
+                    r.points += 1;
+                    continue;
+                }
+                _ => {
+                    r.open += 1;
+                    continue;
+                }
+            }
+            let what = || format!("ROI {number} contour {ci}");
+            let data = c
+                .get(tags::CONTOUR_DATA)
+                .and_then(|e| e.to_multi_float64().ok())
+                .ok_or_else(|| {
+                    corrupt_field(&format!(
+                        "{}: Contour Data is not a list of numbers",
+                        what()
+                    ))
+                })?;
+            if data.len() % 3 != 0 || data.len() < 9 {
+                return Err(corrupt_field(&format!(
+                    "{}: Contour Data needs x, y, z triples for at least 3 points, got {} numbers",
+                    what(),
+                    data.len()
+                )));
+            }
+            if data.iter().any(|v| !v.is_finite() || v.abs() > 1e6) {
+                return Err(corrupt_field(&format!(
+                    "{}: Contour Data holds a non-finite or huge coordinate",
+                    what()
+                )));
+            }
+            let slab = c
+                .get(CONTOUR_SLAB_THICKNESS)
+                .and_then(|e| e.to_float64().ok())
+                .filter(|s| s.is_finite() && *s > 0.0 && *s < 1e4);
+            let pts = data
+                .chunks_exact(3)
+                .map(|p| Vector3::new(p[0], p[1], p[2]))
+                .collect();
+            r.closed.push((pts, slab));
+        }
+    }
+    Ok(rois)
+}
+
+/// Newell's normal of a polygon, signed so that its largest component is positive.
+fn normal(p: &[Vector3<f64>]) -> Option<Vector3<f64>> {
+    let mut n = Vector3::zeros();
+    for i in 0..p.len() {
+        let (a, b) = (p[i], p[(i + 1) % p.len()]);
+        n += Vector3::new(
+            (a.y - b.y) * (a.z + b.z),
+            (a.z - b.z) * (a.x + b.x),
+            (a.x - b.x) * (a.y + b.y),
+        );
+    }
+    let len = n.norm();
+    if !(len > 1e-9) {
+        return None;
+    }
+    n /= len;
+    let big = n.iamax();
+    Some(if n[big] < 0.0 { -n } else { n })
+}
+
+/// Groups an ROI's contours into stacks of planes and fixes each plane's slab thickness.
+fn build(r: &RawRoi, warnings: &mut Vec<String>) -> Result<Roi, ImagingError> {
+    let mut stacks: Vec<(Stack, Vec<(f64, Vec<Vector2<f64>>, Option<f64>)>)> = Vec::new();
+    let mut degenerate = 0;
+    for (ci, (pts, slab)) in r.closed.iter().enumerate() {
+        let Some(n) = normal(pts) else {
+            degenerate += 1;
+            continue;
+        };
+        let si = match stacks.iter().position(|(s, _)| s.n.dot(&n) > 1.0 - 1e-4) {
+            Some(i) => i,
+            None => {
+                stacks.push((Stack::new(n), Vec::new()));
+                stacks.len() - 1
+            }
+        };
+        let st = &stacks[si].0;
+        let offs: Vec<f64> = pts.iter().map(|p| st.n.dot(p)).collect();
+        let d = offs.iter().sum::<f64>() / offs.len() as f64;
+        let off_plane = offs.iter().map(|o| (o - d).abs()).fold(0.0, f64::max);
+        if off_plane > PLANARITY_TOL {
+            return Err(corrupt_field(&format!(
+                "ROI {} {:?} contour {ci} is not planar (points {off_plane:.3} mm off its plane)",
+                r.number, r.name
+            )));
+        }
+        let flat = pts
+            .iter()
+            .map(|p| Vector2::new(st.e1.dot(p), st.e2.dot(p)))
+            .collect();
+        stacks[si].1.push((d, flat, *slab));
+    }
+    if degenerate > 0 {
+        warnings.push(format!(
+            "ROI {:?}: {degenerate} degenerate contour(s) (no area) ignored",
+            r.name
+        ));
+    }
+    let mut out = Vec::new();
+    let (mut volume, mut thickest, mut planes) = (0.0, 0.0f64, 0);
+    for (mut st, mut cs) in stacks {
+        cs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut groups: Vec<Vec<(f64, Vec<Vector2<f64>>, Option<f64>)>> = Vec::new();
+        for c in cs {
+            match groups.last_mut() {
+                Some(g) if (c.0 - g[0].0).abs() <= PLANE_TOL => g.push(c),
+                _ => groups.push(vec![c]),
+            }
+        }
+        let ds: Vec<f64> = groups.iter().map(|g| g[0].0).collect();
+        let median = median_gap(&ds);
+        for g in groups {
+            let given = g
+                .iter()
+                .filter_map(|c| c.2)
+                .fold(None, |m: Option<f64>, s| Some(m.map_or(s, |m| m.max(s))));
+            let s = match (given, median) {
+                (Some(s), _) => s,
+                (None, Some(m)) => m,
+                (None, None) => {
+                    warnings.push(format!(
+                        "ROI {:?} has a single contour plane and no ContourSlabThickness: a {LONE_PLANE_SLAB} mm slab is assumed",
+                        r.name
+                    ));
+                    LONE_PLANE_SLAB
+                }
+            };
+            let contours: Vec<Vec<Vector2<f64>>> = g.into_iter().map(|c| c.1).collect();
+            let all = contours.iter().flatten();
+            let lo = all
+                .clone()
+                .fold(Vector2::repeat(f64::INFINITY), |m, p| m.inf(p));
+            let hi = all.fold(Vector2::repeat(f64::NEG_INFINITY), |m, p| m.sup(p));
+            let d = ds[st.planes.len()];
+            let pl = Plane {
+                d,
+                s,
+                contours,
+                lo,
+                hi,
+            };
+            volume += pl.area() * s;
+            thickest = thickest.max(s);
+            planes += 1;
+            st.planes.push(pl);
+        }
+        out.push(st);
+    }
+    Ok(Roi {
+        info: RoiInfo {
+            number: r.number,
+            name: r.name.clone(),
+            planes,
+            slab_thickness: thickest,
+            volume,
+        },
+        stacks: out,
+    })
+}
+
+/// The median gap between consecutive plane offsets (the mean of the two middle gaps for
+/// an even count), None for a single plane.
+fn median_gap(ds: &[f64]) -> Option<f64> {
+    let mut gaps: Vec<f64> = ds.windows(2).map(|w| w[1] - w[0]).collect();
+    if gaps.is_empty() {
+        return None;
+    }
+    gaps.sort_by(f64::total_cmp);
+    let n = gaps.len();
+    Some(if n % 2 == 1 {
+        gaps[n / 2]
+    } else {
+        (gaps[n / 2 - 1] + gaps[n / 2]) / 2.0
+    })
+}
+
+impl StructureSet {
+    fn rois(&self, r: Region) -> &[Roi] {
+        match r {
+            Region::Target => &self.target,
+            Region::Avoid => &self.avoid,
+        }
+    }
+    fn span(&self, r: Region, o: &Vector3<f64>, w: &Vector3<f64>, t_lo: f64) -> Option<(f64, f64)> {
+        self.rois(r)
+            .iter()
+            .flat_map(|roi| &roi.stacks)
+            .filter_map(|s| s.span(o, w, t_lo))
+            .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)))
+    }
+}
+
+impl Anatomy for StructureSet {
+    fn contains(&self, region: Region, p: &Vector3<f64>) -> bool {
+        self.rois(region)
+            .iter()
+            .flat_map(|r| &r.stacks)
+            .any(|s| s.contains(p))
+    }
+
+    fn extent(&self, region: Region, a: &Vector3<f64>) -> Option<(f64, f64)> {
+        let mut out: Option<(f64, f64)> = None;
+        for st in self.rois(region).iter().flat_map(|r| &r.stacks) {
+            for pl in &st.planes {
+                let half = pl.s / 2.0 * st.n.dot(a).abs();
+                for p in pl.contours.iter().flatten() {
+                    let v = (st.e1 * p.x + st.e2 * p.y + st.n * pl.d).dot(a);
+                    let (lo, hi) = (v - half, v + half);
+                    out = Some(out.map_or((lo, hi), |(l, h)| (l.min(lo), h.max(hi))));
+                }
+            }
+        }
+        out
+    }
+
+    fn lowest(&self, region: Region, o: &Vector3<f64>, w: &Vector3<f64>, t_lo: f64) -> Option<f64> {
+        self.span(region, o, w, t_lo).map(|s| s.0)
+    }
+
+    fn highest(
+        &self,
+        region: Region,
+        o: &Vector3<f64>,
+        w: &Vector3<f64>,
+        t_lo: f64,
+    ) -> Option<f64> {
+        self.span(region, o, w, t_lo).map(|s| s.1)
+    }
+
+    fn has_avoid(&self) -> bool {
+        !self.avoid.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square(h: f64) -> Vec<Vector2<f64>> {
+        vec![
+            Vector2::new(-h, -h),
+            Vector2::new(h, -h),
+            Vector2::new(h, h),
+            Vector2::new(-h, h),
+        ]
+    }
+
+    #[test]
+    fn a_ring_has_a_hole_and_the_right_area() {
+        let pl = Plane {
+            d: 0.0,
+            s: 1.0,
+            contours: vec![square(2.0), square(1.0)],
+            lo: Vector2::repeat(-2.0),
+            hi: Vector2::repeat(2.0),
+        };
+        assert!(!pl.inside(&Vector2::new(0.0, 0.0)));
+        assert!(pl.inside(&Vector2::new(1.5, 0.0)));
+        assert!((pl.area() - 12.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_oblique_column_is_split_at_the_contour_edges() {
+        let mut st = Stack::new(Vector3::z());
+        st.planes.push(Plane {
+            d: -5.0,
+            s: 10.0,
+            contours: vec![square(2.0), square(1.0)],
+            lo: Vector2::repeat(-2.0),
+            hi: Vector2::repeat(2.0),
+        });
+        // Column along x (lies in the slab): inside for x in [-2, -1] and [1, 2].
+        let o = Vector3::new(3.0, 0.0, -5.0);
+        let w = Vector3::new(1.0, 0.0, 0.0);
+        let (lo, hi) = st.span(&o, &w, -10.0).unwrap();
+        assert!(
+            (lo - -5.0).abs() < 1e-12 && (hi - -1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        assert_eq!(median_gap(&[0.0, 1.0, 3.0, 4.0]), Some(1.0));
+    }
+}
