@@ -7,6 +7,9 @@
 //! file can reach the logs) and behind `catch_unwind`, so that no file can take the process
 //! down.
 
+use dicom_core::dictionary::{DataDictionary, DataDictionaryEntry, VirtualVr};
+use dicom_core::{Tag, VR};
+use dicom_dictionary_std::StandardDataDictionary;
 use dicom_object::file::ReadPreamble;
 use dicom_object::{InMemDicomObject, OpenFileOptions};
 use dicom_transfer_syntax_registry::entries;
@@ -46,6 +49,13 @@ fn layout(b: &[u8]) -> Option<Layout> {
     None
 }
 
+/// Every value representation of the standard.
+const VRS: [&[u8; 2]; 34] = [
+    b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FD", b"FL", b"IS", b"LO", b"LT", b"OB",
+    b"OD", b"OF", b"OL", b"OV", b"OW", b"PN", b"SH", b"SL", b"SQ", b"SS", b"ST", b"SV", b"TM",
+    b"UC", b"UI", b"UL", b"UN", b"UR", b"US", b"UT", b"UV",
+];
+
 fn u16le(b: &[u8], at: usize) -> u16 {
     u16::from_le_bytes([b[at], b[at + 1]])
 }
@@ -53,9 +63,11 @@ fn u32le(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]])
 }
 
-/// Checks that no element of a little-endian data set claims more bytes than remain. Stops
-/// early (and lets the parser judge) at anything it does not follow; returns where it stopped
-/// and the transfer syntax if it walked a file meta group (`meta_only`).
+/// Checks that no element of a little-endian data set claims more bytes than remain, so that
+/// whatever the parser allocates is bounded by the file's size. Sequences and items are
+/// walked into. Stops early (and lets the parser judge) only at the end of the file or inside
+/// an undefined-length UN element; returns where it stopped and the transfer syntax if it
+/// walked a file meta group (`meta_only`).
 fn check_lengths(
     b: &[u8],
     mut explicit: bool,
@@ -73,8 +85,10 @@ fn check_lengths(
             (u32le(b, pos + 4), 8)
         } else if explicit {
             let vr = [b[pos + 4], b[pos + 5]];
-            if !vr.iter().all(u8::is_ascii_uppercase) {
-                break;
+            if !VRS.contains(&&vr) {
+                return Err(ImagingError::corrupt(format!(
+                    "DICOM element ({group:04X},{elem:04X}) at byte {pos} has no valid value representation: the file is corrupt"
+                )));
             }
             is_seq = &vr == b"SQ";
             let long = matches!(
@@ -112,8 +126,15 @@ fn check_lengths(
         pos += head;
         let undefined = len == u32::MAX;
         let item = group == 0xFFFE && elem == 0xE000;
-        let implicit_seq =
-            !explicit && pos + 4 <= b.len() && b[pos..pos + 4] == [0xFE, 0xFF, 0x00, 0xE0];
+        // Implicit VR: the dictionary says which elements are sequences, as it tells the parser.
+        let implicit_seq = !explicit
+            && group != 0xFFFE
+            && matches!(
+                StandardDataDictionary
+                    .by_tag(Tag(group, elem))
+                    .map(|e| e.vr()),
+                Some(VirtualVr::Exact(VR::SQ))
+            );
         if undefined || item || is_seq || implicit_seq {
             // Contents follow inline and are walked in turn.
             continue;

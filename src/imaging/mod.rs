@@ -2,24 +2,29 @@
 //! planning tools becomes a planning problem, and a plan's result goes back into patient
 //! space as a label volume that a viewer (3D Slicer) lays over the patient's images.
 //!
-//! - [`import`]: a NIfTI-1 label map ([`nifti`]) or a DICOM RT Structure Set ([`rtstruct`],
-//!   opened by [`dicom`]) becomes an [`Anatomy`] (a label oracle over patient LPS space);
-//!   [`columns`] picks the planning frame and grid and scans one column per grid node for
-//!   z_d and z_c; the answer is a valid problem (carrying its frame) and an [`ImportReport`].
-//! - [`export_nifti_gz`]: a result as a NIfTI-1 label volume on the planning frame
-//!   (1 removed, 2 target left, 3 overcut).
+//! - [`import`]: the file becomes an [`Anatomy`], a label oracle over patient LPS space that
+//!   answers exactly for its geometry: a NIfTI-1 label map ([`nifti`] reads the header and
+//!   voxels, [`voxels`] walks columns through the voxel boxes) or a DICOM RT Structure Set
+//!   ([`dicom`] opens the file safely, [`rtstruct`] selects the ROIs, [`contours`] holds the
+//!   slabs of even-odd polygons). [`columns`] picks the planning frame and grid and scans one
+//!   column per grid node for z_d and z_c. The answer is a valid problem (carrying its
+//!   frame) and an [`ImportReport`].
+//! - [`export_nifti_gz`] ([`export`]): a result as a NIfTI-1 label volume on the planning
+//!   frame (1 removed, 2 target left, 3 overcut).
 //!
 //! Every upload is untrusted: sizes are checked before anything is allocated from them, every
 //! refusal is an [`ImagingError`] that names what is wrong, and patient identifiers are never
 //! read, so they cannot reach an answer, a problem or a log line.
 
 pub mod columns;
+pub mod contours;
 pub mod dicom;
 mod error;
 pub mod export;
 pub mod nifti;
 mod options;
 pub mod rtstruct;
+pub mod voxels;
 
 use serde::Serialize;
 
@@ -31,7 +36,7 @@ pub use options::{
     DEFAULT_CELL, DEFAULT_FLOOR_MARGIN, DEFAULT_GRID_MARGIN, DEFAULT_MAX_IMAGE_BYTES,
 };
 
-use crate::model::problem::{heights_value, Frame, GridSpec, LaserSpec, ProblemSpec};
+use crate::model::problem::{heights_value, Frame, GridSpec, ProblemSpec};
 use crate::model::Grid;
 
 /// What the image was and how it was read.
@@ -197,7 +202,7 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<Imported, Imaging
         objective: heights_value(&g, &scan.zd),
         constraint: Some(heights_value(&g, &scan.zc)),
         tissue: options.tissue.unwrap_or_default(),
-        laser: options.laser.clone().unwrap_or_else(LaserSpec::default),
+        laser: options.laser.clone().unwrap_or_default(),
         frame: Some(frame),
     };
     let problem = spec
