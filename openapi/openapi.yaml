@@ -603,6 +603,18 @@ components:
         constraint: {$ref: '#/components/schemas/Heights'}
         tissue: {$ref: '#/components/schemas/Tissue'}
         laser: {$ref: '#/components/schemas/Laser'}
+        frame:
+          type: object
+          additionalProperties: false
+          required: [origin, u, v]
+          description: |
+            Where the problem sits in the patient (LPS mm): its point (x, y, z) is
+            origin + x u + y v + z w with w = u x v (the laser comes from +w). u and v must be
+            orthonormal. Ignored by the physics; written by imaging import, read by export.
+          properties:
+            origin: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+            u: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+            v: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
     Tissue:
       type: object
       additionalProperties: false

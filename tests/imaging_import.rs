@@ -335,3 +335,36 @@ fn an_imported_problem_plans_without_a_violation() {
         res.metrics.remaining_pct
     );
 }
+
+#[test]
+fn the_report_warns_of_disagreeing_affines_and_a_target_at_the_border() {
+    // Move the qform 5 mm: the sform still places the voxels, with a warning.
+    let mut raw = bytes("ras_iso.nii");
+    let qx = f32::from_le_bytes(raw[268..272].try_into().unwrap()) + 5.0;
+    raw[268..272].copy_from_slice(&qx.to_le_bytes());
+    let o = ImportOptions::from_value(json!({"target": 1})).unwrap();
+    let r = imaging::import(&raw, &o).unwrap();
+    assert!(
+        r.import
+            .warnings
+            .iter()
+            .any(|w| w.contains("qform and sform disagree")),
+        "{:?}",
+        r.import.warnings
+    );
+    assert_eq!(
+        r.problem,
+        import("ras_iso.nii", json!({"target": 1})).problem
+    );
+    // With the sform switched off, the qform places them 5 mm over (LPS x is RAS -x).
+    raw[254..256].copy_from_slice(&0i16.to_le_bytes());
+    let q = imaging::import(&raw, &o).unwrap();
+    assert!((q.import.frame.origin[0] - (r.import.frame.origin[0] - 5.0)).abs() < 1e-9);
+    // The vessel runs out of the image.
+    let v = import("ras_iso.nii.gz", json!({"target": 2}));
+    assert!(
+        v.import.warnings.iter().any(|w| w.contains("image border")),
+        "{:?}",
+        v.import.warnings
+    );
+}
