@@ -3,7 +3,7 @@
 //! write JSON.
 
 use std::io::Read;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -96,7 +96,7 @@ fn bad_image(e: &ImagingError) -> ExitCode {
 }
 
 /// `import`: the options file and the image in, `{problem, import}` out.
-fn import(options: &PathBuf, file: &PathBuf) -> ExitCode {
+fn import(options: &Path, file: &Path) -> ExitCode {
     let opts = match std::fs::read_to_string(options) {
         Ok(t) => ImportOptions::from_json_str(&t),
         Err(e) => Err(ImagingError::invalid(
@@ -116,7 +116,7 @@ fn import(options: &PathBuf, file: &PathBuf) -> ExitCode {
 }
 
 /// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
-fn export(out: &PathBuf, dz: Option<f64>) -> ExitCode {
+fn export(out: &Path, dz: Option<f64>) -> ExitCode {
     let text = match read_stdin() {
         Ok(t) => t,
         Err(e) => {

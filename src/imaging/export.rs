@@ -5,7 +5,7 @@
 //! Voxels take the grid's cells in x and y and `dz` along w; their boxes tile `[z_min, 0]`.
 //! The label of a voxel compares its centre height with the final height of the point that
 //! started in its cell (the Lagrangian identity, not whichever point ends above it) and with
-//! the objective there.
+//! the objective there; nothing is labelled above the problem's initial surface.
 
 use std::io::Write;
 
@@ -157,10 +157,14 @@ pub fn export_labels(
     for j in 0..ny {
         for i in 0..nx {
             let cell = j * nx + i;
-            let (zf, zd) = (result.points[cell][2], zd[cell]);
+            let (zf, zd, top) = (result.points[cell][2], zd[cell], problem.initial[cell]);
             for k in 0..nz {
                 let h = z0 + k as f64 * dz;
-                let l = if h > zf && h > zd {
+                // Above the initial surface there was no tissue to remove (imported
+                // problems start flat at 0, so this only matters for other problems).
+                let l = if h > top {
+                    0
+                } else if h > zf && h > zd {
                     LABEL_REMOVED
                 } else if h > zd && h <= zf {
                     LABEL_TARGET_LEFT
