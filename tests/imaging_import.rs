@@ -368,3 +368,27 @@ fn the_report_warns_of_disagreeing_affines_and_a_target_at_the_border() {
         v.import.warnings
     );
 }
+
+#[test]
+fn a_problem_carries_its_frame_and_it_must_be_orthonormal() {
+    use ablation_planner::model::problem::{from_value, ProblemSpec};
+    let mut v = json!({"grid": {"x": [0.0, 1.0, 2.0]}, "objective": [0.0, -1.0, 0.0],
+        "tissue": {"beta": 3.0, "phi": 2.0},
+        "frame": {"origin": [1.0, 2.0, 3.0], "u": [0.0, 1.0, 0.0], "v": [-1.0, 0.0, 0.0]}});
+    let spec: ProblemSpec = from_value(v.clone()).unwrap();
+    let f = spec.validate().unwrap().frame.unwrap();
+    assert_eq!(f.w(), [0.0, 0.0, 1.0]);
+    assert_eq!(f.to_patient(1.0, 1.0, -1.0), [0.0, 3.0, 2.0]);
+    assert_eq!(serde_json::to_value(&spec).unwrap()["frame"], v["frame"]);
+    v["frame"]["v"] = json!([0.0, 0.9, 0.1]);
+    let e = from_value::<ProblemSpec>(v.clone())
+        .unwrap()
+        .validate()
+        .unwrap_err();
+    assert!(e.errors.iter().any(|e| e.field == "frame.v"), "{e}");
+    // Absent, it stays absent.
+    v.as_object_mut().unwrap().remove("frame");
+    let spec: ProblemSpec = from_value(v).unwrap();
+    assert!(spec.validate().unwrap().frame.is_none());
+    assert!(serde_json::to_value(&spec).unwrap().get("frame").is_none());
+}

@@ -678,26 +678,4 @@ mod tests {
             "{e:?}"
         );
     }
-
-    #[test]
-    fn a_frame_is_carried_and_must_be_orthonormal() {
-        let mut v = base();
-        v["frame"] =
-            json!({"origin": [1.0, 2.0, 3.0], "u": [0.0, 1.0, 0.0], "v": [-1.0, 0.0, 0.0]});
-        let spec = from_value::<ProblemSpec>(v.clone()).unwrap();
-        let p = spec.validate().unwrap();
-        let f = p.frame.unwrap();
-        assert_eq!(f.w(), [0.0, 0.0, 1.0]);
-        assert_eq!(f.to_patient(1.0, 1.0, -1.0), [0.0, 3.0, 2.0]);
-        assert_eq!(serde_json::to_value(&spec).unwrap()["frame"], v["frame"]);
-        assert!(
-            serde_json::to_value(from_value::<ProblemSpec>(base()).unwrap())
-                .unwrap()
-                .get("frame")
-                .is_none()
-        );
-        v["frame"]["v"] = json!([0.0, 0.9, 0.1]);
-        let e = errors(v);
-        assert!(e.iter().any(|e| e.field == "frame.v"), "{e:?}");
-    }
 }
