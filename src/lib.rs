@@ -13,12 +13,15 @@
 //!   the tissue estimator (docs/model.md 5.3, 5.5)
 //! - [`service`]: the HTTP service: `app` (jobs, queue, sessions; no HTTP), `http` (routes,
 //!   views, problem+json), `store` (persistence behind a trait)
+//! - [`imaging`]: NIfTI label maps and DICOM RT Structure Sets to problems, results back to
+//!   NIfTI (docs/model.md 7)
 //! - [`report`]: `reproduce` and `bench`
 //!
 //! Planners and control are plain synchronous Rust: they take a problem, a seed, a cancel
 //! flag and a progress sink ([`planner::Steering`]) and return a plan.
 
 pub mod control;
+pub mod imaging;
 pub mod job;
 pub mod metrics;
 pub mod model;

@@ -11,6 +11,7 @@
 //! - [`spatial`]: one bucket grid for "points near this beam"
 
 pub mod beam;
+pub mod frame;
 pub mod grid;
 mod heights;
 pub mod kernel;

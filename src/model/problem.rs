@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::beam::{self, Laser, Tissue};
+pub use super::frame::{Frame, FRAME_TOL};
 use super::grid::{Field, Grid};
 use super::heights::{check_start_above, heights};
 pub use super::heights::{heights_value, parse_heights};
@@ -173,6 +174,9 @@ pub struct ProblemSpec {
     pub tissue: Tissue,
     #[serde(default)]
     pub laser: LaserSpec,
+    /// Where the problem sits in the patient (imaging import writes it, export reads it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<Frame>,
 }
 
 /// A validated problem: every array matches the grid, every number is finite and in range.
@@ -187,6 +191,8 @@ pub struct Problem {
     pub laser: Laser,
     /// Cell size (length in 2-D, area in 3-D) of each point, for volumes.
     pub cells: Vec<f64>,
+    /// Where the problem sits in the patient, when it came from images.
+    pub frame: Option<Frame>,
 }
 
 impl Problem {
@@ -278,6 +284,9 @@ impl ProblemSpec {
         self.check_grid(&mut push);
         self.check_tissue(&mut push);
         let laser = self.laser.check(&mut push);
+        if let Some(f) = &self.frame {
+            f.check("frame", &mut push);
+        }
         // Height arrays: only checked against the grid when the grid itself is sound.
         let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
         let heights = if grid_ok {
@@ -306,6 +315,7 @@ impl ProblemSpec {
             laser: laser.resolve(self.tissue.phi),
             cells,
             grid,
+            frame: self.frame,
         })
     }
 
