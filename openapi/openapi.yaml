@@ -34,6 +34,8 @@ tags:
     description: Step-by-step feedback sessions.
   - name: catalog
     description: The forward model and the canonical scenarios.
+  - name: imaging
+    description: NIfTI label maps and DICOM RT Structure Sets in, NIfTI label volumes out.
   - name: ops
     description: Health, readiness, metrics, this document, the web page.
 security:
@@ -164,6 +166,38 @@ paths:
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}/export.nii.gz:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs, imaging]
+      operationId: exportJobNifti
+      summary: A finished job's result as a NIfTI-1 label volume
+      description: |
+        For a job whose problem carries a planning `frame` (an imported problem): the result on
+        the frame as a gzipped NIfTI-1 label volume in patient space (RAS affine, sform and
+        qform code 2, mm): 1 removed, 2 target left, 3 overcut, 0 elsewhere. 409 until the job
+        has finished; 422 for a problem without a frame.
+      parameters:
+        - name: dz
+          in: query
+          required: false
+          description: Voxel height along the frame's w, mm (default the grid's x cell).
+          schema: {type: number, exclusiveMinimum: 0, maximum: 1000}
+      responses:
+        '200':
+          description: The label volume (`.nii.gz`).
+          content:
+            application/gzip:
+              schema: {type: string, format: binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /v1/jobs/{id}/events:
@@ -326,6 +360,47 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/SimulateResult'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/imports:
+    post:
+      tags: [imaging]
+      operationId: importImage
+      summary: A NIfTI-1 label map or a DICOM RT Structure Set becomes a planning problem
+      description: |
+        The file's target labels (NIfTI integers, or RTSTRUCT ROI names or numbers) become the
+        tissue to remove and its avoid labels the floor, on a planning frame in patient LPS mm
+        (docs/model.md 7). The answer's `problem` is ready to submit as a job; `import`
+        reports the frame and grid used, the volumes, unreachable columns and warnings.
+        Patient identifiers are never echoed.
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [file, options]
+              properties:
+                file: {type: string, format: binary, description: '.nii, .nii.gz or an RTSTRUCT .dcm'}
+                options:
+                  type: string
+                  description: 'The import options as JSON: {target, avoid?, frame?, grid?, floor_margin?, avoid_margin?, tissue?, laser?}'
+      responses:
+        '200':
+          description: The problem and the import report.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [problem, import]
+                properties:
+                  problem: {$ref: '#/components/schemas/ProblemSpec'}
+                  import: {type: object}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '413': {$ref: '#/components/responses/TooLarge'}

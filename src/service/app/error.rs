@@ -3,6 +3,7 @@
 
 use std::time::Duration;
 
+use crate::imaging::ImagingError;
 use crate::model::problem::ValidationError;
 use crate::service::store::StoreError;
 
@@ -27,6 +28,10 @@ pub enum AppError {
     /// Shutting down, abandoned, or a dependency does not answer: retry later.
     #[error("{0}")]
     Unavailable(String),
+    /// An image import or export refused: the kind says whether the options, the file's
+    /// format, its content or its size is at fault.
+    #[error("{0}")]
+    Imaging(#[from] ImagingError),
     /// The service's own fault (a store failure, a panic, corrupt data).
     #[error("{0}")]
     Internal(String),

@@ -228,7 +228,7 @@ impl Jobs {
         v
     }
 
-    fn record(&self, id: Uuid) -> AppResult<JobRecord> {
+    pub(super) fn record(&self, id: Uuid) -> AppResult<JobRecord> {
         self.store
             .job(id)?
             .ok_or_else(|| AppError::not_found("job", id.to_string()))

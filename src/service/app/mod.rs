@@ -9,6 +9,7 @@
 
 pub mod catalog;
 pub mod error;
+pub mod imaging;
 pub mod jobs;
 pub mod live;
 pub mod sessions;

@@ -10,6 +10,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::imaging::ErrorKind;
 use crate::model::problem::{FieldError, ValidationError};
 use crate::service::app::AppError;
 
@@ -29,6 +30,7 @@ pub mod types {
     pub const MEDIA_TYPE: &str = "urn:ablation-planner:problem:unsupported-media-type";
     pub const UNAVAILABLE: &str = "urn:ablation-planner:problem:unavailable";
     pub const INTERNAL: &str = "urn:ablation-planner:problem:internal";
+    pub const INVALID_IMAGE: &str = "urn:ablation-planner:problem:invalid-image";
 }
 
 /// The problem+json body.
@@ -97,6 +99,11 @@ impl ApiError {
                 AppError::Conflict(_) => StatusCode::CONFLICT,
                 AppError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
                 AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+                AppError::Imaging(i) => match i.kind {
+                    ErrorKind::Invalid | ErrorKind::Corrupt => StatusCode::UNPROCESSABLE_ENTITY,
+                    ErrorKind::Unsupported => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    ErrorKind::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+                },
                 AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             },
         }
@@ -115,11 +122,18 @@ impl ApiError {
                 AppError::IdempotencyMismatch(_) => (types::IDEMPOTENCY, "Idempotency key reused"),
                 AppError::QueueFull { .. } => (types::QUEUE_FULL, "Queue full"),
                 AppError::Unavailable(_) => (types::UNAVAILABLE, "Service unavailable"),
+                AppError::Imaging(i) => match i.kind {
+                    ErrorKind::Invalid => (types::VALIDATION, "Invalid request"),
+                    ErrorKind::Corrupt => (types::INVALID_IMAGE, "Invalid image"),
+                    ErrorKind::Unsupported => (types::MEDIA_TYPE, "Unsupported image"),
+                    ErrorKind::TooLarge => (types::TOO_LARGE, "Image too large"),
+                },
                 AppError::Internal(_) => (types::INTERNAL, "Internal error"),
             },
         };
         let errors = match self {
             ApiError::App(AppError::Validation(v)) => Some(v.errors.clone()),
+            ApiError::App(AppError::Imaging(i)) => Some(i.errors.clone()),
             ApiError::Malformed { errors, .. } if !errors.is_empty() => Some(errors.clone()),
             _ => None,
         };

@@ -35,6 +35,11 @@ pub fn routes(cfg: &Config) -> Routes {
         )
         .add("/v1/jobs/{id}/result", &["GET"], get(result).layer(t))
         .add("/v1/jobs/{id}/events", &["GET"], get(events))
+        .add(
+            "/v1/jobs/{id}/export.nii.gz",
+            &["GET"],
+            get(export_nifti).layer(t),
+        )
 }
 
 fn idempotency_key(h: &HeaderMap) -> Result<Option<String>, ApiError> {
@@ -88,6 +93,42 @@ async fn result(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Res
             HeaderValue::from_static("application/json"),
         )],
         json,
+    )
+        .into_response())
+}
+
+/// The result of a finished job on imaging as a NIfTI-1 label volume (`.nii.gz`); `?dz=`
+/// sets the voxel height along the frame's w, mm.
+async fn export_nifti(
+    State(s): State<ApiState>,
+    Path(id): Path<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id, "job")?;
+    if let Some(k) = q.keys().find(|k| k.as_str() != "dz") {
+        return Err(ApiError::malformed(format!(
+            "unknown query parameter {k:?}: the export takes only dz"
+        )));
+    }
+    let dz =
+        match q.get("dz") {
+            None => None,
+            Some(v) => Some(v.parse::<f64>().map_err(|_| {
+                ApiError::malformed(format!("dz must be a number of mm, got {v:?}"))
+            })?),
+        };
+    let bytes = s.app.jobs.export_nifti(id, dz).await?;
+    let disposition = HeaderValue::from_str(&format!("attachment; filename=\"{id}.nii.gz\""))
+        .map_err(ApiError::internal)?;
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/gzip"),
+            ),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
     )
         .into_response())
 }

@@ -1,0 +1,50 @@
+//! Imaging in and out: an uploaded label map or RT Structure Set becomes a planning problem
+//! (run under the CPU budget: the column scan uses every core it is given), and a finished
+//! job whose problem came from images goes back as a NIfTI label volume.
+
+use std::sync::Arc;
+
+use serde_json::Value;
+use uuid::Uuid;
+
+use super::{blocking, App, AppError, AppResult, Jobs};
+use crate::control::{PlanJob, PlanResult};
+use crate::imaging::{self, ImportOptions, Imported};
+use crate::model::problem::from_value;
+
+impl App {
+    /// Reads `file` with the import options `options` (JSON) into `{problem, import}`.
+    pub async fn import(&self, file: Vec<u8>, options: Value) -> AppResult<Imported> {
+        let _permit = self
+            .cpu
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(AppError::internal)?;
+        blocking(move || {
+            let options = ImportOptions::from_value(options)?;
+            Ok(imaging::import(&file, &options)?)
+        })
+        .await
+    }
+}
+
+impl Jobs {
+    /// The result of finished job `id` as a gzipped NIfTI-1 label volume on its problem's
+    /// planning frame (`dz`: the voxel height, default the grid's x cell).
+    pub async fn export_nifti(self: &Arc<Self>, id: Uuid, dz: Option<f64>) -> AppResult<Vec<u8>> {
+        let result = self.result(id).await?;
+        let me = self.clone();
+        blocking(move || {
+            let rec = me.record(id)?;
+            let job: PlanJob = from_value(rec.body)
+                .map_err(|e| AppError::internal(format!("job {id}: stored request: {e}")))?;
+            let problem = crate::job::resolve(&job.problem, &job.scenario)
+                .map_err(|e| AppError::internal(format!("job {id}: stored problem: {e}")))?;
+            let result: PlanResult = serde_json::from_str(&result)
+                .map_err(|e| AppError::internal(format!("job {id}: stored result: {e}")))?;
+            Ok(imaging::export_nifti_gz(&problem, &result, dz)?)
+        })
+        .await
+    }
+}
