@@ -782,6 +782,9 @@ components:
       properties:
         mode: {enum: [feedforward, feedback], default: feedforward}
         plant: {$ref: '#/components/schemas/Plant'}
+        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
+        noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
     Seed:
       type: integer
       minimum: 0
@@ -911,6 +914,27 @@ components:
             rounds: {type: integer, minimum: 0}
             runtime_s: {type: number, minimum: 0}
             stop_reason: {$ref: '#/components/schemas/StopReason'}
+        identification:
+          type: object
+          description: Feedback with `control.identify`; the tissue estimate at the end and after every cut.
+          required: [beta, phi, beta_sd, phi_sd, bounds, history]
+          properties:
+            beta: {type: number}
+            phi: {type: number}
+            beta_sd: {type: number}
+            phi_sd: {type: number}
+            bounds: {type: object, description: 'the credible box {beta: {lo, hi}, phi: {lo, hi}} of the last decision'}
+            history:
+              type: array
+              items:
+                type: object
+                required: [cuts, beta, phi, beta_sd, phi_sd]
+                properties:
+                  cuts: {type: integer, minimum: 0}
+                  beta: {type: number}
+                  phi: {type: number}
+                  beta_sd: {type: number}
+                  phi_sd: {type: number}
     StopReason:
       enum: [converged, max_cuts, max_rounds, cancelled]
 
@@ -924,6 +948,9 @@ components:
         planner: {$ref: '#/components/schemas/Planner'}
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {$ref: '#/components/schemas/Plant'}
+        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
+        noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
     Observation:
       type: object
       description: Exactly one of `heights` and `points`.

@@ -161,3 +161,55 @@ fn a_bad_planner_field_is_named_exactly() {
     assert!(e.to_string().contains("bogus"), "{e}");
     assert!(control::parse_job(json!({"scenario": "two-cut"})).is_ok());
 }
+
+/// Feedback that identifies the tissue: against the paper's mismatch (beta and phi 5 % low)
+/// with sensor noise, the estimate is within 3 % after 5 cuts and no true point is cut below
+/// the floor, with either planner.
+#[test]
+fn feedback_with_identification_learns_the_tissue_and_stays_safe() {
+    let truth = Tissue {
+        beta: 2.845,
+        phi: 1.842,
+    };
+    for planner in [
+        json!({"kind": "nonlinear-opt", "max_cuts": 12}),
+        gs(json!({"max_cuts": 8})),
+    ] {
+        let r = control::plan(&job(
+            json!({"scenario": "two-cut", "planner": planner, "seed": 3,
+            "control": {"mode": "feedback", "identify": true,
+                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": 0.01}}}),
+        ))
+        .unwrap();
+        assert_eq!(r.metrics.violating_points, 0, "{planner}");
+        let id = r.identification.as_ref().expect("an identification");
+        assert_eq!(
+            id.history.len(),
+            r.cuts.len(),
+            "{planner}: one estimate per cut"
+        );
+        let at5 = id.history.iter().find(|h| h.cuts == 5).expect("5 cuts");
+        assert!(
+            (at5.beta / truth.beta - 1.0).abs() < 0.03 && (at5.phi / truth.phi - 1.0).abs() < 0.03,
+            "{planner}: {at5:?}"
+        );
+        assert!(
+            id.bounds.beta.lo <= truth.beta && truth.beta <= id.bounds.beta.hi,
+            "{planner}: {id:?}"
+        );
+        assert!(id.beta_sd > 0.0 && id.phi_sd > 0.0);
+    }
+    // Without identification the result has none; feed-forward cannot identify.
+    let r = control::plan(&job(
+        json!({"scenario": "two-cut", "planner": gs(json!({"max_cuts": 2})),
+        "control": {"mode": "feedback"}}),
+    ))
+    .unwrap();
+    assert!(r.identification.is_none());
+    let e = job(json!({"scenario": "two-cut", "control": {"identify": true, "uncertainty": 0.7}}))
+        .validate()
+        .unwrap_err();
+    let fields: Vec<_> = e.errors.iter().map(|e| e.field.as_str()).collect();
+    assert!(fields.contains(&"control.identify"), "{fields:?}");
+    assert!(fields.contains(&"control.uncertainty"), "{fields:?}");
+}

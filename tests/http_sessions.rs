@@ -424,12 +424,17 @@ async fn a_3d_session_takes_heights_as_rows_or_row_major() {
 async fn a_session_and_a_feedback_job_make_the_same_cuts() {
     let s = TestServer::start(|_| {}).await;
     let plant = json!({"beta": 2.845, "phi": 1.842, "noise_std": 0.01});
-    for planner in [
-        json!({"kind": "graph-search", "k_f": 2000, "max_cuts": 8}),
-        json!({"kind": "nonlinear-opt", "max_cuts": 8}),
+    for (planner, identify) in [
+        (
+            json!({"kind": "graph-search", "k_f": 2000, "max_cuts": 8}),
+            false,
+        ),
+        (json!({"kind": "nonlinear-opt", "max_cuts": 8}), false),
+        // The tissue estimator travels with the stored session: still the same cuts.
+        (json!({"kind": "nonlinear-opt", "max_cuts": 8}), true),
     ] {
         let job = json!({"scenario": "two-cut", "planner": planner, "seed": 4,
-                         "control": {"mode": "feedback", "plant": plant}});
+                         "control": {"mode": "feedback", "plant": plant, "identify": identify}});
         let submitted = s.submit(&job).await;
         let id = submitted["id"].as_str().unwrap().to_string();
         let done = s.wait_finished(&id, Duration::from_secs(120)).await;
@@ -438,7 +443,8 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
         let job_cuts = result["cuts"].as_array().unwrap().clone();
         assert!(!job_cuts.is_empty());
 
-        let req = json!({"scenario": "two-cut", "planner": planner, "seed": 4, "plant": plant});
+        let req = json!({"scenario": "two-cut", "planner": planner, "seed": 4, "plant": plant,
+                         "identify": identify});
         let sess = create(&s, &req).await;
         let sid = sess["id"].as_str().unwrap().to_string();
         let mut cuts = vec![sess["next_cut"].clone()];

@@ -99,6 +99,14 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         belief: Belief {
             surface: vec![[0.0, 0.0, -0.1 * cuts_done as f64], [0.5, 0.0, 0.1]],
             var: vec![0.0, 1e-4 * cuts_done as f64],
+            // The tissue estimator travels inside the belief.
+            estimator: (cuts_done > 0).then(|| {
+                ablation_planner::control::identify::Estimator::new(
+                    ablation_planner::model::Tissue::default(),
+                    0.2,
+                    Some(0.01),
+                )
+            }),
         },
         next_cut: next,
         reason,
@@ -750,6 +758,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
             Some(Belief {
                 surface: observed.clone(),
                 var: Vec::new(),
+                estimator: None,
             }),
             "the belief is the latest observation, to the bit"
         );
@@ -765,6 +774,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         let initial = Belief {
             surface: vec![[9.0, 9.0, 9.0]],
             var: Vec::new(),
+            estimator: None,
         };
         assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
         // The migrated session takes its next step.

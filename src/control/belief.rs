@@ -24,6 +24,9 @@ pub struct Belief {
     /// variances were kept: those are exact.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub var: Vec<f64>,
+    /// The tissue estimator, when the controller identifies the tissue online.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<Estimator>,
 }
 
 impl Belief {
@@ -32,6 +35,7 @@ impl Belief {
         Belief {
             surface: surface.to_triples(),
             var: Vec::new(),
+            estimator: None,
         }
     }
 
@@ -93,12 +97,16 @@ impl Belief {
     /// ones. A noiseless measurement replaces the belief.
     pub fn fuse(&self, observed: &Surface, noise_sd: f64) -> Belief {
         if noise_sd <= 0.0 {
-            return Belief::of(observed);
+            return Belief {
+                estimator: self.estimator.clone(),
+                ..Belief::of(observed)
+            };
         }
         let r = noise_sd * noise_sd;
         let mut out = Belief {
             surface: observed.to_triples(),
             var: vec![r; observed.len()],
+            estimator: self.estimator.clone(),
         };
         for (i, o) in out.surface.iter_mut().enumerate() {
             let Some(pred) = self.surface.get(i) else {

@@ -12,6 +12,12 @@
 use serde::{Deserialize, Serialize};
 
 pub use super::belief::Belief;
+use super::identify::{EstimateAt, Estimator, Identification, BOX_SDS};
+use crate::model::Problem;
+use crate::planner::PlannerSpec;
+
+/// The widest lead box a decision plans with (the planners take u below 0.5).
+const MAX_LEAD_U: f64 = 0.45;
 use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
@@ -93,9 +99,59 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         reason: None,
         predicted_cost: c0,
     };
+    if let Some(id) = &job.identify {
+        state.belief.estimator = Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd));
+    }
     let (d, planned) = decide(job, &state, &start, steer);
     state.apply(&d, planned);
     (state, d)
+}
+
+/// The belief after the pending `cut` and the measurement `observed`. Without
+/// identification, the measurement itself. With it, the estimator first learns from the
+/// cut, then the belief is predicted with the new estimate and fused with the measurement.
+fn update_belief(job: &ValidJob, before: &Belief, cut: &Cut, observed: &Surface) -> Belief {
+    let Some(est) = &before.estimator else {
+        return Belief::of(observed);
+    };
+    let mut est = est.clone();
+    let laser = &job.problem.laser;
+    let sd = est.estimate().noise_sd;
+    // How uncertain the surface the cut was fired on was, relative to the sensor.
+    let rel = if sd > 0.0 {
+        before.mean_var().sqrt() / sd
+    } else {
+        0.0
+    };
+    est.observe_cut(&before.surface(), observed, cut, laser, rel);
+    let sensor = est.estimate().noise_sd;
+    let mut predicted = before.predict(cut, &est, laser);
+    predicted.estimator = Some(est);
+    predicted.fuse(observed, sensor)
+}
+
+/// The problem and planner a decision plans with. Without identification, the job's. With
+/// it: the estimated tissue for the cost, the floor raised by three sds of the belief's
+/// heights (the noise), and a lead box wide enough to hold the estimate's credible box (the
+/// lead box is (1 - u) of the estimate, so u covers the deeper of the box's two low edges).
+fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
+    let Some(est) = &belief.estimator else {
+        return (job.problem.clone(), job.planner.clone());
+    };
+    let e = est.estimate();
+    let mut p = job.problem.clone();
+    p.tissue = e.tissue();
+    let margin = BOX_SDS * belief.max_sd();
+    if margin > 0.0 {
+        if let Some(c) = &mut p.constraint {
+            c.values.iter_mut().for_each(|z| *z += margin);
+        }
+    }
+    let u = (1.0 - e.bounds.beta.lo / e.beta)
+        .max(1.0 - e.bounds.phi.lo / e.phi.max(f64::MIN_POSITIVE))
+        .clamp(0.0, MAX_LEAD_U);
+    let spec = job.planner.with_lead_robust_at_least(u);
+    (p, spec)
 }
 
 /// The pending `next_cut` was executed and `observed` measured: update the belief, re-plan
@@ -116,8 +172,11 @@ pub fn step(
     }
     let mut next = state.clone();
     next.cuts_done += 1;
-    next.belief = Belief::of(&observed);
-    let (d, planned) = decide(job, &next, &observed, steer);
+    if let Some(cut) = state.next_cut {
+        next.belief = update_belief(job, &state.belief, &cut, &observed);
+    }
+    let now = next.belief.surface();
+    let (d, planned) = decide(job, &next, &now, steer);
     next.apply(&d, planned);
     (next, d)
 }
@@ -154,9 +213,10 @@ fn decide(
         best_cost: cost_now,
         cuts: state.cuts_done,
     };
-    let planner = policy::resolve(&job.planner, &job.problem, Execution::FirstCutOnly);
+    let (problem, spec) = planning(job, &state.belief);
+    let planner = policy::resolve(&spec, &problem, Execution::FirstCutOnly);
     let r = planner.plan_round(
-        &job.problem,
+        &problem,
         now,
         job.seed,
         state.cuts_done + 1,
@@ -184,6 +244,8 @@ pub struct Run {
     pub truth: Surface,
     pub state: FeedbackState,
     pub stop: StopReason,
+    /// The tissue estimate after every cut, when the job identifies.
+    pub identification: Option<Identification>,
 }
 
 /// The receding-horizon loop in feedback mode: execute each decided cut on the plant (the
@@ -196,6 +258,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut truth = p.initial_surface();
     let mut cuts = Vec::new();
     let (mut state, mut d) = begin(job, steer);
+    let mut history = Vec::new();
     while let Next::Cut(cut) = d.next {
         let (t, observed) = plant.step(&truth, &cut, cuts.len());
         truth = t;
@@ -207,12 +270,27 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             cuts: cuts.len(),
         });
         (state, d) = step(job, &state, observed, steer);
+        if let Some(est) = &state.belief.estimator {
+            history.push(EstimateAt::of(cuts.len(), &est.estimate()));
+        }
     }
     let stop = state.reason.unwrap_or(StopReason::Converged);
+    let identification = state.belief.estimator.as_ref().map(|est| {
+        let e = est.estimate();
+        Identification {
+            beta: e.beta,
+            phi: e.phi,
+            beta_sd: e.beta_sd,
+            phi_sd: e.phi_sd,
+            bounds: e.bounds,
+            history,
+        }
+    });
     Run {
         cuts,
         truth,
         state,
         stop,
+        identification,
     }
 }

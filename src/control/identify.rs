@@ -107,6 +107,41 @@ impl Estimate {
     }
 }
 
+/// The tissue estimate after one executed cut.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EstimateAt {
+    /// Cuts executed when the estimate was made.
+    pub cuts: usize,
+    pub beta: f64,
+    pub phi: f64,
+    pub beta_sd: f64,
+    pub phi_sd: f64,
+}
+
+impl EstimateAt {
+    pub fn of(cuts: usize, e: &Estimate) -> EstimateAt {
+        EstimateAt {
+            cuts,
+            beta: e.beta,
+            phi: e.phi,
+            beta_sd: e.beta_sd,
+            phi_sd: e.phi_sd,
+        }
+    }
+}
+
+/// What a feedback result reports of the identification: the final estimate and its history.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Identification {
+    pub beta: f64,
+    pub phi: f64,
+    pub beta_sd: f64,
+    pub phi_sd: f64,
+    /// The credible box the last decision planned against.
+    pub bounds: TissueBox,
+    pub history: Vec<EstimateAt>,
+}
+
 /// Recursive least squares on theta with a Gaussian prior, as sufficient statistics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Estimator {

@@ -15,7 +15,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{self, Metrics};
-use crate::model::problem::{ProblemSpec, ValidationError};
+use crate::model::problem::{FieldError, ProblemSpec, ValidationError};
 use crate::model::{Cut, Problem};
 use crate::planner::{PlannerSpec, Steering};
 
@@ -42,6 +42,28 @@ pub struct ControlSpec {
     pub mode: Mode,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plant: Option<PlantSpec>,
+    /// Feedback only: identify the tissue online and plan with the estimate, safe for its
+    /// credible box (docs/model.md 5.5). Default false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identify: Option<bool>,
+    /// The relative uncertainty of beta and phi the identification starts from (default 0.2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<f64>,
+    /// The sensor's noise sd, mm, when known (default: the simulated plant's `noise_std`;
+    /// without either, estimated from the residuals).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_std: Option<f64>,
+}
+
+/// Default relative uncertainty of the tissue for identification.
+pub const DEFAULT_UNCERTAINTY: f64 = 0.2;
+
+/// Identification as a job resolved it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdentifySpec {
+    pub uncertainty: f64,
+    /// The sensor's noise sd when known, mm.
+    pub noise_sd: Option<f64>,
 }
 
 /// The job of `ablation-planner plan` and `POST /v1/jobs`.
@@ -69,6 +91,8 @@ pub struct ValidJob {
     /// The plant cuts are executed on; None = the nominal model, noise-free.
     pub plant: Option<Plant>,
     pub seed: u64,
+    /// Online identification of the tissue (feedback only).
+    pub identify: Option<IdentifySpec>,
 }
 
 impl PlanJob {
@@ -90,6 +114,7 @@ impl PlanJob {
                 }
             },
         };
+        let identify = control.identify(&plant, &mut errors);
         if !errors.is_empty() {
             return Err(ValidationError { errors });
         }
@@ -99,6 +124,47 @@ impl PlanJob {
             mode: control.mode,
             plant,
             seed,
+            identify,
+        })
+    }
+}
+
+impl ControlSpec {
+    /// The identification this control asks for, its fields checked.
+    fn identify(
+        &self,
+        plant: &Option<Plant>,
+        errors: &mut Vec<FieldError>,
+    ) -> Option<IdentifySpec> {
+        let u = self.uncertainty.unwrap_or(DEFAULT_UNCERTAINTY);
+        if !u.is_finite() || !(0.0..0.5).contains(&u) || u == 0.0 {
+            errors.push(FieldError {
+                field: "control.uncertainty".into(),
+                message: format!("must lie in (0, 0.5), got {u}"),
+            });
+        }
+        if let Some(n) = self.noise_std {
+            if !n.is_finite() || !(0.0..=1e3).contains(&n) {
+                errors.push(FieldError {
+                    field: "control.noise_std".into(),
+                    message: format!("must be a finite number in [0, 1000] mm, got {n}"),
+                });
+            }
+        }
+        let on = self.identify.unwrap_or(false);
+        if on && self.mode != Mode::Feedback {
+            errors.push(FieldError {
+                field: "control.identify".into(),
+                message:
+                    "identification needs feedback (mode: feedback): feed-forward never observes"
+                        .into(),
+            });
+        }
+        on.then(|| IdentifySpec {
+            uncertainty: u,
+            noise_sd: self
+                .noise_std
+                .or_else(|| plant.as_ref().map(|p| p.noise_std)),
         })
     }
 }
@@ -133,20 +199,24 @@ pub struct PlanResult {
     pub points: Vec<[f64; 3]>,
     pub metrics: Metrics,
     pub stats: Stats,
+    /// Feedback with identification: the tissue estimate at the end and after every cut.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identification: Option<identify::Identification>,
 }
 
 /// Runs a job to the end (or to cancellation) and reports progress on the way.
 pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let t0 = Instant::now();
     let p = &job.problem;
-    let (cuts, truth, rounds, work, stop) = match job.mode {
+    let (cuts, truth, rounds, work, stop, identification) = match job.mode {
         Mode::Feedforward => {
             let r = feedforward::run(job, steer);
-            (r.cuts, r.truth, r.rounds, r.work, r.stop)
+            (r.cuts, r.truth, r.rounds, r.work, r.stop, None)
         }
         Mode::Feedback => {
             let r = feedback::run(job, steer);
-            (r.cuts, r.truth, r.state.rounds, r.state.work, r.stop)
+            let (rounds, work) = (r.state.rounds, r.state.work);
+            (r.cuts, r.truth, rounds, work, r.stop, r.identification)
         }
     };
     let lambda = job.planner.horizon().lambda;
@@ -161,6 +231,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
             runtime_s: t0.elapsed().as_secs_f64(),
             stop_reason: stop,
         },
+        identification,
     }
 }
 

@@ -70,6 +70,23 @@ pub trait PlannerParams {
 }
 
 impl PlannerSpec {
+    /// This planner with its lead box at least `u` wide: `u` where the request sets none (it
+    /// replaces the mode default), the wider of the two where it does. Feedback with
+    /// identification plans each cut safe for the estimate's credible box this way.
+    pub fn with_lead_robust_at_least(&self, u: f64) -> PlannerSpec {
+        let widen = |set: Option<f64>| Some(set.map_or(u, |v| v.max(u)));
+        match self {
+            PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(super::GraphParams {
+                lead_robust: widen(g.lead_robust),
+                ..g.clone()
+            }),
+            PlannerSpec::NonlinearOpt(n) => PlannerSpec::NonlinearOpt(super::NlpParams {
+                lead_robust: widen(n.lead_robust),
+                ..n.clone()
+            }),
+        }
+    }
+
     /// The parameters of whichever kind this is: the one match on the kind, besides
     /// [`super::policy::resolve`]'s.
     pub fn params(&self) -> &dyn PlannerParams {

@@ -52,6 +52,15 @@ pub struct SessionRequest {
     /// [`Sessions::advance`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plant: Option<PlantSpec>,
+    /// Identify the tissue online (as a feedback job's `control.identify`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identify: Option<bool>,
+    /// Relative uncertainty of the tissue the identification starts from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<f64>,
+    /// The sensor's noise sd, mm, when the robot knows it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_std: Option<f64>,
 }
 
 impl SessionRequest {
@@ -63,6 +72,9 @@ impl SessionRequest {
             control: Some(ControlSpec {
                 mode: Mode::Feedback,
                 plant: self.plant.clone(),
+                identify: self.identify,
+                uncertainty: self.uncertainty,
+                noise_std: self.noise_std,
             }),
             seed: self.seed,
         }
