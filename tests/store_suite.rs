@@ -2,9 +2,14 @@
 //! [`suite`] holds the checks, each a function of a maker of fresh, empty stores, and each
 //! backend runs all of them through [`backend_tests!`] (a PostgreSQL backend adds one
 //! `mod` below). Times are passed explicitly, so lease expiry needs no sleeping.
+//! PostgreSQL runs when `ABLATION_TEST_DATABASE_URL` names a server (each check on a
+//! database of its own); without it those checks say they are skipped and pass.
 //!
 //! Beside the suite, SQLite's own checks: the data-directory lock, corrupt rows named, and
 //! the upgrade in place of a database the first release wrote.
+
+#[path = "common/pg.rs"]
+mod pg;
 
 use std::any::Any;
 use std::sync::Arc;
@@ -28,13 +33,15 @@ pub struct Fixture {
 
 pub type Make<'a> = &'a dyn Fn() -> Fixture;
 
-/// Runs every check of [`suite`] against the backend `make` gives.
+/// Runs every check of [`suite`] against the backend `make` gives (None: skipped).
 macro_rules! backend_tests {
     ($make:path; $($check:ident),* $(,)?) => {
         $(
             #[test]
             fn $check() {
-                super::suite::$check(&$make);
+                if let Some(make) = $make(stringify!($check)) {
+                    super::suite::$check(&make);
+                }
             }
         )*
     };
@@ -427,6 +434,33 @@ pub mod suite {
         assert!(!s.request_cancel(c).unwrap(), "finished");
     }
 
+    /// An owner learns of the cancels requested for its running jobs (made on any
+    /// instance), and only of those.
+    pub fn cancel_requests_reach_the_owner(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (a, b, c) = (
+            submit(s, json!({})),
+            submit(s, json!({})),
+            submit(s, json!({})),
+        );
+        let (me, other) = (Uuid::new_v4(), Uuid::new_v4());
+        let until = t0() + Duration::seconds(30);
+        s.claim_next_job(lease(me, until), t0()).unwrap();
+        s.claim_next_job(lease(me, until), t0()).unwrap();
+        s.claim_next_job(lease(other, until), t0()).unwrap();
+        assert!(s.cancel_requests(me).unwrap().is_empty());
+        assert!(s.request_cancel(b).unwrap());
+        assert!(s.request_cancel(c).unwrap());
+        assert_eq!(s.cancel_requests(me).unwrap(), [b]);
+        assert_eq!(s.cancel_requests(other).unwrap(), [c]);
+        assert!(s
+            .finish_job(b, me, &finish(JobState::Cancelled, Some("{}")))
+            .unwrap());
+        assert!(s.cancel_requests(me).unwrap().is_empty(), "finished");
+        assert_eq!(s.job(a).unwrap().unwrap().state, JobState::Running);
+    }
+
     /// Sessions round-trip; a step is recorded only from the cut count it started from and
     /// only while the session goes on (optimistic concurrency).
     pub fn sessions_record_steps_optimistically(make: Make) {
@@ -475,6 +509,161 @@ pub mod suite {
     }
 }
 
+/// The checks every backend runs.
+macro_rules! all_checks {
+    ($make:path) => {
+        backend_tests!($make;
+            claims_oldest_first,
+            honours_capacity,
+            idempotency_keys,
+            lists_pages_and_filters,
+            progress_renews_the_lease,
+            expired_leases_requeue_then_fail,
+            a_stale_owner_is_refused,
+            release_hands_jobs_back,
+            cancels_queued_and_running_jobs,
+            cancel_requests_reach_the_owner,
+            sessions_record_steps_optimistically,
+        );
+    };
+}
+
+mod postgres {
+    use super::*;
+    use ablation_planner::service::store::PostgresStore;
+
+    /// A maker of stores on one fresh database each (dropped with the fixture).
+    fn makers(test: &str) -> Option<impl Fn() -> Fixture> {
+        if !super::pg::available(test) {
+            return None;
+        }
+        let test = test.to_string();
+        Some(move || {
+            let db = super::pg::test_db(&test).expect("the URL was set a moment ago");
+            let store = PostgresStore::connect(&db.url, 4).unwrap();
+            Fixture {
+                store: Arc::new(store),
+                _keep: Box::new(db),
+            }
+        })
+    }
+
+    all_checks!(makers);
+
+    /// Instances as several stores (pools) on one database, started at once: the
+    /// migration runs once, under its lock.
+    fn instances(db: &super::pg::TestDb, n: usize) -> Vec<Arc<PostgresStore>> {
+        let handles: Vec<_> = (0..n)
+            .map(|_| {
+                let url = db.url.clone();
+                std::thread::spawn(move || PostgresStore::connect(&url, 4).map(Arc::new))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap().unwrap())
+            .collect()
+    }
+
+    /// Four instances claim from one queue at once: every job is claimed exactly once.
+    #[test]
+    fn concurrent_claims_take_each_job_once() {
+        let Some(db) = super::pg::test_db("concurrent_claims_take_each_job_once") else {
+            return;
+        };
+        let stores = instances(&db, 4);
+        let ids: Vec<Uuid> = (0..60)
+            .map(|n| submit(&*stores[0], json!({ "n": n })))
+            .collect();
+        let claimed: Vec<Vec<Uuid>> = std::thread::scope(|sc| {
+            let hs: Vec<_> = stores
+                .iter()
+                .map(|s| {
+                    sc.spawn(move || {
+                        let owner = Uuid::new_v4();
+                        let mut got = Vec::new();
+                        while let Some(r) = s
+                            .claim_next_job(lease(owner, t0() + Duration::seconds(30)), t0())
+                            .unwrap()
+                        {
+                            assert_eq!(r.owner, Some(owner));
+                            got.push(r.id);
+                        }
+                        got
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let mut all: Vec<Uuid> = claimed.concat();
+        all.sort();
+        let mut want = ids.clone();
+        want.sort();
+        assert_eq!(all, want, "each job claimed once");
+        let versions: i64 = db
+            .client()
+            .query_one("SELECT COUNT(*) FROM ablation_schema", &[])
+            .unwrap()
+            .get(0);
+        assert_eq!(versions, 1, "migrated once");
+    }
+
+    /// The same idempotency key submitted on several instances at once makes one job;
+    /// the others replay it.
+    #[test]
+    fn idempotency_keys_are_unique_across_instances() {
+        let Some(db) = super::pg::test_db("idempotency_keys_are_unique_across_instances") else {
+            return;
+        };
+        let stores = instances(&db, 4);
+        let body = json!({"scenario": "two-cut", "seed": 9});
+        for round in 0..10 {
+            let key = format!("key-{round}");
+            let outcomes: Vec<Submitted> = std::thread::scope(|sc| {
+                let hs: Vec<_> = stores
+                    .iter()
+                    .map(|s| {
+                        let (key, body) = (key.clone(), body.clone());
+                        sc.spawn(move || s.submit_job(new_job(body, Some(&key)), 100).unwrap())
+                    })
+                    .collect();
+                hs.into_iter().map(|h| h.join().unwrap()).collect()
+            });
+            let created: Vec<Uuid> = outcomes
+                .iter()
+                .filter_map(|o| match o {
+                    Submitted::Created(r) => Some(r.id),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(created.len(), 1, "{outcomes:?}");
+            for o in &outcomes {
+                match o {
+                    Submitted::Created(_) => {}
+                    Submitted::Replayed(r) => assert_eq!(r.id, created[0]),
+                    other => panic!("{other:?}"),
+                }
+            }
+        }
+        assert_eq!(stores[1].list_jobs(None, 100, None).unwrap().len(), 10);
+    }
+
+    /// A database a newer release migrated is refused, naming the versions.
+    #[test]
+    fn a_database_of_a_newer_release_is_refused() {
+        let Some(db) = super::pg::test_db("pg_a_database_of_a_newer_release_is_refused") else {
+            return;
+        };
+        drop(PostgresStore::connect(&db.url, 2).unwrap());
+        db.client()
+            .execute("INSERT INTO ablation_schema (version) VALUES (99)", &[])
+            .unwrap();
+        let err = PostgresStore::connect(&db.url, 2).err().expect("refused");
+        assert!(matches!(err, StoreError::Conflict(_)), "{err}");
+        assert!(err.to_string().contains("99"), "{err}");
+    }
+}
+
 mod sqlite {
     use super::*;
     use ablation_planner::service::store::SqliteStore;
@@ -488,18 +677,12 @@ mod sqlite {
         }
     }
 
-    backend_tests!(make;
-        claims_oldest_first,
-        honours_capacity,
-        idempotency_keys,
-        lists_pages_and_filters,
-        progress_renews_the_lease,
-        expired_leases_requeue_then_fail,
-        a_stale_owner_is_refused,
-        release_hands_jobs_back,
-        cancels_queued_and_running_jobs,
-        sessions_record_steps_optimistically,
-    );
+    fn makers(_test: &str) -> Option<fn() -> Fixture> {
+        Some(make)
+    }
+
+    all_checks!(makers);
+
 
     #[test]
     fn everything_is_there_after_a_reopen_and_one_process_holds_the_directory() {

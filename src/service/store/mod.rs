@@ -11,12 +11,14 @@
 //! renews the lease while it runs. Any instance may take back a running job whose lease has
 //! expired (its owner died), and a finish from an owner that lost the job is refused, so
 //! two instances on one store never both record a result. The same shape maps onto a
-//! shared PostgreSQL queue (`FOR UPDATE SKIP LOCKED`); `tests/store_suite.rs` is the
-//! behaviour every backend must show.
+//! shared PostgreSQL queue ([`PostgresStore`], `FOR UPDATE SKIP LOCKED`), which N
+//! instances use at once; `tests/store_suite.rs` is the behaviour every backend must show.
 //!
 //! Records are typed: JSON columns are parsed when read, and a row that does not parse is a
 //! [`StoreError::Corrupt`] naming it, never a default.
 
+mod postgres;
+mod rows;
 mod sqlite;
 
 use std::collections::HashMap;
@@ -30,6 +32,7 @@ use crate::control::feedback::{Belief, FeedbackState};
 use crate::control::StopReason;
 use crate::model::Cut;
 
+pub use postgres::PostgresStore;
 pub use sqlite::SqliteStore;
 
 /// What can go wrong in a store, whatever the backend.
@@ -344,6 +347,9 @@ pub trait Store: Send + Sync + 'static {
     /// Marks a running job to be cancelled (its owner sees it at its next progress write;
     /// survives a restart). False when not running.
     fn request_cancel(&self, id: Uuid) -> StoreResult<bool>;
+    /// The running jobs of `owner` whose cancel was requested: how an owner learns of a
+    /// cancel made on another instance between its progress writes.
+    fn cancel_requests(&self, owner: Uuid) -> StoreResult<Vec<Uuid>>;
     /// Running jobs whose lease expired before `now` go back to the queue, except those
     /// claimed `max_attempts` times already, which fail.
     fn recover_expired(&self, max_attempts: u32, now: DateTime<Utc>) -> StoreResult<Recovered>;
@@ -361,4 +367,30 @@ pub trait Store: Send + Sync + 'static {
 
     /// A cheap round trip, for readiness.
     fn ping(&self) -> StoreResult<()>;
+    /// Which backend this is.
+    fn backend(&self) -> Backend;
+}
+
+/// The kinds of store.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// Embedded, one process per data directory.
+    Sqlite,
+    /// Shared by any number of instances.
+    Postgres,
+}
+
+impl Backend {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "sqlite",
+            Backend::Postgres => "postgres",
+        }
+    }
+
+    /// Whether other instances may run jobs from the same store, so that live state has to
+    /// travel through it.
+    pub fn is_shared(self) -> bool {
+        self == Backend::Postgres
+    }
 }

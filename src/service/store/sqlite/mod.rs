@@ -17,10 +17,10 @@ use uuid::Uuid;
 
 mod rows;
 
-use rows::{opt_json, to_json, JobRow, SessionRow, StepRow};
+use super::rows::{opt_json, to_json, JobRow, SessionRow};
 
 use super::{
-    ts, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered, Renewal,
+    ts, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered, Renewal,
     SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 use crate::service::lock;
@@ -136,7 +136,7 @@ fn migrate(c: &mut Connection) -> StoreResult<()> {
 
 fn get_job(c: &Connection, id: Uuid) -> StoreResult<Option<JobRecord>> {
     c.prepare_cached(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?1"))?
-        .query_row([id.to_string()], JobRow::read)
+        .query_row([id.to_string()], rows::job)
         .optional()?
         .map(JobRow::decode)
         .transpose()
@@ -158,7 +158,7 @@ impl Store for SqliteStore {
                     .prepare_cached(&format!(
                         "SELECT {JOB_COLS} FROM jobs WHERE idempotency_key = ?1"
                     ))?
-                    .query_row([key], JobRow::read)
+                    .query_row([key], rows::job)
                     .optional()?;
                 if let Some(e) = earlier {
                     // Compared as canonical text: a parse and re-encode could move a float.
@@ -225,7 +225,7 @@ impl Store for SqliteStore {
                     before.unwrap_or(i64::MAX),
                     int(limit, "limit")?
                 ],
-                JobRow::read,
+                rows::job,
             )?;
             rows.map(|r| r.map_err(StoreError::from).and_then(JobRow::decode))
                 .collect()
@@ -244,7 +244,7 @@ impl Store for SqliteStore {
                 ))?
                 .query_row(
                     params![ts(now), lease.owner.to_string(), ts(lease.until)],
-                    JobRow::read,
+                    rows::job,
                 )
                 .optional()?;
             let Some(row) = row else {
@@ -381,6 +381,23 @@ impl Store for SqliteStore {
         })
     }
 
+    fn cancel_requests(&self, owner: Uuid) -> StoreResult<Vec<Uuid>> {
+        self.read(|c| {
+            let mut st = c.prepare_cached(
+                "SELECT id FROM jobs WHERE state = 'running' AND owner = ?1 AND cancel_requested = 1",
+            )?;
+            let ids = st.query_map([owner.to_string()], |r| r.get::<_, String>(0))?;
+            ids.map(|id| {
+                let id = id?;
+                Uuid::parse_str(&id).map_err(|e| StoreError::Corrupt {
+                    what: format!("job {id}"),
+                    detail: format!("column id: {e}"),
+                })
+            })
+            .collect()
+        })
+    }
+
     fn recover_expired(&self, max_attempts: u32, now: DateTime<Utc>) -> StoreResult<Recovered> {
         const EXPIRED: &str = "state = 'running' AND (lease_until IS NULL OR lease_until < ?1)";
         self.write(|c| {
@@ -461,7 +478,7 @@ impl Store for SqliteStore {
             c.prepare_cached(&format!(
                 "SELECT {SESSION_COLS} FROM sessions WHERE id = ?1"
             ))?
-            .query_row([id.to_string()], SessionRow::read)
+            .query_row([id.to_string()], rows::session)
             .optional()?
             .map(SessionRow::decode)
             .transpose()
@@ -473,7 +490,7 @@ impl Store for SqliteStore {
             let mut st = c.prepare_cached(&format!(
                 "SELECT {STEP_COLS} FROM session_steps WHERE session_id = ?1 ORDER BY step"
             ))?;
-            let rows = st.query_map([id.to_string()], StepRow::read)?;
+            let rows = st.query_map([id.to_string()], rows::step)?;
             rows.map(|r| r.map_err(StoreError::from).and_then(|r| r.decode(id)))
                 .collect()
         })
@@ -567,5 +584,9 @@ impl Store for SqliteStore {
             c.query_row("SELECT 1", [], |r| r.get::<_, i64>(0))?;
             Ok(())
         })
+    }
+
+    fn backend(&self) -> Backend {
+        Backend::Sqlite
     }
 }
