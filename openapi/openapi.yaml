@@ -397,7 +397,9 @@ paths:
       tags: [ops]
       operationId: readyz
       summary: Readiness
-      description: 200 when the store answers and the service is not shutting down; else 503.
+      description: |
+        200 when the store (the embedded SQLite, or the PostgreSQL database the instances
+        share) answers and the service is not shutting down; else 503.
       security: [{}]
       responses:
         '200':
@@ -406,11 +408,14 @@ paths:
             application/json:
               schema:
                 type: object
-                required: [status, workers, workers_busy]
+                required: [status, workers, workers_busy, store]
                 properties:
                   status: {const: ready}
                   workers: {type: integer, minimum: 0}
                   workers_busy: {type: integer, minimum: 0}
+                  store:
+                    description: The store that answered.
+                    enum: [sqlite, postgres]
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /metrics:
@@ -419,7 +424,9 @@ paths:
       operationId: metrics
       summary: Prometheus metrics
       description: |
-        Text exposition: `ablation_jobs{state}`, `ablation_queue_depth`,
+        Text exposition, per instance: `ablation_instance_info{instance,store}`; from the
+        store (shared by every instance on one PostgreSQL): `ablation_jobs{state}`,
+        `ablation_queue_depth`; of this instance:
         `ablation_queue_capacity`, `ablation_workers`, `ablation_workers_busy`,
         `ablation_sessions`, `ablation_session_steps_total`,
         `ablation_job_duration_seconds` (histogram by final state),

@@ -683,7 +683,6 @@ mod sqlite {
 
     all_checks!(makers);
 
-
     #[test]
     fn everything_is_there_after_a_reopen_and_one_process_holds_the_directory() {
         let dir = tempfile::tempdir().unwrap();

@@ -17,8 +17,13 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
     /// Directory of the embedded store (SQLite, `ablation.db`); created when missing.
+    /// Unused with `--database-url`.
     #[arg(long, env = "ABLATION_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
+    /// A `postgres://` URL: the store is that PostgreSQL database, which any number of
+    /// instances may share. Without it the embedded SQLite in `--data-dir`.
+    #[arg(long, env = "ABLATION_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
     /// Planner worker threads (default: the number of cores). 0 accepts and queues jobs
     /// without running them.
     #[arg(long, env = "ABLATION_WORKERS")]
@@ -55,6 +60,8 @@ pub struct ServeArgs {
 #[derive(Debug, Clone)]
 pub struct Config {
     pub data_dir: PathBuf,
+    /// PostgreSQL shared by the instances; None: SQLite in `data_dir`.
+    pub database_url: Option<String>,
     pub workers: usize,
     pub queue_capacity: usize,
     pub body_limit: usize,
@@ -79,6 +86,7 @@ impl Config {
     pub fn new(data_dir: impl Into<PathBuf>) -> Config {
         Config {
             data_dir: data_dir.into(),
+            database_url: None,
             workers: cores(),
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
             body_limit: DEFAULT_BODY_LIMIT,
@@ -117,7 +125,23 @@ impl TryFrom<&ServeArgs> for Config {
                 a.lease_s
             ));
         }
+        let database_url = match a.database_url.as_deref().map(str::trim) {
+            None | Some("") => None,
+            Some(u) if u.starts_with("postgres://") || u.starts_with("postgresql://") => {
+                Some(u.to_string())
+            }
+            Some(_) => {
+                return Err(
+                    "--database-url must be a postgres:// (or postgresql://) URL".to_string(),
+                )
+            }
+        };
+        let mut base = Config::new(&a.data_dir);
+        if database_url.is_some() {
+            base = base.shared(database_url.clone());
+        }
         Ok(Config {
+            database_url,
             workers: a.workers.unwrap_or_else(cores),
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
@@ -132,8 +156,25 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
-            ..Config::new(&a.data_dir)
+            ..base
         })
+    }
+}
+
+/// How often a running job's progress is written to a shared store: the other instances
+/// show it as often as they poll.
+pub const SHARED_PROGRESS_FLUSH: Duration = Duration::from_millis(500);
+
+impl Config {
+    /// This configuration on the PostgreSQL database `url` (None: the embedded store).
+    pub fn shared(mut self, url: Option<String>) -> Config {
+        self.progress_flush = if url.is_some() {
+            SHARED_PROGRESS_FLUSH
+        } else {
+            Config::new(&self.data_dir).progress_flush
+        };
+        self.database_url = url;
+        self
     }
 }
 

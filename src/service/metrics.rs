@@ -85,6 +85,10 @@ pub struct Gauges {
     pub workers: usize,
     pub workers_busy: usize,
     pub sessions: u64,
+    /// This process's instance id (the owner of the jobs it runs).
+    pub instance: String,
+    /// `sqlite` or `postgres`.
+    pub store: &'static str,
 }
 
 fn escape(s: &str) -> String {
@@ -113,6 +117,15 @@ impl Metrics {
 
     pub fn render(&self, g: &Gauges) -> String {
         let mut out = String::with_capacity(4096);
+        // The job gauges come from the store, which N instances may share; the rest is
+        // this instance's, told apart by its id.
+        let _ = writeln!(
+            out,
+            "# HELP ablation_instance_info This instance and its store.\n# TYPE ablation_instance_info gauge\n\
+             ablation_instance_info{{instance=\"{}\",store=\"{}\"}} 1",
+            escape(&g.instance),
+            g.store
+        );
         out.push_str(
             "# HELP ablation_jobs Jobs in the store by state.\n# TYPE ablation_jobs gauge\n",
         );

@@ -5,7 +5,8 @@
 //! - [`http`]: routes, extractors, views, SSE and problem+json; thin
 //! - [`app`]: jobs, the queue and its workers, live progress, sessions, the CPU budget;
 //!   plain Rust with its own error, no HTTP in it
-//! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded
+//! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded, or
+//!   PostgreSQL shared by N instances (`--database-url`)
 //!
 //! beside [`config`] (flags and environment, resolved into [`Config`]) and [`metrics`]
 //! (the counters behind `GET /metrics`). Tests start the service on a listener of their own
@@ -27,7 +28,7 @@ use tokio::sync::watch;
 
 use app::{App, JobsConfig};
 pub use config::{Config, ServeArgs};
-use store::{SqliteStore, Store, StoreError};
+use store::{PostgresStore, SqliteStore, Store, StoreError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
@@ -43,20 +44,28 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Opens the store in `cfg.data_dir`, starts the workers and serves HTTP on `listener`
-/// until `shutdown` resolves; then drains the open requests, interrupts running jobs (they
-/// go back to the queue) and waits for the workers.
+/// Connections a PostgreSQL store keeps beside one per worker: HTTP handlers, the lease
+/// keeper, the live-state poller.
+const POOL_EXTRA: usize = 16;
+
+/// Opens the store (`cfg.database_url`, else SQLite in `cfg.data_dir`), starts the workers
+/// and serves HTTP on `listener` until `shutdown` resolves; then drains the open requests,
+/// interrupts running jobs (they go back to the queue) and waits for the workers.
 pub async fn serve(
     listener: TcpListener,
     cfg: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     let dir = cfg.data_dir.clone();
-    let store: Arc<dyn Store> = Arc::new(
-        tokio::task::spawn_blocking(move || SqliteStore::open(&dir))
-            .await
-            .map_err(|e| ServiceError::Config(e.to_string()))??,
-    );
+    let url = cfg.database_url.clone();
+    let pool = u32::try_from(cfg.workers.saturating_add(POOL_EXTRA)).unwrap_or(u32::MAX);
+    let store: Arc<dyn Store> = tokio::task::spawn_blocking(move || match url {
+        Some(url) => Ok(Arc::new(PostgresStore::connect(&url, pool)?) as Arc<dyn Store>),
+        None => Ok(Arc::new(SqliteStore::open(&dir)?) as Arc<dyn Store>),
+    })
+    .await
+    .map_err(|e| ServiceError::Config(e.to_string()))?
+    .map_err(ServiceError::Store)?;
     serve_with_store(listener, cfg, store, shutdown).await
 }
 
@@ -81,7 +90,7 @@ pub async fn serve_with_store(
         shutdown: stop_rx,
     };
     let router = http::app(state).map_err(ServiceError::Config)?;
-    tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, "serving");
+    tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");
     let on_stop = {
         let app = app.clone();
         async move {
@@ -131,6 +140,8 @@ pub fn run(args: ServeArgs) -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Plain text when the log goes to a file or a collector (N instances under compose).
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     let cfg = match Config::try_from(&args) {
         Ok(c) => c,

@@ -36,9 +36,15 @@ pub fn test_db(test: &str) -> Option<TestDb> {
     }
     let admin_url = std::env::var(URL_VAR).ok()?;
     let name = format!("ablation_test_{}", Uuid::new_v4().simple());
-    let mut c = Client::connect(&admin_url, NoTls)
-        .unwrap_or_else(|e| panic!("{URL_VAR}={admin_url}: cannot connect: {e}"));
-    c.batch_execute(&format!("CREATE DATABASE {name}")).unwrap();
+    // On a thread of its own: the driver's client must not run on an async thread.
+    let (a, n) = (admin_url.clone(), name.clone());
+    std::thread::spawn(move || {
+        let mut c = Client::connect(&a, NoTls)
+            .unwrap_or_else(|e| panic!("{URL_VAR}={a}: cannot connect: {e}"));
+        c.batch_execute(&format!("CREATE DATABASE {n}")).unwrap();
+    })
+    .join()
+    .unwrap();
     let url = with_database(&admin_url, &name);
     Some(TestDb {
         url,

@@ -82,6 +82,13 @@ impl Hub {
         }
     }
 
+    pub fn all_with_ids(&self) -> Vec<(Uuid, Arc<Live>)> {
+        lock(&self.map)
+            .iter()
+            .map(|(id, l)| (*id, l.clone()))
+            .collect()
+    }
+
     pub fn all(&self) -> Vec<Arc<Live>> {
         lock(&self.map).values().cloned().collect()
     }

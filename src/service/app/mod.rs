@@ -3,7 +3,8 @@
 //! HTTP type, URL or status code here; every failure is an [`AppError`].
 //!
 //! - [`jobs`]: submission, reads, cancellation, watching; [`workers`]: the pool that runs
-//!   them under a lease; [`live`]: live progress and cancel flags
+//!   them under a lease; [`live`]: live progress and cancel flags; [`sync`]: the same across
+//!   instances on a shared store
 //! - [`sessions`]: feedback sessions, one [`crate::control::feedback::step`] per cut
 //! - [`catalog`]: the forward model (under the CPU budget) and the scenarios
 
@@ -12,6 +13,7 @@ pub mod error;
 pub mod jobs;
 pub mod live;
 pub mod sessions;
+pub mod sync;
 pub mod workers;
 
 use std::sync::Arc;
@@ -27,7 +29,7 @@ pub use sessions::{Session, Sessions, Summary};
 pub use crate::service::store::{ts, JobState, ProgressSnapshot, SessionRecord, StepRecord};
 
 use crate::service::metrics::{Gauges, Metrics};
-use crate::service::store::{Store, StoreError};
+use crate::service::store::{Backend, Store, StoreError};
 
 /// The application a server (or a test) drives.
 pub struct App {
@@ -44,6 +46,8 @@ pub struct App {
 pub struct Readiness {
     pub workers: usize,
     pub workers_busy: usize,
+    /// The store that answered.
+    pub store: Backend,
 }
 
 impl App {
@@ -102,7 +106,13 @@ impl App {
         Ok(Readiness {
             workers: self.jobs.workers(),
             workers_busy: self.jobs.busy(),
+            store: self.store.backend(),
         })
+    }
+
+    /// The kind of store this instance runs on.
+    pub fn backend(&self) -> Backend {
+        self.store.backend()
     }
 
     /// The gauges of a metrics scrape.
@@ -116,6 +126,8 @@ impl App {
             workers: self.jobs.workers(),
             workers_busy: self.jobs.busy(),
             sessions,
+            instance: self.jobs.instance.to_string(),
+            store: self.store.backend().as_str(),
         })
     }
 }

@@ -65,7 +65,7 @@ impl Stop {
         self.cv.notify_all();
     }
     /// Sleeps `timeout` or until stopped; true once stopped.
-    fn wait(&self, timeout: Duration) -> bool {
+    pub(super) fn wait(&self, timeout: Duration) -> bool {
         let g = lock(&self.stopped);
         let g = self
             .cv
@@ -106,6 +106,13 @@ impl Jobs {
             .name("lease-keeper".into())
             .spawn(move || j.keeper_loop())?;
         threads.push(h);
+        if self.store.backend().is_shared() {
+            let j = self.clone();
+            let h = std::thread::Builder::new()
+                .name("live-sync".into())
+                .spawn(move || j.sync_loop())?;
+            threads.push(h);
+        }
         Ok(())
     }
 

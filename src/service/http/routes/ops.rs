@@ -44,7 +44,7 @@ async fn healthz() -> Json<serde_json::Value> {
 async fn readyz(State(s): State<ApiState>) -> Result<Json<serde_json::Value>, ApiError> {
     let r = s.app.ready().await?;
     Ok(Json(
-        json!({"status": "ready", "workers": r.workers, "workers_busy": r.workers_busy}),
+        json!({"status": "ready", "workers": r.workers, "workers_busy": r.workers_busy, "store": r.store.as_str()}),
     ))
 }
 

@@ -58,7 +58,9 @@ pub struct PostgresStore {
 /// The store's error for a driver error, with the server's message when there is one.
 pub(super) fn pg(e: postgres::Error) -> StoreError {
     match e.as_db_error() {
-        Some(db) => StoreError::Backend(format!("postgres: {}: {}", db.code().code(), db.message())),
+        Some(db) => {
+            StoreError::Backend(format!("postgres: {}: {}", db.code().code(), db.message()))
+        }
         None => StoreError::Backend(format!("postgres: {e}")),
     }
 }

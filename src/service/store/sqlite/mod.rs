@@ -20,8 +20,8 @@ mod rows;
 use super::rows::{opt_json, to_json, JobRow, SessionRow};
 
 use super::{
-    ts, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered, Renewal,
-    SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    ts, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
+    Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 use crate::service::lock;
 
