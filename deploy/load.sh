@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Load figures of one instance, against 127.0.0.1 only and bounded in time:
+#   1. submit throughput: POST /v1/jobs (202, committed) with no workers, 4000 requests;
+#   2. status latency: GET /v1/jobs/{id} at 1,000 req/s for 10 s while every worker plans.
+# Usage: deploy/load.sh [BIN] [postgres://... | sqlite]   (needs `hey`: apt-get install hey)
+# With a postgres:// URL the script makes and drops a database of its own on that server.
+set -euo pipefail
+bin=${1:-${CARGO_TARGET_DIR:-target}/release/ablation-planner}
+store=${2:-sqlite}
+work=$(mktemp -d)
+db=""
+pids=()
+cleanup() {
+  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done
+  if [ -n "$db" ]; then psql -q "$store" -c "DROP DATABASE IF EXISTS $db WITH (FORCE)" >/dev/null || true; fi
+  rm -rf "$work"
+}
+trap cleanup EXIT
+args=()
+if [ "$store" != sqlite ]; then
+  db="ablation_load_$$"
+  psql -q "$store" -c "CREATE DATABASE $db" >/dev/null
+  args=(--database-url "${store%/*}/$db")
+fi
+
+start() { # start WORKERS NAME -> sets addr
+  "$bin" serve --bind 127.0.0.1:0 --data-dir "$work/$2" --workers "$1" --queue-capacity 100000 \
+    "${args[@]}" >"$work/$2.out" 2>"$work/$2.log" &
+  pids+=($!)
+  addr=""
+  for _ in $(seq 100); do
+    addr=$(sed -n 's/^listening on //p' "$work/$2.out")
+    [ -n "$addr" ] && break
+    sleep 0.1
+  done
+  [ -n "$addr" ] || { cat "$work/$2.log"; exit 1; }
+}
+small='{"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 2000, "max_rounds": 3}}'
+slow='{"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 5000000, "max_rounds": 500}}'
+
+echo "== submit throughput ($store), one instance, no workers"
+start 0 submit
+hey -n 4000 -c 32 -t 10 -m POST -T application/json -d "$small" "http://$addr/v1/jobs" \
+  | grep -E "Requests/sec|99% in|\[[0-9]+\]"
+kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
+
+echo "== status p99 ($store): 1,000 req/s for 10 s while every worker plans"
+start 2 status
+for _ in 1 2 3; do
+  id=$(curl -s "http://$addr/v1/jobs" -H 'content-type: application/json' -d "$slow" \
+        | sed -n 's/.*"id":"\([^"]*\)".*/\1/p')
+done
+sleep 2
+curl -s "http://$addr/readyz"; echo
+hey -z 10s -c 10 -q 100 -t 10 "http://$addr/v1/jobs/$id" | grep -E "Requests/sec|50% in|99% in|\[[0-9]+\]"
+curl -s "http://$addr/readyz"; echo
