@@ -41,7 +41,7 @@ slow='{"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 500
 echo "== submit throughput ($store), one instance, no workers"
 start 0 submit
 hey -n 4000 -c 32 -t 10 -m POST -T application/json -d "$small" "http://$addr/v1/jobs" \
-  | grep -E "Requests/sec|99% in|\[[0-9]+\]"
+  | grep -E "Requests/sec|99% in|responses"
 kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
 
 echo "== status p99 ($store): 1,000 req/s for 10 s while every worker plans"
@@ -52,5 +52,5 @@ for _ in 1 2 3; do
 done
 sleep 2
 curl -s "http://$addr/readyz"; echo
-hey -z 10s -c 10 -q 100 -t 10 "http://$addr/v1/jobs/$id" | grep -E "Requests/sec|50% in|99% in|\[[0-9]+\]"
+hey -z 10s -c 10 -q 100 -t 10 "http://$addr/v1/jobs/$id" | grep -E "Requests/sec|50% in|99% in|responses"
 curl -s "http://$addr/readyz"; echo
