@@ -210,6 +210,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_database_url_selects_postgres_and_must_say_so() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let args = |extra: &[&str]| {
+            let mut v = vec!["serve"];
+            v.extend_from_slice(extra);
+            Cli::parse_from(v).serve
+        };
+        let sqlite = Config::try_from(&args(&[])).unwrap();
+        assert_eq!(sqlite.database_url, None);
+        assert_eq!(sqlite.progress_flush, Duration::from_secs(1));
+        let url = "postgres://postgres@127.0.0.1:5432/postgres";
+        let pg = Config::try_from(&args(&["--database-url", url])).unwrap();
+        assert_eq!(pg.database_url.as_deref(), Some(url));
+        assert_eq!(pg.progress_flush, SHARED_PROGRESS_FLUSH);
+        let err = Config::try_from(&args(&["--database-url", "mysql://x"])).unwrap_err();
+        assert!(err.contains("postgres://"), "{err}");
+    }
+
+    #[test]
     fn sizes_parse_with_units() {
         assert_eq!(parse_size("16MiB"), Ok(DEFAULT_BODY_LIMIT));
         assert_eq!(parse_size("512KB"), Ok(512_000));
