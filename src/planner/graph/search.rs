@@ -27,8 +27,10 @@ const CHUNK: usize = 16;
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
 
-/// One expansion of a batch: the node drawn, the expansion's number and its stream.
-type Pick = (u32, u64, ChaCha8Rng);
+/// Expansion k of a batch: the node drawn and its stream right after that draw.
+type Draw = (u32, ChaCha8Rng);
+/// (node, k): a batch's expansions in the order they run, grouped by node.
+type Key = (u32, u32);
 
 /// Plans one round from `state` (Algorithm 1 until the tree holds k_F nodes or the target
 /// cost is reached) and returns the path to the lowest-cost node.
@@ -58,8 +60,8 @@ pub(super) fn plan_round(
         && n > 0
     {
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
-        let mut picks = draw_nodes(&tree.fen, &base, expansions, b);
-        let children = expand_batch(&tree, &root, prm, &power, &mut picks);
+        let (draws, order) = draw_nodes(&tree.fen, &base, expansions, b);
+        let children = expand_batch(&tree, &root, prm, &power, &draws, &order, expansions);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -73,60 +75,75 @@ pub(super) fn plan_round(
 }
 
 /// The nodes of expansions `first..first + b`, each drawn first from its own stream (which
-/// the expansion then goes on drawing from), sorted by node and then expansion.
-fn draw_nodes(fen: &Fenwick, base: &ChaCha8Rng, first: u64, b: usize) -> Vec<Pick> {
-    let mut picks: Vec<Pick> = (0..b as u64)
+/// the expansion then goes on drawing from), and the expansions sorted by node and then
+/// number. Only the small keys are sorted: a stream is copied once more, by its expansion.
+fn draw_nodes(fen: &Fenwick, base: &ChaCha8Rng, first: u64, b: usize) -> (Vec<Draw>, Vec<Key>) {
+    let draws: Vec<Draw> = (0..b as u64)
         .into_par_iter()
         .map(|k| {
-            let id = first + k;
             let mut rng = base.clone();
-            rng.set_stream(id);
-            (fen.sample(rng.random::<f64>()) as u32, id, rng)
+            rng.set_stream(first + k);
+            (fen.sample(rng.random::<f64>()) as u32, rng)
         })
         .collect();
-    picks.sort_by_key(|p| (p.0, p.1));
-    picks
+    let mut order: Vec<Key> = draws
+        .iter()
+        .enumerate()
+        .map(|(k, d)| (d.0, k as u32))
+        .collect();
+    order.sort_unstable();
+    (draws, order)
 }
 
 /// Runs a batch's expansions in parallel, one overlay build per chunk of the same node,
-/// and returns the children in expansion order.
+/// and returns the children in expansion order (numbered from `first`).
 fn expand_batch(
     tree: &Tree,
     root: &Root,
     prm: &Settings,
     power: &PowerSampler,
-    picks: &mut [Pick],
+    draws: &[Draw],
+    order: &[Key],
+    first: u64,
 ) -> Vec<(u64, Child)> {
-    let mut children: Vec<(u64, Child)> = chunks(picks)
+    let per_chunk: Vec<Vec<(u32, Child)>> = chunks(order)
         .into_par_iter()
-        .flat_map_iter(|chunk| {
+        .map(|chunk| {
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
                 sc.build(tree, root, chunk[0].0, prm.eps_l);
                 let mut out = Vec::with_capacity(chunk.len());
-                for (node, k, rng) in chunk.iter_mut() {
-                    if let Some(c) = expand(tree, root, prm, power, &mut sc, *node, rng) {
-                        out.push((*k, c));
+                for &(node, k) in chunk {
+                    let mut rng = draws[k as usize].1.clone();
+                    if let Some(c) = expand(tree, root, prm, power, &mut sc, node, &mut rng) {
+                        out.push((k, c));
                     }
                 }
                 out
             })
         })
         .collect();
-    children.sort_by_key(|(k, _)| *k);
-    children
+    let mut slots: Vec<Option<Child>> = (0..draws.len()).map(|_| None).collect();
+    for (k, c) in per_chunk.into_iter().flatten() {
+        slots[k as usize] = Some(c);
+    }
+    slots
+        .into_iter()
+        .zip(first..)
+        .filter_map(|(c, k)| Some((k, c?)))
+        .collect()
 }
 
-/// Splits sorted picks into runs of the same node, at most CHUNK long.
-fn chunks(picks: &mut [Pick]) -> Vec<&mut [Pick]> {
-    let mut out: Vec<&mut [Pick]> = Vec::new();
-    let mut rest: &mut [Pick] = picks;
+/// Splits sorted keys into runs of the same node, at most CHUNK long.
+fn chunks(order: &[Key]) -> Vec<&[Key]> {
+    let mut out: Vec<&[Key]> = Vec::new();
+    let mut rest = order;
     while !rest.is_empty() {
         let mut t = 1;
         while t < rest.len() && t < CHUNK && rest[t].0 == rest[0].0 {
             t += 1;
         }
-        let (head, tail) = rest.split_at_mut(t);
+        let (head, tail) = rest.split_at(t);
         out.push(head);
         rest = tail;
     }
