@@ -43,6 +43,21 @@ pub(super) fn plan_round(
     steer: &Steering,
     done: Progress,
 ) -> RoundPlan {
+    // On a pool worker, a batch's fork and join go by work stealing; from outside the pool
+    // each of them would be injected and waited for on a latch.
+    rayon::scope(|_| run_round(problem, state, prm, seed, round, steer, done))
+}
+
+/// [`plan_round`]'s body, run on a pool worker.
+fn run_round(
+    problem: &Problem,
+    state: &Surface,
+    prm: &Settings,
+    seed: u64,
+    round: usize,
+    steer: &Steering,
+    done: Progress,
+) -> RoundPlan {
     let n = state.points.len();
     let root = Root::new(problem, &state.points, prm.eps_l);
     let root_cost = root.cost(prm.lambda);
