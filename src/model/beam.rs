@@ -122,10 +122,16 @@ pub struct CutKernel {
 
 impl CutKernel {
     pub fn new(cut: &Cut, tissue: &Tissue, laser: &Laser) -> Self {
+        CutKernel::with_tans(cut, (cut.theta_x.tan(), cut.theta_y.tan()), tissue, laser)
+    }
+
+    /// [`CutKernel::new`] with the tilts' tangents already computed (`tans`, as
+    /// `theta.tan()` gives them), for callers that need them too.
+    pub fn with_tans(cut: &Cut, tans: (f64, f64), tissue: &Tissue, laser: &Laser) -> Self {
         let energy = cut.power * laser.dt;
         CutKernel {
             origin: cut.origin(),
-            dir: cut.direction(),
+            dir: Vector3::new(tans.0, tans.1, -1.0).normalize(),
             energy,
             profile: Profile::new(laser),
             ablation: Ablation::new(tissue),

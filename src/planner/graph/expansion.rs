@@ -30,13 +30,15 @@ pub(super) fn expand(
 ) -> Option<Child> {
     let p = root.problem;
     let cut = draw_cut(root, prm, power, sc, rng);
-    let k = CutKernel::new(&cut, &p.tissue, &p.laser);
+    // The tilts' tangents, once: the kernel's direction and the swath both use them.
+    let tans = (cut.theta_x.tan(), cut.theta_y.tan());
+    let k = CutKernel::with_tans(&cut, tans, &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
     }
-    let swath = Swath::new(&cut, root.z_max, tree.z_min);
+    let swath = Swath::new(&cut, tans, root.z_max, tree.z_min);
     if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
-        if !safe_alone(root, &cut, lo, &swath) {
+        if !safe_alone(root, &cut, tans, lo, &swath) {
             return None;
         }
     }
@@ -106,8 +108,7 @@ struct Swath {
 }
 
 impl Swath {
-    fn new(cut: &Cut, z_top: f64, z_bottom: f64) -> Self {
-        let (tx, ty) = (cut.theta_x.tan(), cut.theta_y.tan());
+    fn new(cut: &Cut, (tx, ty): (f64, f64), z_top: f64, z_bottom: f64) -> Self {
         let (za, zb) = (-z_top, -z_bottom);
         Swath {
             xs: (cut.x + za * tx, cut.x + zb * tx),
@@ -119,9 +120,9 @@ impl Swath {
 
 /// Whether a first cut, fired alone on the root, respects the floor for the lead box's
 /// low corner `lo` (a wider, deeper crater than nominal).
-fn safe_alone(root: &Root, cut: &Cut, lo: &Tissue, swath: &Swath) -> bool {
+fn safe_alone(root: &Root, cut: &Cut, tans: (f64, f64), lo: &Tissue, swath: &Swath) -> bool {
     let p = root.problem;
-    let kl = CutKernel::new(cut, lo, &p.laser);
+    let kl = CutKernel::with_tans(cut, tans, lo, &p.laser);
     let reach = kl.radius * swath.stretch + EDGE_MARGIN;
     let mut unsafe_ = false;
     root.index.around(swath.xs, swath.ys, reach, |i| {
