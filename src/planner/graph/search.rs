@@ -127,7 +127,8 @@ fn expand_batch(
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
                 sc.build(tree, root, chunk[0].0, prm.eps_l);
-                let mut out = Vec::with_capacity(chunk.len());
+                // Most expansions add no child: allocate only for one that does.
+                let mut out = Vec::new();
                 for &(node, k) in chunk {
                     let mut rng = draws[k as usize].1.clone();
                     if let Some(c) = expand(tree, root, prm, power, &mut sc, node, &mut rng) {
