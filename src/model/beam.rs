@@ -128,6 +128,19 @@ impl CutKernel {
     /// [`CutKernel::new`] with the tilts' tangents already computed (`tans`, as
     /// `theta.tan()` gives them), for callers that need them too.
     pub fn with_tans(cut: &Cut, tans: (f64, f64), tissue: &Tissue, laser: &Laser) -> Self {
+        let radius = crater_radius(cut.power * laser.dt, tissue.phi, laser.w, laser.order);
+        CutKernel::with_radius(cut, tans, radius, tissue, laser)
+    }
+
+    /// [`CutKernel::with_tans`] with the crater radius already known: `radius` must be
+    /// `crater_radius` of this cut's energy, as a table over power levels holds it.
+    pub fn with_radius(
+        cut: &Cut,
+        tans: (f64, f64),
+        radius: f64,
+        tissue: &Tissue,
+        laser: &Laser,
+    ) -> Self {
         let energy = cut.power * laser.dt;
         CutKernel {
             origin: cut.origin(),
@@ -135,7 +148,7 @@ impl CutKernel {
             energy,
             profile: Profile::new(laser),
             ablation: Ablation::new(tissue),
-            radius: crater_radius(energy, tissue.phi, laser.w, laser.order),
+            radius,
         }
     }
 

@@ -10,6 +10,7 @@ use super::sampling::{ideal_power, PowerSampler};
 use super::tree::{Child, Entry, Root, Tree, CHECKPOINT_BUDGET, CHECKPOINT_EVERY};
 use crate::metrics::point_cost;
 use crate::model::beam::CutKernel;
+use crate::model::kernel::crater_radius;
 use crate::model::problem::VIOLATION_TOL;
 use crate::model::{Cut, Problem, Tissue};
 
@@ -17,22 +18,41 @@ use crate::model::{Cut, Problem, Tissue};
 /// of a crater.
 const EDGE_MARGIN: f64 = 1e-9;
 
+/// The power levels a round draws from, and each level's crater radius (a pure function
+/// of the level, so computed once per round rather than once per cut).
+pub(super) struct Levels {
+    pub power: PowerSampler,
+    radius: Vec<f64>,
+}
+
+impl Levels {
+    pub fn new(problem: &Problem, power: PowerSampler) -> Self {
+        let (t, l) = (&problem.tissue, &problem.laser);
+        let radius = power
+            .levels()
+            .iter()
+            .map(|&e| crater_radius(e * l.dt, t.phi, l.w, l.order))
+            .collect();
+        Levels { power, radius }
+    }
+}
+
 /// Samples one cut for the node `parent`, whose overlay is in `sc`, and simulates it.
 /// Every random draw comes from `rng`, in a fixed order.
 pub(super) fn expand(
     tree: &Tree,
     root: &Root,
     prm: &Settings,
-    power: &PowerSampler,
+    lv: &Levels,
     sc: &mut Scratch,
     parent: u32,
     rng: &mut ChaCha8Rng,
 ) -> Option<Child> {
     let p = root.problem;
-    let cut = draw_cut(root, prm, power, sc, rng);
+    let (cut, level) = draw_cut(root, prm, &lv.power, sc, rng);
     // The tilts' tangents, once: the kernel's direction and the swath both use them.
     let tans = (cut.theta_x.tan(), cut.theta_y.tan());
-    let k = CutKernel::with_tans(&cut, tans, &p.tissue, &p.laser);
+    let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
     }
@@ -56,14 +76,14 @@ pub(super) fn expand(
 
 /// The cut: a position among the node's points, a tilt uniform in [-theta_max,
 /// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
-/// as `aim` says.
+/// as `aim` says; with the index of its power level.
 fn draw_cut(
     root: &Root,
     prm: &Settings,
     power: &PowerSampler,
     sc: &mut Scratch,
     rng: &mut ChaCha8Rng,
-) -> Cut {
+) -> (Cut, usize) {
     let p = root.problem;
     let three_d = p.is_3d();
     let (pos, e) = sc.sample_position(root, rng);
@@ -78,7 +98,7 @@ fn draw_cut(
     let theta_x = draw_angle();
     let theta_y = if three_d { draw_angle() } else { 0.0 };
     let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
-    let powr = power.sample(ep, rng.random::<f64>());
+    let level = power.sample_index(ep, rng.random::<f64>());
     // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
     // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
     let (ax, ay) = if prm.aim_surface {
@@ -89,13 +109,14 @@ fn draw_cut(
     } else {
         (0.0, 0.0)
     };
-    Cut {
+    let cut = Cut {
         x: pos.x + ax,
         y: if three_d { pos.y + ay } else { 0.0 },
         theta_x,
         theta_y,
-        power: powr,
-    }
+        power: power.levels()[level],
+    };
+    (cut, level)
 }
 
 /// Where a cut's axis crosses the heights the tree's points span: the axis passes

@@ -96,9 +96,19 @@ impl PowerSampler {
 
     /// Level drawn for E_p = `ep` with `u` uniform in [0, 1).
     pub fn sample(&self, ep: f64, u: f64) -> f64 {
+        self.levels[self.sample_index(ep, u)]
+    }
+
+    /// The levels, in increasing order.
+    pub fn levels(&self) -> &[f64] {
+        &self.levels
+    }
+
+    /// Index of the level [`PowerSampler::sample`] draws for the same `ep` and `u`.
+    pub fn sample_index(&self, ep: f64, u: f64) -> usize {
         let l = self.levels.len();
         if l == 1 {
-            return self.levels[0];
+            return 0;
         }
         if self.direct {
             let w: Vec<f64> = self
@@ -106,7 +116,7 @@ impl PowerSampler {
                 .iter()
                 .map(|e| (-self.b * (e - ep).abs()).exp())
                 .collect();
-            return self.levels[pick(&w, u)];
+            return pick(&w, u);
         }
         let a = self.levels.partition_point(|&e| e < ep);
         let (sa, fa) = if a < l {
@@ -123,18 +133,18 @@ impl PowerSampler {
         };
         let total = sa + sb;
         if !(total > 0.0 && total.is_finite()) {
-            return self.levels[a.min(l - 1)];
+            return a.min(l - 1);
         }
         let u = u * total;
         if u < sb {
             let target = u / fb * self.r[a - 1];
             let k = self.rpre[1..=a].partition_point(|&c| c <= target);
-            self.levels[k.min(a - 1)]
+            k.min(a - 1)
         } else {
             let target = (u - sb) / fa * self.q[a];
             let thr = self.qsuf[a] - target;
             let k = a + self.qsuf[a + 1..=l].partition_point(|&c| c >= thr);
-            self.levels[k.min(l - 1)]
+            k.min(l - 1)
         }
     }
 }

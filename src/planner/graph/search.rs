@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::expansion::expand;
+use super::expansion::{expand, Levels};
 use super::overlay::SCRATCH;
 use super::params::Settings;
 use super::sampling::{Fenwick, PowerSampler};
@@ -61,7 +61,7 @@ fn run_round(
     let n = state.points.len();
     let root = Root::new(problem, &state.points, prm.eps_l);
     let root_cost = root.cost(prm.lambda);
-    let power = PowerSampler::new(prm.levels.clone(), prm.b);
+    let levels = Levels::new(problem, PowerSampler::new(prm.levels.clone(), prm.b));
     let mut tree = Tree::new(&root, root_cost, prm);
 
     let base = ChaCha8Rng::seed_from_u64(round_seed(seed, round));
@@ -76,7 +76,7 @@ fn run_round(
     {
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
         let (draws, order) = draw_nodes(&tree.fen, &base, expansions, b);
-        let children = expand_batch(&tree, &root, prm, &power, &draws, &order, expansions);
+        let children = expand_batch(&tree, &root, prm, &levels, &draws, &order, expansions);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -116,7 +116,7 @@ fn expand_batch(
     tree: &Tree,
     root: &Root,
     prm: &Settings,
-    power: &PowerSampler,
+    levels: &Levels,
     draws: &[Draw],
     order: &[Key],
     first: u64,
@@ -131,7 +131,7 @@ fn expand_batch(
                 let mut out = Vec::new();
                 for &(node, k) in chunk {
                     let mut rng = draws[k as usize].1.clone();
-                    if let Some(c) = expand(tree, root, prm, power, &mut sc, node, &mut rng) {
+                    if let Some(c) = expand(tree, root, prm, levels, &mut sc, node, &mut rng) {
                         out.push((k, c));
                     }
                 }
