@@ -22,6 +22,8 @@
 //! point (power at or below threshold) adds no node, and a round gives up after
 //! `20 k_F` expansions if nearly every child violates the constraint.
 
+#[doc(hidden)]
+pub mod bench;
 mod expansion;
 mod overlay;
 pub mod params;

@@ -82,6 +82,8 @@
 //!   graph search ([`Problem::planning_floor`]). Unlike the search, a problem without a
 //!   constraint has no cap rows at all, even at f = 1: the objective is only the target.
 
+#[doc(hidden)]
+pub mod bench;
 mod lead;
 pub mod params;
 mod setup;
