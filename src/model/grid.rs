@@ -141,7 +141,34 @@ impl Field {
     /// The value at horizontal position (x, y); y is ignored in 2-D.
     #[inline]
     pub fn at(&self, x: f64, y: f64) -> f64 {
+        self.value(self.cell(x, y))
+    }
+
+    /// Whether `other` lies on the same grid, so that [`Field::at_pair`] may share its
+    /// cell lookup.
+    pub fn same_grid(&self, other: &Field) -> bool {
+        self.ax == other.ax && self.ay == other.ay
+    }
+
+    /// `(self.at(x, y), other.at(x, y))` for a field on the same grid
+    /// ([`Field::same_grid`]), locating the cell once.
+    #[inline]
+    pub fn at_pair(&self, other: &Field, x: f64, y: f64) -> (f64, f64) {
+        let c = self.cell(x, y);
+        (self.value(c), other.value(c))
+    }
+
+    /// Cell and fractions of (x, y): (ix, tx, iy, ty), iy = ty = 0 in 2-D.
+    #[inline]
+    fn cell(&self, x: f64, y: f64) -> (usize, f64, usize, f64) {
         let (ix, tx) = self.ax.locate(x);
+        let (iy, ty) = self.ay.as_ref().map_or((0, 0.0), |ay| ay.locate(y));
+        (ix, tx, iy, ty)
+    }
+
+    /// The interpolated value in a cell from [`Field::cell`].
+    #[inline]
+    fn value(&self, (ix, tx, iy, ty): (usize, f64, usize, f64)) -> f64 {
         let z = &self.values;
         match &self.ay {
             None => {
@@ -155,7 +182,6 @@ impl Field {
             }
             Some(ay) => {
                 let nx = self.ax.v.len();
-                let (iy, ty) = ay.locate(y);
                 let ix1 = (ix + 1).min(nx - 1);
                 let iy1 = (iy + 1).min(ay.v.len() - 1);
                 let z00 = z[iy * nx + ix];

@@ -167,7 +167,6 @@ fn simulate(
     swath: &Swath,
     reach: f64,
 ) -> Option<f64> {
-    let p = root.problem;
     sc.moved.clear();
     let mut delta = 0.0;
     let mut violated = false;
@@ -187,13 +186,14 @@ fn simulate(
             (root.pts[iu], root.e[iu])
         };
         if let Some(np) = k.displaced(&q) {
-            if p.violates(np.x, np.y, np.z) {
+            // As Problem::violates: below z_c by more than the tolerance (never without one).
+            let (zc, zd) = root.heights(np.x, np.y);
+            if np.z < zc - VIOLATION_TOL {
                 violated = true;
                 return;
             }
-            let zd = p.zd(np.x, np.y);
             if pseudo > 0.0 {
-                let floor = Problem::floor_between(p.zc(np.x, np.y), zd, pseudo);
+                let floor = Problem::floor_between(zc, zd, pseudo);
                 if np.z < floor - VIOLATION_TOL {
                     violated = true;
                     return;

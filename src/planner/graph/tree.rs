@@ -51,6 +51,8 @@ pub(super) struct Root<'a> {
     pub w: Vec<f64>,
     pub index: BucketGrid,
     pub z_max: f64,
+    /// The constraint lies on the objective's grid: one cell lookup gives both heights.
+    pub shared_grid: bool,
 }
 
 impl<'a> Root<'a> {
@@ -69,7 +71,21 @@ impl<'a> Root<'a> {
             w,
             index: BucketGrid::new(pts, problem.is_3d()),
             z_max: pts.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max),
+            shared_grid: problem
+                .constraint
+                .as_ref()
+                .is_some_and(|c| c.same_grid(&problem.objective)),
             e,
+        }
+    }
+
+    /// (z_c, z_d) at (x, y), as [`Problem::zc`] and [`Problem::zd`] give them.
+    #[inline]
+    pub fn heights(&self, x: f64, y: f64) -> (f64, f64) {
+        let p = self.problem;
+        match &p.constraint {
+            Some(c) if self.shared_grid => c.at_pair(&p.objective, x, y),
+            _ => (p.zc(x, y), p.zd(x, y)),
         }
     }
 
