@@ -15,7 +15,7 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 10_000)]
     pub k_f: usize,
     /// Rounds of the graph-search comparison (both sides).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 3)]
     pub rounds: usize,
     /// Skip the python peers.
     #[arg(long)]
