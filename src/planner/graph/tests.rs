@@ -39,6 +39,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         w,
         index: BucketGrid::new(pts, false),
         z_max: 0.0,
+        shared_grid: false,
     };
     let moved = [(2usize, -0.9), (3usize, -0.2)];
     let entries: Vec<Entry> = moved
