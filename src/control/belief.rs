@@ -70,11 +70,6 @@ impl Belief {
         let e = est.estimate();
         let k = CutKernel::new(cut, &e.tissue(), laser);
         let (_, cov) = est.theta();
-        let unit = crate::model::Tissue {
-            beta: 1.0,
-            phi: 0.0,
-        };
-        let energy = CutKernel::new(cut, &unit, laser);
         let ez2 = k.dir.z * k.dir.z;
         let mut out = self.clone();
         if out.var.len() != out.surface.len() {
@@ -84,7 +79,7 @@ impl Belief {
         for (i, p) in pts.points.iter().enumerate() {
             let Some(q) = k.displaced(p) else { continue };
             out.surface[i] = [q.x, q.y, q.z];
-            let a = energy.depth_at_distance(energy.distance(p));
+            let a = k.delivered_at_distance(k.distance(p));
             // depth = theta1 a - theta2: variance h C h^T with h = (a, -1).
             let dv = a * (cov[0] * a - cov[1]) - (cov[2] * a - cov[3]);
             out.var[i] += ez2 * dv.max(0.0);

@@ -199,16 +199,12 @@ impl Estimator {
     ) -> usize {
         let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
         let bounds = self.estimate().bounds;
-        // With beta = 1 and phi = 0 the kernel's depth is the delivered energy a = E dt g(d).
-        let unit = Tissue {
-            beta: 1.0,
-            phi: 0.0,
-        };
-        let k = CutKernel::new(cut, &unit, laser);
+        // The tissue does not enter the delivered energy nor the beam's geometry.
+        let k = CutKernel::new(cut, &Tissue::default(), laser);
         let ez = k.dir.z;
         let mut added = 0;
         for (p, q) in before.points.iter().zip(&observed.points) {
-            let a = k.depth_at_distance(k.distance(p));
+            let a = k.delivered_at_distance(k.distance(p));
             // Shallowest tissue of the box: theta1 = 1/beta_hi, theta2 = phi_hi/beta_hi.
             let least = (a - bounds.phi.hi) / bounds.beta.hi;
             if least <= MIN_DEPTH {

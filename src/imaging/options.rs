@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::error::ImagingError;
-use crate::model::problem::{FieldError, Frame, LaserSpec, MAX_MAGNITUDE, MAX_POINTS};
+use crate::model::problem::{check_axis, FieldError, Frame, LaserSpec, MAX_POINTS};
 use crate::model::Tissue;
 
 /// Default height of the floor below the objective, mm.
@@ -219,8 +219,8 @@ impl ImportOptions {
             }
         }
         if let Some(g) = &self.grid {
-            axis(&g.x, "grid.x", &mut push);
-            axis(&g.y, "grid.y", &mut push);
+            check_axis(&g.x, "grid.x", &mut push);
+            check_axis(&g.y, "grid.y", &mut push);
             let n = g.x.len().saturating_mul(g.y.len());
             if n > MAX_POINTS {
                 push(
@@ -241,31 +241,5 @@ impl ImportOptions {
                 errors,
             })
         }
-    }
-}
-
-fn axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
-    if a.len() < 2 {
-        push(field, format!("needs at least 2 points, got {}", a.len()));
-    } else if let Some(i) = a
-        .iter()
-        .position(|v| !v.is_finite() || v.abs() > MAX_MAGNITUDE)
-    {
-        push(
-            &format!("{field}[{i}]"),
-            format!(
-                "must be finite and within +-{MAX_MAGNITUDE:e}, got {}",
-                a[i]
-            ),
-        );
-    } else if let Some(i) = (1..a.len()).find(|&i| a[i] <= a[i - 1]) {
-        push(
-            &format!("{field}[{i}]"),
-            format!(
-                "axis must be strictly increasing: {} follows {}",
-                a[i],
-                a[i - 1]
-            ),
-        );
     }
 }

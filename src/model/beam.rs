@@ -158,6 +158,13 @@ impl CutKernel {
         self.ablation.depth(self.energy, self.profile.g(d))
     }
 
+    /// The energy the beam delivers at distance `d` from its axis, E dt g(d), before the
+    /// tissue's threshold and efficiency: the regressor of the tissue's identification.
+    #[inline]
+    pub fn delivered_at_distance(&self, d: f64) -> f64 {
+        self.energy * self.profile.g(d)
+    }
+
     /// Distance from `p` to the beam axis.
     #[inline]
     pub fn distance(&self, p: &Point3<f64>) -> f64 {

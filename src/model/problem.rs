@@ -450,7 +450,9 @@ fn positive(v: f64, field: &str, push: &mut impl FnMut(&str, String)) {
     }
 }
 
-fn check_axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
+/// Records what is wrong with a grid axis under `field`: fewer than 2 points, a non-finite
+/// or huge value, or not strictly increasing (the first problem only).
+pub(crate) fn check_axis(a: &[f64], field: &str, push: &mut impl FnMut(&str, String)) {
     if a.len() < 2 {
         push(field, format!("needs at least 2 points, got {}", a.len()));
         return;
