@@ -434,6 +434,7 @@ async fn a_job_that_cannot_run_is_failed_with_its_error_not_a_crash() {
                     body,
                     idempotency_key: None,
                     created_at: chrono::Utc::now(),
+                    submitted_by: None,
                 },
                 10,
             )

@@ -57,6 +57,7 @@ fn new_job(body: Value, key: Option<&str>) -> NewJob {
         body,
         idempotency_key: key.map(String::from),
         created_at: t0(),
+        submitted_by: None,
     }
 }
 

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::keys::{read_keys_file, ApiKey, KeyRing};
+
 pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
 /// 16 MiB (the flag's default is written `16MiB`).
 pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
@@ -35,9 +37,18 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
     /// Require `Authorization: Bearer KEY` on every route except /healthz, /readyz,
-    /// /openapi.yaml and the static page.
+    /// /openapi.yaml and the static page. The key is an admin key named `admin`.
     #[arg(long, env = "ABLATION_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// API keys with scopes, one a line `name:scope:sha256-hex-of-key` (scope read, submit
+    /// or admin; `#` comments). With it (or `--api-key`) every /v1 route and /metrics
+    /// needs a key.
+    #[arg(long, env = "ABLATION_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// Requests per second per API key (token bucket, burst N; callers without a key are
+    /// counted per client IP); beyond it 429 with Retry-After. Off by default.
+    #[arg(long, env = "ABLATION_RATE_LIMIT")]
+    pub rate_limit: Option<u32>,
     /// Origins allowed by CORS (comma-separated, or `*`); none by default (same origin).
     #[arg(long, env = "ABLATION_CORS_ORIGIN", value_delimiter = ',')]
     pub cors_origin: Vec<String>,
@@ -66,6 +77,10 @@ pub struct Config {
     pub queue_capacity: usize,
     pub body_limit: usize,
     pub api_key: Option<String>,
+    /// The keys of `--api-keys-file` (`api_key` is added to them as `admin`).
+    pub api_keys: Vec<ApiKey>,
+    /// Requests per second per key or client IP; None: no limit.
+    pub rate_limit: Option<u32>,
     pub cors_origins: Vec<String>,
     pub request_timeout: Duration,
     pub step_timeout: Duration,
@@ -91,6 +106,8 @@ impl Config {
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
             body_limit: DEFAULT_BODY_LIMIT,
             api_key: None,
+            api_keys: Vec::new(),
+            rate_limit: None,
             cors_origins: Vec::new(),
             request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
@@ -136,6 +153,15 @@ impl TryFrom<&ServeArgs> for Config {
                 )
             }
         };
+        let api_keys = match &a.api_keys_file {
+            Some(p) => read_keys_file(p)?,
+            None => Vec::new(),
+        };
+        // Refuses a clash of the file with --api-key at start-up.
+        KeyRing::new(&api_keys, a.api_key.as_deref())?;
+        if a.rate_limit == Some(0) {
+            return Err("--rate-limit must be at least 1 request per second".into());
+        }
         let mut base = Config::new(&a.data_dir);
         if database_url.is_some() {
             base = base.shared(database_url.clone());
@@ -146,6 +172,8 @@ impl TryFrom<&ServeArgs> for Config {
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
             api_key: a.api_key.clone(),
+            api_keys,
+            rate_limit: a.rate_limit,
             cors_origins: a
                 .cors_origin
                 .iter()

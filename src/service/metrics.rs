@@ -63,6 +63,8 @@ pub struct Metrics {
     http_durations: Mutex<BTreeMap<String, Histogram>>,
     job_durations: Mutex<HashMap<JobState, Histogram>>,
     pub session_steps: AtomicU64,
+    /// Requests refused with 429 by the per-key rate limit (`--rate-limit`).
+    pub rate_limited: AtomicU64,
     started: Instant,
 }
 
@@ -73,6 +75,7 @@ impl Default for Metrics {
             http_durations: Mutex::default(),
             job_durations: Mutex::default(),
             session_steps: AtomicU64::new(0),
+            rate_limited: AtomicU64::new(0),
             started: Instant::now(),
         }
     }
@@ -146,12 +149,14 @@ impl Metrics {
              # HELP ablation_workers_busy Worker threads running a job.\n# TYPE ablation_workers_busy gauge\nablation_workers_busy {}\n\
              # HELP ablation_sessions Feedback sessions in the store.\n# TYPE ablation_sessions gauge\nablation_sessions {}\n\
              # HELP ablation_session_steps_total Feedback-session decisions made.\n# TYPE ablation_session_steps_total counter\nablation_session_steps_total {}\n\
+             # HELP ablation_http_rate_limited_total Requests refused by the per-key rate limit.\n# TYPE ablation_http_rate_limited_total counter\nablation_http_rate_limited_total {}\n\
              # HELP ablation_uptime_seconds Seconds since the service started.\n# TYPE ablation_uptime_seconds gauge\nablation_uptime_seconds {:.3}\n",
             g.queue_capacity,
             g.workers,
             g.workers_busy,
             g.sessions,
             self.session_steps.load(Ordering::Relaxed),
+            self.rate_limited.load(Ordering::Relaxed),
             self.started.elapsed().as_secs_f64()
         );
         out.push_str(

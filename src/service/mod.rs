@@ -15,6 +15,7 @@
 pub mod app;
 pub mod config;
 pub mod http;
+pub mod keys;
 pub mod metrics;
 pub mod store;
 
@@ -100,8 +101,12 @@ pub async fn serve_with_store(
             let _ = stop_tx.send(true);
         }
     };
-    let served = axum::serve(listener, router)
-        .with_graceful_shutdown(on_stop)
+    // With the peer address: rate limits and the audit log know the client's IP.
+    let served = axum::serve(
+        listener,
+        router.into_make_service_with_connect_info::<std::net::SocketAddr>(),
+    )
+    .with_graceful_shutdown(on_stop)
         .await;
     app.begin_shutdown();
     app.join(Duration::from_secs(10)).await;

@@ -46,6 +46,8 @@ pub struct Job {
     pub error: Option<String>,
     pub cancel_requested: bool,
     pub attempts: u32,
+    /// The name of the API key that submitted it.
+    pub submitted_by: Option<String>,
 }
 
 impl Job {
@@ -67,6 +69,7 @@ impl Job {
             error: rec.error.clone(),
             cancel_requested: rec.cancel_requested,
             attempts: rec.attempts,
+            submitted_by: rec.submitted_by.clone(),
         }
     }
 }
@@ -173,12 +176,13 @@ impl Jobs {
         self.stopping.load(Ordering::SeqCst)
     }
 
-    /// Validates and enqueues a job. Returns it and whether it was an idempotent replay of
-    /// an earlier submission.
+    /// Validates and enqueues a job on behalf of the API key named `submitted_by`. Returns
+    /// it and whether it was an idempotent replay of an earlier submission.
     pub async fn submit(
         self: &Arc<Self>,
         body: Value,
         idempotency_key: Option<String>,
+        submitted_by: Option<String>,
     ) -> AppResult<(Job, bool)> {
         if self.is_stopping() {
             return Err(AppError::Unavailable("the service is shutting down".into()));
@@ -192,6 +196,7 @@ impl Jobs {
                 body,
                 idempotency_key: idempotency_key.clone(),
                 created_at: Utc::now(),
+                submitted_by,
             };
             match me.store.submit_job(new, me.cfg.capacity)? {
                 Submitted::Created(r) => Ok((Job::of(&r, Utc::now()), false)),

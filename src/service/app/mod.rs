@@ -27,7 +27,9 @@ pub use jobs::{Job, JobList, Jobs, JobsConfig};
 pub use sessions::{Session, Sessions, Summary};
 
 /// The store's records and formats the application hands out as they are.
-pub use crate::service::store::{ts, JobState, ProgressSnapshot, SessionRecord, StepRecord};
+pub use crate::service::store::{
+    ts, AuditEntry, JobState, NewAudit, ProgressSnapshot, SessionRecord, StepRecord,
+};
 
 use crate::service::metrics::{Gauges, Metrics};
 use crate::service::store::{Backend, Store, StoreError};
@@ -109,6 +111,32 @@ impl App {
             workers_busy: self.jobs.busy(),
             store: self.store.backend(),
         })
+    }
+
+    /// Appends an entry to the audit log.
+    pub async fn audit(&self, entry: NewAudit) -> AppResult<()> {
+        let store = self.store.clone();
+        blocking(move || Ok(store.append_audit(&entry)?)).await
+    }
+
+    /// A page of the audit log, oldest first, after the seq `after`; the cursor of the next
+    /// page is the last entry's seq when the page is full.
+    pub async fn audit_log(
+        &self,
+        limit: usize,
+        after: Option<i64>,
+    ) -> AppResult<(Vec<AuditEntry>, Option<i64>)> {
+        let store = self.store.clone();
+        blocking(move || {
+            let entries = store.audit_log(limit, after)?;
+            let next = if entries.len() == limit {
+                entries.last().map(|e| e.seq)
+            } else {
+                None
+            };
+            Ok((entries, next))
+        })
+        .await
     }
 
     /// The kind of store this instance runs on.

@@ -324,8 +324,13 @@ impl Sessions {
         Ok(job)
     }
 
-    /// Validates, decides the first cut, stores the session.
-    pub async fn create(self: &Arc<Self>, body: Value) -> AppResult<Session> {
+    /// Validates, decides the first cut, stores the session (made by the API key named
+    /// `submitted_by`).
+    pub async fn create(
+        self: &Arc<Self>,
+        body: Value,
+        submitted_by: Option<String>,
+    ) -> AppResult<Session> {
         let me = self.clone();
         self.plan(move |flag| {
             let req: SessionRequest = parse_request(body.clone())?;
@@ -338,7 +343,7 @@ impl Sessions {
                 return Err(abandoned());
             }
             let truth = job.plant.as_ref().map(|_| start.to_triples());
-            let rec = SessionRecord::new(
+            let mut rec = SessionRecord::new(
                 Uuid::new_v4(),
                 body,
                 Utc::now(),
@@ -346,6 +351,7 @@ impl Sessions {
                 state,
                 truth,
             );
+            rec.submitted_by = submitted_by;
             me.store.insert_session(&rec)?;
             lock(&me.cache).insert(rec.id, Arc::new(job));
             tracing::info!(session = %rec.id, "session created");
@@ -376,6 +382,13 @@ impl Sessions {
             })
         })
         .await
+    }
+
+    /// The name of the API key that created a session (without reading its steps): what an
+    /// ownership check needs.
+    pub async fn submitted_by(self: &Arc<Self>, id: Uuid) -> AppResult<Option<String>> {
+        let me = self.clone();
+        blocking(move || Ok(me.record(id)?.submitted_by)).await
     }
 
     pub async fn delete(self: &Arc<Self>, id: Uuid) -> AppResult<()> {

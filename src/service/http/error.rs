@@ -26,6 +26,8 @@ pub mod types {
     pub const IDEMPOTENCY: &str = "urn:ablation-planner:problem:idempotency-key-reused";
     pub const QUEUE_FULL: &str = "urn:ablation-planner:problem:queue-full";
     pub const UNAUTHORIZED: &str = "urn:ablation-planner:problem:unauthorized";
+    pub const FORBIDDEN: &str = "urn:ablation-planner:problem:forbidden";
+    pub const RATE_LIMITED: &str = "urn:ablation-planner:problem:rate-limited";
     pub const TOO_LARGE: &str = "urn:ablation-planner:problem:body-too-large";
     pub const MEDIA_TYPE: &str = "urn:ablation-planner:problem:unsupported-media-type";
     pub const UNAVAILABLE: &str = "urn:ablation-planner:problem:unavailable";
@@ -57,6 +59,12 @@ pub enum ApiError {
     },
     #[error("missing or wrong API key: send `Authorization: Bearer KEY`")]
     Unauthorized,
+    /// The key is known but its scope (or ownership) does not allow the call (403).
+    #[error("{0}")]
+    Forbidden(String),
+    /// Over the per-key rate limit (429); retry after this many whole seconds.
+    #[error("more than {limit} requests per second: retry after {retry_after_s} s")]
+    RateLimited { limit: u32, retry_after_s: u64 },
     #[error("request body larger than the limit of {0} bytes")]
     TooLarge(usize),
     #[error("{0}")]
@@ -89,6 +97,8 @@ impl ApiError {
         match self {
             ApiError::Malformed { .. } => StatusCode::BAD_REQUEST,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::RateLimited { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::App(e) => match e {
@@ -113,6 +123,8 @@ impl ApiError {
         let (kind, title) = match self {
             ApiError::Malformed { .. } => (types::MALFORMED, "Malformed request"),
             ApiError::Unauthorized => (types::UNAUTHORIZED, "Unauthorized"),
+            ApiError::Forbidden(_) => (types::FORBIDDEN, "Forbidden"),
+            ApiError::RateLimited { .. } => (types::RATE_LIMITED, "Too many requests"),
             ApiError::TooLarge(_) => (types::TOO_LARGE, "Request body too large"),
             ApiError::UnsupportedMediaType(_) => (types::MEDIA_TYPE, "Unsupported media type"),
             ApiError::App(e) => match e {
@@ -171,6 +183,10 @@ impl IntoResponse for ApiError {
                     header::RETRY_AFTER,
                     HeaderValue::from(retry_after.as_secs()),
                 );
+            }
+            ApiError::RateLimited { retry_after_s, .. } => {
+                r.headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
             }
             ApiError::Unauthorized => {
                 r.headers_mut().insert(

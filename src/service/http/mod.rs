@@ -6,9 +6,15 @@
 //! - [`extract`]: path ids and JSON bodies; [`views`]: the JSON shapes and their links
 //! - [`sse`]: a job's server-sent events
 //! - [`error`]: problem+json, including the mapping of the application's errors
+//! - [`access`]: API keys and scopes, rate limits and the audit log of the protected routes;
+//!   [`headers`]: security headers on every answer; [`drain`]: a body the answer did not
+//!   need is read before the answer goes, so that the client reads it
 
+pub mod access;
+pub mod drain;
 pub mod error;
 pub mod extract;
+pub mod headers;
 pub mod routes;
 pub mod sse;
 pub mod views;
@@ -19,7 +25,7 @@ use std::time::{Duration, Instant};
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, HeaderValue, Method};
 use axum::middleware::{self, Next};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use axum::Router;
 use tokio::sync::watch;
 use tower_http::compression::CompressionLayer;
@@ -29,7 +35,6 @@ use tower_http::trace::TraceLayer;
 
 use super::app::App;
 use super::config::Config;
-use error::ApiError;
 
 /// What the handlers share.
 #[derive(Clone)]
@@ -65,50 +70,34 @@ fn cors(cfg: &Config) -> Result<Option<CorsLayer>, String> {
     Ok(Some(base.allow_origin(AllowOrigin::list(origins))))
 }
 
-/// The whole application over HTTP: routes, auth, metrics, errors as problem+json, and
-/// the tower-http layers (tracing, CORS, compression, body limit; timeouts per route).
+/// The whole application over HTTP: routes, keys and scopes, rate limits, audit, metrics,
+/// errors as problem+json, security headers, and the tower-http layers (tracing, CORS,
+/// compression, body limit; timeouts per route).
 pub fn app(state: ApiState) -> Result<Router, String> {
     let cfg = state.cfg.clone();
+    let access = Arc::new(access::Access::new(&cfg)?);
     let api = routes::protected(&cfg)
         .router
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+        .route_layer(middleware::from_fn_with_state(
+            (state.clone(), access),
+            access::guard,
+        ));
     let router = api
         .merge(routes::open(&cfg).router)
         .fallback(routes::ops::fallback)
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(cfg.body_limit))
         .layer(RequestBodyLimitLayer::new(cfg.body_limit))
+        .layer(middleware::from_fn(drain::drain_unread))
         .layer(middleware::from_fn(error::problemize))
+        // Inside compression: the page's inline scripts are hashed as written.
+        .layer(middleware::from_fn(headers::security_headers))
         .layer(CompressionLayer::new());
     let router = match cors(&cfg)? {
         Some(c) => router.layer(c),
         None => router,
     };
     Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
-}
-
-/// `Authorization: Bearer KEY` when an API key is configured.
-async fn require_key(State(s): State<ApiState>, req: Request, next: Next) -> Response {
-    if let Some(key) = &s.cfg.api_key {
-        let given = req
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.split_once(' '))
-            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
-            .map(|(_, token)| token.trim());
-        if !given.is_some_and(|t| constant_time_eq(t.as_bytes(), key.as_bytes())) {
-            return ApiError::Unauthorized.into_response();
-        }
-    }
-    next.run(req).await
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// Counts every request by its route template (`/v1/jobs/{id}`, not the id).

@@ -7,7 +7,9 @@ use uuid::Uuid;
 
 use crate::control::StopReason;
 use crate::model::Cut;
-use crate::service::app::{ts, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord};
+use crate::service::app::{
+    ts, AuditEntry, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord,
+};
 
 /// Links of a job resource.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -32,6 +34,8 @@ pub struct JobView {
     pub cancel_requested: bool,
     /// How many times a worker has claimed the job.
     pub attempts: u32,
+    /// The name of the API key that submitted it; null without keys.
+    pub submitted_by: Option<String>,
     pub links: JobLinks,
 }
 
@@ -53,6 +57,7 @@ impl From<&Job> for JobView {
             error: j.error.clone(),
             cancel_requested: j.cancel_requested,
             attempts: j.attempts,
+            submitted_by: j.submitted_by.clone(),
             links: JobLinks {
                 result: format!("{base}/result"),
                 events: format!("{base}/events"),
@@ -138,6 +143,8 @@ pub struct SessionView {
     pub seed: u64,
     /// Whether a simulated plant executes the cuts (`/advance`).
     pub plant: bool,
+    /// The name of the API key that created it; null without keys.
+    pub submitted_by: Option<String>,
     pub cuts_done: usize,
     pub next_cut: Option<Cut>,
     pub done: bool,
@@ -166,6 +173,7 @@ impl From<&Session> for SessionView {
             planner: sum.planner.clone(),
             seed: sum.seed,
             plant: sum.plant,
+            submitted_by: rec.submitted_by.clone(),
             cuts_done: rec.cuts_done,
             next_cut: rec.next_cut,
             done: rec.reason.is_some(),
@@ -179,6 +187,46 @@ impl From<&Session> for SessionView {
                 advance: format!("{base}/advance"),
                 self_: base,
             },
+        }
+    }
+}
+
+/// One entry of the audit log.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditView {
+    pub seq: i64,
+    pub at: String,
+    /// The API key's name; null without keys.
+    pub actor: Option<String>,
+    pub client_ip: Option<String>,
+    pub action: String,
+    pub target: Option<String>,
+    pub status: u16,
+}
+
+/// A page of `GET /v1/audit`, oldest first; `next` is the URL of the next page.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditPage {
+    pub entries: Vec<AuditView>,
+    pub next: Option<String>,
+}
+
+impl AuditPage {
+    pub fn of(entries: &[AuditEntry], next: Option<i64>, limit: usize) -> AuditPage {
+        AuditPage {
+            entries: entries
+                .iter()
+                .map(|e| AuditView {
+                    seq: e.seq,
+                    at: ts(e.entry.at),
+                    actor: e.entry.actor.clone(),
+                    client_ip: e.entry.client_ip.clone(),
+                    action: e.entry.action.clone(),
+                    target: e.entry.target.clone(),
+                    status: e.entry.status,
+                })
+                .collect(),
+            next: next.map(|seq| format!("/v1/audit?limit={limit}&after={seq}")),
         }
     }
 }

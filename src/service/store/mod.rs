@@ -135,6 +135,9 @@ pub struct JobRecord {
     pub owner: Option<Uuid>,
     /// When the owner's claim runs out unless renewed (while running).
     pub lease_until: Option<DateTime<Utc>>,
+    /// The name of the API key that submitted it (None: no keys configured, or a job the
+    /// store held before keys existed).
+    pub submitted_by: Option<String>,
 }
 
 /// A job to insert.
@@ -146,6 +149,8 @@ pub struct NewJob {
     pub body: Value,
     pub idempotency_key: Option<String>,
     pub created_at: DateTime<Utc>,
+    /// The name of the submitting API key (None without keys).
+    pub submitted_by: Option<String>,
 }
 
 /// What `submit_job` did.
@@ -226,6 +231,8 @@ pub struct SessionRecord {
     pub belief: Option<Belief>,
     /// Plant sessions: the true surface `[[x, y, z]]`.
     pub truth: Option<Vec<[f64; 3]>>,
+    /// The name of the API key that created it (None without keys).
+    pub submitted_by: Option<String>,
 }
 
 impl SessionRecord {
@@ -253,6 +260,7 @@ impl SessionRecord {
             predicted_cost: state.predicted_cost,
             belief: Some(state.belief),
             truth,
+            submitted_by: None,
         }
     }
 
@@ -297,6 +305,30 @@ pub struct NewStep {
     pub state: FeedbackState,
     /// Plant sessions: the true surface after the cut.
     pub truth: Option<Vec<[f64; 3]>>,
+}
+
+/// One entry of the audit log: who (key name, client address) did what to which resource,
+/// when, and the HTTP status it ended with.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AuditEntry {
+    /// Insertion order; the paging cursor.
+    pub seq: i64,
+    pub entry: NewAudit,
+}
+
+/// An audit entry to append.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NewAudit {
+    pub at: DateTime<Utc>,
+    /// The API key's name; None when no keys are configured.
+    pub actor: Option<String>,
+    /// The client's IP address as the listener saw it.
+    pub client_ip: Option<String>,
+    /// What was done: `submit_job`, `cancel_job`, `create_session`, ...
+    pub action: String,
+    /// The id acted on (a job or session id); None where there is none (an import).
+    pub target: Option<String>,
+    pub status: u16,
 }
 
 /// The persistence interface of the service: jobs, the queue and its leases, sessions.
@@ -364,6 +396,11 @@ pub trait Store: Send + Sync + 'static {
         -> StoreResult<bool>;
     fn delete_session(&self, id: Uuid) -> StoreResult<bool>;
     fn session_count(&self) -> StoreResult<u64>;
+
+    /// Appends to the audit log (append-only: the schema refuses updates and deletes).
+    fn append_audit(&self, e: &NewAudit) -> StoreResult<()>;
+    /// Audit entries oldest first, those after the seq `after`.
+    fn audit_log(&self, limit: usize, after: Option<i64>) -> StoreResult<Vec<AuditEntry>>;
 
     /// A cheap round trip, for readiness.
     fn ping(&self) -> StoreResult<()>;

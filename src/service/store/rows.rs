@@ -8,7 +8,7 @@ use serde::Serialize;
 use uuid::Uuid;
 
 use crate::service::store::{
-    JobRecord, JobState, SessionRecord, StepRecord, StoreError, StoreResult,
+    AuditEntry, JobRecord, JobState, NewAudit, SessionRecord, StepRecord, StoreError, StoreResult,
 };
 
 /// Names the row being decoded in a [`StoreError::Corrupt`].
@@ -72,6 +72,7 @@ pub(super) struct JobRow {
     pub(super) attempts: i64,
     pub(super) owner: Option<String>,
     pub(super) lease_until: Option<String>,
+    pub(super) submitted_by: Option<String>,
 }
 
 impl JobRow {
@@ -93,6 +94,7 @@ impl JobRow {
             attempts: d.count("attempts", self.attempts)?,
             owner: self.owner.map(|o| d.uuid("owner", &o)).transpose()?,
             lease_until: d.opt_ts("lease_until", self.lease_until)?,
+            submitted_by: self.submitted_by,
         })
     }
 }
@@ -113,6 +115,7 @@ pub(super) struct SessionRow {
     pub(super) work: i64,
     pub(super) rounds: i64,
     pub(super) belief: Option<String>,
+    pub(super) submitted_by: Option<String>,
 }
 
 impl SessionRow {
@@ -135,6 +138,7 @@ impl SessionRow {
                 .ok_or_else(|| d.err("predicted_cost", "missing"))?,
             belief: d.opt_json("belief", self.belief)?,
             truth: d.opt_json("truth", self.truth)?,
+            submitted_by: self.submitted_by,
         })
     }
 }
@@ -165,6 +169,34 @@ impl StepRow {
             reason: d.opt_json("reason", self.reason)?,
             predicted_cost: self.predicted_cost,
             work: d.count("work", self.work)?,
+        })
+    }
+}
+
+/// An audit row before decoding.
+pub(super) struct AuditRow {
+    pub(super) seq: i64,
+    pub(super) at: String,
+    pub(super) actor: Option<String>,
+    pub(super) client_ip: Option<String>,
+    pub(super) action: String,
+    pub(super) target: Option<String>,
+    pub(super) status: i64,
+}
+
+impl AuditRow {
+    pub(super) fn decode(self) -> StoreResult<AuditEntry> {
+        let d = Decode(format!("audit entry {}", self.seq));
+        Ok(AuditEntry {
+            seq: self.seq,
+            entry: NewAudit {
+                at: d.ts("at", &self.at)?,
+                actor: self.actor,
+                client_ip: self.client_ip,
+                action: self.action,
+                target: self.target,
+                status: d.count("status", self.status)?,
+            },
         })
     }
 }

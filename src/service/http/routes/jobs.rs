@@ -11,6 +11,7 @@ use axum::Json;
 use super::{timeout, Routes};
 use crate::service::app::JobState;
 use crate::service::config::Config;
+use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
 use crate::service::http::extract::{parse_id, JsonBody};
 use crate::service::http::sse::events;
@@ -60,11 +61,12 @@ fn idempotency_key(h: &HeaderMap) -> Result<Option<String>, ApiError> {
 
 async fn submit(
     State(s): State<ApiState>,
+    caller: Caller,
     headers: HeaderMap,
     JsonBody(body): JsonBody,
 ) -> Result<Response, ApiError> {
     let key = idempotency_key(&headers)?;
-    let (job, replayed) = s.app.jobs.submit(body, key).await?;
+    let (job, replayed) = s.app.jobs.submit(body, key, caller.name).await?;
     let view = JobView::from(&job);
     let location = HeaderValue::from_str(&view.links.self_).map_err(ApiError::internal)?;
     let mut r = (StatusCode::ACCEPTED, Json(view)).into_response();
@@ -133,8 +135,17 @@ async fn export_nifti(
         .into_response())
 }
 
-async fn cancel(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+/// A submit key cancels only its own jobs (403 for another's); an admin key any.
+async fn cancel(
+    State(s): State<ApiState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let id = parse_id(&id, "job")?;
+    if caller.scope.is_some() {
+        let job = s.app.jobs.get(id).await?;
+        caller.check_owner(job.submitted_by.as_deref(), "job", &id.to_string())?;
+    }
     let (job, complete) = s.app.jobs.cancel(id).await?;
     let code = if complete {
         StatusCode::OK

@@ -2,6 +2,7 @@
 //! records it in a table: the OpenAPI test compares that table (and the live router) with
 //! `openapi/openapi.yaml`.
 
+pub mod audit;
 pub mod catalog;
 pub mod jobs;
 pub mod ops;
@@ -62,6 +63,7 @@ pub fn protected(cfg: &Config) -> Routes {
         .merge(sessions::routes(cfg))
         .merge(catalog::routes(cfg))
         .merge(ops::protected(cfg))
+        .merge(audit::routes(cfg))
 }
 
 /// The routes open without the key.

@@ -5,9 +5,11 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
+use uuid::Uuid;
 
 use super::{timeout, Routes};
 use crate::service::config::Config;
+use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
 use crate::service::http::extract::{parse_id, JsonBody};
 use crate::service::http::views::{SessionView, StepView};
@@ -36,8 +38,12 @@ pub fn routes(cfg: &Config) -> Routes {
         )
 }
 
-async fn create(State(s): State<ApiState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
-    let view = SessionView::from(&s.app.sessions.create(body).await?);
+async fn create(
+    State(s): State<ApiState>,
+    caller: Caller,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ApiError> {
+    let view = SessionView::from(&s.app.sessions.create(body, caller.name).await?);
     let location = HeaderValue::from_str(&view.links.self_).map_err(ApiError::internal)?;
     let mut r = (StatusCode::CREATED, Json(view)).into_response();
     r.headers_mut().insert(header::LOCATION, location);
@@ -52,18 +58,35 @@ async fn show(
     Ok(Json(SessionView::from(&s.app.sessions.get(id).await?)))
 }
 
-async fn delete(State(s): State<ApiState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+/// A submit key changes only its own sessions (steps and deletion; 403 for another's), an
+/// admin key any: a robot must not step or end a session another one drives.
+async fn check_owner(s: &ApiState, caller: &Caller, id: Uuid) -> Result<(), ApiError> {
+    if caller.scope.is_none() {
+        return Ok(());
+    }
+    let owner = s.app.sessions.submitted_by(id).await?;
+    caller.check_owner(owner.as_deref(), "session", &id.to_string())
+}
+
+async fn delete(
+    State(s): State<ApiState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
     let id = parse_id(&id, "session")?;
+    check_owner(&s, &caller, id).await?;
     s.app.sessions.delete(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 async fn observe(
     State(s): State<ApiState>,
+    caller: Caller,
     Path(id): Path<String>,
     JsonBody(body): JsonBody,
 ) -> Result<Json<StepView>, ApiError> {
     let id = parse_id(&id, "session")?;
+    check_owner(&s, &caller, id).await?;
     Ok(Json(StepView::of(
         id,
         &s.app.sessions.observe(id, body).await?,
@@ -73,8 +96,10 @@ async fn observe(
 /// Takes no body (any body is ignored).
 async fn advance(
     State(s): State<ApiState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Json<StepView>, ApiError> {
     let id = parse_id(&id, "session")?;
+    check_owner(&s, &caller, id).await?;
     Ok(Json(StepView::of(id, &s.app.sessions.advance(id).await?)))
 }

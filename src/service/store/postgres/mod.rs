@@ -25,12 +25,15 @@ use uuid::Uuid;
 
 use super::rows::{opt_json, to_json, JobRow, SessionRow};
 use super::{
-    Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
+    NewAudit, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
-const MIGRATIONS: [&str; 1] = [include_str!("../migrations/postgres/0001_initial.sql")];
+const MIGRATIONS: [&str; 2] = [
+    include_str!("../migrations/postgres/0001_initial.sql"),
+    include_str!("../migrations/postgres/0002_access_keys_audit.sql"),
+];
 
 /// The schema version this code writes.
 const SCHEMA_VERSION: i32 = MIGRATIONS.len() as i32;
@@ -40,10 +43,11 @@ const MIGRATION_LOCK: i64 = 0x61_62_6c_61_74_69_6f_6e;
 
 const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, started_at, \
                         finished_at, progress, error, cancel_requested, attempts, owner, \
-                        lease_until";
+                        lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief";
+                            rounds, belief, submitted_by";
+const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
 
 type Manager = PostgresConnectionManager<NoTls>;
@@ -206,14 +210,15 @@ impl Store for PostgresStore {
         }
         let inserted = c.query_opt(
             &format!(
-                "INSERT INTO jobs (id, state, body, idempotency_key, created_at) \
-                 VALUES ($1, 'queued', $2, $3, $4) RETURNING {JOB_COLS}"
+                "INSERT INTO jobs (id, state, body, idempotency_key, created_at, submitted_by) \
+                 VALUES ($1, 'queued', $2, $3, $4, $5) RETURNING {JOB_COLS}"
             ),
             &[
                 &job.id.to_string(),
                 &body,
                 &job.idempotency_key,
                 &ms(job.created_at),
+                &job.submitted_by,
             ],
         );
         match inserted {
@@ -502,7 +507,7 @@ impl Store for PostgresStore {
             .execute(
                 &format!(
                     "INSERT INTO sessions ({SESSION_COLS}) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)"
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15)"
                 ),
                 &[
                     &s.id.to_string(),
@@ -519,6 +524,7 @@ impl Store for PostgresStore {
                     &int(s.work, "work")?,
                     &int(s.rounds, "rounds")?,
                     &belief,
+                    &s.submitted_by,
                 ],
             )
             .map_err(pg)?;
@@ -640,6 +646,36 @@ impl Store for PostgresStore {
             .map_err(pg)?
             .get(0);
         Ok(n.max(0) as u64)
+    }
+
+    fn append_audit(&self, e: &NewAudit) -> StoreResult<()> {
+        self.conn()?
+            .execute(
+                "INSERT INTO audit (at, actor, client_ip, action, target, status) \
+                 VALUES ($1, $2, $3, $4, $5, $6)",
+                &[
+                    &ms(e.at),
+                    &e.actor,
+                    &e.client_ip,
+                    &e.action,
+                    &e.target,
+                    &i32::from(e.status),
+                ],
+            )
+            .map_err(pg)?;
+        Ok(())
+    }
+
+    fn audit_log(&self, limit: usize, after: Option<i64>) -> StoreResult<Vec<AuditEntry>> {
+        self.conn()?
+            .query(
+                &format!("SELECT {AUDIT_COLS} FROM audit WHERE seq > $1 ORDER BY seq LIMIT $2"),
+                &[&after.unwrap_or(0), &int(limit, "limit")?],
+            )
+            .map_err(pg)?
+            .iter()
+            .map(|r| rows::audit(r)?.decode())
+            .collect()
     }
 
     fn ping(&self) -> StoreResult<()> {

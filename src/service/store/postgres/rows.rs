@@ -5,7 +5,7 @@ use chrono::{DateTime, Utc};
 use postgres::Row;
 
 use super::pg;
-use crate::service::store::rows::{JobRow, SessionRow, StepRow};
+use crate::service::store::rows::{AuditRow, JobRow, SessionRow, StepRow};
 use crate::service::store::{ts, StoreResult};
 
 fn text_ts(r: &Row, i: usize) -> StoreResult<String> {
@@ -34,6 +34,7 @@ pub(super) fn job(r: &Row) -> StoreResult<JobRow> {
         attempts: i64::from(r.try_get::<_, i32>(11).map_err(pg)?),
         owner: r.try_get(12).map_err(pg)?,
         lease_until: opt_ts(r, 13)?,
+        submitted_by: r.try_get(14).map_err(pg)?,
     })
 }
 
@@ -53,6 +54,7 @@ pub(super) fn session(r: &Row) -> StoreResult<SessionRow> {
         work: r.try_get(11).map_err(pg)?,
         rounds: r.try_get(12).map_err(pg)?,
         belief: r.try_get(13).map_err(pg)?,
+        submitted_by: r.try_get(14).map_err(pg)?,
     })
 }
 
@@ -67,5 +69,17 @@ pub(super) fn step(r: &Row) -> StoreResult<StepRow> {
         reason: r.try_get(6).map_err(pg)?,
         predicted_cost: r.try_get(7).map_err(pg)?,
         work: r.try_get(8).map_err(pg)?,
+    })
+}
+
+pub(super) fn audit(r: &Row) -> StoreResult<AuditRow> {
+    Ok(AuditRow {
+        seq: r.try_get(0).map_err(pg)?,
+        at: text_ts(r, 1)?,
+        actor: r.try_get(2).map_err(pg)?,
+        client_ip: r.try_get(3).map_err(pg)?,
+        action: r.try_get(4).map_err(pg)?,
+        target: r.try_get(5).map_err(pg)?,
+        status: i64::from(r.try_get::<_, i32>(6).map_err(pg)?),
     })
 }

@@ -17,18 +17,19 @@ use uuid::Uuid;
 
 mod rows;
 
-use super::rows::{opt_json, to_json, JobRow, SessionRow};
+use super::rows::{opt_json, to_json, AuditRow, JobRow, SessionRow};
 
 use super::{
-    ts, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    ts, AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
+    NewAudit, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 use crate::service::lock;
 
 /// The migrations in order; `user_version` is how many have been applied.
-const MIGRATIONS: [&str; 2] = [
+const MIGRATIONS: [&str; 3] = [
     include_str!("../migrations/0001_initial.sql"),
     include_str!("../migrations/0002_leases_and_beliefs.sql"),
+    include_str!("../migrations/0003_access_keys_audit.sql"),
 ];
 
 /// The schema version this code writes.
@@ -36,11 +37,12 @@ const SCHEMA_VERSION: u32 = MIGRATIONS.len() as u32;
 
 const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, started_at, \
                         finished_at, progress, error, cancel_requested, attempts, owner, \
-                        lease_until";
+                        lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief";
+                            rounds, belief, submitted_by";
 const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
+const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const READERS: usize = 4;
 
 /// One writer connection and a few read-only ones (WAL lets them read while the writer
@@ -178,14 +180,15 @@ impl Store for SqliteStore {
                 return Ok(Submitted::QueueFull);
             }
             tx.prepare_cached(
-                "INSERT INTO jobs (id, state, body, idempotency_key, created_at) \
-                 VALUES (?1, 'queued', ?2, ?3, ?4)",
+                "INSERT INTO jobs (id, state, body, idempotency_key, created_at, submitted_by) \
+                 VALUES (?1, 'queued', ?2, ?3, ?4, ?5)",
             )?
             .execute(params![
                 job.id.to_string(),
                 body,
                 job.idempotency_key,
-                ts(job.created_at)
+                ts(job.created_at),
+                job.submitted_by
             ])?;
             let rec = get_job(&tx, job.id)?.ok_or_else(|| {
                 StoreError::Backend(format!("job {} vanished after its insert", job.id))
@@ -451,7 +454,7 @@ impl Store for SqliteStore {
         self.write(|c| {
             c.prepare_cached(&format!(
                 "INSERT INTO sessions ({SESSION_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)"
             ))?
             .execute(params![
                 s.id.to_string(),
@@ -467,7 +470,8 @@ impl Store for SqliteStore {
                 s.predicted_cost,
                 int(s.work, "work")?,
                 int(s.rounds, "rounds")?,
-                belief
+                belief,
+                s.submitted_by
             ])?;
             Ok(())
         })
@@ -576,6 +580,38 @@ impl Store for SqliteStore {
         self.read(|c| {
             let n: i64 = c.query_row("SELECT COUNT(*) FROM sessions", [], |r| r.get(0))?;
             Ok(n.max(0) as u64)
+        })
+    }
+
+    fn append_audit(&self, e: &NewAudit) -> StoreResult<()> {
+        self.write(|c| {
+            c.prepare_cached(
+                "INSERT INTO audit (at, actor, client_ip, action, target, status) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            )?
+            .execute(params![
+                ts(e.at),
+                e.actor,
+                e.client_ip,
+                e.action,
+                e.target,
+                e.status
+            ])?;
+            Ok(())
+        })
+    }
+
+    fn audit_log(&self, limit: usize, after: Option<i64>) -> StoreResult<Vec<AuditEntry>> {
+        self.read(|c| {
+            let mut st = c.prepare_cached(&format!(
+                "SELECT {AUDIT_COLS} FROM audit WHERE seq > ?1 ORDER BY seq LIMIT ?2"
+            ))?;
+            let rows = st.query_map(
+                params![after.unwrap_or(0), int(limit, "limit")?],
+                rows::audit,
+            )?;
+            rows.map(|r| r.map_err(StoreError::from).and_then(AuditRow::decode))
+                .collect()
         })
     }
 

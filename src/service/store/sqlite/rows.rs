@@ -2,7 +2,7 @@
 
 use rusqlite::Row;
 
-use crate::service::store::rows::{JobRow, SessionRow, StepRow};
+use crate::service::store::rows::{AuditRow, JobRow, SessionRow, StepRow};
 
 pub(super) fn job(r: &Row) -> rusqlite::Result<JobRow> {
     Ok(JobRow {
@@ -20,6 +20,7 @@ pub(super) fn job(r: &Row) -> rusqlite::Result<JobRow> {
         attempts: r.get(11)?,
         owner: r.get(12)?,
         lease_until: r.get(13)?,
+        submitted_by: r.get(14)?,
     })
 }
 
@@ -39,6 +40,7 @@ pub(super) fn session(r: &Row) -> rusqlite::Result<SessionRow> {
         work: r.get(11)?,
         rounds: r.get(12)?,
         belief: r.get(13)?,
+        submitted_by: r.get(14)?,
     })
 }
 
@@ -53,5 +55,17 @@ pub(super) fn step(r: &Row) -> rusqlite::Result<StepRow> {
         reason: r.get(6)?,
         predicted_cost: r.get(7)?,
         work: r.get(8)?,
+    })
+}
+
+pub(super) fn audit(r: &Row) -> rusqlite::Result<AuditRow> {
+    Ok(AuditRow {
+        seq: r.get(0)?,
+        at: r.get(1)?,
+        actor: r.get(2)?,
+        client_ip: r.get(3)?,
+        action: r.get(4)?,
+        target: r.get(5)?,
+        status: r.get(6)?,
     })
 }
