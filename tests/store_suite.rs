@@ -18,7 +18,7 @@ use ablation_planner::control::feedback::{Belief, FeedbackState};
 use ablation_planner::control::StopReason;
 use ablation_planner::model::Cut;
 use ablation_planner::service::store::{
-    Finish, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord, StepRecord,
+    Finish, JobState, Lease, NewAudit, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord, StepRecord,
     Store, StoreError, Submitted,
 };
 use chrono::{DateTime, Duration, TimeZone, Utc};
@@ -516,6 +516,61 @@ pub mod suite {
         assert_eq!(s.session_count().unwrap(), 0);
         s.ping().unwrap();
     }
+
+    /// Jobs and sessions keep the name of the key that made them; the audit log appends
+    /// and pages oldest first after a cursor, and refuses to be rewritten.
+    pub fn records_who_and_keeps_an_audit_log(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let mut job = new_job(json!({"n": 1}), None);
+        job.submitted_by = Some("robot-1".into());
+        let Submitted::Created(rec) = s.submit_job(job, 10).unwrap() else {
+            panic!("not created");
+        };
+        assert_eq!(rec.submitted_by.as_deref(), Some("robot-1"));
+        assert_eq!(
+            s.job(rec.id).unwrap().unwrap().submitted_by.as_deref(),
+            Some("robot-1")
+        );
+        let anon = submit(s, json!({"n": 2}));
+        let listed = s.list_jobs(None, 10, None).unwrap();
+        let by: Vec<_> = listed
+            .iter()
+            .map(|j| (j.id, j.submitted_by.clone()))
+            .collect();
+        assert_eq!(by, vec![(anon, None), (rec.id, Some("robot-1".into()))]);
+        let mut sess = new_session();
+        sess.submitted_by = Some("robot-2".into());
+        s.insert_session(&sess).unwrap();
+        assert_eq!(s.session(sess.id).unwrap().unwrap(), sess);
+
+        assert!(s.audit_log(10, None).unwrap().is_empty());
+        let entry = |n: i64, actor: Option<&str>| NewAudit {
+            at: t0() + Duration::seconds(n),
+            actor: actor.map(String::from),
+            client_ip: Some("127.0.0.1".into()),
+            action: if n % 2 == 0 { "submit_job" } else { "cancel_job" }.into(),
+            target: Some(format!("target-{n}")),
+            status: 200 + n as u16,
+        };
+        for n in 0..5 {
+            s.append_audit(&entry(n, if n == 3 { None } else { Some("a") }))
+                .unwrap();
+        }
+        let first = s.audit_log(2, None).unwrap();
+        assert_eq!(
+            first.iter().map(|e| e.entry.clone()).collect::<Vec<_>>(),
+            vec![entry(0, Some("a")), entry(1, Some("a"))]
+        );
+        let second = s.audit_log(2, Some(first[1].seq)).unwrap();
+        assert_eq!(second[0].entry, entry(2, Some("a")));
+        assert_eq!(second[1].entry, entry(3, None));
+        let last = s.audit_log(2, Some(second[1].seq)).unwrap();
+        assert_eq!(last.len(), 1);
+        assert_eq!(last[0].entry, entry(4, Some("a")));
+        assert!(s.audit_log(2, Some(last[0].seq)).unwrap().is_empty());
+        assert!(first[0].seq < first[1].seq && second[1].seq < last[0].seq);
+    }
 }
 
 /// The checks every backend runs.
@@ -533,6 +588,7 @@ macro_rules! all_checks {
             cancels_queued_and_running_jobs,
             cancel_requests_reach_the_owner,
             sessions_record_steps_optimistically,
+            records_who_and_keeps_an_audit_log,
         );
     };
 }
@@ -609,12 +665,17 @@ mod postgres {
         let mut want = ids.clone();
         want.sort();
         assert_eq!(all, want, "each job claimed once");
-        let versions: i64 = db
-            .client()
-            .query_one("SELECT COUNT(*) FROM ablation_schema", &[])
-            .unwrap()
-            .get(0);
-        assert_eq!(versions, 1, "migrated once");
+        let (versions, latest): (i64, i32) = {
+            let row = db
+                .client()
+                .query_one(
+                    "SELECT COUNT(*), MAX(version) FROM ablation_schema",
+                    &[],
+                )
+                .unwrap();
+            (row.get(0), row.get(1))
+        };
+        assert_eq!(versions, i64::from(latest), "each migration applied once");
     }
 
     /// The same idempotency key submitted on several instances at once makes one job;
@@ -974,7 +1035,33 @@ CREATE TABLE IF NOT EXISTS session_steps (
         let v: u32 = c
             .pragma_query_value(None, "user_version", |r| r.get(0))
             .unwrap();
-        assert_eq!(v, 2);
+        assert_eq!(v, 3);
+    }
+
+    /// The audit table refuses updates and deletes, whoever connects.
+    #[test]
+    fn the_audit_log_is_append_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStore::open(dir.path()).unwrap();
+        s.append_audit(&NewAudit {
+            at: t0(),
+            actor: Some("a".into()),
+            client_ip: None,
+            action: "submit_job".into(),
+            target: None,
+            status: 202,
+        })
+        .unwrap();
+        drop(s);
+        let c = rusqlite::Connection::open(dir.path().join("ablation.db")).unwrap();
+        for sql in ["UPDATE audit SET status = 200", "DELETE FROM audit"] {
+            let err = c.execute(sql, []).unwrap_err();
+            assert!(err.to_string().contains("append-only"), "{sql}: {err}");
+        }
+        let n: i64 = c
+            .query_row("SELECT COUNT(*) FROM audit", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(n, 1);
     }
 
     #[test]
