@@ -20,8 +20,25 @@ info:
     Units everywhere: lengths mm, angles rad, power W, time s, energy J, beta J/mm^3,
     phi J/mm^2. Real numbers beyond +-1e9 are refused (422) anywhere in a body (seeds and
     counts excepted): nothing physical comes near, and past it the model overflows. Errors are RFC 9457 `application/problem+json`; validation errors name each
-    bad field in `errors`. When the service runs with an API key, every route except
-    `/healthz`, `/readyz`, `/openapi.yaml` and `/` needs `Authorization: Bearer KEY`.
+    bad field in `errors`.
+
+    **Access.** When the service runs with API keys (`--api-keys-file`, lines
+    `name:scope:sha256-hex-of-key`, and/or the single `--api-key`, an admin key named
+    `admin`), every `/v1` route and `/metrics` needs `Authorization: Bearer KEY`; 401
+    (with `WWW-Authenticate: Bearer`) without a known key, 403 when the key's scope does not
+    allow the call: `read` allows GET and HEAD, `submit` also jobs, sessions, imports and
+    simulate (cancelling, stepping and deleting only its own jobs and sessions), `admin`
+    everything, including others' jobs and sessions and `GET /v1/audit`. `/healthz`,
+    `/readyz`, `/openapi.yaml`, `/` and the static files are public. Jobs and sessions
+    record the submitting key's name as `submitted_by`. Without any key the service is
+    open: every route (the audit log included) answers without `Authorization`, and
+    `submitted_by` is null. With `--rate-limit N` a key (a caller without a valid key: its
+    client IP) may make N requests a second (burst N); beyond it 429 with `Retry-After`.
+
+    **Headers.** Every `/v1` answer carries `Cache-Control: no-store`; every answer
+    `X-Content-Type-Options: nosniff`, `Referrer-Policy: no-referrer` and
+    `X-Frame-Options: DENY`; pages and static files a `Content-Security-Policy`
+    (`default-src 'self'`, inline scripts only by hash, `frame-ancestors 'none'`).
   license:
     name: MIT
     identifier: MIT
@@ -78,6 +95,7 @@ paths:
               schema: {$ref: '#/components/schemas/Job'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
         '413': {$ref: '#/components/responses/TooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Invalid'}
@@ -106,6 +124,8 @@ paths:
               schema: {$ref: '#/components/schemas/JobPage'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /v1/jobs/{id}:
@@ -122,6 +142,8 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/Job'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '503': {$ref: '#/components/responses/Unavailable'}
     delete:
@@ -145,6 +167,8 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/Job'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
         '503': {$ref: '#/components/responses/Unavailable'}
@@ -164,6 +188,8 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/PlanResult'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
         '503': {$ref: '#/components/responses/Unavailable'}
@@ -194,6 +220,8 @@ paths:
               schema: {type: string, format: binary}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
         '413': {$ref: '#/components/responses/TooLarge'}
@@ -228,6 +256,8 @@ paths:
                     contentMediaType: application/json
                     contentSchema: {$ref: '#/components/schemas/Job'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
 
   /v1/sessions:
@@ -258,6 +288,8 @@ paths:
               schema: {$ref: '#/components/schemas/Session'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '413': {$ref: '#/components/responses/TooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Invalid'}
@@ -277,6 +309,8 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/Session'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '503': {$ref: '#/components/responses/Unavailable'}
     delete:
@@ -287,6 +321,8 @@ paths:
         '204':
           description: Deleted.
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
@@ -315,6 +351,8 @@ paths:
               schema: {$ref: '#/components/schemas/Step'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
         '413': {$ref: '#/components/responses/TooLarge'}
@@ -337,6 +375,8 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/Step'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
         '503': {$ref: '#/components/responses/Unavailable'}
@@ -362,6 +402,8 @@ paths:
               schema: {$ref: '#/components/schemas/SimulateResult'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '413': {$ref: '#/components/responses/TooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Invalid'}
@@ -403,6 +445,8 @@ paths:
                   import: {type: object}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '413': {$ref: '#/components/responses/TooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Invalid'}
@@ -426,6 +470,8 @@ paths:
                     type: array
                     items: {$ref: '#/components/schemas/ScenarioInfo'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /v1/scenarios/{name}:
@@ -447,7 +493,41 @@ paths:
             application/json:
               schema: {$ref: '#/components/schemas/ProblemSpec'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/audit:
+    get:
+      tags: [ops]
+      operationId: listAudit
+      summary: The audit log, oldest first (admin keys)
+      description: |
+        Who (the key's name, null without keys; the client's IP) did what (`submit_job`,
+        `cancel_job`, `create_session`, `observe_session`, `advance_session`,
+        `delete_session`, `import`) to which id, when, and the HTTP status it got. Calls
+        refused for their scope (403) are recorded; 401 and 429 are not (they are counted
+        in `/metrics`). Oldest first; follow `next` for the next page. Needs an admin key
+        when keys are configured; open like every route without keys.
+      parameters:
+        - name: limit
+          in: query
+          schema: {type: integer, minimum: 1, maximum: 1000, default: 100}
+        - name: after
+          in: query
+          description: The `seq` of the last entry of the previous page (what `next` carries).
+          schema: {type: integer, minimum: 0, maximum: 999999999999999999}
+      responses:
+        '200':
+          description: A page of entries.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/AuditPage'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /healthz:
@@ -506,7 +586,8 @@ paths:
         `ablation_sessions`, `ablation_session_steps_total`,
         `ablation_job_duration_seconds` (histogram by final state),
         `ablation_http_requests_total{method,route,status}`,
-        `ablation_http_request_duration_seconds` (histogram by route).
+        `ablation_http_request_duration_seconds` (histogram by route),
+        `ablation_http_rate_limited_total` (requests refused by `--rate-limit`).
       responses:
         '200':
           description: Metrics.
@@ -514,6 +595,8 @@ paths:
             text/plain:
               schema: {type: string}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /openapi.yaml:
@@ -547,7 +630,7 @@ components:
     bearer:
       type: http
       scheme: bearer
-      description: The `--api-key` of the service (only when one is configured).
+      description: A key of `--api-keys-file` or the `--api-key` (only when keys are configured).
 
   parameters:
     JobId:
@@ -581,10 +664,23 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
     Unauthorized:
-      description: An API key is configured and `Authorization` does not carry it.
+      description: API keys are configured and `Authorization` carries none of them.
       headers:
         WWW-Authenticate:
           schema: {type: string}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Forbidden:
+      description: The API key's scope does not allow the call, or the job or session is another key's.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    RateLimited:
+      description: More than `--rate-limit` requests a second from this key (or client IP); retry after `Retry-After` whole seconds (at least 1).
+      headers:
+        Retry-After:
+          schema: {type: integer, minimum: 1}
       content:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
@@ -609,7 +705,7 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
     QueueFull:
-      description: The queue holds `--queue-capacity` jobs; retry after `Retry-After` seconds.
+      description: The queue holds `--queue-capacity` jobs, or the key is over `--rate-limit`; retry after `Retry-After` seconds.
       headers:
         Retry-After:
           schema: {type: integer}
@@ -815,7 +911,7 @@ components:
       format: date-time
     Job:
       type: object
-      required: [id, state, created_at, started_at, finished_at, progress, cancel_requested, attempts, links]
+      required: [id, state, created_at, started_at, finished_at, progress, cancel_requested, attempts, submitted_by, links]
       properties:
         id: {type: string, format: uuid}
         state: {$ref: '#/components/schemas/JobState'}
@@ -828,6 +924,7 @@ components:
         error: {type: string, description: 'Why a failed job failed (or why a job cancelled before it ran has no result).'}
         cancel_requested: {type: boolean}
         attempts: {type: integer, minimum: 0, description: 'How many times a worker has claimed the job (a run whose process died counts; one handed back at shutdown does not).'}
+        submitted_by: {type: ['string', 'null'], description: 'The name of the API key that submitted the job; null without keys.'}
         links:
           type: object
           required: [self, result, events]
@@ -852,6 +949,26 @@ components:
           type: array
           items: {$ref: '#/components/schemas/Job'}
         next_cursor: {type: ['string', 'null'], description: 'Pass as `cursor` for the next page; null on the last.'}
+
+    AuditEntry:
+      type: object
+      required: [seq, at, actor, client_ip, action, target, status]
+      properties:
+        seq: {type: integer, minimum: 1, description: 'Insertion order; the paging cursor.'}
+        at: {$ref: '#/components/schemas/Timestamp'}
+        actor: {type: ['string', 'null'], description: 'The API key''s name; null without keys.'}
+        client_ip: {type: ['string', 'null']}
+        action: {enum: [submit_job, cancel_job, create_session, observe_session, advance_session, delete_session, import]}
+        target: {type: ['string', 'null'], description: 'The job or session id acted on; null where there is none (an import).'}
+        status: {type: integer, minimum: 100, maximum: 599}
+    AuditPage:
+      type: object
+      required: [entries, next]
+      properties:
+        entries:
+          type: array
+          items: {$ref: '#/components/schemas/AuditEntry'}
+        next: {type: ['string', 'null'], description: 'The URL of the next page; null when this page is not full.'}
 
     Cut:
       type: object
@@ -990,8 +1107,8 @@ components:
         work: {type: integer, minimum: 0}
     Session:
       type: object
-      required: [id, state, created_at, updated_at, scenario, planner, seed, plant, cuts_done, next_cut,
-                 done, reason, predicted_cost, work, initial_metrics, history, links]
+      required: [id, state, created_at, updated_at, scenario, planner, seed, plant, submitted_by, cuts_done,
+                 next_cut, done, reason, predicted_cost, work, initial_metrics, history, links]
       properties:
         id: {type: string, format: uuid}
         state: {enum: [active, done]}
@@ -1001,6 +1118,7 @@ components:
         planner: {type: string}
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {type: boolean}
+        submitted_by: {type: ['string', 'null'], description: 'The name of the API key that created the session; null without keys.'}
         cuts_done: {type: integer, minimum: 0}
         next_cut:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]

@@ -133,10 +133,7 @@ async fn each_scope_gets_its_route_classes_and_403_for_the_rest() {
             if scope < *need {
                 let p = problem(r, 403).await;
                 assert_eq!(p["type"], "urn:ablation-planner:problem:forbidden");
-                assert!(
-                    p["detail"].as_str().unwrap().contains(need.as_str()),
-                    "{p}"
-                );
+                assert!(p["detail"].as_str().unwrap().contains(need.as_str()), "{p}");
             } else {
                 // Allowed: whatever the route answers, it is not an access refusal (the
                 // import without a multipart body is a 4xx of its own).
@@ -192,7 +189,11 @@ async fn submitted_by_is_recorded_and_only_the_owner_or_an_admin_may_cancel_or_d
     assert_eq!(v["submitted_by"], "robot-b");
 
     // Sessions: the same rule for stepping and deleting.
-    let sess = json_of(call(&s, Some(ROBOT_A), Method::POST, "/v1/sessions").await, 201).await;
+    let sess = json_of(
+        call(&s, Some(ROBOT_A), Method::POST, "/v1/sessions").await,
+        201,
+    )
+    .await;
     assert_eq!(sess["submitted_by"], "robot-a");
     let sess_path = format!("/v1/sessions/{}", sess["id"].as_str().unwrap());
     let shown = json_of(call(&s, Some(READER), Method::GET, &sess_path).await, 200).await;
@@ -270,7 +271,10 @@ async fn all_audit(s: &TestServer, key: &str, limit: usize) -> Vec<Value> {
         assert!(pages < 100, "paging does not end");
     }
     let seqs: Vec<i64> = out.iter().map(|e| e["seq"].as_i64().unwrap()).collect();
-    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "oldest first: {seqs:?}");
+    assert!(
+        seqs.windows(2).all(|w| w[0] < w[1]),
+        "oldest first: {seqs:?}"
+    );
     out
 }
 
@@ -347,9 +351,8 @@ async fn over_the_rate_limit_429_with_retry_after_then_success_after_waiting() {
 /// A body of `n` bytes as 64 KiB chunks (sent chunked: no Content-Length).
 fn chunked(n: usize) -> reqwest::Body {
     let chunk = 64 << 10;
-    let parts = (0..n.div_ceil(chunk)).map(move |i| {
-        Ok::<Vec<u8>, std::io::Error>(vec![b' '; chunk.min(n - i * chunk)])
-    });
+    let parts = (0..n.div_ceil(chunk))
+        .map(move |i| Ok::<Vec<u8>, std::io::Error>(vec![b' '; chunk.min(n - i * chunk)]));
     reqwest::Body::wrap_stream(futures_util::stream::iter(parts))
 }
 
@@ -426,12 +429,18 @@ async fn pages_assets_and_the_api_carry_the_security_headers() {
         assert_eq!(h["referrer-policy"], "no-referrer", "{what}");
         assert_eq!(h["x-frame-options"], "DENY", "{what}");
     };
-    let csp_of = |r: &Response| r.headers()["content-security-policy"].to_str().unwrap().to_string();
+    let csp_of = |r: &Response| {
+        r.headers()["content-security-policy"]
+            .to_str()
+            .unwrap()
+            .to_string()
+    };
 
     let r = s.get("/").await;
     common(&r, "/");
     let csp = csp_of(&r);
-    let hash = base64::engine::general_purpose::STANDARD.encode(Sha256::digest(b"window.boot = 1;"));
+    let hash =
+        base64::engine::general_purpose::STANDARD.encode(Sha256::digest(b"window.boot = 1;"));
     let directives: Vec<&str> = csp.split(';').map(str::trim).collect();
     for d in [
         "default-src 'self'",
@@ -446,7 +455,11 @@ async fn pages_assets_and_the_api_carry_the_security_headers() {
         directives.contains(&format!("script-src 'self' 'sha256-{hash}'").as_str()),
         "the inline script is allowed by its hash only: {csp}"
     );
-    assert_eq!(r.text().await.unwrap(), page, "the page is served unchanged");
+    assert_eq!(
+        r.text().await.unwrap(),
+        page,
+        "the page is served unchanged"
+    );
 
     let r = s.get("/app.js").await;
     assert_eq!(r.status(), 200);

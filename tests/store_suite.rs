@@ -18,8 +18,8 @@ use ablation_planner::control::feedback::{Belief, FeedbackState};
 use ablation_planner::control::StopReason;
 use ablation_planner::model::Cut;
 use ablation_planner::service::store::{
-    Finish, JobState, Lease, NewAudit, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord, StepRecord,
-    Store, StoreError, Submitted,
+    Finish, JobState, Lease, NewAudit, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord,
+    StepRecord, Store, StoreError, Submitted,
 };
 use chrono::{DateTime, Duration, TimeZone, Utc};
 use serde_json::{json, Value};
@@ -549,7 +549,12 @@ pub mod suite {
             at: t0() + Duration::seconds(n),
             actor: actor.map(String::from),
             client_ip: Some("127.0.0.1".into()),
-            action: if n % 2 == 0 { "submit_job" } else { "cancel_job" }.into(),
+            action: if n % 2 == 0 {
+                "submit_job"
+            } else {
+                "cancel_job"
+            }
+            .into(),
             target: Some(format!("target-{n}")),
             status: 200 + n as u16,
         };
@@ -668,10 +673,7 @@ mod postgres {
         let (versions, latest): (i64, i32) = {
             let row = db
                 .client()
-                .query_one(
-                    "SELECT COUNT(*), MAX(version) FROM ablation_schema",
-                    &[],
-                )
+                .query_one("SELECT COUNT(*), MAX(version) FROM ablation_schema", &[])
                 .unwrap();
             (row.get(0), row.get(1))
         };

@@ -90,8 +90,7 @@ fn constant_time_eq(a: &[u8; 32], b: &[u8; 32]) -> bool {
 fn valid_name(n: &str) -> bool {
     !n.is_empty()
         && n.len() <= 64
-        && n
-            .bytes()
+        && n.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b"._-@".contains(&b))
 }
 
@@ -127,9 +126,8 @@ pub fn parse_keys(text: &str) -> Result<Vec<ApiKey>, String> {
                 "line {n}: the name {name:?} must be 1 to 64 of A-Z a-z 0-9 . _ - @"
             ));
         }
-        let scope = Scope::parse(scope).ok_or_else(|| {
-            format!("line {n}: unknown scope {scope:?} (read, submit or admin)")
-        })?;
+        let scope = Scope::parse(scope)
+            .ok_or_else(|| format!("line {n}: unknown scope {scope:?} (read, submit or admin)"))?;
         let digest = parse_hex32(hex).ok_or_else(|| {
             format!(
                 "line {n}: the digest must be 64 hex digits (printf %s KEY | sha256sum), got {} characters",
@@ -223,7 +221,10 @@ mod tests {
         assert_eq!(keys[1].scope, Scope::Read);
         let ring = KeyRing::new(&keys, Some("root")).unwrap();
         // sha256("abc") is HEX_ABC.
-        assert_eq!(ring.identify("abc").map(|k| k.name.as_str()), Some("robot-1"));
+        assert_eq!(
+            ring.identify("abc").map(|k| k.name.as_str()),
+            Some("robot-1")
+        );
         assert_eq!(
             ring.identify("root").map(|k| (k.name.as_str(), k.scope)),
             Some(("admin", Scope::Admin))
@@ -238,7 +239,10 @@ mod tests {
             (format!("a:read:{HEX_ABC}\nb:read\n"), "line 2:"),
             (format!("\n# x\na:write:{HEX_ABC}"), "line 3: unknown scope"),
             ("a:read:abc\n".to_string(), "line 1: the digest"),
-            (format!("a:read:{}\n", "zz".repeat(32)), "line 1: the digest"),
+            (
+                format!("a:read:{}\n", "zz".repeat(32)),
+                "line 1: the digest",
+            ),
             (format!("bad name:read:{HEX_ABC}\n"), "line 1: the name"),
             (format!(":read:{HEX_ABC}\n"), "line 1: the name"),
             (

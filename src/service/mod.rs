@@ -107,7 +107,7 @@ pub async fn serve_with_store(
         router.into_make_service_with_connect_info::<std::net::SocketAddr>(),
     )
     .with_graceful_shutdown(on_stop)
-        .await;
+    .await;
     app.begin_shutdown();
     app.join(Duration::from_secs(10)).await;
     tracing::info!("stopped");

@@ -149,8 +149,14 @@ mod tests {
         let csp = csp_for(&inline_scripts(page));
         // sha256("let a = 1;") in base64, as `printf %s 'let a = 1;' | sha256sum` gives in hex.
         let want = base64::engine::general_purpose::STANDARD.encode(Sha256::digest(b"let a = 1;"));
-        assert!(csp.contains(&format!("script-src 'self' 'sha256-{want}' 'sha256-")), "{csp}");
-        let script_src = csp.split(';').find(|d| d.trim().starts_with("script-src")).unwrap();
+        assert!(
+            csp.contains(&format!("script-src 'self' 'sha256-{want}' 'sha256-")),
+            "{csp}"
+        );
+        let script_src = csp
+            .split(';')
+            .find(|d| d.trim().starts_with("script-src"))
+            .unwrap();
         assert!(!script_src.contains("unsafe-inline"), "{script_src}");
         assert_eq!(csp_for(&[]), CSP);
     }

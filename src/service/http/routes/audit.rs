@@ -50,9 +50,7 @@ async fn list(
     let after = match q.get("after").map(String::as_str) {
         None | Some("") => None,
         Some(v) => Some(v.parse::<i64>().ok().filter(|n| *n >= 0).ok_or_else(|| {
-            ApiError::malformed(format!(
-                "after {v:?} is not a cursor this service gave out"
-            ))
+            ApiError::malformed(format!("after {v:?} is not a cursor this service gave out"))
         })?),
     };
     let (entries, next) = s.app.audit_log(limit, after).await?;

@@ -25,8 +25,9 @@ use uuid::Uuid;
 
 use super::rows::{opt_json, to_json, JobRow, SessionRow};
 use super::{
-    AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    NewAudit, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewAudit, NewJob, NewStep,
+    ProgressSnapshot, Recovered, Renewal, SessionRecord, StepRecord, Store, StoreError,
+    StoreResult, Submitted,
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.

@@ -20,8 +20,9 @@ mod rows;
 use super::rows::{opt_json, to_json, AuditRow, JobRow, SessionRow};
 
 use super::{
-    ts, AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    NewAudit, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    ts, AuditEntry, Backend, Finish, JobRecord, JobState, Lease, NewAudit, NewJob, NewStep,
+    ProgressSnapshot, Recovered, Renewal, SessionRecord, StepRecord, Store, StoreError,
+    StoreResult, Submitted,
 };
 use crate::service::lock;
 
