@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # Load figures of one instance, against 127.0.0.1 only and bounded in time:
 #   1. submit throughput: POST /v1/jobs (202, committed) with no workers, 4000 requests;
-#   2. status latency: GET /v1/jobs/{id} at 1,000 req/s for 10 s while every worker plans.
-# Usage: deploy/load.sh [BIN] [postgres://... | sqlite]   (needs `hey`: apt-get install hey)
-# With a postgres:// URL the script makes and drops a database of its own on that server.
+#   2. status latency: GET /v1/jobs/{id} at 1,000 req/s for 10 s while every worker plans;
+#   3. status latency: GET /v1/jobs/{id} at 3,000 req/s for 10 s while both workers plan
+#      tumor-3d (the search alone, so that they plan throughout).
+# Usage: deploy/load.sh [BIN] [postgres://... | sqlite] [submit,status,status3d]
+# (needs `hey`: apt-get install hey). With a postgres:// URL the script makes and drops a
+# database of its own on that server. Each figure is printed with the machine's load
+# (uptime) beside it: on a shared machine, repeat when the load is low.
 set -euo pipefail
 bin=${1:-${CARGO_TARGET_DIR:-target}/release/ablation-planner}
 store=${2:-sqlite}
+phases=${3:-submit,status,status3d}
 work=$(mktemp -d)
 db=""
 pids=()
@@ -29,7 +34,7 @@ start() { # start WORKERS NAME -> sets addr
   pids+=($!)
   addr=""
   for _ in $(seq 100); do
-    addr=$(sed -n 's/^listening on //p' "$work/$2.out")
+    addr=$(sed -n 's/^listening on //p' "$work/$2.out" 2>/dev/null || true)
     [ -n "$addr" ] && break
     sleep 0.1
   done
@@ -37,20 +42,49 @@ start() { # start WORKERS NAME -> sets addr
 }
 small='{"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 2000, "max_rounds": 3}}'
 slow='{"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 5000000, "max_rounds": 500}}'
-
-echo "== submit throughput ($store), one instance, no workers"
-start 0 submit
-hey -n 4000 -c 32 -t 10 -m POST -T application/json -d "$small" "http://$addr/v1/jobs" \
-  | grep -E "Requests/sec|99% in|responses"
-kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
-
-echo "== status p99 ($store): 1,000 req/s for 10 s while every worker plans"
-start 2 status
-for _ in 1 2 3; do
-  id=$(curl -s "http://$addr/v1/jobs" -H 'content-type: application/json' -d "$slow" \
+tumor='{"scenario": "tumor-3d", "planner": {"kind": "graph-search"}}'
+has() { [[ ",$phases," == *",$1,"* ]]; }
+load() { echo "   load: $(uptime | sed 's/.*load average/load average/')"; }
+# submit BODY -> sets id
+submit() {
+  id=$(curl -s "http://$addr/v1/jobs" -H 'content-type: application/json' -d "$1" \
         | sed -n 's/.*"id":"\([^"]*\)".*/\1/p')
-done
-sleep 2
-curl -s "http://$addr/readyz"; echo
-hey -z 10s -c 10 -q 100 -t 10 "http://$addr/v1/jobs/$id" | grep -E "Requests/sec|50% in|99% in|responses"
-curl -s "http://$addr/readyz"; echo
+  [ -n "$id" ] || { echo "submission failed"; exit 1; }
+}
+# status RATE_PER_WORKER CONNECTIONS
+status() {
+  load
+  hey -z 10s -c "$2" -q "$1" -t 10 "http://$addr/v1/jobs/$id" \
+    | grep -E "Requests/sec|50% in|99% in|responses|Error"
+  load
+  curl -s "http://$addr/readyz"; echo
+}
+
+if has submit; then
+  echo "== submit throughput ($store), one instance, no workers"
+  start 0 submit
+  load
+  hey -n 4000 -c 32 -t 10 -m POST -T application/json -d "$small" "http://$addr/v1/jobs" \
+    | grep -E "Requests/sec|99% in|responses"
+  kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
+fi
+
+if has status; then
+  echo "== status p99 ($store): 1,000 req/s for 10 s while every worker plans"
+  start 2 status
+  for _ in 1 2 3; do submit "$slow"; done
+  sleep 2
+  curl -s "http://$addr/readyz"; echo
+  status 50 20
+  kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
+fi
+
+if has status3d; then
+  echo "== status p99 ($store): 3,000 req/s for 10 s while both workers plan tumor-3d"
+  start 2 status3d
+  for _ in 1 2; do submit "$tumor"; done
+  sleep 3
+  curl -s "http://$addr/readyz"; echo
+  status 100 30
+  kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
+fi

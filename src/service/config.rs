@@ -9,6 +9,8 @@ pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
+/// Planner threads run this much nicer than the HTTP threads (Linux).
+pub const DEFAULT_PLANNER_NICE: i32 = 10;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -54,6 +56,11 @@ pub struct ServeArgs {
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
     pub lease_s: f64,
+    /// Nice value the planner threads (workers and rayon's pool) add to their own, 0 to 19,
+    /// so that with every core planning the HTTP threads still get a core at once
+    /// (Linux; elsewhere ignored).
+    #[arg(long, env = "ABLATION_PLANNER_NICE", default_value_t = DEFAULT_PLANNER_NICE)]
+    pub planner_nice: i32,
 }
 
 /// The resolved configuration of a running service.
@@ -74,6 +81,8 @@ pub struct Config {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Nice value of the planner threads (0: as the HTTP threads).
+    pub planner_nice: i32,
 }
 
 /// The number of cores, the default worker count.
@@ -97,6 +106,7 @@ impl Config {
             static_dir: PathBuf::from("static"),
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
+            planner_nice: DEFAULT_PLANNER_NICE,
         }
     }
 }
@@ -123,6 +133,12 @@ impl TryFrom<&ServeArgs> for Config {
             return Err(format!(
                 "--lease-s must be at least 1 second, got {}",
                 a.lease_s
+            ));
+        }
+        if !(0..=19).contains(&a.planner_nice) {
+            return Err(format!(
+                "--planner-nice must be 0 to 19, got {}",
+                a.planner_nice
             ));
         }
         let database_url = match a.database_url.as_deref().map(str::trim) {
@@ -156,6 +172,7 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
+            planner_nice: a.planner_nice,
             ..base
         })
     }

@@ -44,6 +44,24 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Makes the calling thread `nice` steps nicer: planner threads call it so that, with every
+/// core planning, the scheduler still runs the HTTP threads at once (a status read then
+/// waits for no planner's time slice). Linux only, where the nice value is per thread;
+/// elsewhere it would slow the whole process, so it does nothing. Raising one's own nice
+/// value needs no privilege; a failure is logged and ignored.
+pub fn lower_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    if nice > 0 {
+        // SAFETY: setpriority only reads its arguments; who = 0 is the calling thread.
+        let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+        if r != 0 {
+            tracing::warn!(nice, error = %std::io::Error::last_os_error(), "cannot lower the planner thread's priority");
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
 /// Connections a PostgreSQL store keeps beside one per worker: HTTP handlers, the lease
 /// keeper, the live-state poller.
 const POOL_EXTRA: usize = 16;
@@ -82,6 +100,7 @@ pub async fn serve_with_store(
         capacity: cfg.queue_capacity,
         progress_flush: cfg.progress_flush,
         lease: cfg.lease,
+        planner_nice: cfg.planner_nice,
     };
     let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
     let state = http::ApiState {
@@ -150,6 +169,14 @@ pub fn run(args: ServeArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    // rayon's pool does the planners' heavy lifting: its threads run nicer than tokio's.
+    let nice = cfg.planner_nice;
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .start_handler(move |_| lower_priority(nice))
+        .build_global()
+    {
+        tracing::warn!(error = %e, "rayon's pool was already set up; its priority is unchanged");
+    }
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

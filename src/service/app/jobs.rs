@@ -17,6 +17,7 @@ use serde_json::Value;
 use tokio::sync::watch;
 use uuid::Uuid;
 
+use super::cache::StatusCache;
 use super::live::Hub;
 use super::workers::{Doorbell, Stop};
 use super::{blocking, AppError, AppResult};
@@ -90,12 +91,16 @@ pub struct JobsConfig {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Nice value of the worker threads (see [`crate::service::lower_priority`]).
+    pub planner_nice: i32,
 }
 
 /// The job side of the service.
 pub struct Jobs {
     pub(super) store: Arc<dyn Store>,
     pub(super) hub: Hub,
+    /// What status reads answer from.
+    pub(super) cache: StatusCache,
     pub(super) bell: Doorbell,
     /// Wakes the lease keeper at shutdown.
     pub(super) stop: Stop,
@@ -144,6 +149,7 @@ impl Jobs {
         let jobs = Arc::new(Jobs {
             store,
             hub: Hub::default(),
+            cache: StatusCache::default(),
             bell: Doorbell::default(),
             stop: Stop::default(),
             stopping: AtomicBool::new(false),
@@ -194,7 +200,11 @@ impl Jobs {
                 created_at: Utc::now(),
             };
             match me.store.submit_job(new, me.cfg.capacity)? {
-                Submitted::Created(r) => Ok((Job::of(&r, Utc::now()), false)),
+                Submitted::Created(r) => {
+                    let job = Job::of(&r, Utc::now());
+                    me.cache.put(job.clone());
+                    Ok((job, false))
+                }
                 Submitted::Replayed(r) => Ok((me.live(&r), true)),
                 Submitted::KeyConflict => Err(AppError::IdempotencyMismatch(
                     idempotency_key.unwrap_or_default(),
@@ -234,9 +244,54 @@ impl Jobs {
             .ok_or_else(|| AppError::not_found("job", id.to_string()))
     }
 
+    /// A job's status: from memory (the live snapshot of a run here, else the status
+    /// cache) without touching the store; on a miss from the store, filling the cache.
     pub async fn get(self: &Arc<Self>, id: Uuid) -> AppResult<Job> {
+        if let Some(job) = self.cached(id) {
+            return Ok(job);
+        }
         let me = self.clone();
-        blocking(move || Ok(me.live(&me.record(id)?))).await
+        blocking(move || {
+            let token = me.cache.token();
+            let rec = me.record(id)?;
+            me.cache.fill(token, Job::of(&rec, Utc::now()));
+            Ok(me.live(&rec))
+        })
+        .await
+    }
+
+    /// The job as this instance knows it without asking the store: a run here answers
+    /// from its live snapshot, anything else from the status cache (a running job's
+    /// elapsed time counted to now).
+    pub fn cached(&self, id: Uuid) -> Option<Job> {
+        if let Some(l) = self.hub.get(id) {
+            if l.running_here.load(Ordering::SeqCst) {
+                let v = l.tx.borrow().clone();
+                if v.state == JobState::Running {
+                    return Some(v);
+                }
+            }
+        }
+        let mut job = self.cache.get(id)?;
+        if job.state == JobState::Running {
+            if let Some(s) = job.started_at {
+                job.progress.elapsed_s =
+                    ((Utc::now() - s).num_milliseconds().max(0) as f64) / 1000.0;
+            }
+        }
+        Some(job)
+    }
+
+    /// Publishes a job's final view: to the status cache first, then to its watchers (who
+    /// may read the status right after the last snapshot).
+    pub(super) fn publish_final(&self, job: Job) {
+        self.cache.put(job.clone());
+        self.hub.finish(job.id, job);
+    }
+
+    /// Forgets a job whose cached view may be stale (the store could not be read back).
+    pub(super) fn forget_cached(&self, id: Uuid) {
+        self.cache.forget(id);
     }
 
     pub async fn list(
@@ -313,7 +368,7 @@ impl Jobs {
                             .cancel_queued(id, result.as_deref(), error.as_deref(), now)?
                         {
                             let job = Job::of(&me.record(id)?, Utc::now());
-                            me.hub.finish(id, job.clone());
+                            me.publish_final(job.clone());
                             me.metrics.record_job(JobState::Cancelled, Duration::ZERO);
                             tracing::info!(job = %id, "queued job cancelled");
                             return Ok((job, true));
@@ -324,6 +379,7 @@ impl Jobs {
                         if !me.store.request_cancel(id)? {
                             continue; // it just finished
                         }
+                        me.cache.update(id, |v| v.cancel_requested = true);
                         if let Some(l) = me.hub.get(id) {
                             l.cancel_by_user();
                             l.tx.send_modify(|v| v.cancel_requested = true);

@@ -4,10 +4,11 @@
 //!
 //! - [`jobs`]: submission, reads, cancellation, watching; [`workers`]: the pool that runs
 //!   them under a lease; [`live`]: live progress and cancel flags; [`sync`]: the same across
-//!   instances on a shared store
+//!   instances on a shared store; [`cache`]: the status views reads answer from
 //! - [`sessions`]: feedback sessions, one [`crate::control::feedback::step`] per cut
 //! - [`catalog`]: the forward model (under the CPU budget) and the scenarios
 
+pub mod cache;
 pub mod catalog;
 pub mod error;
 pub mod imaging;

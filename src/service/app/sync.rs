@@ -5,7 +5,11 @@
 //!   writes) reach the planner's flag;
 //! - the jobs it watches that another instance runs (or that wait in the queue): their
 //!   stored snapshot (the owner writes progress as often as this polls) goes to the
-//!   watchers, and the final one ends the watch.
+//!   watchers, and the final one ends the watch;
+//! - the jobs in its status cache that have not finished and do not run here: re-read in
+//!   one query, so that a status read here shows another instance's claim, progress,
+//!   cancel or finish at most [`SYNC_EVERY`] plus one store round trip late (the staleness
+//!   bound of `GET /v1/jobs/{id}` across instances).
 //!
 //! A single instance with its embedded store has everything in memory and runs no such
 //! thread.
@@ -20,6 +24,8 @@ use super::jobs::{Job, Jobs};
 
 /// How often the store is polled for other instances' changes.
 pub const SYNC_EVERY: Duration = Duration::from_millis(250);
+/// Most ids in one re-read of cached jobs.
+const REFRESH_BATCH: usize = 500;
 
 impl Jobs {
     pub(super) fn sync_loop(self: Arc<Self>) {
@@ -31,8 +37,10 @@ impl Jobs {
         }
     }
 
-    /// One poll: cancels for the runs here, snapshots for the jobs watched here.
+    /// One poll: cancels for the runs here, snapshots for the jobs watched here, the
+    /// cached status of the rest.
     pub(super) fn sync_once(&self) {
+        self.refresh_cache();
         let live = self.hub.all_with_ids();
         if live
             .iter()
@@ -71,7 +79,7 @@ impl Jobs {
                 continue;
             }
             if job.state.is_terminal() {
-                self.hub.finish(id, job);
+                self.publish_final(job);
             } else {
                 l.tx.send_if_modified(|v| {
                     let changed = v.state != job.state
@@ -83,6 +91,46 @@ impl Jobs {
                     }
                     changed
                 });
+            }
+        }
+    }
+}
+
+impl Jobs {
+    /// Re-reads the cached jobs that have not finished and do not run here; an entry
+    /// written since it was listed keeps the newer write, one the store no longer has is
+    /// forgotten.
+    fn refresh_cache(&self) {
+        let here = |id| {
+            self.hub
+                .get(id)
+                .is_some_and(|l| l.running_here.load(Ordering::SeqCst))
+        };
+        let pending: Vec<(uuid::Uuid, u64)> = self
+            .cache
+            .unfinished()
+            .into_iter()
+            .filter(|(id, _)| !here(*id))
+            .collect();
+        for batch in pending.chunks(REFRESH_BATCH) {
+            let ids: Vec<uuid::Uuid> = batch.iter().map(|(id, _)| *id).collect();
+            let recs = match self.store.jobs(&ids) {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::warn!(error = %e, "re-reading cached jobs failed");
+                    return;
+                }
+            };
+            let now = Utc::now();
+            let mut found: std::collections::HashMap<uuid::Uuid, Job> =
+                recs.iter().map(|r| (r.id, Job::of(r, now))).collect();
+            for (id, ver) in batch {
+                match found.remove(id) {
+                    Some(job) => {
+                        self.cache.refresh(*ver, job);
+                    }
+                    None => self.cache.forget(*id),
+                }
             }
         }
     }

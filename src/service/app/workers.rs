@@ -162,6 +162,7 @@ impl Jobs {
     }
 
     fn worker_loop(self: Arc<Self>) {
+        crate::service::lower_priority(self.cfg.planner_nice);
         while !self.is_stopping() {
             let seen = self.bell.generation();
             match self.store.claim_next_job(self.lease(), Utc::now()) {
@@ -180,8 +181,9 @@ impl Jobs {
                             finished_at: Utc::now(),
                         };
                         let _ = self.store.finish_job(id, self.instance, &f);
-                        if let Ok(Some(r)) = self.store.job(id) {
-                            self.hub.finish(id, Job::of(&r, Utc::now()));
+                        match self.store.job(id) {
+                            Ok(Some(r)) => self.publish_final(Job::of(&r, Utc::now())),
+                            _ => self.forget_cached(id),
                         }
                     }
                 }
@@ -203,6 +205,8 @@ impl Jobs {
             }
             match self.store.recover_expired(MAX_ATTEMPTS, Utc::now()) {
                 Ok(r) if r.requeued + r.failed > 0 => {
+                    // Jobs moved without this instance's doing: re-read them.
+                    self.cache.forget_unfinished();
                     tracing::info!(
                         requeued = r.requeued,
                         failed = r.failed,
@@ -225,6 +229,7 @@ impl Jobs {
         let live = self.hub.entry(id, || Job::of(&rec, Utc::now()));
         live.running_here.store(true, Ordering::SeqCst);
         live.tx.send_replace(Job::of(&rec, Utc::now()));
+        self.cache.put(Job::of(&rec, Utc::now()));
         if rec.cancel_requested {
             live.cancel_by_user();
         }
@@ -279,9 +284,17 @@ impl Jobs {
         if live.lost.load(Ordering::SeqCst) {
             // Another run owns the job now: this one records nothing.
             tracing::warn!(job = %id, "the job's lease was lost during the run; its result is dropped");
-            live.running_here.store(false, Ordering::SeqCst);
-            if let Ok(Some(r)) = self.store.job(id) {
-                self.hub.finish(id, Job::of(&r, Utc::now()));
+            match self.store.job(id) {
+                Ok(Some(r)) => {
+                    let job = Job::of(&r, Utc::now());
+                    self.cache.put(job.clone());
+                    live.running_here.store(false, Ordering::SeqCst);
+                    self.hub.finish(id, job);
+                }
+                _ => {
+                    self.forget_cached(id);
+                    live.running_here.store(false, Ordering::SeqCst);
+                }
             }
             return;
         }
@@ -298,6 +311,8 @@ impl Jobs {
                         tracing::error!(job = %id, error = %e, "requeueing an interrupted job failed")
                     }
                 }
+                // Back in the queue: the next read goes to the store.
+                self.forget_cached(id);
                 live.running_here.store(false, Ordering::SeqCst);
                 return;
             }
@@ -319,16 +334,23 @@ impl Jobs {
         }
         self.metrics.record_job(state, took);
         tracing::info!(job = %id, state = state.as_str(), seconds = took.as_secs_f64(), "job finished");
-        let job = match self.store.job(id) {
-            Ok(Some(r)) => Job::of(&r, Utc::now()),
+        match self.store.job(id) {
+            Ok(Some(r)) => {
+                // Cached before the run stops counting as live here, so that no read in
+                // between sees the claim's view.
+                let job = Job::of(&r, Utc::now());
+                self.cache.put(job.clone());
+                live.running_here.store(false, Ordering::SeqCst);
+                self.hub.finish(id, job);
+            }
             _ => {
+                self.forget_cached(id);
                 let mut v = live.tx.borrow().clone();
                 v.state = state;
-                v
+                live.running_here.store(false, Ordering::SeqCst);
+                self.hub.finish(id, v);
             }
-        };
-        live.running_here.store(false, Ordering::SeqCst);
-        self.hub.finish(id, job);
+        }
     }
 }
 

@@ -22,6 +22,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::Router;
 use tokio::sync::watch;
+use tower_http::compression::predicate::{DefaultPredicate, Predicate, SizeAbove};
 use tower_http::compression::CompressionLayer;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::limit::RequestBodyLimitLayer;
@@ -79,13 +80,22 @@ pub fn app(state: ApiState) -> Result<Router, String> {
         .layer(DefaultBodyLimit::max(cfg.body_limit))
         .layer(RequestBodyLimitLayer::new(cfg.body_limit))
         .layer(middleware::from_fn(error::problemize))
-        .layer(CompressionLayer::new());
+        .layer(CompressionLayer::new().compress_when(compress_when()));
     let router = match cors(&cfg)? {
         Some(c) => router.layer(c),
         None => router,
     };
     Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
 }
+
+/// Bodies worth gzip: below a kilobyte (a job's status, an error) the encoder's set-up
+/// costs more time than the bytes it saves, on the hottest route of all.
+fn compress_when() -> impl Predicate {
+    DefaultPredicate::new().and(SizeAbove::new(COMPRESS_ABOVE))
+}
+
+/// Smallest body compressed, bytes.
+pub const COMPRESS_ABOVE: u64 = 1024;
 
 /// `Authorization: Bearer KEY` when an API key is configured.
 async fn require_key(State(s): State<ApiState>, req: Request, next: Next) -> Response {

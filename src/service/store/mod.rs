@@ -305,6 +305,15 @@ pub trait Store: Send + Sync + 'static {
     /// key (same key and body -> that job) in the same transaction.
     fn submit_job(&self, job: NewJob, capacity: usize) -> StoreResult<Submitted>;
     fn job(&self, id: Uuid) -> StoreResult<Option<JobRecord>>;
+    /// The jobs of `ids` that exist, in no particular order: one round trip where the
+    /// backend allows (what the status cache's re-read across instances uses).
+    fn jobs(&self, ids: &[Uuid]) -> StoreResult<Vec<JobRecord>> {
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            out.extend(self.job(*id)?);
+        }
+        Ok(out)
+    }
     /// The plan result JSON of a finished job.
     fn job_result(&self, id: Uuid) -> StoreResult<Option<String>>;
     /// Newest first; `before` is the seq of the last job of the previous page.

@@ -242,6 +242,22 @@ impl Store for PostgresStore {
             .transpose()
     }
 
+    fn jobs(&self, ids: &[Uuid]) -> StoreResult<Vec<JobRecord>> {
+        if ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        let ids: Vec<String> = ids.iter().map(Uuid::to_string).collect();
+        self.conn()?
+            .query(
+                &format!("SELECT {JOB_COLS} FROM jobs WHERE id = ANY($1)"),
+                &[&ids],
+            )
+            .map_err(pg)?
+            .iter()
+            .map(|r| rows::job(r)?.decode())
+            .collect()
+    }
+
     fn job_result(&self, id: Uuid) -> StoreResult<Option<String>> {
         Ok(self
             .conn()?
