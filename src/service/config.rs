@@ -248,6 +248,14 @@ mod tests {
         assert_eq!(pg.progress_flush, SHARED_PROGRESS_FLUSH);
         let err = Config::try_from(&args(&["--database-url", "mysql://x"])).unwrap_err();
         assert!(err.contains("postgres://"), "{err}");
+        // The planner threads' nice value: 10 by default, 0 to 19 accepted.
+        assert_eq!(sqlite.planner_nice, DEFAULT_PLANNER_NICE);
+        let calm = Config::try_from(&args(&["--planner-nice", "0"])).unwrap();
+        assert_eq!(calm.planner_nice, 0);
+        for bad in ["--planner-nice=-1", "--planner-nice=20"] {
+            let err = Config::try_from(&args(&[bad])).unwrap_err();
+            assert!(err.contains("--planner-nice"), "{bad}: {err}");
+        }
     }
 
     #[test]
