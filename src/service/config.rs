@@ -11,6 +11,8 @@ pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
+/// Planner threads run this much nicer than the HTTP threads (Linux).
+pub const DEFAULT_PLANNER_NICE: i32 = 10;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -65,6 +67,11 @@ pub struct ServeArgs {
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
     pub lease_s: f64,
+    /// Nice value the planner threads (workers and rayon's pool) add to their own, 0 to 19,
+    /// so that with every core planning the HTTP threads still get a core at once
+    /// (Linux; elsewhere ignored).
+    #[arg(long, env = "ABLATION_PLANNER_NICE", default_value_t = DEFAULT_PLANNER_NICE)]
+    pub planner_nice: i32,
 }
 
 /// The resolved configuration of a running service.
@@ -89,6 +96,8 @@ pub struct Config {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Nice value of the planner threads (0: as the HTTP threads).
+    pub planner_nice: i32,
 }
 
 /// The number of cores, the default worker count.
@@ -114,6 +123,7 @@ impl Config {
             static_dir: PathBuf::from("static"),
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
+            planner_nice: DEFAULT_PLANNER_NICE,
         }
     }
 }
@@ -140,6 +150,12 @@ impl TryFrom<&ServeArgs> for Config {
             return Err(format!(
                 "--lease-s must be at least 1 second, got {}",
                 a.lease_s
+            ));
+        }
+        if !(0..=19).contains(&a.planner_nice) {
+            return Err(format!(
+                "--planner-nice must be 0 to 19, got {}",
+                a.planner_nice
             ));
         }
         let database_url = match a.database_url.as_deref().map(str::trim) {
@@ -184,6 +200,7 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
+            planner_nice: a.planner_nice,
             ..base
         })
     }
@@ -259,6 +276,14 @@ mod tests {
         assert_eq!(pg.progress_flush, SHARED_PROGRESS_FLUSH);
         let err = Config::try_from(&args(&["--database-url", "mysql://x"])).unwrap_err();
         assert!(err.contains("postgres://"), "{err}");
+        // The planner threads' nice value: 10 by default, 0 to 19 accepted.
+        assert_eq!(sqlite.planner_nice, DEFAULT_PLANNER_NICE);
+        let calm = Config::try_from(&args(&["--planner-nice", "0"])).unwrap();
+        assert_eq!(calm.planner_nice, 0);
+        for bad in ["--planner-nice=-1", "--planner-nice=20"] {
+            let err = Config::try_from(&args(&[bad])).unwrap_err();
+            assert!(err.contains("--planner-nice"), "{bad}: {err}");
+        }
     }
 
     #[test]

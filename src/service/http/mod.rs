@@ -28,6 +28,7 @@ use axum::middleware::{self, Next};
 use axum::response::Response;
 use axum::Router;
 use tokio::sync::watch;
+use tower_http::compression::predicate::{DefaultPredicate, Predicate, SizeAbove};
 use tower_http::compression::CompressionLayer;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::limit::RequestBodyLimitLayer;
@@ -92,13 +93,22 @@ pub fn app(state: ApiState) -> Result<Router, String> {
         .layer(middleware::from_fn(error::problemize))
         // Inside compression: the page's inline scripts are hashed as written.
         .layer(middleware::from_fn(headers::security_headers))
-        .layer(CompressionLayer::new());
+        .layer(CompressionLayer::new().compress_when(compress_when()));
     let router = match cors(&cfg)? {
         Some(c) => router.layer(c),
         None => router,
     };
     Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
 }
+
+/// Bodies worth gzip: below a kilobyte (a job's status, an error) the encoder's set-up
+/// costs more time than the bytes it saves, on the hottest route of all.
+fn compress_when() -> impl Predicate {
+    DefaultPredicate::new().and(SizeAbove::new(COMPRESS_ABOVE))
+}
+
+/// Smallest body compressed, bytes.
+pub const COMPRESS_ABOVE: u64 = 1024;
 
 /// Counts every request by its route template (`/v1/jobs/{id}`, not the id).
 async fn track(State(state): State<ApiState>, req: Request, next: Next) -> Response {
