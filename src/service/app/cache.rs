@@ -255,6 +255,7 @@ mod tests {
             error: None,
             cancel_requested: false,
             attempts: 0,
+            submitted_by: None,
         }
     }
 
