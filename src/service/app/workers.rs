@@ -257,7 +257,11 @@ impl Jobs {
                     // Cancelled through the store (another instance, or a restart).
                     Ok(Renewal::Held {
                         cancel_requested: true,
-                    }) => live.cancel_by_user(),
+                    }) => {
+                        // Status reads of a run here answer from its snapshot: it says so.
+                        live.cancel_by_user();
+                        live.tx.send_modify(|v| v.cancel_requested = true);
+                    }
                     Ok(Renewal::Held { .. }) => {}
                     Ok(Renewal::Lost) => live.lose(),
                     Err(e) => tracing::warn!(job = %id, error = %e, "progress flush failed"),
