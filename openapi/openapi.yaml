@@ -21,7 +21,7 @@ info:
     phi J/mm^2. Real numbers beyond +-1e9 are refused (422) anywhere in a body (seeds and
     counts excepted): nothing physical comes near, and past it the model overflows. Errors are RFC 9457 `application/problem+json`; validation errors name each
     bad field in `errors`. When the service runs with an API key, every route except
-    `/healthz`, `/readyz`, `/openapi.yaml` and `/` needs `Authorization: Bearer KEY`.
+    `/healthz`, `/readyz`, `/openapi.yaml` and the UI (its pages `/`, `/jobs`, `/jobs/{id}`, `/sessions/{id}` and its static files) needs `Authorization: Bearer KEY`.
   license:
     name: MIT
     identifier: MIT
@@ -166,6 +166,24 @@ paths:
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409': {$ref: '#/components/responses/Conflict'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}/request:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs]
+      operationId: getJobRequest
+      summary: The body the job was submitted with
+      description: The stored `PlanJob` (its `scenario` or whole `problem`, planner, control, seed), so that a client can draw the result on its problem.
+      responses:
+        '200':
+          description: The request.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/PlanJob'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /v1/jobs/{id}/export.nii.gz:
@@ -408,6 +426,38 @@ paths:
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
+  /v1/imports/inspect:
+    post:
+      tags: [imaging]
+      operationId: inspectImage
+      summary: The labels or ROIs an image file holds, before it is imported
+      description: |
+        The same form as `/v1/imports` without `options` (a part `options` is ignored): a
+        NIfTI-1 label map answers its non-zero labels with their voxel counts, an RT Structure
+        Set its ROIs (number, name, contours). A client offers them as `target` and `avoid`.
+        Nothing is kept; patient identifiers are never read.
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [file]
+              properties:
+                file: {type: string, format: binary, description: '.nii, .nii.gz or an RTSTRUCT .dcm'}
+      responses:
+        '200':
+          description: What the file holds.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Inspection'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
   /v1/scenarios:
     get:
       tags: [catalog]
@@ -533,7 +583,8 @@ paths:
     get:
       tags: [ops]
       operationId: index
-      summary: The web page (static/index.html)
+      summary: The UI - new plan
+      description: The UI's app (static/index.html, built into the binary); it routes itself in the browser, so the page is deep-linkable. Its scripts, styles and plotting library are the other files of static/, served from the binary at their paths (never under /v1/).
       security: [{}]
       responses:
         '200':
@@ -541,6 +592,68 @@ paths:
           content:
             text/html:
               schema: {type: string}
+        '304':
+          description: Not modified (the `If-None-Match` ETag is current).
+
+  /jobs:
+    get:
+      tags: [ops]
+      operationId: uiJobs
+      summary: The UI - job list
+      description: The UI's app (static/index.html, built into the binary); it routes itself in the browser, so the page is deep-linkable. Its scripts, styles and plotting library are the other files of static/, served from the binary at their paths (never under /v1/).
+      security: [{}]
+      responses:
+        '200':
+          description: HTML.
+          content:
+            text/html:
+              schema: {type: string}
+        '304':
+          description: Not modified (the `If-None-Match` ETag is current).
+
+  /jobs/{id}:
+    parameters:
+      - name: id
+        in: path
+        required: true
+        description: A job or session id; the page itself says when there is none.
+        schema: {type: string}
+    get:
+      tags: [ops]
+      operationId: uiJob
+      summary: The UI - one job, live, and its result
+      description: The UI's app (static/index.html, built into the binary); it routes itself in the browser, so the page is deep-linkable. Its scripts, styles and plotting library are the other files of static/, served from the binary at their paths (never under /v1/).
+      security: [{}]
+      responses:
+        '200':
+          description: HTML.
+          content:
+            text/html:
+              schema: {type: string}
+        '304':
+          description: Not modified (the `If-None-Match` ETag is current).
+
+  /sessions/{id}:
+    parameters:
+      - name: id
+        in: path
+        required: true
+        description: A job or session id; the page itself says when there is none.
+        schema: {type: string}
+    get:
+      tags: [ops]
+      operationId: uiSession
+      summary: The UI - a feedback session
+      description: The UI's app (static/index.html, built into the binary); it routes itself in the browser, so the page is deep-linkable. Its scripts, styles and plotting library are the other files of static/, served from the binary at their paths (never under /v1/).
+      security: [{}]
+      responses:
+        '200':
+          description: HTML.
+          content:
+            text/html:
+              schema: {type: string}
+        '304':
+          description: Not modified (the `If-None-Match` ETag is current).
 
 components:
   securitySchemes:
@@ -828,6 +941,8 @@ components:
         error: {type: string, description: 'Why a failed job failed (or why a job cancelled before it ran has no result).'}
         cancel_requested: {type: boolean}
         attempts: {type: integer, minimum: 0, description: 'How many times a worker has claimed the job (a run whose process died counts; one handed back at shutdown does not).'}
+        scenario: {type: ['string', 'null'], description: 'The scenario the request names; null for a problem given inline.'}
+        planner: {type: ['string', 'null'], description: 'The planner kind the request names; null for the default planner.'}
         links:
           type: object
           required: [self, result, events]
@@ -1049,3 +1164,39 @@ components:
         dims: {enum: [2, 3]}
         points: {type: integer, minimum: 1}
         description: {type: string}
+
+    Inspection:
+      description: What an image file holds (`format` tells which).
+      oneOf:
+        - type: object
+          required: [format, dims, labels]
+          properties:
+            format: {const: nifti}
+            dims:
+              type: array
+              minItems: 3
+              maxItems: 3
+              items: {type: integer, minimum: 1}
+            labels:
+              type: array
+              description: Every non-zero label, ascending.
+              items:
+                type: object
+                required: [label, voxels]
+                properties:
+                  label: {type: integer}
+                  voxels: {type: integer, minimum: 1}
+        - type: object
+          required: [format, rois]
+          properties:
+            format: {const: rtstruct}
+            rois:
+              type: array
+              items:
+                type: object
+                required: [number, name, closed_contours, ignored_contours]
+                properties:
+                  number: {type: integer}
+                  name: {type: string}
+                  closed_contours: {type: integer, minimum: 0, description: 'CLOSED_PLANAR contours; only an ROI with some can be a target or avoid region'}
+                  ignored_contours: {type: integer, minimum: 0, description: 'POINT and OPEN_PLANAR contours, which an import ignores'}

@@ -127,6 +127,38 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
     ))
 }
 
+/// What a file holds, before any import options are chosen: the labels of a NIfTI label
+/// map or the ROIs of an RT Structure Set (a client offers them as target and avoid).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "format", rename_all = "snake_case")]
+pub enum Inspection {
+    Nifti(nifti::NiftiLabels),
+    Rtstruct { rois: Vec<rtstruct::RoiSummary> },
+}
+
+/// Reads only what [`Inspection`] needs from `bytes`, under `limits`, with the same
+/// refusals as [`import`] for what is not a label map or a structure set.
+pub fn inspect(bytes: &[u8], limits: &Limits) -> Result<Inspection, ImagingError> {
+    if bytes.is_empty() {
+        return Err(ImagingError::corrupt("the file is empty"));
+    }
+    if nifti::is_gzip(bytes) || nifti::looks_like_nifti(bytes) {
+        return Ok(Inspection::Nifti(nifti::labels(
+            bytes,
+            limits.max_image_bytes,
+        )?));
+    }
+    if dicom::looks_like_dicom(bytes) {
+        let obj = dicom::open(bytes)?;
+        return Ok(Inspection::Rtstruct {
+            rois: rtstruct::rois(&obj)?,
+        });
+    }
+    Err(ImagingError::unsupported(
+        "neither a NIfTI-1 label map (.nii, .nii.gz) nor a DICOM RT Structure Set",
+    ))
+}
+
 fn max_gap(a: &[f64]) -> f64 {
     a.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max)
 }

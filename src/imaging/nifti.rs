@@ -334,23 +334,27 @@ pub fn read(
     avoid: &Labels,
     limit: u64,
 ) -> Result<LabelMap, ImagingError> {
-    let (header, data) = if is_gzip(bytes) {
-        let (h, all) = gunzip(bytes, limit)?;
-        (h, std::borrow::Cow::Owned(all))
-    } else {
-        let h = Header::parse(bytes)?;
-        h.check_size(limit)?;
-        if (bytes.len() as u64) < h.needed() {
-            return Err(ImagingError::corrupt(format!(
-                "truncated: the header needs {} bytes of header and voxels, the file has {}",
-                h.needed(),
-                bytes.len()
-            )));
-        }
-        (h, std::borrow::Cow::Borrowed(bytes))
-    };
+    let (header, data) = load(bytes, limit)?;
     let end = header.needed() as usize;
     build(&header, &data[header.vox_offset..end], target, avoid)
+}
+
+/// The header and the whole file (inflated when gzip), within the size limit.
+fn load(bytes: &[u8], limit: u64) -> Result<(Header, std::borrow::Cow<'_, [u8]>), ImagingError> {
+    if is_gzip(bytes) {
+        let (h, all) = gunzip(bytes, limit)?;
+        return Ok((h, std::borrow::Cow::Owned(all)));
+    }
+    let h = Header::parse(bytes)?;
+    h.check_size(limit)?;
+    if (bytes.len() as u64) < h.needed() {
+        return Err(ImagingError::corrupt(format!(
+            "truncated: the header needs {} bytes of header and voxels, the file has {}",
+            h.needed(),
+            bytes.len()
+        )));
+    }
+    Ok((h, std::borrow::Cow::Borrowed(bytes)))
 }
 
 fn gz_error(e: std::io::Error) -> ImagingError {
@@ -595,8 +599,8 @@ fn corner_gap(
     gap
 }
 
-/// The labels present, for an error that lists them.
-fn present_labels(h: &Header, data: &[u8]) -> String {
+/// Voxels per label value (after the scaling), background 0 included.
+fn label_counts(h: &Header, data: &[u8]) -> std::collections::BTreeMap<i64, u64> {
     let mut counts = std::collections::BTreeMap::<i64, u64>::new();
     let mut last = (f64::NAN.to_bits(), None::<i64>);
     each_value(h, data, |raw| {
@@ -609,6 +613,43 @@ fn present_labels(h: &Header, data: &[u8]) -> String {
             *counts.entry(l).or_default() += 1;
         }
     });
+    counts
+}
+
+/// One label of a label map and its size, for a client choosing target and avoid.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LabelCount {
+    pub label: i64,
+    pub voxels: u64,
+}
+
+/// The labels a label map holds, as an inspection reports them.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NiftiLabels {
+    pub dims: [usize; 3],
+    /// Every non-zero label, ascending.
+    pub labels: Vec<LabelCount>,
+}
+
+/// The non-zero labels of a label map with their voxel counts (under the same size limit
+/// as an import), so a client can offer them before it imports.
+pub fn labels(bytes: &[u8], limit: u64) -> Result<NiftiLabels, ImagingError> {
+    let (header, data) = load(bytes, limit)?;
+    let end = header.needed() as usize;
+    let labels = label_counts(&header, &data[header.vox_offset..end])
+        .into_iter()
+        .filter(|(l, _)| *l != 0)
+        .map(|(label, voxels)| LabelCount { label, voxels })
+        .collect();
+    Ok(NiftiLabels {
+        dims: header.dims,
+        labels,
+    })
+}
+
+/// The labels present, for an error that lists them.
+fn present_labels(h: &Header, data: &[u8]) -> String {
+    let counts = label_counts(h, data);
     let listed: Vec<String> = counts
         .iter()
         .filter(|(l, _)| **l != 0)

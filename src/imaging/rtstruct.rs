@@ -160,6 +160,30 @@ pub fn read(
     })
 }
 
+/// One ROI of a structure set as an inspection lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RoiSummary {
+    pub number: i64,
+    pub name: String,
+    /// CLOSED_PLANAR contours: only an ROI with some can be a target or avoid region.
+    pub closed_contours: usize,
+    /// POINT and OPEN_PLANAR contours (ignored by an import).
+    pub ignored_contours: usize,
+}
+
+/// Every ROI of the structure set, so a client can offer them before it imports.
+pub fn rois(obj: &InMemDicomObject) -> Result<Vec<RoiSummary>, ImagingError> {
+    Ok(raw_rois(obj)?
+        .into_iter()
+        .map(|r| RoiSummary {
+            number: r.number,
+            name: r.name,
+            closed_contours: r.closed.len(),
+            ignored_contours: r.points + r.open,
+        })
+        .collect())
+}
+
 fn describe(l: &LabelRef) -> String {
     match l {
         LabelRef::Number(n) => format!("number {n}"),

@@ -35,7 +35,7 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
     /// Require `Authorization: Bearer KEY` on every route except /healthz, /readyz,
-    /// /openapi.yaml and the static page.
+    /// /openapi.yaml and the UI (its pages and files).
     #[arg(long, env = "ABLATION_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
     /// Origins allowed by CORS (comma-separated, or `*`); none by default (same origin).
@@ -47,9 +47,10 @@ pub struct ServeArgs {
     /// Timeout of a feedback-session step (the planner runs inside the request), s.
     #[arg(long, env = "ABLATION_STEP_TIMEOUT", default_value_t = DEFAULT_STEP_TIMEOUT_S)]
     pub step_timeout: f64,
-    /// Directory served at `/` (the embedded page is served when it is missing).
-    #[arg(long, env = "ABLATION_STATIC_DIR", default_value = "static")]
-    pub static_dir: PathBuf,
+    /// A directory whose files override the UI built into the binary (for working on the
+    /// UI without a rebuild); none by default: the embedded UI is served.
+    #[arg(long, env = "ABLATION_STATIC_DIR")]
+    pub static_dir: Option<PathBuf>,
     /// How long a claim on a running job lasts unless renewed, s. The running instance
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
@@ -69,7 +70,7 @@ pub struct Config {
     pub cors_origins: Vec<String>,
     pub request_timeout: Duration,
     pub step_timeout: Duration,
-    pub static_dir: PathBuf,
+    pub static_dir: Option<PathBuf>,
     /// How often a running job's progress is written to the store.
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
@@ -94,7 +95,7 @@ impl Config {
             cors_origins: Vec::new(),
             request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
-            static_dir: PathBuf::from("static"),
+            static_dir: None,
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
         }

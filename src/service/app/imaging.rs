@@ -9,7 +9,7 @@ use uuid::Uuid;
 
 use super::{blocking, App, AppError, AppResult, Jobs};
 use crate::control::{PlanJob, PlanResult};
-use crate::imaging::{self, ImportOptions, Imported};
+use crate::imaging::{self, ImportOptions, Imported, Inspection, Limits};
 use crate::model::problem::from_value;
 
 impl App {
@@ -26,6 +26,17 @@ impl App {
             Ok(imaging::import(&file, &options)?)
         })
         .await
+    }
+
+    /// The labels or ROIs `file` holds (no options: this is how a client learns them).
+    pub async fn inspect_image(&self, file: Vec<u8>) -> AppResult<Inspection> {
+        let _permit = self
+            .cpu
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(AppError::internal)?;
+        blocking(move || Ok(imaging::inspect(&file, &Limits::default())?)).await
     }
 }
 

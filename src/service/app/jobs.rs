@@ -46,6 +46,10 @@ pub struct Job {
     pub error: Option<String>,
     pub cancel_requested: bool,
     pub attempts: u32,
+    /// The scenario the request names (none for a problem given inline), for job lists.
+    pub scenario: Option<String>,
+    /// The planner kind the request names (none: the default planner).
+    pub planner: Option<String>,
 }
 
 impl Job {
@@ -67,6 +71,8 @@ impl Job {
             error: rec.error.clone(),
             cancel_requested: rec.cancel_requested,
             attempts: rec.attempts,
+            scenario: rec.body["scenario"].as_str().map(str::to_string),
+            planner: rec.body["planner"]["kind"].as_str().map(str::to_string),
         }
     }
 }
@@ -232,6 +238,12 @@ impl Jobs {
         self.store
             .job(id)?
             .ok_or_else(|| AppError::not_found("job", id.to_string()))
+    }
+
+    /// The request body job `id` was submitted with (so a client can draw its problem).
+    pub async fn request(self: &Arc<Self>, id: Uuid) -> AppResult<serde_json::Value> {
+        let me = self.clone();
+        blocking(move || Ok(me.record(id)?.body)).await
     }
 
     pub async fn get(self: &Arc<Self>, id: Uuid) -> AppResult<Job> {

@@ -32,6 +32,10 @@ pub struct JobView {
     pub cancel_requested: bool,
     /// How many times a worker has claimed the job.
     pub attempts: u32,
+    /// The scenario the request names; null for an inline problem.
+    pub scenario: Option<String>,
+    /// The planner kind the request names; null for the default.
+    pub planner: Option<String>,
     pub links: JobLinks,
 }
 
@@ -53,6 +57,8 @@ impl From<&Job> for JobView {
             error: j.error.clone(),
             cancel_requested: j.cancel_requested,
             attempts: j.attempts,
+            scenario: j.scenario.clone(),
+            planner: j.planner.clone(),
             links: JobLinks {
                 result: format!("{base}/result"),
                 events: format!("{base}/events"),

@@ -7,7 +7,7 @@ use axum::Json;
 use serde_json::{json, Value};
 
 use super::{timeout, Routes};
-use crate::imaging::Imported;
+use crate::imaging::{Imported, Inspection};
 use crate::job::SimulateResult;
 use crate::model::problem::FieldError;
 use crate::service::config::Config;
@@ -22,6 +22,7 @@ pub fn routes(cfg: &Config) -> Routes {
         .add("/v1/scenarios", &["GET"], get(list).layer(t))
         .add("/v1/scenarios/{name}", &["GET"], get(one).layer(t))
         .add("/v1/imports", &["POST"], post(import).layer(t))
+        .add("/v1/imports/inspect", &["POST"], post(inspect).layer(t))
 }
 
 async fn simulate(
@@ -40,59 +41,84 @@ async fn one(State(s): State<ApiState>, Path(name): Path<String>) -> Result<Json
     Ok(Json(s.app.scenario(&name)?))
 }
 
-/// `POST /v1/imports`: multipart/form-data with a part `file` (the NIfTI-1 label map, `.nii`
-/// or `.nii.gz`, or the DICOM RT Structure Set) and a part `options` (the import options
-/// JSON); answers `{problem, import}`.
-async fn import(
-    State(s): State<ApiState>,
-    mut form: Multipart,
-) -> Result<Json<Imported>, ApiError> {
-    let mut file = None;
-    let mut options = None;
-    let bad = |field: &str, m: String| ApiError::Malformed {
+/// The parts of an imports form: `file` (bytes) and `options` (JSON), either possibly absent.
+struct ImportForm {
+    file: Option<Vec<u8>>,
+    options: Option<Value>,
+}
+
+fn bad_part(field: &str, m: String) -> ApiError {
+    ApiError::Malformed {
         detail: format!("{field}: {m}"),
         errors: vec![FieldError {
             field: field.into(),
             message: m,
         }],
+    }
+}
+
+async fn read_form(mut form: Multipart) -> Result<ImportForm, ApiError> {
+    let mut out = ImportForm {
+        file: None,
+        options: None,
     };
     while let Some(part) = form
         .next_field()
         .await
-        .map_err(|e| bad("body", format!("not readable as multipart/form-data: {e}")))?
+        .map_err(|e| bad_part("body", format!("not readable as multipart/form-data: {e}")))?
     {
         match part.name() {
             Some("file") => {
                 let bytes = part
                     .bytes()
                     .await
-                    .map_err(|e| bad("file", format!("could not be read: {e}")))?;
-                file = Some(bytes.to_vec());
+                    .map_err(|e| bad_part("file", format!("could not be read: {e}")))?;
+                out.file = Some(bytes.to_vec());
             }
             Some("options") => {
                 let text = part
                     .text()
                     .await
-                    .map_err(|e| bad("options", format!("could not be read: {e}")))?;
+                    .map_err(|e| bad_part("options", format!("could not be read: {e}")))?;
                 let v: Value = serde_json::from_str(&text)
-                    .map_err(|e| bad("options", format!("is not JSON: {e}")))?;
-                options = Some(v);
+                    .map_err(|e| bad_part("options", format!("is not JSON: {e}")))?;
+                out.options = Some(v);
             }
             // Other parts (a client's extra fields) are ignored.
             _ => {}
         }
     }
-    let file = file.ok_or_else(|| {
-        bad(
+    Ok(out)
+}
+
+fn need_file(file: Option<Vec<u8>>) -> Result<Vec<u8>, ApiError> {
+    file.ok_or_else(|| {
+        bad_part(
             "file",
             "required: the image file as a part named `file`".into(),
         )
-    })?;
-    let options = options.ok_or_else(|| {
-        bad(
+    })
+}
+
+/// `POST /v1/imports`: multipart/form-data with a part `file` (the NIfTI-1 label map, `.nii`
+/// or `.nii.gz`, or the DICOM RT Structure Set) and a part `options` (the import options
+/// JSON); answers `{problem, import}`.
+async fn import(State(s): State<ApiState>, form: Multipart) -> Result<Json<Imported>, ApiError> {
+    let form = read_form(form).await?;
+    let file = need_file(form.file)?;
+    let options = form.options.ok_or_else(|| {
+        bad_part(
             "options",
             "required: the import options JSON as a part named `options` (at least {\"target\": ...})".into(),
         )
     })?;
     Ok(Json(s.app.import(file, options).await?))
+}
+
+/// `POST /v1/imports/inspect`: the same form without `options` (one sent is ignored);
+/// answers the labels (NIfTI) or ROIs (RTSTRUCT) the file holds, so that a client can offer
+/// them as target and avoid before it imports.
+async fn inspect(State(s): State<ApiState>, form: Multipart) -> Result<Json<Inspection>, ApiError> {
+    let file = need_file(read_form(form).await?.file)?;
+    Ok(Json(s.app.inspect_image(file).await?))
 }

@@ -34,6 +34,7 @@ pub fn routes(cfg: &Config) -> Routes {
             get(status).delete(cancel).layer(t),
         )
         .add("/v1/jobs/{id}/result", &["GET"], get(result).layer(t))
+        .add("/v1/jobs/{id}/request", &["GET"], get(request).layer(t))
         .add("/v1/jobs/{id}/events", &["GET"], get(events))
         .add(
             "/v1/jobs/{id}/export.nii.gz",
@@ -95,6 +96,15 @@ async fn result(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Res
         json,
     )
         .into_response())
+}
+
+/// The body the job was submitted with: the UI draws a job's problem from it.
+async fn request(
+    State(s): State<ApiState>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let id = parse_id(&id, "job")?;
+    Ok(Json(s.app.jobs.request(id).await?))
 }
 
 /// The result of a finished job on imaging as a NIfTI-1 label volume (`.nii.gz`); `?dz=`

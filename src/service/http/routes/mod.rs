@@ -6,6 +6,7 @@ pub mod catalog;
 pub mod jobs;
 pub mod ops;
 pub mod sessions;
+pub mod ui;
 
 use std::time::Duration;
 

@@ -1,15 +1,12 @@
-//! Operations routes (not under /v1): health, readiness, metrics, the OpenAPI document and
-//! the static page.
+//! Operations routes (not under /v1): health, readiness, metrics, the OpenAPI document, the
+//! UI's pages ([`super::ui`]) and, from the fallback, the UI's other files.
 
-use axum::body::Body;
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue, Method};
-use axum::response::{Html, IntoResponse, Response};
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Json;
 use serde_json::json;
-use tower::ServiceExt;
-use tower_http::services::ServeDir;
 
 use super::Routes;
 use crate::service::config::Config;
@@ -18,8 +15,6 @@ use crate::service::http::ApiState;
 
 /// The OpenAPI 3.1 description of this service.
 pub const OPENAPI_YAML: &str = include_str!("../../../../openapi/openapi.yaml");
-/// The page served at `/` when the static directory is missing.
-pub const INDEX_HTML: &str = include_str!("../../../../static/index.html");
 
 /// Routes open without the API key.
 pub fn open(_cfg: &Config) -> Routes {
@@ -27,7 +22,7 @@ pub fn open(_cfg: &Config) -> Routes {
         .add("/healthz", &["GET"], get(healthz))
         .add("/readyz", &["GET"], get(readyz))
         .add("/openapi.yaml", &["GET"], get(openapi))
-        .add("/", &["GET"], get(index))
+        .merge(super::ui::routes())
 }
 
 /// Routes behind the API key (when one is configured).
@@ -71,24 +66,14 @@ async fn openapi() -> Response {
         .into_response()
 }
 
-/// `static/index.html` from the static directory, else the copy built into the binary.
-async fn index(State(s): State<ApiState>) -> Response {
-    let path = s.cfg.static_dir.join("index.html");
-    match tokio::fs::read_to_string(&path).await {
-        Ok(text) => Html(text).into_response(),
-        Err(_) => Html(INDEX_HTML).into_response(),
-    }
-}
-
-/// The fallback: the other files of the static directory; anything else is a
-/// problem+json 404.
+/// The fallback: the UI's files (never under `/v1/`, so that an unknown API path is the
+/// API's 404); anything else is a problem+json 404.
 pub async fn fallback(State(s): State<ApiState>, req: Request) -> Response {
     let (method, path) = (req.method().clone(), req.uri().path().to_string());
-    if method == Method::GET || method == Method::HEAD {
-        let dir = ServeDir::new(&s.cfg.static_dir).append_index_html_on_directories(false);
-        let Ok(resp) = dir.oneshot(req).await;
-        if resp.status().is_success() || resp.status().is_redirection() {
-            return resp.map(Body::new);
+    if (method == Method::GET || method == Method::HEAD) && !path.starts_with("/v1/") {
+        let rel = path.trim_start_matches('/');
+        if let Some(r) = super::ui::asset(&s, rel, req.headers()).await {
+            return r;
         }
     }
     error::no_route(&method, &path)

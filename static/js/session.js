@@ -1,0 +1,146 @@
+// "/sessions/{id}": a feedback session. Advance one cut on the simulated plant (or post an
+// observation file), see the surface change, the C* history and the tissue estimate with its
+// credible box per step. Steps come from the summary's `history` when it has one, else from
+// the paged /v1/sessions/{id}/steps.
+
+import { api, ApiError } from "./api.js";
+import * as plots from "./plots.js";
+import { h, fill, num, flatHeights, gridOf } from "./util.js";
+
+export function sessionPage(root, id) {
+  let disposed = false;
+  let session = null;
+  let steps = [];
+  let problem = null;
+  const base = `/v1/sessions/${encodeURIComponent(id)}`;
+
+  const count = h("span", { testid: "session-step-count", role: "status" }, "…");
+  const stateEl = h("span.state");
+  const meta = h("p.meta");
+  const advance = h("button.primary", { type: "button", testid: "session-advance", disabled: true }, "Advance one cut");
+  const obsFile = h("input", { type: "file", id: "obs-file", accept: ".json,application/json", testid: "observation-file" });
+  const obsBtn = h("button", { type: "button", testid: "post-observation" }, "Post observation");
+  const note = h("p.err", { role: "alert" });
+  const surface = h("div.plot", { testid: "plot-session-surface", role: "img", "aria-label": "The surface after each executed cut" });
+  const cost = h("div.plot", { testid: "plot-cost-history", role: "img", "aria-label": "C* of the observed surface and the re-plan's prediction per step" });
+  const estPlot = h("div.plot", { testid: "plot-estimate", hidden: true, role: "img", "aria-label": "Tissue estimate with its credible box per step" });
+  const estimate = h("div", { testid: "estimate" });
+  const next = h("p.meta");
+  fill(root,
+    h("h1", {}, "Session ", h("code", {}, id)), meta,
+    h("div.statusbar", {}, h("span", {}, "State: ", stateEl), h("span", {}, "Cuts executed: ", count), advance),
+    h("div.row", {}, h("div.field", {}, h("label", { for: "obs-file" }, "Observed surface (JSON: heights or points)"), obsFile), h("div.field.end", {}, obsBtn)),
+    note, next, h("div.grid2", {}, surface, cost), h("h2", {}, "Tissue estimate"), estPlot, estimate);
+
+  async function loadSteps(s) {
+    if (Array.isArray(s.history)) return s.history;
+    const out = [];
+    let after = 0;
+    for (let guard = 0; guard < 10000; guard++) {
+      const page = await api(`${base}/steps?limit=100&after=${after}`);
+      out.push(...page.items);
+      if (page.next === null || page.next === undefined || page.items.length === 0) break;
+      after = page.next;
+    }
+    return out;
+  }
+
+  async function refresh() {
+    session = await api(base);
+    steps = await loadSteps(session);
+    if (!problem && session.scenario) problem = await api(`/v1/scenarios/${encodeURIComponent(session.scenario)}`);
+    render();
+  }
+
+  function render() {
+    if (disposed) return;
+    const s = session;
+    const done = s.done || s.state === "done";
+    const executed = s.cuts_done !== undefined ? s.cuts_done : s.steps_total !== undefined ? s.steps_total : steps.length;
+    count.textContent = String(executed);
+    stateEl.textContent = done ? `done (${s.reason})` : "active";
+    meta.textContent = `${s.scenario ? "scenario " + s.scenario : "problem given inline"} · ${s.planner} · seed ${s.seed} · ${s.plant ? "simulated plant" : "a robot posts observations"}`;
+    advance.disabled = done || !s.plant;
+    advance.title = s.plant ? "" : "no simulated plant: post observations instead";
+    obsBtn.disabled = done;
+    next.textContent = s.next_cut ? `Next cut: x ${num(s.next_cut.x)}${s.next_cut.y ? ", y " + num(s.next_cut.y) : ""} mm, θ ${num(s.next_cut.theta_x || 0)} rad, ${num(s.next_cut.power)} W; predicted C* ${num(s.predicted_cost)}` : done ? "No next cut: the session is done." : "";
+    draw();
+    renderEstimate();
+  }
+
+  function draw() {
+    const dims = problem ? gridOf(problem).dims : (steps.length && steps[0].observed.some((p) => p[1] !== 0) ? 3 : 2);
+    if (dims === 2) {
+      const initial = problem ? (flatHeights(problem.initial, gridOf(problem).nx) || problem.grid.x.map(() => 0)) : null;
+      plots.sessionProfile(surface, problem, steps.slice(-8), initial).catch(failed);
+    } else if (problem && steps.length) {
+      plots.sessionHeatmap(surface, problem, steps[steps.length - 1]).catch(failed);
+    } else {
+      fill(surface, h("p.hint", {}, steps.length ? "3-D session on an inline problem: no grid to draw on." : "No cut executed yet."));
+    }
+    const xs = [0, ...steps.map((s) => s.step)];
+    const measured = [session.initial_metrics.cost, ...steps.map((s) => s.metrics.cost)];
+    const series = [{ name: "C* of the observed surface", x: xs, y: measured, color: plots.COLORS.final }];
+    if (steps.length) series.push({ name: "C* the re-plan predicts", x: steps.map((s) => s.step), y: steps.map((s) => s.predicted_cost), color: plots.COLORS.objective, dash: "dash" });
+    plots.lines(cost, series, { title: { text: "C* history" }, xaxis: { title: { text: "cuts executed" }, dtick: steps.length < 12 ? 1 : undefined }, yaxis: { title: { text: "C*" } }, height: 380 }).catch(failed);
+  }
+
+  function renderEstimate() {
+    const withEst = steps.filter((s) => s.estimate);
+    const current = session.identification;
+    if (!withEst.length && !current) {
+      fill(estimate, h("p", {}, "identification off"));
+      estPlot.hidden = true;
+      return;
+    }
+    const box = (b) => (Array.isArray(b) ? `[${num(b[0])}, ${num(b[1])}]` : "–");
+    fill(estimate,
+      current ? h("p", {}, `Current: β ${num(current.beta)} ± ${num(current.beta_sd)} J/mm³, box ${box(current.box && current.box.beta)}; φ ${num(current.phi)} ± ${num(current.phi_sd)} J/mm², box ${box(current.box && current.box.phi)}`) : null,
+      h("div.scroll", {}, h("table.list", {},
+        h("caption", {}, "Estimate after each cut"),
+        h("thead", {}, h("tr", {}, ["Step", "β (J/mm³)", "β box", "φ (J/mm²)", "φ box"].map((c) => h("th", { scope: "col" }, c)))),
+        h("tbody", {}, steps.map((s) => s.estimate
+          ? h("tr", {}, h("td", {}, s.step), h("td", {}, `${num(s.estimate.beta)} ± ${num(s.estimate.beta_sd)}`), h("td", {}, box(s.estimate.box && s.estimate.box.beta)), h("td", {}, `${num(s.estimate.phi)} ± ${num(s.estimate.phi_sd)}`), h("td", {}, box(s.estimate.box && s.estimate.box.phi)))
+          : h("tr", {}, h("td", {}, s.step), h("td", { colspan: 4 }, "identification off")))))));
+    if (withEst.length) {
+      estPlot.hidden = false;
+      const bar = (k) => ({
+        type: "scatter", mode: "lines+markers", name: k === "beta" ? "β" : "φ", yaxis: k === "beta" ? "y" : "y2",
+        x: withEst.map((s) => s.step), y: withEst.map((s) => s.estimate[k]),
+        error_y: { type: "data", symmetric: false, array: withEst.map((s) => (s.estimate.box ? s.estimate.box[k][1] - s.estimate[k] : 0)), arrayminus: withEst.map((s) => (s.estimate.box ? s.estimate[k] - s.estimate.box[k][0] : 0)) },
+      });
+      plots.plotly().then((P) => P.react(estPlot, [bar("beta"), bar("phi")], { height: 300, title: { text: "Estimate and credible box per step" }, xaxis: { title: { text: "cuts executed" } }, yaxis: { title: { text: "β (J/mm³)" } }, yaxis2: { title: { text: "φ (J/mm²)" }, overlaying: "y", side: "right" }, legend: { orientation: "h", y: -0.3 } }, { displaylogo: false, responsive: true })).catch(failed);
+    }
+  }
+
+  function failed(e) {
+    if (!disposed) note.textContent = e.message;
+  }
+
+  async function act(fn, btn) {
+    btn.disabled = true;
+    note.textContent = "";
+    try {
+      await fn();
+      await refresh();
+    } catch (e) {
+      failed(e);
+      if (session) render();
+    }
+  }
+
+  advance.addEventListener("click", () => act(() => api(`${base}/advance`, { method: "POST" }), advance));
+  obsBtn.addEventListener("click", () => act(async () => {
+    const f = obsFile.files[0];
+    if (!f) throw new Error("choose an observation file first");
+    let body;
+    try { body = JSON.parse(await f.text()); } catch (e) { throw new Error(`${f.name} is not JSON: ${e.message}`); }
+    await api(`${base}/observations`, { method: "POST", json: body });
+  }, obsBtn));
+
+  refresh().catch((e) => {
+    if (e instanceof ApiError && e.status === 404) { count.textContent = "0"; stateEl.textContent = "not found"; }
+    failed(e);
+  });
+  return { dispose() { disposed = true; } };
+}

@@ -1,0 +1,213 @@
+// The browser UI end to end in headless Chromium, against the release binary (ABLATION_BIN).
+// Every test fails on a console error, a page error, or a request that leaves the service;
+// each flow leaves a screenshot in artifacts/ (git-ignored).
+
+import { after, before, test } from "node:test";
+import assert from "node:assert/strict";
+import { join } from "node:path";
+import { writeFileSync, mkdirSync } from "node:fs";
+import { ARTIFACTS, REPO, drawn, launch, openPage, shot, startServer } from "./lib.mjs";
+
+let server, browser;
+const weights = {};
+
+before(async () => {
+  server = await startServer();
+  browser = await launch();
+});
+
+after(async () => {
+  if (browser) await browser.close();
+  if (server) await server.stop();
+  mkdirSync(ARTIFACTS, { recursive: true });
+  writeFileSync(join(ARTIFACTS, "page-weight.json"), JSON.stringify(weights, null, 2));
+  for (const [k, v] of Object.entries(weights)) console.log(`page weight ${k}: ${v.total} bytes (${v.requests} responses)`);
+});
+
+/** Opens `path`, runs `fn(page)`, then checks the guard (and closes the context). */
+async function withPage(path, fn, opts = {}, base = server.url) {
+  const g = await openPage(browser, base, opts);
+  try {
+    await g.page.goto(base + path);
+    await fn(g.page, g);
+    g.check();
+  } finally {
+    await g.close();
+  }
+}
+
+const state = (page) => page.getByTestId("job-state");
+
+async function waitState(page, re, timeout = 60000) {
+  await assert.doesNotReject(state(page).filter({ hasText: re }).waitFor({ timeout }), `job state never matched ${re}`);
+}
+
+async function pickScenario(page, name) {
+  await page.getByTestId("scenario-select").locator(`option[value="${name}"]`).waitFor({ state: "attached" });
+  await page.getByTestId("scenario-select").selectOption(name);
+}
+
+test("plan a 2-D scenario from the form: it succeeds and its plots are drawn", async () => {
+  await withPage("/", async (page, g) => {
+    await pickScenario(page, "square-well");
+    const w = await g.bytes();
+    weights["/"] = { total: w.total, requests: w.by.length, by: w.by };
+    await shot(page, "1-new-plan");
+    await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    await page.getByLabel("k_f: tree size per round").fill("2000");
+    await page.getByLabel("Max rounds").fill("3");
+    await page.getByTestId("submit-plan").click();
+    await page.waitForURL(/\/jobs\/[0-9a-f-]{36}$/);
+    await waitState(page, /succeeded/);
+    await drawn(page, "plot-profile");
+    await drawn(page, "plot-error-histogram");
+    // The profile holds the four surfaces and the beams: at least five line traces.
+    assert.ok(await page.locator('[data-testid="plot-profile"] .scatterlayer .trace').count() >= 5);
+    assert.match(await page.getByTestId("metrics-table").innerText(), /C\* \(cost\)/);
+    const rows = await page.locator('[data-testid="cuts-table"] tbody tr').count();
+    assert.ok(rows > 0, "no cut listed");
+    // Sorting by power puts the rows in order of power.
+    await page.getByRole("button", { name: "Power (W)" }).click();
+    const powers = (await page.locator('[data-testid="cuts-table"] tbody tr td:last-child').allInnerTexts()).map(Number);
+    assert.deepEqual(powers, [...powers].sort((a, b) => a - b));
+    await shot(page, "2-result-2d");
+    // The job list shows it.
+    await page.getByRole("link", { name: "Jobs" }).click();
+    await page.locator('[data-testid="jobs-table"] tbody tr').filter({ hasText: "square-well" }).first().waitFor();
+    assert.match(await page.getByTestId("jobs-table").innerText(), /succeeded/);
+    await shot(page, "3-jobs");
+  });
+});
+
+test("a 3-D result page: heatmaps of objective, surface and error, histogram, metrics", async () => {
+  let id;
+  await withPage("/", async (page) => {
+    await pickScenario(page, "tumor-3d");
+    await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    // Quick: small trees, three rounds, no nonlinear debulking (a second or so).
+    await page.getByLabel("k_f: tree size per round").fill("2000");
+    await page.getByLabel("Max rounds").fill("3");
+    await page.getByLabel("Debulk first").selectOption("none");
+    await page.getByTestId("submit-plan").click();
+    await page.waitForURL(/\/jobs\/[0-9a-f-]{36}$/);
+    id = page.url().split("/").pop();
+    await waitState(page, /succeeded/, 120000);
+  });
+  // A deep link in a fresh browser context: the page weight of a 3-D job page.
+  await withPage(`/jobs/${id}`, async (page, g) => {
+    await waitState(page, /succeeded/);
+    await drawn(page, "plot-surface");
+    assert.equal(await page.locator('[data-testid="plot-surface"] .main-svg').count() >= 3, true, "three heatmaps");
+    await drawn(page, "plot-error-histogram");
+    await page.getByTestId("metrics-table").waitFor();
+    assert.ok(await page.locator('[data-testid="cuts-table"] thead th').count() === 6, "3-D cut columns");
+    await page.waitForLoadState("networkidle");
+    const w = await g.bytes();
+    weights["/jobs/{id} (3-D)"] = { total: w.total, requests: w.by.length, by: w.by };
+    await shot(page, "4-result-3d");
+  });
+});
+
+test("live progress from the event stream, then cancel", async () => {
+  await withPage("/", async (page) => {
+    await pickScenario(page, "tumor-3d");
+    await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    // Minutes of work unless cancelled: large trees, many rounds.
+    await page.getByLabel("k_f: tree size per round").fill("1000000");
+    await page.getByLabel("Max rounds").fill("500");
+    await page.getByLabel("Debulk first").selectOption("none");
+    const events = page.waitForRequest((r) => r.url().endsWith("/events"));
+    await page.getByTestId("submit-plan").click();
+    await page.waitForURL(/\/jobs\/[0-9a-f-]{36}$/);
+    await events;
+    await waitState(page, /running/);
+    // Progress arrives over the stream: nodes expanded grows past zero.
+    await page.getByTestId("job-progress").filter({ hasText: /Nodes expanded\s*[1-9]/ }).waitFor({ timeout: 30000 });
+    await shot(page, "5-running");
+    await page.getByTestId("cancel-job").click();
+    await waitState(page, /cancelled/);
+    assert.equal(await page.getByTestId("cancel-job").isVisible(), false);
+    await shot(page, "6-cancelled");
+  });
+});
+
+test("a feedback session: three steps on the simulated plant", async () => {
+  await withPage("/", async (page) => {
+    await pickScenario(page, "square-well");
+    await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    await page.getByLabel("k_f: tree size per round").fill("1000");
+    await page.getByLabel("Max rounds").fill("2");
+    await page.getByTestId("start-session").click();
+    await page.waitForURL(/\/sessions\/[0-9a-f-]{36}$/);
+    const count = page.getByTestId("session-step-count");
+    await count.filter({ hasText: /^0$/ }).waitFor();
+    for (const n of [1, 2, 3]) {
+      await page.getByTestId("session-advance").click();
+      await count.filter({ hasText: new RegExp(`^${n}$`) }).waitFor({ timeout: 60000 });
+    }
+    await drawn(page, "plot-cost-history");
+    await drawn(page, "plot-session-surface");
+    // C* history: step 0 (initial) and three steps.
+    const pts = await page.locator('[data-testid="plot-cost-history"] .scatterlayer .trace').first().locator(".point").count();
+    assert.equal(pts, 4);
+    assert.match(await page.getByTestId("estimate").innerText(), /identification off|β/);
+    await shot(page, "7-session");
+  });
+});
+
+test("upload a NIfTI label map: pick the target from its labels, import, plan", async () => {
+  await withPage("/", async (page) => {
+    await page.getByLabel("Imaging (NIfTI or RTSTRUCT)").check();
+    await page.getByTestId("image-file").setInputFiles(join(REPO, "tests/data/imaging/ras_iso.nii.gz"));
+    const table = page.getByTestId("label-table");
+    await table.waitFor();
+    assert.match(await table.innerText(), /label 1/);
+    await page.getByTestId("import-image").click();
+    await page.getByTestId("import-report").filter({ hasText: "Imported" }).waitFor();
+    await shot(page, "8-import");
+    await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    await page.getByLabel("k_f: tree size per round").fill("2000");
+    await page.getByLabel("Max rounds").fill("3");
+    await page.getByLabel("Debulk first").selectOption("none");
+    await page.getByTestId("submit-plan").click();
+    await page.waitForURL(/\/jobs\/[0-9a-f-]{36}$/);
+    await waitState(page, /succeeded/, 120000);
+    await drawn(page, "plot-surface");
+    // An imported problem has a frame: its result goes back out as NIfTI.
+    const dl = page.waitForEvent("download");
+    await page.getByTestId("download-nifti").click();
+    assert.match((await dl).suggestedFilename(), /\.nii\.gz$/);
+    await shot(page, "9-import-result");
+  });
+});
+
+test("with an API key: the page asks for it and sends it on every request, the stream too", async () => {
+  const keyed = await startServer(["--api-key", "e2e-secret"]);
+  try {
+    // Only the first, keyless answers are 401: Chromium logs each as a console error.
+    const allow = [/status of 401/];
+    await withPage("/", async (page) => {
+      await page.getByTestId("api-key").waitFor();
+      await shot(page, "10-api-key");
+      await page.getByTestId("api-key").fill("e2e-secret");
+      const unauth = [];
+      page.on("request", (r) => {
+        if (new URL(r.url()).pathname.startsWith("/v1/") && r.headers()["authorization"] !== "Bearer e2e-secret") unauth.push(r.url());
+      });
+      await page.getByRole("button", { name: "Use key" }).click();
+      await pickScenario(page, "square-well");
+      await page.getByLabel("k_f: tree size per round").fill("1000");
+      await page.getByLabel("Max rounds").fill("2");
+      const events = page.waitForRequest((r) => r.url().endsWith("/events"));
+      await page.getByTestId("submit-plan").click();
+      const ev = await events;
+      assert.equal(ev.headers()["authorization"], "Bearer e2e-secret");
+      await waitState(page, /succeeded/);
+      await drawn(page, "plot-profile");
+      assert.deepEqual(unauth, []);
+      assert.equal(await page.evaluate(() => sessionStorage.getItem("ablation-api-key")), "e2e-secret");
+    }, { allow }, keyed.url);
+  } finally {
+    await keyed.stop();
+  }
+});
