@@ -17,7 +17,9 @@ RUN mkdir -p src \
  && cargo build --release --locked --bin ablation-planner \
  && rm -rf src
 COPY src src
-# Built into the binary (include_str!): the OpenAPI document and the page.
+# Built into the binary: the OpenAPI document (include_str!) and the UI (rust-embed;
+# build.rs re-embeds it when static/ changes).
+COPY build.rs build.rs
 COPY openapi openapi
 COPY static static
 RUN touch src/main.rs src/lib.rs \
@@ -34,11 +36,9 @@ RUN apt-get update \
  && mkdir -p /data /app \
  && chown ablation:ablation /data
 COPY --from=build /src/target/release/ablation-planner /usr/local/bin/ablation-planner
-COPY static /app/static
 WORKDIR /app
 ENV ABLATION_BIND=0.0.0.0:8080 \
     ABLATION_DATA_DIR=/data \
-    ABLATION_STATIC_DIR=/app/static \
     RUST_LOG=info
 USER ablation:ablation
 EXPOSE 8080

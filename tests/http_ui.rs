@@ -42,7 +42,10 @@ async fn every_page_route_answers_the_app_and_unknown_api_paths_stay_problems() 
             "{path}"
         );
         let html = r.text().await.unwrap();
-        assert!(html.contains(r#"<script type="module" src="/js/app.js">"#), "{path}");
+        assert!(
+            html.contains(r#"<script type="module" src="/js/app.js">"#),
+            "{path}"
+        );
     }
     // Unknown paths, under /v1/ or not, are the API's problem+json 404.
     for path in ["/v1/nope", "/v1/jobs/x/nope", "/nope.js", "/jobs/a/b"] {
@@ -66,13 +69,22 @@ async fn the_page_has_no_inline_script_or_handler() {
     while let Some(i) = rest.find("<script") {
         let tag_end = rest[i..].find('>').unwrap() + i;
         assert!(rest[i..tag_end].contains("src="), "inline script in {html}");
-        assert!(rest[tag_end + 1..].starts_with("</script>"), "script body in {html}");
+        assert!(
+            rest[tag_end + 1..].starts_with("</script>"),
+            "script body in {html}"
+        );
         scripts += 1;
         rest = &rest[tag_end..];
     }
     assert_eq!(scripts, 1);
     let lower = html.to_lowercase();
-    for attr in [" onclick=", " onload=", " onerror=", " onsubmit=", "javascript:"] {
+    for attr in [
+        " onclick=",
+        " onload=",
+        " onerror=",
+        " onsubmit=",
+        "javascript:",
+    ] {
         assert!(!lower.contains(attr), "{attr} in {html}");
     }
     s.stop().await;
@@ -225,7 +237,10 @@ async fn inspect_lists_the_labels_or_rois_a_file_holds() {
     }
     // What inspect reports, import accepts: the first label as target.
     let form = Form::new()
-        .part("file", Part::bytes(fixture("ras_iso.nii.gz")).file_name("a.nii.gz"))
+        .part(
+            "file",
+            Part::bytes(fixture("ras_iso.nii.gz")).file_name("a.nii.gz"),
+        )
         .text("options", r#"{"target": [1], "avoid": [2]}"#);
     let r = s
         .client

@@ -63,7 +63,8 @@ export function jobPage(root, id) {
     if (redraw) return;
     redraw = setTimeout(() => {
       redraw = null;
-      if (disposed || curve.t.length < 1) return;
+      // One point is no curve (a job opened after it finished): show it from two on.
+      if (disposed || curve.t.length < 2) return;
       curveEl.hidden = false;
       plots.lines(curveEl, [{ name: "best C*", x: curve.t, y: curve.c, color: plots.COLORS.objective, mode: "lines+markers" }],
         { title: { text: "Best cost C* so far" }, xaxis: { title: { text: "elapsed (s)" } }, yaxis: { title: { text: "C*" } }, showlegend: false, height: 260 })
@@ -120,7 +121,7 @@ export function jobPage(root, id) {
     if (g.dims === 2) {
       const prof = h("div.plot", { testid: "plot-profile", role: "img", "aria-label": "Profile: initial, objective, floor and planned surfaces with the cuts as beams" });
       parts.push(prof);
-      fill(result, parts, hist, metricsTable(res), downloads, identification(res), cutsTable(res.cuts, 2));
+      fill(result, parts, hist, h("div.grid2", {}, h("div", {}, metricsTable(res), downloads, identification(res)), cutsTable(res.cuts, 2)));
       drawing = plots.profile(prof, problem, res);
     } else {
       const els = { objective: h("div.plot"), final: h("div.plot"), error: h("div.plot") };
@@ -133,7 +134,7 @@ export function jobPage(root, id) {
         plots.surface3d(gl, problem, res).catch(failed);
       });
       parts.push(surf, h("p.buttons", {}, glBtn), gl);
-      fill(result, parts, hist, metricsTable(res), downloads, identification(res), cutsTable(res.cuts, 3));
+      fill(result, parts, hist, h("div.grid2", {}, h("div", {}, metricsTable(res), downloads, identification(res)), cutsTable(res.cuts, 3)));
       drawing = plots.heatmaps(els, problem, res);
     }
     await Promise.all([drawing, plots.histogram(hist, res.metrics.histogram)]);

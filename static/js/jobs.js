@@ -7,6 +7,9 @@ const PAGE = 20;
 
 export function jobsPage(root) {
   let disposed = false;
+  // `?limit=N` sets the page size (1 to 500, as the API allows).
+  const asked = Number(new URLSearchParams(location.search).get("limit"));
+  const size = Number.isInteger(asked) && asked >= 1 && asked <= 500 ? asked : PAGE;
   const cursors = [null]; // cursor of each page seen so far; the last is the current page's
   const stateSel = h("select", { id: "jobs-state" }, h("option", { value: "" }, "any"), ["queued", "running", "succeeded", "failed", "cancelled"].map((s) => h("option", { value: s }, s)));
   const body = h("tbody");
@@ -23,7 +26,7 @@ export function jobsPage(root) {
 
   let nextCursor = null;
   async function load() {
-    const q = new URLSearchParams({ limit: String(PAGE) });
+    const q = new URLSearchParams({ limit: String(size) });
     const c = cursors[cursors.length - 1];
     if (c) q.set("cursor", c);
     if (stateSel.value) q.set("state", stateSel.value);

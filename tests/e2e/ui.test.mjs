@@ -47,12 +47,38 @@ async function pickScenario(page, name) {
   await page.getByTestId("scenario-select").selectOption(name);
 }
 
+test("the pages run under the Content-Security-Policy: an inline script is refused", async () => {
+  // The refusal is logged as a console error: allowed here, and only this one.
+  await withPage("/", async (page) => {
+    const violated = await page.evaluate(() => new Promise((resolve) => {
+      document.addEventListener("securitypolicyviolation", (e) => resolve(e.effectiveDirective), { once: true });
+      const s = document.createElement("script");
+      s.textContent = "window.__inline = true";
+      document.head.append(s);
+      setTimeout(() => resolve(null), 2000);
+    }));
+    assert.equal(violated, "script-src-elem");
+    assert.equal(await page.evaluate(() => window.__inline), undefined);
+  }, { allow: [/Refused to execute inline script/] });
+});
+
 test("plan a 2-D scenario from the form: it succeeds and its plots are drawn", async () => {
   await withPage("/", async (page, g) => {
     await pickScenario(page, "square-well");
     const w = await g.bytes();
     weights["/"] = { total: w.total, requests: w.by.length, by: w.by };
     await shot(page, "1-new-plan");
+    // Every control of the form has a label, and the keyboard reaches the submit button.
+    const unlabelled = await page.evaluate(() => [...document.querySelectorAll("input, select, textarea")]
+      .filter((el) => !el.hidden && el.type !== "hidden" && el.labels.length === 0 && !el.getAttribute("aria-label"))
+      .map((el) => el.outerHTML));
+    assert.deepEqual(unlabelled, []);
+    let reached = false;
+    for (let i = 0; i < 60 && !reached; i++) {
+      await page.keyboard.press("Tab");
+      reached = await page.evaluate(() => document.activeElement && document.activeElement.dataset.testid === "submit-plan");
+    }
+    assert.ok(reached, "Tab never reached the Plan button");
     await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
     await page.getByLabel("k_f: tree size per round").fill("2000");
     await page.getByLabel("Max rounds").fill("3");
@@ -123,6 +149,8 @@ test("live progress from the event stream, then cancel", async () => {
     await waitState(page, /running/);
     // Progress arrives over the stream: nodes expanded grows past zero.
     await page.getByTestId("job-progress").filter({ hasText: /Nodes expanded\s*[1-9]/ }).waitFor({ timeout: 30000 });
+    // The C* curve grows from the stream's progress events (drawn from two points on).
+    await drawn(page, "plot-progress");
     await shot(page, "5-running");
     await page.getByTestId("cancel-job").click();
     await waitState(page, /cancelled/);
@@ -135,8 +163,8 @@ test("a feedback session: three steps on the simulated plant", async () => {
   await withPage("/", async (page) => {
     await pickScenario(page, "square-well");
     await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
+    // In a session each step is one re-plan: small trees keep a step to tens of ms.
     await page.getByLabel("k_f: tree size per round").fill("1000");
-    await page.getByLabel("Max rounds").fill("2");
     await page.getByTestId("start-session").click();
     await page.waitForURL(/\/sessions\/[0-9a-f-]{36}$/);
     const count = page.getByTestId("session-step-count");
@@ -178,6 +206,25 @@ test("upload a NIfTI label map: pick the target from its labels, import, plan", 
     await page.getByTestId("download-nifti").click();
     assert.match((await dl).suggestedFilename(), /\.nii\.gz$/);
     await shot(page, "9-import-result");
+  });
+});
+
+test("the job list pages with the service's cursors", async () => {
+  // Four jobs ran on this server by now (2-D, two 3-D, the upload) and one was cancelled.
+  await withPage("/jobs?limit=2", async (page) => {
+    const rows = page.locator('[data-testid="jobs-table"] tbody tr');
+    await rows.first().waitFor();
+    assert.equal(await rows.count(), 2);
+    const top = await rows.first().innerText();
+    assert.equal(await page.getByTestId("jobs-newer").isDisabled(), true);
+    await page.getByTestId("jobs-older").click();
+    await page.locator('[data-testid="jobs-newer"]:enabled').waitFor();
+    assert.notEqual(await rows.first().innerText(), top);
+    assert.equal(await rows.count(), 2);
+    await shot(page, "11-jobs-page-2");
+    await page.getByTestId("jobs-newer").click();
+    await page.locator('[data-testid="jobs-newer"]:disabled').waitFor();
+    assert.equal(await rows.first().innerText(), top);
   });
 });
 

@@ -64,11 +64,13 @@ pub async fn asset(s: &ApiState, rel: &str, headers: &HeaderMap) -> Option<Respo
     let fresh = headers
         .get(header::IF_NONE_MATCH)
         .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag.to_str().unwrap_or("")));
+        .is_some_and(|v| {
+            v.split(',')
+                .any(|t| t.trim() == etag.to_str().unwrap_or(""))
+        });
     let mut resp = if fresh {
         StatusCode::NOT_MODIFIED.into_response()
-    } else if accepts_gzip(headers) && compressible(&mime) && file.data.len() >= GZIP_MIN_BYTES
-    {
+    } else if accepts_gzip(headers) && compressible(&mime) && file.data.len() >= GZIP_MIN_BYTES {
         let body = gzipped(rel, file.data.into_owned()).await?;
         let mut r = body.to_vec().into_response();
         r.headers_mut()
@@ -186,7 +188,12 @@ mod tests {
 
     #[test]
     fn the_app_and_its_plotting_library_are_embedded() {
-        for f in ["index.html", "app.js", "style.css", "vendor/plotly-strict.min.js"] {
+        for f in [
+            "index.html",
+            "js/app.js",
+            "style.css",
+            "vendor/plotly-strict.min.js",
+        ] {
             assert!(Assets::get(f).is_some(), "{f} missing from the binary");
         }
     }
