@@ -59,7 +59,7 @@ test("the pages run under the Content-Security-Policy: an inline script is refus
     }));
     assert.equal(violated, "script-src-elem");
     assert.equal(await page.evaluate(() => window.__inline), undefined);
-  }, { allow: [/Refused to execute inline script/] });
+  }, { allow: [/inline script violates the following Content Security Policy directive 'script-src 'self''/] });
 });
 
 test("plan a 2-D scenario from the form: it succeeds and its plots are drawn", async () => {
@@ -215,16 +215,17 @@ test("the job list pages with the service's cursors", async () => {
     const rows = page.locator('[data-testid="jobs-table"] tbody tr');
     await rows.first().waitFor();
     assert.equal(await rows.count(), 2);
-    const top = await rows.first().innerText();
+    const firstId = () => rows.first().locator("td").first().innerText();
+    const top = await firstId();
     assert.equal(await page.getByTestId("jobs-newer").isDisabled(), true);
     await page.getByTestId("jobs-older").click();
     await page.locator('[data-testid="jobs-newer"]:enabled').waitFor();
-    assert.notEqual(await rows.first().innerText(), top);
+    assert.notEqual(await firstId(), top);
     assert.equal(await rows.count(), 2);
     await shot(page, "11-jobs-page-2");
     await page.getByTestId("jobs-newer").click();
     await page.locator('[data-testid="jobs-newer"]:disabled').waitFor();
-    assert.equal(await rows.first().innerText(), top);
+    assert.equal(await firstId(), top);
   });
 });
 
