@@ -146,7 +146,9 @@ export function histogram(el, hist) {
 
 /** A line plot of named series {name, x, y, color?, dash?}. */
 export function lines(el, series, lay) {
-  const data = series.map((s) => ({ x: s.x, y: s.y, name: s.name, mode: s.mode || "lines+markers", line: { color: s.color, dash: s.dash }, marker: { size: 5 } }));
+  // Copies: Plotly.react redraws only data whose arrays are new objects, and callers grow
+  // theirs in place.
+  const data = series.map((s) => ({ x: s.x.slice(), y: s.y.slice(), name: s.name, mode: s.mode || "lines+markers", line: { color: s.color, dash: s.dash }, marker: { size: 5 } }));
   return draw(el, data, Object.assign({ height: 300, legend: { orientation: "h", y: -0.3 } }, lay));
 }
 

@@ -151,6 +151,9 @@ test("live progress from the event stream, then cancel", async () => {
     await page.getByTestId("job-progress").filter({ hasText: /Nodes expanded\s*[1-9]/ }).waitFor({ timeout: 30000 });
     // The C* curve grows from the stream's progress events (drawn from two points on).
     await drawn(page, "plot-progress");
+    const points = '[data-testid="plot-progress"] .scatterlayer .trace .point';
+    const n0 = await page.locator(points).count();
+    await page.waitForFunction(([sel, n]) => document.querySelectorAll(sel).length > n, [points, n0], { timeout: 15000 });
     await shot(page, "5-running");
     await page.getByTestId("cancel-job").click();
     await waitState(page, /cancelled/);
@@ -181,6 +184,56 @@ test("a feedback session: three steps on the simulated plant", async () => {
     assert.match(await page.getByTestId("estimate").innerText(), /identification off|β/);
     await shot(page, "7-session");
   });
+});
+
+// The session summary without `history` and the paged /steps (the limits change), and a
+// per-step `estimate` (the adaptive change), are not on this branch's service yet: this test
+// reshapes the real session's answers into them in the browser's network layer, so the page's
+// handling of both shapes is tested now. Real fields, where present, are left as they are.
+test("a session page reads paged steps and shows each step's estimate and box", async () => {
+  const created = await fetch(server.url + "/v1/sessions", {
+    method: "POST", headers: { "content-type": "application/json" },
+    body: JSON.stringify({ scenario: "square-well", planner: { kind: "graph-search", k_f: 1000 }, plant: { beta: 2.9, phi: 1.9 } }),
+  }).then((r) => r.json());
+  for (let i = 0; i < 3; i++) await fetch(`${server.url}/v1/sessions/${created.id}/advance`, { method: "POST" });
+  const g = await openPage(browser, server.url);
+  try {
+    let history = [];
+    const pages = [];
+    const est = (k) => ({ beta: 2.9 + 0.01 * k, phi: 1.9 - 0.01 * k, beta_sd: 0.1 / k, phi_sd: 0.05 / k, box: { beta: [2.7, 3.1], phi: [1.8, 2.0] } });
+    await g.page.route((u) => u.pathname === `/v1/sessions/${created.id}`, async (route) => {
+      const r = await route.fetch();
+      const v = await r.json();
+      if (Array.isArray(v.history)) {
+        history = v.history.map((st) => ("estimate" in st ? st : { ...st, estimate: est(st.step) }));
+        delete v.history;
+        v.last_step = history.length;
+        v.steps_total = history.length;
+      }
+      await route.fulfill({ response: r, json: v });
+    });
+    await g.page.route((u) => u.pathname === `/v1/sessions/${created.id}/steps`, async (route) => {
+      const q = new URL(route.request().url()).searchParams;
+      pages.push(q.toString());
+      const after = Number(q.get("after")), limit = 2; // two a page, whatever was asked
+      const items = history.filter((st) => st.step > after).slice(0, limit);
+      const next = items.length && items[items.length - 1].step < history.length ? items[items.length - 1].step : null;
+      await route.fulfill({ json: { items, next } });
+    });
+    await g.page.goto(`${server.url}/sessions/${created.id}`);
+    await g.page.getByTestId("session-step-count").filter({ hasText: /^3$/ }).waitFor();
+    const text = await g.page.getByTestId("estimate").innerText();
+    assert.match(text, /\[2\.7, 3\.1\]/);
+    assert.match(text, /\[1\.8, 2\]/);
+    assert.equal((await g.page.locator('[data-testid="estimate"] tbody tr').count()), 3);
+    await drawn(g.page, "plot-estimate");
+    await drawn(g.page, "plot-cost-history");
+    assert.deepEqual(pages.map((p) => new URLSearchParams(p).get("after")), ["0", "2"]);
+    await shot(g.page, "12-session-estimate");
+    g.check();
+  } finally {
+    await g.close();
+  }
 });
 
 test("upload a NIfTI label map: pick the target from its labels, import, plan", async () => {
