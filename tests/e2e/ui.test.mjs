@@ -236,13 +236,23 @@ test("a session page reads paged steps and shows each step's estimate and box", 
   }
 });
 
-test("upload a NIfTI label map: pick the target from its labels, import, plan", async () => {
+test("upload an RTSTRUCT and a NIfTI label map: pick target and avoid from what they hold, import, plan", async () => {
   await withPage("/", async (page) => {
     await page.getByLabel("Imaging (NIfTI or RTSTRUCT)").check();
+    // An RT Structure Set lists its ROIs; one with no closed contour cannot be picked.
+    await page.getByTestId("image-file").setInputFiles(join(REPO, "tests/data/imaging/rtstruct.dcm"));
+    await page.getByTestId("label-table").filter({ hasText: "GTV" }).waitFor();
+    assert.equal(await page.getByLabel("4 Marker is target").isDisabled(), true);
+    assert.equal(await page.getByLabel("1 GTV is target").isChecked(), true);
+    await page.getByLabel("avoid 2 Vessel").check();
+    await page.getByTestId("import-image").click();
+    await page.getByTestId("import-report").filter({ hasText: "Imported rtstruct.dcm" }).waitFor();
+    await shot(page, "8a-import-rtstruct");
     await page.getByTestId("image-file").setInputFiles(join(REPO, "tests/data/imaging/ras_iso.nii.gz"));
-    const table = page.getByTestId("label-table");
+    const table = page.getByTestId("label-table").filter({ hasText: "label 1" });
     await table.waitFor();
-    assert.match(await table.innerText(), /label 1/);
+    assert.match(await table.innerText(), /label 2/);
+    assert.match(await table.innerText(), /label 3/);
     await page.getByTestId("import-image").click();
     await page.getByTestId("import-report").filter({ hasText: "Imported" }).waitFor();
     await shot(page, "8-import");
