@@ -3,12 +3,16 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::keys::{read_keys_file, ApiKey, KeyRing};
+
 pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
 /// 16 MiB (the flag's default is written `16MiB`).
 pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
+/// Planner threads run this much nicer than the HTTP threads (Linux).
+pub const DEFAULT_PLANNER_NICE: i32 = 10;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -35,9 +39,18 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
     /// Require `Authorization: Bearer KEY` on every route except /healthz, /readyz,
-    /// /openapi.yaml and the UI (its pages and files).
+    /// /openapi.yaml and the UI (its pages and files). The key is an admin key named `admin`.
     #[arg(long, env = "ABLATION_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// API keys with scopes, one a line `name:scope:sha256-hex-of-key` (scope read, submit
+    /// or admin; `#` comments). With it (or `--api-key`) every /v1 route and /metrics
+    /// needs a key.
+    #[arg(long, env = "ABLATION_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// Requests per second per API key (token bucket, burst N; callers without a key are
+    /// counted per client IP); beyond it 429 with Retry-After. Off by default.
+    #[arg(long, env = "ABLATION_RATE_LIMIT")]
+    pub rate_limit: Option<u32>,
     /// Origins allowed by CORS (comma-separated, or `*`); none by default (same origin).
     #[arg(long, env = "ABLATION_CORS_ORIGIN", value_delimiter = ',')]
     pub cors_origin: Vec<String>,
@@ -55,6 +68,11 @@ pub struct ServeArgs {
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
     pub lease_s: f64,
+    /// Nice value the planner threads (workers and rayon's pool) add to their own, 0 to 19,
+    /// so that with every core planning the HTTP threads still get a core at once
+    /// (Linux; elsewhere ignored).
+    #[arg(long, env = "ABLATION_PLANNER_NICE", default_value_t = DEFAULT_PLANNER_NICE)]
+    pub planner_nice: i32,
 }
 
 /// The resolved configuration of a running service.
@@ -67,6 +85,10 @@ pub struct Config {
     pub queue_capacity: usize,
     pub body_limit: usize,
     pub api_key: Option<String>,
+    /// The keys of `--api-keys-file` (`api_key` is added to them as `admin`).
+    pub api_keys: Vec<ApiKey>,
+    /// Requests per second per key or client IP; None: no limit.
+    pub rate_limit: Option<u32>,
     pub cors_origins: Vec<String>,
     pub request_timeout: Duration,
     pub step_timeout: Duration,
@@ -75,6 +97,8 @@ pub struct Config {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Nice value of the planner threads (0: as the HTTP threads).
+    pub planner_nice: i32,
 }
 
 /// The number of cores, the default worker count.
@@ -92,12 +116,15 @@ impl Config {
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
             body_limit: DEFAULT_BODY_LIMIT,
             api_key: None,
+            api_keys: Vec::new(),
+            rate_limit: None,
             cors_origins: Vec::new(),
             request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
             static_dir: None,
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
+            planner_nice: DEFAULT_PLANNER_NICE,
         }
     }
 }
@@ -126,6 +153,12 @@ impl TryFrom<&ServeArgs> for Config {
                 a.lease_s
             ));
         }
+        if !(0..=19).contains(&a.planner_nice) {
+            return Err(format!(
+                "--planner-nice must be 0 to 19, got {}",
+                a.planner_nice
+            ));
+        }
         let database_url = match a.database_url.as_deref().map(str::trim) {
             None | Some("") => None,
             Some(u) if u.starts_with("postgres://") || u.starts_with("postgresql://") => {
@@ -137,6 +170,15 @@ impl TryFrom<&ServeArgs> for Config {
                 )
             }
         };
+        let api_keys = match &a.api_keys_file {
+            Some(p) => read_keys_file(p)?,
+            None => Vec::new(),
+        };
+        // Refuses a clash of the file with --api-key at start-up.
+        KeyRing::new(&api_keys, a.api_key.as_deref())?;
+        if a.rate_limit == Some(0) {
+            return Err("--rate-limit must be at least 1 request per second".into());
+        }
         let mut base = Config::new(&a.data_dir);
         if database_url.is_some() {
             base = base.shared(database_url.clone());
@@ -147,6 +189,8 @@ impl TryFrom<&ServeArgs> for Config {
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
             api_key: a.api_key.clone(),
+            api_keys,
+            rate_limit: a.rate_limit,
             cors_origins: a
                 .cors_origin
                 .iter()
@@ -157,6 +201,7 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
+            planner_nice: a.planner_nice,
             ..base
         })
     }
@@ -232,6 +277,14 @@ mod tests {
         assert_eq!(pg.progress_flush, SHARED_PROGRESS_FLUSH);
         let err = Config::try_from(&args(&["--database-url", "mysql://x"])).unwrap_err();
         assert!(err.contains("postgres://"), "{err}");
+        // The planner threads' nice value: 10 by default, 0 to 19 accepted.
+        assert_eq!(sqlite.planner_nice, DEFAULT_PLANNER_NICE);
+        let calm = Config::try_from(&args(&["--planner-nice", "0"])).unwrap();
+        assert_eq!(calm.planner_nice, 0);
+        for bad in ["--planner-nice=-1", "--planner-nice=20"] {
+            let err = Config::try_from(&args(&[bad])).unwrap_err();
+            assert!(err.contains("--planner-nice"), "{bad}: {err}");
+        }
     }
 
     #[test]

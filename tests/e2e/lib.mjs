@@ -13,8 +13,8 @@ export const HERE = dirname(fileURLToPath(import.meta.url));
 export const REPO = join(HERE, "..", "..");
 export const ARTIFACTS = process.env.E2E_ARTIFACTS || join(HERE, "artifacts");
 
-/** The policy the service sends once the access layer is merged; the tests apply it to
- * every document so that the UI is tested under exactly it. */
+/** The service's Content-Security-Policy for pages, as the access layer sends it; a
+ * document that comes without one gets this one, so the UI is always tested under it. */
 export const CSP = "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:";
 
 /** Starts `ablation-planner serve` on a free port; resolves when it says where it listens. */
@@ -82,7 +82,10 @@ export async function openPage(browser, base, { allow = [] } = {}) {
     }
     if (req.resourceType() === "document") {
       const r = await route.fetch();
-      return route.fulfill({ response: r, headers: { ...r.headers(), "content-security-policy": CSP } });
+      // The service's own policy where it sends one; else the one it will send.
+      const headers = r.headers();
+      if (!headers["content-security-policy"]) headers["content-security-policy"] = CSP;
+      return route.fulfill({ response: r, headers });
     }
     return route.continue();
   });

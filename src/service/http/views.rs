@@ -7,7 +7,9 @@ use uuid::Uuid;
 
 use crate::control::StopReason;
 use crate::model::Cut;
-use crate::service::app::{ts, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord};
+use crate::service::app::{
+    ts, AuditEntry, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord,
+};
 
 /// Links of a job resource.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -36,6 +38,8 @@ pub struct JobView {
     pub scenario: Option<String>,
     /// The planner kind the request names; null for the default.
     pub planner: Option<String>,
+    /// The name of the API key that submitted it; null without keys.
+    pub submitted_by: Option<String>,
     pub links: JobLinks,
 }
 
@@ -59,6 +63,7 @@ impl From<&Job> for JobView {
             attempts: j.attempts,
             scenario: j.scenario.clone(),
             planner: j.planner.clone(),
+            submitted_by: j.submitted_by.clone(),
             links: JobLinks {
                 result: format!("{base}/result"),
                 events: format!("{base}/events"),
@@ -144,6 +149,8 @@ pub struct SessionView {
     pub seed: u64,
     /// Whether a simulated plant executes the cuts (`/advance`).
     pub plant: bool,
+    /// The name of the API key that created it; null without keys.
+    pub submitted_by: Option<String>,
     pub cuts_done: usize,
     pub next_cut: Option<Cut>,
     pub done: bool,
@@ -172,6 +179,7 @@ impl From<&Session> for SessionView {
             planner: sum.planner.clone(),
             seed: sum.seed,
             plant: sum.plant,
+            submitted_by: rec.submitted_by.clone(),
             cuts_done: rec.cuts_done,
             next_cut: rec.next_cut,
             done: rec.reason.is_some(),
@@ -185,6 +193,46 @@ impl From<&Session> for SessionView {
                 advance: format!("{base}/advance"),
                 self_: base,
             },
+        }
+    }
+}
+
+/// One entry of the audit log.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditView {
+    pub seq: i64,
+    pub at: String,
+    /// The API key's name; null without keys.
+    pub actor: Option<String>,
+    pub client_ip: Option<String>,
+    pub action: String,
+    pub target: Option<String>,
+    pub status: u16,
+}
+
+/// A page of `GET /v1/audit`, oldest first; `next` is the URL of the next page.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditPage {
+    pub entries: Vec<AuditView>,
+    pub next: Option<String>,
+}
+
+impl AuditPage {
+    pub fn of(entries: &[AuditEntry], next: Option<i64>, limit: usize) -> AuditPage {
+        AuditPage {
+            entries: entries
+                .iter()
+                .map(|e| AuditView {
+                    seq: e.seq,
+                    at: ts(e.entry.at),
+                    actor: e.entry.actor.clone(),
+                    client_ip: e.entry.client_ip.clone(),
+                    action: e.entry.action.clone(),
+                    target: e.entry.target.clone(),
+                    status: e.entry.status,
+                })
+                .collect(),
+            next: next.map(|seq| format!("/v1/audit?limit={limit}&after={seq}")),
         }
     }
 }
