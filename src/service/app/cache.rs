@@ -255,6 +255,9 @@ mod tests {
             error: None,
             cancel_requested: false,
             attempts: 0,
+            scenario: None,
+            planner: None,
+            submitted_by: None,
         }
     }
 
