@@ -39,7 +39,7 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
     /// Require `Authorization: Bearer KEY` on every route except /healthz, /readyz,
-    /// /openapi.yaml and the static page. The key is an admin key named `admin`.
+    /// /openapi.yaml and the UI (its pages and files). The key is an admin key named `admin`.
     #[arg(long, env = "ABLATION_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
     /// API keys with scopes, one a line `name:scope:sha256-hex-of-key` (scope read, submit
@@ -60,9 +60,10 @@ pub struct ServeArgs {
     /// Timeout of a feedback-session step (the planner runs inside the request), s.
     #[arg(long, env = "ABLATION_STEP_TIMEOUT", default_value_t = DEFAULT_STEP_TIMEOUT_S)]
     pub step_timeout: f64,
-    /// Directory served at `/` (the embedded page is served when it is missing).
-    #[arg(long, env = "ABLATION_STATIC_DIR", default_value = "static")]
-    pub static_dir: PathBuf,
+    /// A directory whose files override the UI built into the binary (for working on the
+    /// UI without a rebuild); none by default: the embedded UI is served.
+    #[arg(long, env = "ABLATION_STATIC_DIR")]
+    pub static_dir: Option<PathBuf>,
     /// How long a claim on a running job lasts unless renewed, s. The running instance
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
@@ -91,7 +92,7 @@ pub struct Config {
     pub cors_origins: Vec<String>,
     pub request_timeout: Duration,
     pub step_timeout: Duration,
-    pub static_dir: PathBuf,
+    pub static_dir: Option<PathBuf>,
     /// How often a running job's progress is written to the store.
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
@@ -120,7 +121,7 @@ impl Config {
             cors_origins: Vec::new(),
             request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
-            static_dir: PathBuf::from("static"),
+            static_dir: None,
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
             planner_nice: DEFAULT_PLANNER_NICE,

@@ -34,6 +34,10 @@ pub struct JobView {
     pub cancel_requested: bool,
     /// How many times a worker has claimed the job.
     pub attempts: u32,
+    /// The scenario the request names; null for an inline problem.
+    pub scenario: Option<String>,
+    /// The planner kind the request names; null for the default.
+    pub planner: Option<String>,
     /// The name of the API key that submitted it; null without keys.
     pub submitted_by: Option<String>,
     pub links: JobLinks,
@@ -57,6 +61,8 @@ impl From<&Job> for JobView {
             error: j.error.clone(),
             cancel_requested: j.cancel_requested,
             attempts: j.attempts,
+            scenario: j.scenario.clone(),
+            planner: j.planner.clone(),
             submitted_by: j.submitted_by.clone(),
             links: JobLinks {
                 result: format!("{base}/result"),
