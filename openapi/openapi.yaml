@@ -971,7 +971,8 @@ components:
         step: {type: integer, minimum: 0, description: 'Cuts executed including the one observed.'}
     Step:
       type: object
-      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work]
+      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work,
+                 estimate]
       properties:
         session_id: {type: string, format: uuid}
         step: {type: integer, minimum: 1}
@@ -988,6 +989,24 @@ components:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
         predicted_cost: {type: number}
         work: {type: integer, minimum: 0}
+        estimate:
+          description: With `identify`, the tissue estimate this decision planned with and the credible box its cut was kept safe for; null without.
+          oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
+    Estimate:
+      type: object
+      required: [beta, phi, beta_sd, phi_sd, box]
+      properties:
+        beta: {type: number}
+        phi: {type: number}
+        beta_sd: {type: number, minimum: 0}
+        phi_sd: {type: number, minimum: 0}
+        box:
+          type: object
+          description: The credible box (3 sd each side, never wider than the prior box), as [lo, hi] pairs.
+          required: [beta, phi]
+          properties:
+            beta: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+            phi: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, cuts_done, next_cut,
@@ -1010,6 +1029,9 @@ components:
         predicted_cost: {type: ['number', 'null']}
         work: {type: integer, minimum: 0}
         initial_metrics: {$ref: '#/components/schemas/Metrics'}
+        identification:
+          description: With `identify`, the current tissue estimate and its credible box; null without.
+          oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
         history:
           type: array
           items: {$ref: '#/components/schemas/Step'}

@@ -473,3 +473,80 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
     }
     s.stop().await;
 }
+
+/// A session that identifies the tissue reports, in every step and in the session, the
+/// estimate it planned with and its credible box; the estimator is stored with the session,
+/// so after a restart the estimate is the one before it and the steps go on learning.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn identifying_session_steps_report_the_estimate_across_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let (beta, phi) = (2.845, 1.842);
+    let req = json!({"scenario": "two-cut", "seed": 2, "identify": true,
+                     "planner": {"kind": "nonlinear-opt", "max_cuts": 6},
+                     "plant": {"beta": beta, "phi": phi, "noise_std": 0.01}});
+    let advance = |s: &TestServer, id: &str| {
+        let url = s.url(&format!("/v1/sessions/{id}/advance"));
+        let c = s.client.clone();
+        async move {
+            let r = c.post(url).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+            r.json::<Value>().await.unwrap()
+        }
+    };
+    let s = TestServer::start_in(dir.path(), |_| {}).await;
+    let sess = create(&s, &req).await;
+    let id = sess["id"].as_str().unwrap().to_string();
+    // Before any cut the estimate is the prior: nominal tissue, the prior box.
+    let b0 = sess["identification"]["beta"].as_f64().unwrap();
+    assert!((b0 - 2.995).abs() < 1e-9, "{sess}");
+    let prior_box = sess["identification"]["box"]["beta"].clone();
+    let mut steps = Vec::new();
+    for _ in 0..2 {
+        steps.push(advance(&s, &id).await);
+    }
+    let before = s.get_json(&format!("/v1/sessions/{id}")).await;
+    s.stop().await;
+
+    let s = TestServer::start_in(dir.path(), |_| {}).await;
+    let after = s.get_json(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(after["identification"], before["identification"], "{after}");
+    assert_eq!(after["identification"], steps[1]["estimate"]);
+    while steps.last().unwrap()["next_cut"].is_object() && steps.len() < 5 {
+        steps.push(advance(&s, &id).await);
+    }
+    for st in &steps {
+        let e = &st["estimate"];
+        let b = &e["box"];
+        assert!(e["beta_sd"].as_f64().unwrap() > 0.0, "{st}");
+        let (lo, hi) = (b["beta"][0].as_f64().unwrap(), b["beta"][1].as_f64().unwrap());
+        assert!(lo <= beta && beta <= hi, "step {}: {e}", st["step"]);
+        let (lo, hi) = (b["phi"][0].as_f64().unwrap(), b["phi"][1].as_f64().unwrap());
+        assert!(lo <= phi && phi <= hi, "step {}: {e}", st["step"]);
+    }
+    // The box has shrunk from the prior's, and the session shows the last step's estimate.
+    let last = steps.last().unwrap();
+    let width = |b: &Value| b[1].as_f64().unwrap() - b[0].as_f64().unwrap();
+    assert!(width(&last["estimate"]["box"]["beta"]) < width(&prior_box) / 2.0, "{last}");
+    let now = s.get_json(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(now["identification"], last["estimate"]);
+    let stored = now["history"].as_array().unwrap();
+    assert_eq!(stored.len(), steps.len());
+    assert_eq!(stored.last().unwrap()["estimate"], last["estimate"]);
+
+    // Without identification a step's estimate is null.
+    let plain = create(&s, &session_req()).await;
+    assert!(plain["identification"].is_null(), "{plain}");
+    let pid = plain["id"].as_str().unwrap().to_string();
+    let cut = plain["next_cut"].clone();
+    let step: Value = s
+        .post(
+            &format!("/v1/sessions/{pid}/observations"),
+            &json!({"points": measure(&s, &[cut]).await}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert!(step.get("estimate").is_some_and(Value::is_null), "{step}");
+    s.stop().await;
+}

@@ -134,6 +134,7 @@ fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep 
             reason: st.reason,
             predicted_cost: st.predicted_cost,
             work: 100,
+            estimate: st.estimate(),
         },
         state: st,
         truth: Some(vec![[0.0, 0.0, -(k as f64)]]),
@@ -948,6 +949,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         assert_eq!(steps.len(), 2);
         assert_eq!(steps[1].observed, observed);
         assert_eq!(steps[0].next_cut, Some(cut(0.3)));
+        assert_eq!(steps[0].estimate, None, "the release's steps had no estimate");
         let f = s.session(fresh).unwrap().unwrap();
         assert_eq!(
             (f.cuts_done, f.next_cut, f.belief.clone()),
@@ -973,7 +975,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         let v: u32 = c
             .pragma_query_value(None, "user_version", |r| r.get(0))
             .unwrap();
-        assert_eq!(v, 2);
+        assert_eq!(v, 3);
     }
 
     #[test]

@@ -12,7 +12,7 @@
 use serde::{Deserialize, Serialize};
 
 pub use super::belief::Belief;
-use super::identify::{EstimateAt, Estimator, Identification, BOX_SDS};
+use super::identify::{EstimateAt, EstimateReport, Estimator, Identification, BOX_SDS};
 use crate::model::Problem;
 use crate::planner::PlannerSpec;
 
@@ -65,6 +65,13 @@ impl FeedbackState {
     /// Whether there is no next cut.
     pub fn is_done(&self) -> bool {
         self.next_cut.is_none()
+    }
+
+    /// The tissue estimate the last decision planned with and its credible box; None
+    /// without identification.
+    pub fn estimate(&self) -> Option<EstimateReport> {
+        let est = self.belief.estimator.as_ref()?;
+        Some(EstimateReport::from(&est.estimate()))
     }
 
     fn apply(&mut self, d: &Decision, planned: bool) {
@@ -182,9 +189,9 @@ pub fn step(
 }
 
 /// Plans from `now` (the belief's surface) and returns the plan's first cut, or done when a
-/// budget is spent, the plan is cancelled, or the best plan improves C* by less than eps_c of
-/// the initial C*. Round `cuts_done + 1` fixes the random draws. The flag says whether the
-/// planner ran.
+/// budget is spent, the plan is cancelled, or the best plan's gain is too small to act on
+/// ([`worth_cutting`]). Round `cuts_done + 1` fixes the random draws. The flag says whether
+/// the planner ran.
 fn decide(
     job: &ValidJob,
     state: &FeedbackState,
@@ -226,7 +233,7 @@ fn decide(
     if steer.cancelled() {
         return (done(StopReason::Cancelled, r.work), true);
     }
-    if r.cuts.is_empty() || cost_now - r.cost < h.eps_c * state.initial_cost {
+    if r.cuts.is_empty() || !worth_cutting(job, state, cost_now - r.cost) {
         return (done(StopReason::Converged, r.work), true);
     }
     let d = Decision {
@@ -235,6 +242,41 @@ fn decide(
         predicted_cost: r.cost,
     };
     (d, true)
+}
+
+/// Whether a re-plan that gains `gain` of C* (on the belief's surface) is worth a cut.
+///
+/// Without identification: the paper's rule, a gain of at least eps_c of the initial C*.
+/// With it: a gain larger than what the belief's noise alone could show
+/// ([`noise_gain`]), and at least eps_c of the initial C* only where the request sets eps_c.
+/// A re-plan's gain shrinks as the surface nears the objective; what stops the cutting is
+/// that the remaining gain can no longer be told from noise, not a fixed fraction.
+pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, gain: f64) -> bool {
+    if state.belief.estimator.is_none() {
+        return gain >= job.planner.horizon().eps_c * state.initial_cost;
+    }
+    let set = match &job.planner {
+        PlannerSpec::GraphSearch(g) => g.eps_c,
+        PlannerSpec::NonlinearOpt(n) => n.eps_c,
+    };
+    gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost)
+}
+
+/// The largest C* gain that a re-plan could show on a surface that is already at the
+/// objective, from the belief's height uncertainty alone, at 3 sd (docs/model.md 5.5).
+///
+/// There the errors the controller sees are e_i ~ N(0, v_i), v_i the belief's variance of
+/// point i. A plan cannot cut below the objective to gain (overcut only costs), so the most
+/// it can gain is removing the positive errors: G = sum max(0, e_i)^2, with mean
+/// sum v_i / 2 and variance sum 5 v_i^2 / 4 (E max(0, e)^4 = 3 v^2 / 2). The threshold is
+/// mean + 3 sd; for n points all of variance sigma^2, sigma^2 (n / 2 + 3 sqrt(5 n / 4)).
+/// An exactly known surface (variance 0) gives 0: any gain is real.
+pub fn noise_gain(belief: &Belief) -> f64 {
+    let (s1, s2) = belief
+        .var
+        .iter()
+        .fold((0.0, 0.0), |(a, b), v| (a + v, b + v * v));
+    s1 / 2.0 + BOX_SDS * (1.25 * s2).sqrt()
 }
 
 /// What a feedback run did.

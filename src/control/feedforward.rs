@@ -2,11 +2,18 @@
 //! the predicted state, round after round, until a round gains less than eps_c of the
 //! initial C* or a budget is spent; then execute every planned cut, without correction, on
 //! the plant (the nominal model when the job names none).
+//!
+//! With `planner.robust: u` (either planner) the loop also carries the state the box's low
+//! corner reaches (the *shadow*, [`crate::planner::robust`]): each round plans with it and
+//! keeps only the prefix of its cuts that leaves the shadow above the floor, so the whole
+//! open-loop plan, not just each round, is safe for every tissue in the box. A round whose
+//! first cut is unsafe ends the plan (converged: no safe cut is left).
 
 use super::{StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::policy::{self, Execution};
+use crate::planner::robust;
 use crate::planner::{Progress, Steering};
 
 /// What a feed-forward run did.
@@ -35,6 +42,8 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut cuts: Vec<Cut> = Vec::new();
     let mut state = start.clone();
     let mut cost = c0;
+    let worst = job.planner.robust().map(|u| p.tissue.low_corner(u));
+    let mut shadow = start.clone();
     let stop = loop {
         if steer.cancelled() {
             break StopReason::Cancelled;
@@ -43,11 +52,25 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             break StopReason::MaxRounds;
         }
         progress.round += 1;
-        let r = planner.plan_round(p, &state, job.seed, progress.round, steer, progress);
+        let mut r =
+            planner.plan_round_shadowed(p, &state, &shadow, job.seed, progress.round, steer, progress);
+        if let Some(w) = &worst {
+            let (k, _) = robust::safe_prefix(p, &shadow, &r.cuts, w);
+            if k < r.cuts.len() {
+                r.cuts.truncate(k);
+                r.state = state.clone();
+                r.state.apply_all(&r.cuts, &p.tissue, &p.laser);
+                r.cost = metrics::cost(p, &r.state, h.lambda);
+            }
+        }
         progress.nodes_expanded += r.work;
         let improvement = cost - r.cost;
         if !r.cuts.is_empty() && r.cost <= cost {
             let room = h.max_cuts - cuts.len();
+            if let Some(w) = &worst {
+                let kept = &r.cuts[..r.cuts.len().min(room)];
+                shadow.apply_all(kept, w, &p.laser);
+            }
             if r.cuts.len() > room {
                 // Keep the first `room` cuts and re-simulate the state they reach.
                 cuts.extend_from_slice(&r.cuts[..room]);

@@ -130,6 +130,40 @@ impl EstimateAt {
     }
 }
 
+/// The estimate as a session step reports it: the tissue estimate a decision planned with
+/// and the credible box it kept the cut safe for (`box: {beta: [lo, hi], phi: [lo, hi]}`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EstimateReport {
+    pub beta: f64,
+    pub phi: f64,
+    pub beta_sd: f64,
+    pub phi_sd: f64,
+    #[serde(rename = "box")]
+    pub bounds: BoxReport,
+}
+
+/// A [`TissueBox`] as `[lo, hi]` pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BoxReport {
+    pub beta: [f64; 2],
+    pub phi: [f64; 2],
+}
+
+impl From<&Estimate> for EstimateReport {
+    fn from(e: &Estimate) -> EstimateReport {
+        EstimateReport {
+            beta: e.beta,
+            phi: e.phi,
+            beta_sd: e.beta_sd,
+            phi_sd: e.phi_sd,
+            bounds: BoxReport {
+                beta: [e.bounds.beta.lo, e.bounds.beta.hi],
+                phi: [e.bounds.phi.lo, e.bounds.phi.hi],
+            },
+        }
+    }
+}
+
 /// What a feedback result reports of the identification: the final estimate and its history.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Identification {

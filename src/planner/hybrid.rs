@@ -5,7 +5,7 @@
 
 use super::graph::{GraphParams, GraphSearch, DEFAULT_PSEUDO_CONSTRAINT};
 use super::nonlinear::{NlpParams, NonlinearOpt};
-use super::{Planner, Progress, RoundPlan, Steering};
+use super::{robust, Planner, Progress, RoundPlan, Steering};
 use crate::metrics::DEFAULT_LAMBDA;
 use crate::model::{FieldError, Problem, Surface};
 
@@ -20,6 +20,7 @@ pub fn debulk_params(params: &GraphParams, lambda: f64, lead_robust: Option<f64>
                 .unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
         ),
         lead_robust,
+        robust: params.robust,
         ..NlpParams::default()
     }
 }
@@ -73,9 +74,36 @@ impl Planner for Hybrid {
         steer: &Steering,
         done_so_far: Progress,
     ) -> RoundPlan {
-        let bulk = self
+        self.plan_round_shadowed(problem, state, state, seed, round, steer, done_so_far)
+    }
+
+    /// The debulk plans robustly on its own (`robust` passed on) from the nominal state;
+    /// what of it the low corner's state allows ([`robust::safe_prefix`]) is kept, and the
+    /// search finishes from both states after it.
+    fn plan_round_shadowed(
+        &self,
+        problem: &Problem,
+        state: &Surface,
+        shadow: &Surface,
+        seed: u64,
+        round: usize,
+        steer: &Steering,
+        done_so_far: Progress,
+    ) -> RoundPlan {
+        let mut bulk = self
             .debulk
             .plan_round(problem, state, seed, round, steer, done_so_far);
+        let mut shadow = shadow.clone();
+        if let Some(u) = self.finish.params().robust() {
+            let (k, after) = robust::safe_prefix(problem, &shadow, &bulk.cuts, &problem.tissue.low_corner(u));
+            if k < bulk.cuts.len() {
+                bulk.cuts.truncate(k);
+                bulk.state = state.clone();
+                bulk.state.apply_all(&bulk.cuts, &problem.tissue, &problem.laser);
+                bulk.cost = crate::metrics::cost(problem, &bulk.state, self.finish.lambda());
+            }
+            shadow = after;
+        }
         let after = Progress {
             nodes_expanded: done_so_far.nodes_expanded + bulk.work,
             cuts: done_so_far.cuts + bulk.cuts.len(),
@@ -86,11 +114,12 @@ impl Planner for Hybrid {
         // debulk, the debulk's first cut is the one the lead box guards.
         let finish = if bulk.cuts.is_empty() {
             self.finish
-                .plan_round(problem, state, seed, round, steer, after)
+                .plan_round_shadowed(problem, state, &shadow, seed, round, steer, after)
         } else {
-            self.finish.with_lead_robust(0.0).plan_round(
+            self.finish.with_lead_robust(0.0).plan_round_shadowed(
                 problem,
                 &bulk.state,
+                &shadow,
                 seed,
                 round,
                 steer,

@@ -19,6 +19,7 @@ pub mod graph;
 pub mod hybrid;
 pub mod nonlinear;
 pub mod policy;
+pub mod robust;
 pub mod spec;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -49,6 +50,25 @@ pub trait Planner: Send + Sync {
         steer: &Steering,
         done_so_far: Progress,
     ) -> RoundPlan;
+
+    /// As [`Planner::plan_round`], for a robust plan: `shadow` is the state the robust
+    /// box's low corner has reached (the same points after the same cuts, [`robust`]). A
+    /// planner that can keep every cut safe on it does; the default plans as `plan_round`
+    /// and leaves the check to the caller ([`robust::safe_prefix`]).
+    #[allow(clippy::too_many_arguments)]
+    fn plan_round_shadowed(
+        &self,
+        problem: &Problem,
+        state: &Surface,
+        shadow: &Surface,
+        seed: u64,
+        round: usize,
+        steer: &Steering,
+        done_so_far: Progress,
+    ) -> RoundPlan {
+        let _ = shadow;
+        self.plan_round(problem, state, seed, round, steer, done_so_far)
+    }
 }
 
 /// Progress of a plan, reported after every batch of expansions / solver iteration.

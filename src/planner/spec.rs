@@ -87,6 +87,16 @@ impl PlannerSpec {
         }
     }
 
+    /// The robust box of a plan (`robust`, either kind) when set above 0: every cut of a
+    /// feed-forward plan keeps the floor for its low corner.
+    pub fn robust(&self) -> Option<f64> {
+        let u = match self {
+            PlannerSpec::GraphSearch(g) => g.robust,
+            PlannerSpec::NonlinearOpt(n) => n.robust,
+        };
+        u.filter(|u| *u > 0.0)
+    }
+
     /// The parameters of whichever kind this is: the one match on the kind, besides
     /// [`super::policy::resolve`]'s.
     pub fn params(&self) -> &dyn PlannerParams {

@@ -23,6 +23,22 @@ pub struct BenchArgs {
     /// Skip the 3-D tumour.
     #[arg(long)]
     pub no_3d: bool,
+    /// Run only the feedback sweep (identification against plants off nominal, noise, both
+    /// planners, the 2-D scenarios and an unseen problem) and print its table.
+    #[arg(long)]
+    pub feedback_sweep: bool,
+    /// Sweep: relative offsets of the plant's beta and phi from nominal, in percent.
+    #[arg(long, value_delimiter = ',', default_value = "-20,-10,0,10,20", allow_hyphen_values = true)]
+    pub sweep_offsets: Vec<f64>,
+    /// Sweep: sensor noise sds, mm.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.01")]
+    pub sweep_noise: Vec<f64>,
+    /// Sweep: graph-search tree size per decision.
+    #[arg(long, default_value_t = 2_000)]
+    pub sweep_k_f: usize,
+    /// Sweep: cut budget of every run.
+    #[arg(long, default_value_t = 60)]
+    pub sweep_max_cuts: usize,
     /// Internal: plan tumor-3d with PLANNER in this process and print time and peak memory.
     #[arg(long, hide = true)]
     pub tumor_child: Option<String>,
@@ -30,6 +46,16 @@ pub struct BenchArgs {
 
 /// Runs the benchmark and prints its figures.
 pub fn bench(args: BenchArgs) -> ExitCode {
+    if args.feedback_sweep {
+        super::sweep::run(&super::sweep::Sweep {
+            offsets: args.sweep_offsets.iter().map(|p| p / 100.0).collect(),
+            noises: args.sweep_noise.clone(),
+            k_f: args.sweep_k_f,
+            max_cuts: args.sweep_max_cuts,
+            seed: 1,
+        });
+        return ExitCode::SUCCESS;
+    }
     if let Some(planner) = args.tumor_child {
         let job = report::paper_job("tumor-3d", &planner, None, 1);
         let (r, secs) = report::timed(|| report::run(&job));

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod reproduce;
+pub mod sweep;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

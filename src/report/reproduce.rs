@@ -5,7 +5,7 @@ use super::{self as report, PAPER_TABLE_I, PAPER_TABLE_II};
 
 /// Runs every experiment of the two tables with `seed` and prints them.
 pub fn reproduce(seed: u64) {
-    let bar = indicatif::ProgressBar::new(15);
+    let bar = indicatif::ProgressBar::new(17);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -24,23 +24,33 @@ pub fn reproduce(seed: u64) {
         rows.push((name, gmse, gmin, nmse, nmin, g, n, h));
     }
     let mut rows2 = Vec::new();
-    let hybrid = [
+    // Beyond the paper: the hybrid, and feedback that identifies the tissue (docs/model.md
+    // 5.5), each beside the paper's row of the same planner.
+    let ours = [
         ("hybrid feed-forward (default)", f64::NAN, f64::NAN, "-"),
         ("hybrid feedback", f64::NAN, f64::NAN, "-"),
+        ("graph-search feedback + identify", PAPER_TABLE_II[1].1, PAPER_TABLE_II[1].2, PAPER_TABLE_II[1].3),
+        ("nonlinear-opt feedback + identify", PAPER_TABLE_II[3].1, PAPER_TABLE_II[3].2, PAPER_TABLE_II[3].3),
     ];
-    for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().chain(&hybrid).enumerate() {
+    for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().chain(&ours).enumerate() {
         bar.set_message(label.to_string());
         let planner = match i {
-            0 | 1 => "graph-search-alone",
-            2 | 3 => "nonlinear-opt",
+            0 | 1 | 6 => "graph-search-alone",
+            2 | 3 | 7 => "nonlinear-opt",
             _ => "graph-search-hybrid",
         };
-        let mode = if i % 2 == 0 {
+        let mode = if i % 2 == 0 && i < 6 {
             "feedforward"
         } else {
             "feedback"
         };
-        let r = report::run(&report::paper_job("two-cut", planner, Some(mode), seed));
+        let mut job = report::paper_job("two-cut", planner, Some(mode), seed);
+        if i >= 6 {
+            if let Some(c) = job.control.as_mut() {
+                c.identify = Some(true);
+            }
+        }
+        let r = report::run(&job);
         bar.inc(1);
         rows2.push((label, mse, viol, rt, r));
     }
@@ -88,18 +98,18 @@ pub fn reproduce(seed: u64) {
     println!();
     println!("Table II: two-cut, plant beta and phi 5% below nominal (paper | ours)");
     println!(
-        "{:<29} | {:>9} {:>6} {:>8} | {:>9} {:>6} {:>5} {:>9}",
+        "{:<33} | {:>9} {:>6} {:>8} | {:>9} {:>6} {:>5} {:>9}",
         "", "MSE", "viol%", "runtime", "MSE", "viol%", "cuts", "runtime s"
     );
     for (label, mse, viol, rt, r) in rows2 {
-        // The paper has no hybrid rows.
+        // The paper has no hybrid rows; the identify rows repeat the paper's feedback row.
         let (mse, viol) = if mse.is_nan() {
             ("-".to_string(), "-".to_string())
         } else {
             (format!("{mse:.3e}"), format!("{viol:.0}"))
         };
         println!(
-            "{:<29} | {:>9} {:>6} {:>8} | {:>9.3e} {:>6.1} {:>5} {:>9.2}",
+            "{:<33} | {:>9} {:>6} {:>8} | {:>9.3e} {:>6.1} {:>5} {:>9.2}",
             label,
             mse,
             viol,

@@ -64,6 +64,11 @@ pub(super) fn expand(
     }
     let reach = k.radius * swath.stretch + tree.drift + EDGE_MARGIN;
     let delta = simulate(root, prm, sc, &k, &swath, reach)?;
+    if let Some(lo) = &prm.robust_tissue {
+        if !shadow_safe(p, &sc.shadow, &cut, tans, lo) {
+            return None;
+        }
+    }
     let pn = &tree.nodes[parent as usize];
     Some(Child {
         parent,
@@ -154,6 +159,23 @@ fn safe_alone(root: &Root, cut: &Cut, tans: (f64, f64), lo: &Tissue, swath: &Swa
         }
     });
     !unsafe_
+}
+
+/// Whether `cut`, fired on the low corner's state of the node (`shadow`), keeps every point
+/// of it above the floor (robust rounds). The shadow's points drift from the root's bucket
+/// grid, so every point is tried: the cost of a robust search.
+fn shadow_safe(
+    p: &Problem,
+    shadow: &[nalgebra::Point3<f64>],
+    cut: &Cut,
+    tans: (f64, f64),
+    lo: &Tissue,
+) -> bool {
+    let k = CutKernel::with_tans(cut, tans, lo, &p.laser);
+    shadow.iter().all(|q| match k.displaced(q) {
+        Some(np) => !p.violates(np.x, np.y, np.z),
+        None => true,
+    })
 }
 
 /// Applies the cut to the node's points within `reach` of its swath, collecting the moved

@@ -93,7 +93,24 @@ impl Planner for GraphSearch {
         steer: &Steering,
         done_so_far: Progress,
     ) -> RoundPlan {
+        // A robust round on its own starts from a state it knows exactly: the low corner's
+        // state is this one.
+        self.plan_round_shadowed(problem, state, state, seed, round, steer, done_so_far)
+    }
+
+    fn plan_round_shadowed(
+        &self,
+        problem: &Problem,
+        state: &Surface,
+        shadow: &Surface,
+        seed: u64,
+        round: usize,
+        steer: &Steering,
+        done_so_far: Progress,
+    ) -> RoundPlan {
         let settings = self.params.settings(problem, self.lambda, self.lead_robust);
-        search::plan_round(problem, state, &settings, seed, round, steer, done_so_far)
+        let shadow = settings.robust_tissue.map(|_| shadow.points.as_slice());
+        let start = search::Start { state, shadow };
+        search::plan_round(problem, start, &settings, seed, round, steer, done_so_far)
     }
 }

@@ -9,6 +9,8 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::sampling::position_weight;
+use crate::model::beam::CutKernel;
+use crate::model::{Problem, Tissue};
 use super::tree::{Entry, Root, Tree, NO_CHECKPOINT};
 
 /// Rejection draws of a position before the exact (sorted) method takes over.
@@ -30,6 +32,8 @@ pub(super) struct Scratch {
     sorted: Option<(Vec<u32>, Vec<f64>)>,
     /// The points the cut being expanded moves.
     pub moved: Vec<Entry>,
+    /// Robust rounds: every point of the node's state on the robust box's low corner.
+    pub shadow: Vec<Point3<f64>>,
 }
 
 impl Scratch {
@@ -43,6 +47,31 @@ impl Scratch {
             root_w_t: 0.0,
             sorted: None,
             moved: Vec::new(),
+            shadow: Vec::new(),
+        }
+    }
+
+    /// Builds the low corner's state of `node`: the round's low-corner start with the
+    /// node's path replayed on the tissue `worst`. The tree keeps no low-corner diffs, so
+    /// this costs the path's length times the points, once per chunk of expansions.
+    pub fn build_shadow(
+        &mut self,
+        tree: &Tree,
+        problem: &Problem,
+        start: &[Point3<f64>],
+        node: u32,
+        worst: &Tissue,
+    ) {
+        self.shadow.clear();
+        self.shadow.extend_from_slice(start);
+        for cut in tree.path(node) {
+            let k = CutKernel::new(&cut, worst, &problem.laser);
+            if k.radius <= 0.0 {
+                continue;
+            }
+            for p in &mut self.shadow {
+                *p = k.displace(p);
+            }
         }
     }
 

@@ -86,6 +86,14 @@ pub struct GraphParams {
     /// debulk.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lead_robust: Option<f64>,
+    /// Robust plans (docs/model.md 5.5): u in [0, 0.5) under which *every* cut of the plan
+    /// must respect the floor: a child is kept only if the plan so far, simulated on the
+    /// box's low corner ((1 - u) beta, (1 - u) phi, the deepest-cutting tissue), violates
+    /// nothing. Feed-forward carries the low corner's state from round to round, so an
+    /// open-loop plan is safe for a plant anywhere in the box. Default 0. Passed on to the
+    /// debulk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robust: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eps_c: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -135,6 +143,8 @@ pub struct Settings {
     pub aim_surface: bool,
     /// The root's children must be safe for this tissue too (the lead box's low corner).
     pub lead_tissue: Option<Tissue>,
+    /// Every child must keep the plan safe for this tissue (the robust box's low corner).
+    pub robust_tissue: Option<Tissue>,
 }
 
 impl GraphParams {
@@ -154,7 +164,15 @@ impl GraphParams {
             pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
             lead_tissue: (lead_robust > 0.0).then_some(problem.tissue.low_corner(lead_robust)),
+            robust_tissue: self
+                .robust()
+                .map(|u| problem.tissue.low_corner(u)),
         }
+    }
+
+    /// The robust box's u when the request sets one above 0.
+    pub fn robust(&self) -> Option<f64> {
+        self.robust.filter(|u| *u > 0.0)
     }
 
     /// What is wrong with the search's own parameters (the debulk is checked apart).
@@ -220,6 +238,9 @@ impl GraphParams {
         }
         if let Some(u) = self.lead_robust {
             check_uncertainty("lead_robust", u, &mut bad);
+        }
+        if let Some(u) = self.robust {
+            check_uncertainty("robust", u, &mut bad);
         }
         if let Some(t) = self.target_cost {
             if !t.is_finite() || t < 0.0 {

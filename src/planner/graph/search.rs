@@ -10,6 +10,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use nalgebra::Point3;
 use rayon::prelude::*;
 
 use super::expansion::{expand, Levels};
@@ -32,11 +33,19 @@ type Draw = (u32, ChaCha8Rng);
 /// (node, k): a batch's expansions in the order they run, grouped by node.
 type Key = (u32, u32);
 
-/// Plans one round from `state` (Algorithm 1 until the tree holds k_F nodes or the target
+/// Where a round starts: the nominal state, and for a robust round the low corner's.
+#[derive(Clone, Copy)]
+pub(super) struct Start<'a> {
+    pub state: &'a Surface,
+    /// The same points after the same cuts on the robust box's low corner.
+    pub shadow: Option<&'a [Point3<f64>]>,
+}
+
+/// Plans one round from `start` (Algorithm 1 until the tree holds k_F nodes or the target
 /// cost is reached) and returns the path to the lowest-cost node.
 pub(super) fn plan_round(
     problem: &Problem,
-    state: &Surface,
+    start: Start,
     prm: &Settings,
     seed: u64,
     round: usize,
@@ -45,19 +54,20 @@ pub(super) fn plan_round(
 ) -> RoundPlan {
     // On a pool worker, a batch's fork and join go by work stealing; from outside the pool
     // each of them would be injected and waited for on a latch.
-    rayon::scope(|_| run_round(problem, state, prm, seed, round, steer, done))
+    rayon::scope(|_| run_round(problem, start, prm, seed, round, steer, done))
 }
 
 /// [`plan_round`]'s body, run on a pool worker.
 fn run_round(
     problem: &Problem,
-    state: &Surface,
+    start: Start,
     prm: &Settings,
     seed: u64,
     round: usize,
     steer: &Steering,
     done: Progress,
 ) -> RoundPlan {
+    let state = start.state;
     let n = state.points.len();
     let root = Root::new(problem, &state.points, prm.eps_l);
     let root_cost = root.cost(prm.lambda);
@@ -76,7 +86,13 @@ fn run_round(
     {
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
         let (draws, order) = draw_nodes(&tree.fen, &base, expansions, b);
-        let children = expand_batch(&tree, &root, prm, &levels, &draws, &order, expansions);
+        let batch = Batch {
+            draws: &draws,
+            order: &order,
+            first: expansions,
+            shadow: start.shadow,
+        };
+        let children = expand_batch(&tree, &root, prm, &levels, &batch);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -110,6 +126,15 @@ fn draw_nodes(fen: &Fenwick, base: &ChaCha8Rng, first: u64, b: usize) -> (Vec<Dr
     (draws, order)
 }
 
+/// A batch of expansions: the nodes drawn, their order, the number of the first, and the
+/// round's low-corner start (robust rounds).
+struct Batch<'a> {
+    draws: &'a [Draw],
+    order: &'a [Key],
+    first: u64,
+    shadow: Option<&'a [Point3<f64>]>,
+}
+
 /// Runs a batch's expansions in parallel, one overlay build per chunk of the same node,
 /// and returns the children in expansion order (numbered from `first`).
 fn expand_batch(
@@ -117,16 +142,18 @@ fn expand_batch(
     root: &Root,
     prm: &Settings,
     levels: &Levels,
-    draws: &[Draw],
-    order: &[Key],
-    first: u64,
+    batch: &Batch,
 ) -> Vec<(u64, Child)> {
-    let per_chunk: Vec<Vec<(u32, Child)>> = chunks(order)
+    let (draws, first) = (batch.draws, batch.first);
+    let per_chunk: Vec<Vec<(u32, Child)>> = chunks(batch.order)
         .into_par_iter()
         .map(|chunk| {
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
                 sc.build(tree, root, chunk[0].0, prm.eps_l);
+                if let (Some(lo), Some(sh)) = (&prm.robust_tissue, batch.shadow) {
+                    sc.build_shadow(tree, root.problem, sh, chunk[0].0, lo);
+                }
                 // Most expansions add no child: allocate only for one that does.
                 let mut out = Vec::new();
                 for &(node, k) in chunk {

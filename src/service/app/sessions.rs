@@ -500,6 +500,7 @@ impl Sessions {
             reason: state.reason,
             predicted_cost: d.predicted_cost,
             work: d.work,
+            estimate: state.estimate(),
         };
         let new = NewStep {
             step,

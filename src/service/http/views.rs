@@ -5,6 +5,7 @@ use serde::Serialize;
 use serde_json::Value;
 use uuid::Uuid;
 
+use crate::control::identify::EstimateReport;
 use crate::control::StopReason;
 use crate::model::Cut;
 use crate::service::app::{ts, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord};
@@ -97,6 +98,9 @@ pub struct StepView {
     pub predicted_cost: f64,
     /// Planner work spent on this decision.
     pub work: u64,
+    /// With identification: the tissue estimate this decision planned with and the credible
+    /// box its cut was kept safe for; null without.
+    pub estimate: Option<EstimateReport>,
 }
 
 impl StepView {
@@ -113,6 +117,7 @@ impl StepView {
             next_cut: s.next_cut,
             predicted_cost: s.predicted_cost,
             work: s.work,
+            estimate: s.estimate,
         }
     }
 }
@@ -145,6 +150,8 @@ pub struct SessionView {
     pub predicted_cost: Option<f64>,
     pub work: u64,
     pub initial_metrics: Value,
+    /// With identification: the current tissue estimate and its credible box; null without.
+    pub identification: Option<EstimateReport>,
     pub history: Vec<StepView>,
     pub links: SessionLinks,
 }
@@ -173,6 +180,11 @@ impl From<&Session> for SessionView {
             predicted_cost: Some(rec.predicted_cost),
             work: rec.work,
             initial_metrics: rec.initial_metrics.clone(),
+            identification: rec
+                .belief
+                .as_ref()
+                .and_then(|b| b.estimator.as_ref())
+                .map(|e| EstimateReport::from(&e.estimate())),
             history: s.steps.iter().map(|st| StepView::of(rec.id, st)).collect(),
             links: SessionLinks {
                 observations: format!("{base}/observations"),

@@ -29,6 +29,7 @@ use serde_json::Value;
 use uuid::Uuid;
 
 use crate::control::feedback::{Belief, FeedbackState};
+use crate::control::identify::EstimateReport;
 use crate::control::StopReason;
 use crate::model::Cut;
 
@@ -287,6 +288,8 @@ pub struct StepRecord {
     pub predicted_cost: f64,
     /// Planner work of this decision.
     pub work: u64,
+    /// With identification: the tissue estimate this decision planned with and its box.
+    pub estimate: Option<EstimateReport>,
 }
 
 /// A step to record and where the controller stands after it (`state.cuts_done` is

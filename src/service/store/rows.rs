@@ -150,6 +150,8 @@ pub(super) struct StepRow {
     pub(super) reason: Option<String>,
     pub(super) predicted_cost: f64,
     pub(super) work: i64,
+    /// JSON of the estimate; NULL without identification (and in steps stored before it).
+    pub(super) estimate: Option<String>,
 }
 
 impl StepRow {
@@ -165,6 +167,7 @@ impl StepRow {
             reason: d.opt_json("reason", self.reason)?,
             predicted_cost: self.predicted_cost,
             work: d.count("work", self.work)?,
+            estimate: d.opt_json("estimate", self.estimate)?,
         })
     }
 }

@@ -30,7 +30,10 @@ use super::{
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
-const MIGRATIONS: [&str; 1] = [include_str!("../migrations/postgres/0001_initial.sql")];
+const MIGRATIONS: [&str; 2] = [
+    include_str!("../migrations/postgres/0001_initial.sql"),
+    include_str!("../migrations/postgres/0002_adaptive_step_estimate.sql"),
+];
 
 /// The schema version this code writes.
 const SCHEMA_VERSION: i32 = MIGRATIONS.len() as i32;
@@ -44,7 +47,8 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
                             rounds, belief";
-const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
+const STEP_COLS: &str =
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
 
 type Manager = PostgresConnectionManager<NoTls>;
 
@@ -567,6 +571,7 @@ impl Store for PostgresStore {
             opt_json(st.reason.as_ref())?,
         );
         let (belief, truth) = (to_json(&st.belief)?, opt_json(n.truth.as_ref())?);
+        let estimate = opt_json(s.estimate.as_ref())?;
         let mut c = self.conn()?;
         let mut tx = c.transaction().map_err(pg)?;
         // The row lock makes a concurrent step on another instance wait, then see the new
@@ -598,7 +603,7 @@ impl Store for PostgresStore {
         tx.execute(
             &format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)"
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)"
             ),
             &[
                 &id.to_string(),
@@ -611,6 +616,7 @@ impl Store for PostgresStore {
                 &step_reason,
                 &s.predicted_cost,
                 &int(s.work, "work")?,
+                &estimate,
             ],
         )
         .map_err(pg)?;

@@ -67,5 +67,6 @@ pub(super) fn step(r: &Row) -> StoreResult<StepRow> {
         reason: r.try_get(6).map_err(pg)?,
         predicted_cost: r.try_get(7).map_err(pg)?,
         work: r.try_get(8).map_err(pg)?,
+        estimate: r.try_get(9).map_err(pg)?,
     })
 }

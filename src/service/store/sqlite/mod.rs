@@ -26,9 +26,10 @@ use super::{
 use crate::service::lock;
 
 /// The migrations in order; `user_version` is how many have been applied.
-const MIGRATIONS: [&str; 2] = [
+const MIGRATIONS: [&str; 3] = [
     include_str!("../migrations/0001_initial.sql"),
     include_str!("../migrations/0002_leases_and_beliefs.sql"),
+    include_str!("../migrations/0003_adaptive_step_estimate.sql"),
 ];
 
 /// The schema version this code writes.
@@ -40,7 +41,8 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
                             rounds, belief";
-const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
+const STEP_COLS: &str =
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
 const READERS: usize = 4;
 
 /// One writer connection and a few read-only ones (WAL lets them read while the writer
@@ -513,6 +515,7 @@ impl Store for SqliteStore {
             opt_json(st.reason.as_ref())?,
         );
         let (belief, truth) = (to_json(&st.belief)?, opt_json(n.truth.as_ref())?);
+        let estimate = opt_json(s.estimate.as_ref())?;
         self.write(|c| {
             let tx = c.transaction_with_behavior(TransactionBehavior::Immediate)?;
             let updated = tx
@@ -540,7 +543,7 @@ impl Store for SqliteStore {
             }
             tx.prepare_cached(&format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)"
             ))?
             .execute(params![
                 id.to_string(),
@@ -552,7 +555,8 @@ impl Store for SqliteStore {
                 step_next,
                 step_reason,
                 s.predicted_cost,
-                int(s.work, "work")?
+                int(s.work, "work")?,
+                estimate
             ])?;
             tx.commit()?;
             Ok(true)

@@ -53,5 +53,6 @@ pub(super) fn step(r: &Row) -> rusqlite::Result<StepRow> {
         reason: r.get(6)?,
         predicted_cost: r.get(7)?,
         work: r.get(8)?,
+        estimate: r.get(9)?,
     })
 }

@@ -1,0 +1,203 @@
+//! Adaptive robust feedback (docs/model.md 5.5): the executed cut is safe for every corner
+//! of the credible box, robust feed-forward holds for plants anywhere in its box, and the
+//! noise-aware stopping rule.
+
+use ablation_planner::control::feedback::{self, Next};
+use ablation_planner::control::{self, PlanJob, StopReason};
+use ablation_planner::metrics;
+use ablation_planner::model::problem::from_value;
+use ablation_planner::model::{Problem, Surface, Tissue};
+use ablation_planner::planner::unsteered;
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::{json, Value};
+
+fn job(v: Value) -> PlanJob {
+    from_value(v).expect("valid job")
+}
+
+/// Points of `after` below the floor that were not below it in `before`.
+fn new_violations(p: &Problem, before: &Surface, after: &Surface) -> usize {
+    before
+        .points
+        .iter()
+        .zip(&after.points)
+        .filter(|(b, a)| !p.violates(b.x, b.y, b.z) && p.violates(a.x, a.y, a.z))
+        .count()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+
+    /// Whatever the plant within +-20 % and the sensor noise, every cut the identifying
+    /// controller decides, fired on the surface it believes, violates nothing for any
+    /// corner of the credible box it planned against; and the plant's true surface never
+    /// goes below the floor.
+    #[test]
+    fn the_executed_cut_is_safe_for_every_corner_of_the_credible_box(
+        db in -0.2f64..0.2, dp in -0.2f64..0.2, noisy in any::<bool>(), seed in 0u64..1000,
+        nonlinear in any::<bool>(),
+    ) {
+        let noise = if noisy { 0.01 } else { 0.0 };
+        let truth = Tissue { beta: 2.995 * (1.0 + db), phi: 1.939 * (1.0 + dp) };
+        let planner = if nonlinear {
+            json!({"kind": "nonlinear-opt", "max_cuts": 4})
+        } else {
+            json!({"kind": "graph-search", "k_f": 600, "max_cuts": 4})
+        };
+        let v = job(json!({"scenario": "two-cut", "planner": planner, "seed": seed,
+            "control": {"mode": "feedback", "identify": true,
+                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
+            .validate()
+            .unwrap();
+        let p = &v.problem;
+        let plant = v.plant.clone().unwrap();
+        let mut true_surface = p.initial_surface();
+        let (mut state, mut d) = unsteered(|st| feedback::begin(&v, st));
+        let mut k = 0;
+        while let Next::Cut(cut) = d.next {
+            let e = state.estimate().expect("identifying");
+            let believed = state.belief.surface();
+            for beta in e.bounds.beta {
+                for phi in e.bounds.phi {
+                    let mut s = believed.clone();
+                    s.apply(&cut, &Tissue { beta, phi }, &p.laser);
+                    prop_assert_eq!(new_violations(p, &believed, &s), 0,
+                        "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
+                }
+            }
+            let (t, observed) = plant.step(&true_surface, &cut, k);
+            true_surface = t;
+            k += 1;
+            (state, d) = unsteered(|st| feedback::step(&v, &state, observed, st));
+        }
+        prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
+    }
+}
+
+/// The corners of the box beta, phi in [(1 - u), (1 + u)] x nominal, and `n` seeded tissues
+/// drawn uniformly inside it.
+fn tissues_in_box(nominal: Tissue, u: f64, n: usize, seed: u64) -> Vec<Tissue> {
+    let mut out = Vec::new();
+    for fb in [1.0 - u, 1.0 + u] {
+        for fp in [1.0 - u, 1.0 + u] {
+            out.push(Tissue {
+                beta: nominal.beta * fb,
+                phi: nominal.phi * fp,
+            });
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for _ in 0..n {
+        out.push(Tissue {
+            beta: nominal.beta * rng.random_range(1.0 - u..=1.0 + u),
+            phi: nominal.phi * rng.random_range(1.0 - u..=1.0 + u),
+        });
+    }
+    out
+}
+
+/// `planner.robust: 0.2`: the whole open-loop plan, simulated on every corner of the box and
+/// on random tissues inside it, violates nothing, with either planner (the graph search
+/// alone and as the hybrid), on two scenarios; without it some plant in the box violates.
+#[test]
+fn robust_feedforward_holds_for_plants_anywhere_in_the_box() {
+    let u = 0.2;
+    for scenario in ["two-cut", "square-well"] {
+        for planner in [
+            json!({"kind": "graph-search", "k_f": 3000, "debulk": "none"}),
+            json!({"kind": "graph-search", "k_f": 3000}),
+            json!({"kind": "nonlinear-opt"}),
+        ] {
+            let run = |robust: Option<f64>| {
+                let mut pl = planner.clone();
+                if let Some(u) = robust {
+                    pl["robust"] = json!(u);
+                }
+                let j = job(json!({"scenario": scenario, "planner": pl, "seed": 5}));
+                let v = j.validate().unwrap();
+                (v.problem.clone(), control::plan(&j).unwrap())
+            };
+            let (p, r) = run(Some(u));
+            let start = p.initial_surface();
+            let c0 = metrics::cost(&p, &start, 2.0);
+            assert!(
+                !r.cuts.is_empty() && r.metrics.cost < 0.5 * c0,
+                "{scenario} {planner}: the robust plan still removes tissue: {:?}",
+                r.metrics.cost
+            );
+            for t in tissues_in_box(p.tissue, u, 24, 11) {
+                let mut s = start.clone();
+                s.apply_all(&r.cuts, &t, &p.laser);
+                assert_eq!(
+                    metrics::violating_points(&p, &s),
+                    0,
+                    "{scenario} {planner}: plant {t:?}"
+                );
+            }
+            let (_, plain) = run(None);
+            let worst = p.tissue.low_corner(u);
+            let mut s = start.clone();
+            s.apply_all(&plain.cuts, &worst, &p.laser);
+            assert!(
+                metrics::violating_points(&p, &s) > 0,
+                "{scenario} {planner}: without robust the low corner violates"
+            );
+        }
+    }
+}
+
+/// The noise-aware stopping rule: a noisy identifying run stops (converged) once the gain
+/// left is within what the noise explains, before its budget; its last re-plan's threshold
+/// is the one docs/model.md 5.5 derives from the belief.
+#[test]
+fn identifying_feedback_stops_when_the_gain_is_within_the_noise() {
+    let j = job(json!({"scenario": "two-cut", "seed": 2,
+        "planner": {"kind": "nonlinear-opt", "max_cuts": 80},
+        "control": {"mode": "feedback", "identify": true,
+                    "plant": {"beta": 2.845, "phi": 1.842, "noise_std": 0.01}}}));
+    let v = j.validate().unwrap();
+    let r = feedback_run(&v);
+    assert_eq!(r.stop, StopReason::Converged);
+    assert!(r.cuts.len() < 80 && r.cuts.len() >= 3, "{} cuts", r.cuts.len());
+    let tau = feedback::noise_gain(&r.state.belief);
+    // Every point observed at least once with sd 0.01: the threshold is of the order of
+    // n sigma^2 / 2 = 5e-3, and below the noise-free bound of every point at sigma^2.
+    let n = r.truth.len() as f64;
+    assert!(tau > 0.0 && tau <= 1e-4 * (n / 2.0 + 3.0 * (1.25 * n).sqrt()), "{tau}");
+    assert_eq!(metrics::violating_points(&v.problem, &r.truth), 0);
+}
+
+fn feedback_run(v: &control::ValidJob) -> feedback::Run {
+    unsteered(|st| feedback::run(v, st))
+}
+
+/// The threshold matches its derivation: over many surfaces of pure noise (already at the
+/// objective), the gain a plan could show by removing the positive errors exceeds it rarely.
+#[test]
+fn the_noise_threshold_is_rarely_exceeded_by_pure_noise() {
+    let (n, sigma) = (100, 0.01);
+    let belief = feedback::Belief {
+        surface: vec![[0.0; 3]; n],
+        var: vec![sigma * sigma; n],
+        estimator: None,
+    };
+    let tau = feedback::noise_gain(&belief);
+    let expect = sigma * sigma * (n as f64 / 2.0 + 3.0 * (1.25 * n as f64).sqrt());
+    assert!((tau - expect).abs() < 1e-12 * expect, "{tau} vs {expect}");
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let trials = 4000;
+    let over = (0..trials)
+        .filter(|_| {
+            let g: f64 = (0..n)
+                .map(|_| (sigma * control::plant::gaussian(&mut rng)).max(0.0).powi(2))
+                .sum();
+            g > tau
+        })
+        .count();
+    assert!(over * 100 <= trials, "{over} of {trials} pure-noise gains exceed it");
+    // An exactly known surface: no gain is noise.
+    let exact = feedback::Belief::of(&Surface::from_triples(&[[0.0; 3]; 4]));
+    assert_eq!(feedback::noise_gain(&exact), 0.0);
+}
