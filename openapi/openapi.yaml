@@ -753,6 +753,7 @@ components:
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
         debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (docs/model.md 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
+        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}
         max_rounds: {type: integer, minimum: 1}
@@ -770,7 +771,7 @@ components:
         starts: {type: integer, minimum: 1, maximum: 5}
         tol: {type: number, minimum: 0}
         pseudo_constraint: {type: number, minimum: 0, maximum: 1}
-        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty the whole round must be safe under (default 0)'}
+        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         max_pairs: {type: integer, minimum: 1}
     Plant:

@@ -201,3 +201,35 @@ fn the_noise_threshold_is_rarely_exceeded_by_pure_noise() {
     let exact = feedback::Belief::of(&Surface::from_triples(&[[0.0; 3]; 4]));
     assert_eq!(feedback::noise_gain(&exact), 0.0);
 }
+
+/// Consistency through the real loop: identifying feedback on a noisy plant (the estimator
+/// fed by the loop's own measurements and beliefs), 40 seeds: the final 3-sd credible box
+/// holds the true tissue in at least 95 % of the runs.
+#[test]
+fn the_loops_credible_box_holds_the_truth_in_95_percent_of_noisy_runs() {
+    let truth = Tissue {
+        beta: 2.995 * 0.9,
+        phi: 1.939 * 1.08,
+    };
+    let mut held = 0;
+    for seed in 0..40u64 {
+        let v = job(json!({"scenario": "two-cut", "seed": seed,
+            "planner": {"kind": "nonlinear-opt", "max_cuts": 5},
+            "control": {"mode": "feedback", "identify": true,
+                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": 0.01}}}))
+        .validate()
+        .unwrap();
+        let r = feedback_run(&v);
+        let e = r.state.estimate().expect("identifying");
+        let b = e.bounds;
+        if b.beta[0] <= truth.beta
+            && truth.beta <= b.beta[1]
+            && b.phi[0] <= truth.phi
+            && truth.phi <= b.phi[1]
+        {
+            held += 1;
+        }
+        assert_eq!(metrics::violating_points(&v.problem, &r.truth), 0, "seed {seed}");
+    }
+    assert!(held >= 38, "held {held} of 40");
+}

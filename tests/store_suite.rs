@@ -609,12 +609,16 @@ mod postgres {
         let mut want = ids.clone();
         want.sort();
         assert_eq!(all, want, "each job claimed once");
-        let versions: i64 = db
+        let row = db
             .client()
-            .query_one("SELECT COUNT(*) FROM ablation_schema", &[])
-            .unwrap()
-            .get(0);
-        assert_eq!(versions, 1, "migrated once");
+            .query_one(
+                "SELECT COUNT(*), COUNT(DISTINCT version), MAX(version) FROM ablation_schema",
+                &[],
+            )
+            .unwrap();
+        let (rows, distinct, last): (i64, i64, i32) = (row.get(0), row.get(1), row.get(2));
+        // Every migration ran exactly once, however many instances raced to open the store.
+        assert_eq!((rows, distinct), (i64::from(last), i64::from(last)), "migrated once");
     }
 
     /// The same idempotency key submitted on several instances at once makes one job;

@@ -22,7 +22,7 @@ use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::policy::{self, Execution};
-use crate::planner::{Progress, Steering};
+use crate::planner::{Progress, RoundPlan, Steering};
 
 /// A feedback controller between two cuts: everything the next decision needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -124,13 +124,17 @@ fn update_belief(job: &ValidJob, before: &Belief, cut: &Cut, observed: &Surface)
     let mut est = est.clone();
     let laser = &job.problem.laser;
     let sd = est.estimate().noise_sd;
-    // How uncertain the surface the cut was fired on was, relative to the sensor.
-    let rel = if sd > 0.0 {
-        before.mean_var().sqrt() / sd
-    } else {
-        0.0
+    // The rows difference two raw measurements (each of the sensor's sd), or, before the
+    // first, the measurement against the surface the cut was fired on (known exactly, or
+    // as uncertain as the belief says, relative to the sensor).
+    let believed = before.surface();
+    let (fired_on, rel) = match est.last_measured(&believed) {
+        Some(s) => (s, 1.0),
+        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
+        None => (believed, 0.0),
     };
-    est.observe_cut(&before.surface(), observed, cut, laser, rel);
+    est.observe_cut(&fired_on, observed, cut, laser, rel);
+    est.remember(observed);
     let sensor = est.estimate().noise_sd;
     let mut predicted = before.predict(cut, &est, laser);
     predicted.estimator = Some(est);
@@ -233,7 +237,7 @@ fn decide(
     if steer.cancelled() {
         return (done(StopReason::Cancelled, r.work), true);
     }
-    if r.cuts.is_empty() || !worth_cutting(job, state, cost_now - r.cost) {
+    if r.cuts.is_empty() || !worth_cutting(job, state, &problem, now, &r) {
         return (done(StopReason::Converged, r.work), true);
     }
     let d = Decision {
@@ -244,14 +248,25 @@ fn decide(
     (d, true)
 }
 
-/// Whether a re-plan that gains `gain` of C* (on the belief's surface) is worth a cut.
+/// Whether the re-plan `r` from `now` (the belief's surface), made on `planned` (the job's
+/// problem with the estimated tissue), is worth executing its first cut.
 ///
-/// Without identification: the paper's rule, a gain of at least eps_c of the initial C*.
-/// With it: a gain larger than what the belief's noise alone could show
-/// ([`noise_gain`]), and at least eps_c of the initial C* only where the request sets eps_c.
-/// A re-plan's gain shrinks as the surface nears the objective; what stops the cutting is
-/// that the remaining gain can no longer be told from noise, not a fixed fraction.
-pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, gain: f64) -> bool {
+/// Without identification: the paper's rule, the plan gains at least eps_c of the initial
+/// C*. With it (docs/model.md 5.5): the plan's gain must exceed what the belief's noise
+/// alone could show over the whole surface ([`noise_gain`]), and so must the gain of the
+/// cut that is executed, the safe one, over the points it moves; eps_c applies only where
+/// the request sets it. What stops the cutting is that no safe cut's gain can be told from
+/// noise any more, not a fixed fraction of the initial cost.
+pub fn worth_cutting(
+    job: &ValidJob,
+    state: &FeedbackState,
+    planned: &Problem,
+    now: &Surface,
+    r: &RoundPlan,
+) -> bool {
+    let lambda = job.planner.horizon().lambda;
+    let cost_now = metrics::cost(&job.problem, now, lambda);
+    let gain = cost_now - r.cost;
     if state.belief.estimator.is_none() {
         return gain >= job.planner.horizon().eps_c * state.initial_cost;
     }
@@ -259,7 +274,20 @@ pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, gain: f64) -> bool {
         PlannerSpec::GraphSearch(g) => g.eps_c,
         PlannerSpec::NonlinearOpt(n) => n.eps_c,
     };
-    gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost)
+    if !(gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost))
+    {
+        return false;
+    }
+    let Some(first) = r.cuts.first() else {
+        return false;
+    };
+    let mut after = now.clone();
+    after.apply(first, &planned.tissue, &planned.laser);
+    let moved: Vec<usize> = (0..now.len())
+        .filter(|&i| now.points[i] != after.points[i])
+        .collect();
+    let first_gain = cost_now - metrics::cost(&job.problem, &after, lambda);
+    first_gain > noise_gain_over(&state.belief, moved)
 }
 
 /// The largest C* gain that a re-plan could show on a surface that is already at the
@@ -272,10 +300,15 @@ pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, gain: f64) -> bool {
 /// mean + 3 sd; for n points all of variance sigma^2, sigma^2 (n / 2 + 3 sqrt(5 n / 4)).
 /// An exactly known surface (variance 0) gives 0: any gain is real.
 pub fn noise_gain(belief: &Belief) -> f64 {
-    let (s1, s2) = belief
-        .var
-        .iter()
-        .fold((0.0, 0.0), |(a, b), v| (a + v, b + v * v));
+    noise_gain_over(belief, 0..belief.surface.len())
+}
+
+/// [`noise_gain`] over the points `idx` only (those a cut moves).
+pub fn noise_gain_over(belief: &Belief, idx: impl IntoIterator<Item = usize>) -> f64 {
+    let (s1, s2) = idx.into_iter().fold((0.0, 0.0), |(a, b), i| {
+        let v = belief.var_at(i);
+        (a + v, b + v * v)
+    });
     s1 / 2.0 + BOX_SDS * (1.25 * s2).sqrt()
 }
 

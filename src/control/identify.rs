@@ -192,6 +192,12 @@ pub struct Estimator {
     hy: [f64; 2],
     yy: f64,
     rows: usize,
+    /// Heights of the last raw measurement, in grid order (empty before the first). The
+    /// next cut's rows difference against it, not against the belief: the belief was
+    /// predicted with the estimate itself, so its errors correlate with the estimate's and
+    /// rows made from it make the posterior overconfident.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    last_z: Vec<f64>,
 }
 
 impl Estimator {
@@ -215,7 +221,26 @@ impl Estimator {
             hy: [0.0; 2],
             yy: 0.0,
             rows: 0,
+            last_z: Vec::new(),
         }
+    }
+
+    /// Keeps the heights of a raw measurement for the next cut's rows.
+    pub fn remember(&mut self, observed: &Surface) {
+        self.last_z = observed.points.iter().map(|p| p.z).collect();
+    }
+
+    /// The last raw measurement, on the points of `belief` (whose x and y are the measured
+    /// ones); None before the first measurement.
+    pub fn last_measured(&self, belief: &Surface) -> Option<Surface> {
+        if self.last_z.len() != belief.len() || self.last_z.is_empty() {
+            return None;
+        }
+        let mut s = belief.clone();
+        for (p, z) in s.points.iter_mut().zip(&self.last_z) {
+            p.z = *z;
+        }
+        Some(s)
     }
 
     /// Adds the rows of one executed cut: `before` is the surface the cut was fired on (the

@@ -76,8 +76,10 @@
 //!   the hybrid's graph search leads with a safe cut of its own).
 //! - `robust: u` makes the whole round's plan safe for every tissue in the box (the
 //!   constraint model uses the low corner; the feasible set stays convex), at the price
-//!   of a more conservative plan. It guarantees one round; a multi-round feed-forward plan
-//!   re-plans from the *nominal* prediction, so it does not carry the guarantee over.
+//!   of a more conservative plan. Each round plans from the *nominal* prediction; the
+//!   feed-forward loop carries the low corner's own state over rounds and keeps only the
+//!   prefix of a round's plan that leaves it above the floor ([`crate::planner::robust`]),
+//!   so the guarantee holds for the whole open-loop plan.
 //! - `pseudo_constraint: f` plans against the floor raised towards the objective, as in
 //!   graph search ([`Problem::planning_floor`]). Unlike the search, a problem without a
 //!   constraint has no cap rows at all, even at f = 1: the objective is only the target.
