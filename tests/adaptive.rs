@@ -160,12 +160,19 @@ fn identifying_feedback_stops_when_the_gain_is_within_the_noise() {
     let v = j.validate().unwrap();
     let r = feedback_run(&v);
     assert_eq!(r.stop, StopReason::Converged);
-    assert!(r.cuts.len() < 80 && r.cuts.len() >= 3, "{} cuts", r.cuts.len());
+    assert!(
+        r.cuts.len() < 80 && r.cuts.len() >= 3,
+        "{} cuts",
+        r.cuts.len()
+    );
     let tau = feedback::noise_gain(&r.state.belief);
     // Every point observed at least once with sd 0.01: the threshold is of the order of
     // n sigma^2 / 2 = 5e-3, and below the noise-free bound of every point at sigma^2.
     let n = r.truth.len() as f64;
-    assert!(tau > 0.0 && tau <= 1e-4 * (n / 2.0 + 3.0 * (1.25 * n).sqrt()), "{tau}");
+    assert!(
+        tau > 0.0 && tau <= 1e-4 * (n / 2.0 + 3.0 * (1.25 * n).sqrt()),
+        "{tau}"
+    );
     assert_eq!(metrics::violating_points(&v.problem, &r.truth), 0);
 }
 
@@ -191,12 +198,19 @@ fn the_noise_threshold_is_rarely_exceeded_by_pure_noise() {
     let over = (0..trials)
         .filter(|_| {
             let g: f64 = (0..n)
-                .map(|_| (sigma * control::plant::gaussian(&mut rng)).max(0.0).powi(2))
+                .map(|_| {
+                    (sigma * control::plant::gaussian(&mut rng))
+                        .max(0.0)
+                        .powi(2)
+                })
                 .sum();
             g > tau
         })
         .count();
-    assert!(over * 100 <= trials, "{over} of {trials} pure-noise gains exceed it");
+    assert!(
+        over * 100 <= trials,
+        "{over} of {trials} pure-noise gains exceed it"
+    );
     // An exactly known surface: no gain is noise.
     let exact = feedback::Belief::of(&Surface::from_triples(&[[0.0; 3]; 4]));
     assert_eq!(feedback::noise_gain(&exact), 0.0);
@@ -229,7 +243,11 @@ fn the_loops_credible_box_holds_the_truth_in_95_percent_of_noisy_runs() {
         {
             held += 1;
         }
-        assert_eq!(metrics::violating_points(&v.problem, &r.truth), 0, "seed {seed}");
+        assert_eq!(
+            metrics::violating_points(&v.problem, &r.truth),
+            0,
+            "seed {seed}"
+        );
     }
     assert!(held >= 38, "held {held} of 40");
 }

@@ -514,19 +514,34 @@ async fn identifying_session_steps_report_the_estimate_across_a_restart() {
     while steps.last().unwrap()["next_cut"].is_object() && steps.len() < 5 {
         steps.push(advance(&s, &id).await);
     }
+    // Each step's box holds its estimate (whether it holds the truth is statistical: the
+    // 40-seed test in tests/adaptive.rs), and the estimate has moved towards the plant.
     for st in &steps {
         let e = &st["estimate"];
         let b = &e["box"];
         assert!(e["beta_sd"].as_f64().unwrap() > 0.0, "{st}");
-        let (lo, hi) = (b["beta"][0].as_f64().unwrap(), b["beta"][1].as_f64().unwrap());
-        assert!(lo <= beta && beta <= hi, "step {}: {e}", st["step"]);
-        let (lo, hi) = (b["phi"][0].as_f64().unwrap(), b["phi"][1].as_f64().unwrap());
-        assert!(lo <= phi && phi <= hi, "step {}: {e}", st["step"]);
+        for k in ["beta", "phi"] {
+            let v = e[k].as_f64().unwrap();
+            let (lo, hi) = (b[k][0].as_f64().unwrap(), b[k][1].as_f64().unwrap());
+            assert!(lo <= v && v <= hi, "step {}: {e}", st["step"]);
+        }
     }
+    let end = &steps.last().unwrap()["estimate"];
+    assert!(
+        (end["beta"].as_f64().unwrap() - beta).abs() < (2.995 - beta),
+        "{end}"
+    );
+    assert!(
+        (end["phi"].as_f64().unwrap() - phi).abs() < (1.939 - phi),
+        "{end}"
+    );
     // The box has shrunk from the prior's, and the session shows the last step's estimate.
     let last = steps.last().unwrap();
     let width = |b: &Value| b[1].as_f64().unwrap() - b[0].as_f64().unwrap();
-    assert!(width(&last["estimate"]["box"]["beta"]) < width(&prior_box) / 2.0, "{last}");
+    assert!(
+        width(&last["estimate"]["box"]["beta"]) < width(&prior_box) / 2.0,
+        "{last}"
+    );
     let now = s.get_json(&format!("/v1/sessions/{id}")).await;
     assert_eq!(now["identification"], last["estimate"]);
     let stored = now["history"].as_array().unwrap();

@@ -618,7 +618,11 @@ mod postgres {
             .unwrap();
         let (rows, distinct, last): (i64, i64, i32) = (row.get(0), row.get(1), row.get(2));
         // Every migration ran exactly once, however many instances raced to open the store.
-        assert_eq!((rows, distinct), (i64::from(last), i64::from(last)), "migrated once");
+        assert_eq!(
+            (rows, distinct),
+            (i64::from(last), i64::from(last)),
+            "migrated once"
+        );
     }
 
     /// The same idempotency key submitted on several instances at once makes one job;
@@ -953,7 +957,10 @@ CREATE TABLE IF NOT EXISTS session_steps (
         assert_eq!(steps.len(), 2);
         assert_eq!(steps[1].observed, observed);
         assert_eq!(steps[0].next_cut, Some(cut(0.3)));
-        assert_eq!(steps[0].estimate, None, "the release's steps had no estimate");
+        assert_eq!(
+            steps[0].estimate, None,
+            "the release's steps had no estimate"
+        );
         let f = s.session(fresh).unwrap().unwrap();
         assert_eq!(
             (f.cuts_done, f.next_cut, f.belief.clone()),

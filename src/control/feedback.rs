@@ -237,7 +237,7 @@ fn decide(
     if steer.cancelled() {
         return (done(StopReason::Cancelled, r.work), true);
     }
-    if r.cuts.is_empty() || !worth_cutting(job, state, &problem, now, &r) {
+    if r.cuts.is_empty() || !worth_cutting(job, state, now, &r) {
         return (done(StopReason::Converged, r.work), true);
     }
     let d = Decision {
@@ -248,22 +248,17 @@ fn decide(
     (d, true)
 }
 
-/// Whether the re-plan `r` from `now` (the belief's surface), made on `planned` (the job's
-/// problem with the estimated tissue), is worth executing its first cut.
+/// Whether the re-plan `r` from `now` (the belief's surface) is worth executing its first
+/// cut.
 ///
 /// Without identification: the paper's rule, the plan gains at least eps_c of the initial
-/// C*. With it (docs/model.md 5.5): the plan's gain must exceed what the belief's noise
-/// alone could show over the whole surface ([`noise_gain`]), and so must the gain of the
-/// cut that is executed, the safe one, over the points it moves; eps_c applies only where
-/// the request sets it. What stops the cutting is that no safe cut's gain can be told from
-/// noise any more, not a fixed fraction of the initial cost.
-pub fn worth_cutting(
-    job: &ValidJob,
-    state: &FeedbackState,
-    planned: &Problem,
-    now: &Surface,
-    r: &RoundPlan,
-) -> bool {
+/// C*. With it (docs/model.md 5.5): the plan, whose every cut the planner kept safe, must
+/// gain more than the belief's noise alone could show ([`noise_gain`]); eps_c applies only
+/// where the request sets it. What stops the cutting is that the gain left can no longer
+/// be told from noise, not a fixed fraction of the initial cost. The executed cut's own
+/// gain is not required to clear the bound: while the credible box is wide the safe first
+/// cut is small, yet it is what narrows the box for the cuts after it.
+pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, now: &Surface, r: &RoundPlan) -> bool {
     let lambda = job.planner.horizon().lambda;
     let cost_now = metrics::cost(&job.problem, now, lambda);
     let gain = cost_now - r.cost;
@@ -274,20 +269,7 @@ pub fn worth_cutting(
         PlannerSpec::GraphSearch(g) => g.eps_c,
         PlannerSpec::NonlinearOpt(n) => n.eps_c,
     };
-    if !(gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost))
-    {
-        return false;
-    }
-    let Some(first) = r.cuts.first() else {
-        return false;
-    };
-    let mut after = now.clone();
-    after.apply(first, &planned.tissue, &planned.laser);
-    let moved: Vec<usize> = (0..now.len())
-        .filter(|&i| now.points[i] != after.points[i])
-        .collect();
-    let first_gain = cost_now - metrics::cost(&job.problem, &after, lambda);
-    first_gain > noise_gain_over(&state.belief, moved)
+    gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost)
 }
 
 /// The largest C* gain that a re-plan could show on a surface that is already at the
@@ -300,12 +282,7 @@ pub fn worth_cutting(
 /// mean + 3 sd; for n points all of variance sigma^2, sigma^2 (n / 2 + 3 sqrt(5 n / 4)).
 /// An exactly known surface (variance 0) gives 0: any gain is real.
 pub fn noise_gain(belief: &Belief) -> f64 {
-    noise_gain_over(belief, 0..belief.surface.len())
-}
-
-/// [`noise_gain`] over the points `idx` only (those a cut moves).
-pub fn noise_gain_over(belief: &Belief, idx: impl IntoIterator<Item = usize>) -> f64 {
-    let (s1, s2) = idx.into_iter().fold((0.0, 0.0), |(a, b), i| {
+    let (s1, s2) = (0..belief.surface.len()).fold((0.0, 0.0), |(a, b), i| {
         let v = belief.var_at(i);
         (a + v, b + v * v)
     });

@@ -52,8 +52,15 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             break StopReason::MaxRounds;
         }
         progress.round += 1;
-        let mut r =
-            planner.plan_round_shadowed(p, &state, &shadow, job.seed, progress.round, steer, progress);
+        let mut r = planner.plan_round_shadowed(
+            p,
+            &state,
+            &shadow,
+            job.seed,
+            progress.round,
+            steer,
+            progress,
+        );
         if let Some(w) = &worst {
             let (k, _) = robust::safe_prefix(p, &shadow, &r.cuts, w);
             if k < r.cuts.len() {

@@ -95,11 +95,13 @@ impl Planner for Hybrid {
             .plan_round(problem, state, seed, round, steer, done_so_far);
         let mut shadow = shadow.clone();
         if let Some(u) = self.finish.params().robust() {
-            let (k, after) = robust::safe_prefix(problem, &shadow, &bulk.cuts, &problem.tissue.low_corner(u));
+            let (k, after) =
+                robust::safe_prefix(problem, &shadow, &bulk.cuts, &problem.tissue.low_corner(u));
             if k < bulk.cuts.len() {
                 bulk.cuts.truncate(k);
                 bulk.state = state.clone();
-                bulk.state.apply_all(&bulk.cuts, &problem.tissue, &problem.laser);
+                bulk.state
+                    .apply_all(&bulk.cuts, &problem.tissue, &problem.laser);
                 bulk.cost = crate::metrics::cost(problem, &bulk.state, self.finish.lambda());
             }
             shadow = after;

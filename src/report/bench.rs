@@ -28,7 +28,12 @@ pub struct BenchArgs {
     #[arg(long)]
     pub feedback_sweep: bool,
     /// Sweep: relative offsets of the plant's beta and phi from nominal, in percent.
-    #[arg(long, value_delimiter = ',', default_value = "-20,-10,0,10,20", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "-20,-10,0,10,20",
+        allow_hyphen_values = true
+    )]
     pub sweep_offsets: Vec<f64>,
     /// Sweep: sensor noise sds, mm.
     #[arg(long, value_delimiter = ',', default_value = "0,0.01")]

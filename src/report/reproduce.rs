@@ -29,8 +29,18 @@ pub fn reproduce(seed: u64) {
     let ours = [
         ("hybrid feed-forward (default)", f64::NAN, f64::NAN, "-"),
         ("hybrid feedback", f64::NAN, f64::NAN, "-"),
-        ("graph-search feedback + identify", PAPER_TABLE_II[1].1, PAPER_TABLE_II[1].2, PAPER_TABLE_II[1].3),
-        ("nonlinear-opt feedback + identify", PAPER_TABLE_II[3].1, PAPER_TABLE_II[3].2, PAPER_TABLE_II[3].3),
+        (
+            "graph-search feedback + identify",
+            PAPER_TABLE_II[1].1,
+            PAPER_TABLE_II[1].2,
+            PAPER_TABLE_II[1].3,
+        ),
+        (
+            "nonlinear-opt feedback + identify",
+            PAPER_TABLE_II[3].1,
+            PAPER_TABLE_II[3].2,
+            PAPER_TABLE_II[3].3,
+        ),
     ];
     for (i, (label, mse, viol, rt)) in PAPER_TABLE_II.iter().chain(&ours).enumerate() {
         bar.set_message(label.to_string());

@@ -80,7 +80,17 @@ pub fn run(s: &Sweep) {
     );
     println!(
         "{:<12} {:<13} {:>6} {:>6} {:>6} | {:>4} {:>5} {:>10} {:>8} {:>9} {:>7}",
-        "scenario", "planner", "dbeta", "dphi", "noise", "viol", "cuts", "MSE", "MSE/nom", "err@5", "s"
+        "scenario",
+        "planner",
+        "dbeta",
+        "dphi",
+        "noise",
+        "viol",
+        "cuts",
+        "MSE",
+        "MSE/nom",
+        "err@5",
+        "s"
     );
     let mut worst = (0usize, 0.0f64, 0.0f64);
     for sc in scenarios {

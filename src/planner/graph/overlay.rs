@@ -9,9 +9,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::sampling::position_weight;
+use super::tree::{Entry, Root, Tree, NO_CHECKPOINT};
 use crate::model::beam::CutKernel;
 use crate::model::{Problem, Tissue};
-use super::tree::{Entry, Root, Tree, NO_CHECKPOINT};
 
 /// Rejection draws of a position before the exact (sorted) method takes over.
 const MAX_REJECTIONS: usize = 64;

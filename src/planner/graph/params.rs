@@ -164,9 +164,7 @@ impl GraphParams {
             pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
             lead_tissue: (lead_robust > 0.0).then_some(problem.tissue.low_corner(lead_robust)),
-            robust_tissue: self
-                .robust()
-                .map(|u| problem.tissue.low_corner(u)),
+            robust_tissue: self.robust().map(|u| problem.tissue.low_corner(u)),
         }
     }
 

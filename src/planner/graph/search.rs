@@ -8,9 +8,9 @@
 //! on k_F and the dimension only. So the same job and seed give the same plan for any
 //! thread count.
 
+use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use nalgebra::Point3;
 use rayon::prelude::*;
 
 use super::expansion::{expand, Levels};
