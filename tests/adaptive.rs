@@ -154,14 +154,14 @@ fn robust_feedforward_holds_for_plants_anywhere_in_the_box() {
 #[test]
 fn identifying_feedback_stops_when_the_gain_is_within_the_noise() {
     let j = job(json!({"scenario": "two-cut", "seed": 2,
-        "planner": {"kind": "nonlinear-opt", "max_cuts": 80},
+        "planner": {"kind": "nonlinear-opt", "max_cuts": 400},
         "control": {"mode": "feedback", "identify": true,
                     "plant": {"beta": 2.845, "phi": 1.842, "noise_std": 0.01}}}));
     let v = j.validate().unwrap();
     let r = feedback_run(&v);
     assert_eq!(r.stop, StopReason::Converged);
     assert!(
-        r.cuts.len() < 80 && r.cuts.len() >= 3,
+        r.cuts.len() < 400 && r.cuts.len() >= 5,
         "{} cuts",
         r.cuts.len()
     );

@@ -56,11 +56,11 @@ mod tests {
             .unwrap();
         let start = p.initial_surface();
         let worst = p.tissue.low_corner(0.2);
-        // Cuts at one spot: after a few of them the low corner reaches the floor (2.2 mm
-        // down at the centre).
-        let cuts = vec![Cut::vertical(0.0, 0.0, 10.0); 6];
+        // 4 W cuts at one spot: the low corner digs (4 - 1.551) / 2.396 = 1.02 mm per cut at
+        // the centre, so the third passes the floor, 2.2 mm down there.
+        let cuts = vec![Cut::vertical(0.0, 0.0, 4.0); 6];
         let (k, shadow) = safe_prefix(&p, &start, &cuts, &worst);
-        assert!(0 < k && k < cuts.len(), "{k}");
+        assert_eq!(k, 2);
         assert_eq!(crate::metrics::violating_points(&p, &shadow), 0);
         let mut deeper = shadow.clone();
         deeper.apply(&cuts[k], &worst, &p.laser);
