@@ -963,6 +963,7 @@ components:
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
         debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (docs/model.md 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
+        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
         eps_c: {type: number, minimum: 0}
         max_cuts: {type: integer, minimum: 1}
         max_rounds: {type: integer, minimum: 1}
@@ -980,7 +981,7 @@ components:
         starts: {type: integer, minimum: 1, maximum: 5}
         tol: {type: number, minimum: 0}
         pseudo_constraint: {type: number, minimum: 0, maximum: 1}
-        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty the whole round must be safe under (default 0)'}
+        robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         max_pairs: {type: integer, minimum: 1}
     Plant:
@@ -1204,7 +1205,8 @@ components:
         step: {type: integer, minimum: 0, description: 'Cuts executed including the one observed.'}
     Step:
       type: object
-      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work]
+      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work,
+                 estimate]
       properties:
         session_id: {type: string, format: uuid}
         step: {type: integer, minimum: 1}
@@ -1221,6 +1223,24 @@ components:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
         predicted_cost: {type: number}
         work: {type: integer, minimum: 0}
+        estimate:
+          description: With `identify`, the tissue estimate this decision planned with and the credible box its cut was kept safe for; null without.
+          oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
+    Estimate:
+      type: object
+      required: [beta, phi, beta_sd, phi_sd, box]
+      properties:
+        beta: {type: number}
+        phi: {type: number}
+        beta_sd: {type: number, minimum: 0}
+        phi_sd: {type: number, minimum: 0}
+        box:
+          type: object
+          description: The credible box (3 sd each side, never wider than the prior box), as [lo, hi] pairs.
+          required: [beta, phi]
+          properties:
+            beta: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+            phi: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, submitted_by, cuts_done,
@@ -1244,6 +1264,9 @@ components:
         predicted_cost: {type: ['number', 'null']}
         work: {type: integer, minimum: 0}
         initial_metrics: {$ref: '#/components/schemas/Metrics'}
+        identification:
+          description: With `identify`, the current tissue estimate and its credible box; null without.
+          oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
         history:
           type: array
           items: {$ref: '#/components/schemas/Step'}

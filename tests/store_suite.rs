@@ -135,6 +135,7 @@ fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep 
             reason: st.reason,
             predicted_cost: st.predicted_cost,
             work: 100,
+            estimate: st.estimate(),
         },
         state: st,
         truth: Some(vec![[0.0, 0.0, -(k as f64)]]),
@@ -670,14 +671,20 @@ mod postgres {
         let mut want = ids.clone();
         want.sort();
         assert_eq!(all, want, "each job claimed once");
-        let (versions, latest): (i64, i32) = {
-            let row = db
-                .client()
-                .query_one("SELECT COUNT(*), MAX(version) FROM ablation_schema", &[])
-                .unwrap();
-            (row.get(0), row.get(1))
-        };
-        assert_eq!(versions, i64::from(latest), "each migration applied once");
+        let row = db
+            .client()
+            .query_one(
+                "SELECT COUNT(*), COUNT(DISTINCT version), MAX(version) FROM ablation_schema",
+                &[],
+            )
+            .unwrap();
+        let (rows, distinct, last): (i64, i64, i32) = (row.get(0), row.get(1), row.get(2));
+        // Every migration ran exactly once, however many instances raced to open the store.
+        assert_eq!(
+            (rows, distinct),
+            (i64::from(last), i64::from(last)),
+            "migrated once"
+        );
     }
 
     /// The same idempotency key submitted on several instances at once makes one job;
@@ -1012,6 +1019,10 @@ CREATE TABLE IF NOT EXISTS session_steps (
         assert_eq!(steps.len(), 2);
         assert_eq!(steps[1].observed, observed);
         assert_eq!(steps[0].next_cut, Some(cut(0.3)));
+        assert_eq!(
+            steps[0].estimate, None,
+            "the release's steps had no estimate"
+        );
         let f = s.session(fresh).unwrap().unwrap();
         assert_eq!(
             (f.cuts_done, f.next_cut, f.belief.clone()),
@@ -1037,7 +1048,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         let v: u32 = c
             .pragma_query_value(None, "user_version", |r| r.get(0))
             .unwrap();
-        assert_eq!(v, 3);
+        assert_eq!(v, 4);
     }
 
     /// The audit table refuses updates and deletes, whoever connects.

@@ -12,7 +12,7 @@
 use serde::{Deserialize, Serialize};
 
 pub use super::belief::Belief;
-use super::identify::{EstimateAt, Estimator, Identification, BOX_SDS};
+use super::identify::{EstimateAt, EstimateReport, Estimator, Identification, BOX_SDS};
 use crate::model::Problem;
 use crate::planner::PlannerSpec;
 
@@ -22,7 +22,7 @@ use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::policy::{self, Execution};
-use crate::planner::{Progress, Steering};
+use crate::planner::{Progress, RoundPlan, Steering};
 
 /// A feedback controller between two cuts: everything the next decision needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,6 +65,13 @@ impl FeedbackState {
     /// Whether there is no next cut.
     pub fn is_done(&self) -> bool {
         self.next_cut.is_none()
+    }
+
+    /// The tissue estimate the last decision planned with and its credible box; None
+    /// without identification.
+    pub fn estimate(&self) -> Option<EstimateReport> {
+        let est = self.belief.estimator.as_ref()?;
+        Some(EstimateReport::from(&est.estimate()))
     }
 
     fn apply(&mut self, d: &Decision, planned: bool) {
@@ -117,13 +124,17 @@ fn update_belief(job: &ValidJob, before: &Belief, cut: &Cut, observed: &Surface)
     let mut est = est.clone();
     let laser = &job.problem.laser;
     let sd = est.estimate().noise_sd;
-    // How uncertain the surface the cut was fired on was, relative to the sensor.
-    let rel = if sd > 0.0 {
-        before.mean_var().sqrt() / sd
-    } else {
-        0.0
+    // The rows difference two raw measurements (each of the sensor's sd), or, before the
+    // first, the measurement against the surface the cut was fired on (known exactly, or
+    // as uncertain as the belief says, relative to the sensor).
+    let believed = before.surface();
+    let (fired_on, rel) = match est.last_measured(&believed) {
+        Some(s) => (s, 1.0),
+        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
+        None => (believed, 0.0),
     };
-    est.observe_cut(&before.surface(), observed, cut, laser, rel);
+    est.observe_cut(&fired_on, observed, cut, laser, rel);
+    est.remember(observed);
     let sensor = est.estimate().noise_sd;
     let mut predicted = before.predict(cut, &est, laser);
     predicted.estimator = Some(est);
@@ -182,9 +193,9 @@ pub fn step(
 }
 
 /// Plans from `now` (the belief's surface) and returns the plan's first cut, or done when a
-/// budget is spent, the plan is cancelled, or the best plan improves C* by less than eps_c of
-/// the initial C*. Round `cuts_done + 1` fixes the random draws. The flag says whether the
-/// planner ran.
+/// budget is spent, the plan is cancelled, or the best plan's gain is too small to act on
+/// ([`worth_cutting`]). Round `cuts_done + 1` fixes the random draws. The flag says whether
+/// the planner ran.
 fn decide(
     job: &ValidJob,
     state: &FeedbackState,
@@ -226,7 +237,7 @@ fn decide(
     if steer.cancelled() {
         return (done(StopReason::Cancelled, r.work), true);
     }
-    if r.cuts.is_empty() || cost_now - r.cost < h.eps_c * state.initial_cost {
+    if r.cuts.is_empty() || !worth_cutting(job, state, now, &r) {
         return (done(StopReason::Converged, r.work), true);
     }
     let d = Decision {
@@ -235,6 +246,47 @@ fn decide(
         predicted_cost: r.cost,
     };
     (d, true)
+}
+
+/// Whether the re-plan `r` from `now` (the belief's surface) is worth executing its first
+/// cut.
+///
+/// Without identification: the paper's rule, the plan gains at least eps_c of the initial
+/// C*. With it (docs/model.md 5.5): the plan, whose every cut the planner kept safe, must
+/// gain more than the belief's noise alone could show ([`noise_gain`]); eps_c applies only
+/// where the request sets it. What stops the cutting is that the gain left can no longer
+/// be told from noise, not a fixed fraction of the initial cost. The executed cut's own
+/// gain is not required to clear the bound: while the credible box is wide the safe first
+/// cut is small, yet it is what narrows the box for the cuts after it.
+pub fn worth_cutting(job: &ValidJob, state: &FeedbackState, now: &Surface, r: &RoundPlan) -> bool {
+    let lambda = job.planner.horizon().lambda;
+    let cost_now = metrics::cost(&job.problem, now, lambda);
+    let gain = cost_now - r.cost;
+    if state.belief.estimator.is_none() {
+        return gain >= job.planner.horizon().eps_c * state.initial_cost;
+    }
+    let set = match &job.planner {
+        PlannerSpec::GraphSearch(g) => g.eps_c,
+        PlannerSpec::NonlinearOpt(n) => n.eps_c,
+    };
+    gain > noise_gain(&state.belief) && set.is_none_or(|e| gain >= e * state.initial_cost)
+}
+
+/// The largest C* gain that a re-plan could show on a surface that is already at the
+/// objective, from the belief's height uncertainty alone, at 3 sd (docs/model.md 5.5).
+///
+/// There the errors the controller sees are e_i ~ N(0, v_i), v_i the belief's variance of
+/// point i. A plan cannot cut below the objective to gain (overcut only costs), so the most
+/// it can gain is removing the positive errors: G = sum max(0, e_i)^2, with mean
+/// sum v_i / 2 and variance sum 5 v_i^2 / 4 (E max(0, e)^4 = 3 v^2 / 2). The threshold is
+/// mean + 3 sd; for n points all of variance sigma^2, sigma^2 (n / 2 + 3 sqrt(5 n / 4)).
+/// An exactly known surface (variance 0) gives 0: any gain is real.
+pub fn noise_gain(belief: &Belief) -> f64 {
+    let (s1, s2) = (0..belief.surface.len()).fold((0.0, 0.0), |(a, b), i| {
+        let v = belief.var_at(i);
+        (a + v, b + v * v)
+    });
+    s1 / 2.0 + BOX_SDS * (1.25 * s2).sqrt()
 }
 
 /// What a feedback run did.

@@ -31,9 +31,10 @@ use super::{
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
-const MIGRATIONS: [&str; 2] = [
+const MIGRATIONS: [&str; 3] = [
     include_str!("../migrations/postgres/0001_initial.sql"),
     include_str!("../migrations/postgres/0002_access_keys_audit.sql"),
+    include_str!("../migrations/postgres/0003_adaptive_step_estimate.sql"),
 ];
 
 /// The schema version this code writes.
@@ -49,7 +50,8 @@ const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
                             rounds, belief, submitted_by";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
-const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
+const STEP_COLS: &str =
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
 
 type Manager = PostgresConnectionManager<NoTls>;
 
@@ -590,6 +592,7 @@ impl Store for PostgresStore {
             opt_json(st.reason.as_ref())?,
         );
         let (belief, truth) = (to_json(&st.belief)?, opt_json(n.truth.as_ref())?);
+        let estimate = opt_json(s.estimate.as_ref())?;
         let mut c = self.conn()?;
         let mut tx = c.transaction().map_err(pg)?;
         // The row lock makes a concurrent step on another instance wait, then see the new
@@ -621,7 +624,7 @@ impl Store for PostgresStore {
         tx.execute(
             &format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)"
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)"
             ),
             &[
                 &id.to_string(),
@@ -634,6 +637,7 @@ impl Store for PostgresStore {
                 &step_reason,
                 &s.predicted_cost,
                 &int(s.work, "work")?,
+                &estimate,
             ],
         )
         .map_err(pg)?;

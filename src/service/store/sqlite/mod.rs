@@ -27,10 +27,11 @@ use super::{
 use crate::service::lock;
 
 /// The migrations in order; `user_version` is how many have been applied.
-const MIGRATIONS: [&str; 3] = [
+const MIGRATIONS: [&str; 4] = [
     include_str!("../migrations/0001_initial.sql"),
     include_str!("../migrations/0002_leases_and_beliefs.sql"),
     include_str!("../migrations/0003_access_keys_audit.sql"),
+    include_str!("../migrations/0004_adaptive_step_estimate.sql"),
 ];
 
 /// The schema version this code writes.
@@ -42,7 +43,8 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
                             rounds, belief, submitted_by";
-const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work";
+const STEP_COLS: &str =
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const READERS: usize = 4;
 
@@ -518,6 +520,7 @@ impl Store for SqliteStore {
             opt_json(st.reason.as_ref())?,
         );
         let (belief, truth) = (to_json(&st.belief)?, opt_json(n.truth.as_ref())?);
+        let estimate = opt_json(s.estimate.as_ref())?;
         self.write(|c| {
             let tx = c.transaction_with_behavior(TransactionBehavior::Immediate)?;
             let updated = tx
@@ -545,7 +548,7 @@ impl Store for SqliteStore {
             }
             tx.prepare_cached(&format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)"
             ))?
             .execute(params![
                 id.to_string(),
@@ -557,7 +560,8 @@ impl Store for SqliteStore {
                 step_next,
                 step_reason,
                 s.predicted_cost,
-                int(s.work, "work")?
+                int(s.work, "work")?,
+                estimate
             ])?;
             tx.commit()?;
             Ok(true)
