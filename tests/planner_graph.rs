@@ -198,13 +198,7 @@ fn cancel_stops_promptly_and_keeps_the_best_plan() {
                 flag.store(true, Ordering::SeqCst);
             }
         };
-        let r = control::run_plan(
-            &v,
-            &Steering {
-                cancel: &flag,
-                progress: &sink,
-            },
-        );
+        let r = control::run_plan(&v, &Steering::new(&flag, &sink));
         assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
         // Stopped within a batch of the flag: nowhere near the 1e6-node round.
         assert!(
@@ -218,13 +212,7 @@ fn cancel_stops_promptly_and_keeps_the_best_plan() {
         assert!(r.metrics.cost < c0);
         // A flag set before the start: nothing is planned, the state is the initial one.
         let set = AtomicBool::new(true);
-        let r = control::run_plan(
-            &v,
-            &Steering {
-                cancel: &set,
-                progress: &|_| {},
-            },
-        );
+        let r = control::run_plan(&v, &Steering::new(&set, &|_| {}));
         assert!(r.cuts.is_empty());
         assert_eq!(r.stats.stop_reason, control::StopReason::Cancelled);
     }

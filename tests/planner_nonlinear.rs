@@ -220,10 +220,7 @@ fn cancel_before_the_call_returns_an_empty_feasible_plan() {
         &s0,
         &NlpParams::default(),
         2.0,
-        &Steering {
-            cancel: &flag,
-            progress: &sink,
-        },
+        &Steering::new(&flag, &sink),
         Progress::default(),
     );
     check_plan(&p, &s0, &r);
@@ -254,10 +251,7 @@ fn cancel_from_progress_returns_promptly_with_a_feasible_plan() {
         &s0,
         &NlpParams::default(),
         2.0,
-        &Steering {
-            cancel: &flag,
-            progress: &sink,
-        },
+        &Steering::new(&flag, &sink),
         done,
     );
     check_plan(&p, &s0, &r);

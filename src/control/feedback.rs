@@ -199,7 +199,7 @@ fn decide(
         predicted_cost: cost_now,
     };
     if steer.cancelled() {
-        return (done(StopReason::Cancelled, 0), false);
+        return (done(StopReason::stopped(steer), 0), false);
     }
     if state.cuts_done >= h.max_cuts {
         return (done(StopReason::MaxCuts, 0), false);
@@ -223,12 +223,21 @@ fn decide(
         steer,
         progress,
     );
-    if steer.cancelled() {
+    if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true);
     }
     if r.cuts.is_empty() || cost_now - r.cost < h.eps_c * state.initial_cost {
-        return (done(StopReason::Converged, r.work), true);
+        // A re-plan cut short by the deadline that found nothing worth a cut has not
+        // converged: it ran out of time.
+        let why = if steer.deadline_passed() {
+            StopReason::Deadline
+        } else {
+            StopReason::Converged
+        };
+        return (done(why, r.work), true);
     }
+    // Past the deadline too, the first cut of the best plan found so far is worth executing:
+    // a session step answers with it, and a job stops at its next decision.
     let d = Decision {
         next: Next::Cut(r.cuts[0]),
         work: r.work,

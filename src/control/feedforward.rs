@@ -37,7 +37,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut cost = c0;
     let stop = loop {
         if steer.cancelled() {
-            break StopReason::Cancelled;
+            break StopReason::stopped(steer);
         }
         if progress.round >= h.max_rounds {
             break StopReason::MaxRounds;
@@ -72,7 +72,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         );
         (steer.progress)(&progress);
         if steer.cancelled() {
-            break StopReason::Cancelled;
+            break StopReason::stopped(steer);
         }
         if cuts.len() >= h.max_cuts {
             break StopReason::MaxCuts;

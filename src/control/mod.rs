@@ -5,12 +5,13 @@
 //! robot and its sensor.
 
 pub mod belief;
+pub mod cost;
 pub mod feedback;
 pub mod feedforward;
 pub mod identify;
 pub mod plant;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
@@ -80,7 +81,14 @@ pub struct PlanJob {
     pub control: Option<ControlSpec>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Wall-clock limit of the plan, s (> 0): past it the plan stops with its best so far
+    /// and `stats.stop_reason` says `deadline`. The service caps it by `--max-job-s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadline_s: Option<f64>,
 }
+
+/// The largest `deadline_s` a job may give, s (a year: beyond it the number is a mistake).
+pub const MAX_DEADLINE_S: f64 = 3.2e7;
 
 /// A job whose every field has been checked and resolved.
 #[derive(Debug, Clone)]
@@ -93,6 +101,8 @@ pub struct ValidJob {
     pub seed: u64,
     /// Online identification of the tissue (feedback only).
     pub identify: Option<IdentifySpec>,
+    /// The job's own time limit, counted from the start of [`run_plan`].
+    pub deadline: Option<Duration>,
 }
 
 impl PlanJob {
@@ -115,6 +125,21 @@ impl PlanJob {
             },
         };
         let identify = control.identify(&plant, &mut errors);
+        let deadline = match self.deadline_s {
+            None => None,
+            Some(d) if d.is_finite() && d > 0.0 && d <= MAX_DEADLINE_S => {
+                Some(Duration::from_secs_f64(d))
+            }
+            Some(d) => {
+                errors.push(FieldError {
+                    field: "deadline_s".into(),
+                    message: format!(
+                        "must be a number of seconds > 0 and at most {MAX_DEADLINE_S:e}, got {d}"
+                    ),
+                });
+                None
+            }
+        };
         if !errors.is_empty() {
             return Err(ValidationError { errors });
         }
@@ -125,6 +150,7 @@ impl PlanJob {
             plant,
             seed,
             identify,
+            deadline,
         })
     }
 }
@@ -181,6 +207,20 @@ pub enum StopReason {
     MaxRounds,
     /// The cancel flag was set; the result is the best plan found so far.
     Cancelled,
+    /// The job's deadline (`deadline_s`, capped by the server's `--max-job-s`) passed; the
+    /// result is the best plan found so far.
+    Deadline,
+}
+
+impl StopReason {
+    /// Why a steering asked to stop: its cancel flag, else its deadline.
+    pub fn stopped(steer: &Steering) -> StopReason {
+        if steer.cancel_requested() {
+            StopReason::Cancelled
+        } else {
+            StopReason::Deadline
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -204,9 +244,11 @@ pub struct PlanResult {
     pub identification: Option<identify::Identification>,
 }
 
-/// Runs a job to the end (or to cancellation) and reports progress on the way.
+/// Runs a job to the end (or to cancellation, or to its deadline: the job's own
+/// `deadline_s` or the steering's, whichever comes first) and reports progress on the way.
 pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let t0 = Instant::now();
+    let steer = &steer.with_deadline(job.deadline.and_then(|d| t0.checked_add(d)));
     let p = &job.problem;
     let (cuts, truth, rounds, work, stop, identification) = match job.mode {
         Mode::Feedforward => {

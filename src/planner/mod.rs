@@ -22,6 +22,7 @@ pub mod policy;
 pub mod spec;
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -64,16 +65,53 @@ pub struct Progress {
     pub cuts: usize,
 }
 
-/// How a caller steers a running plan: a cancel flag polled between batches, and a sink
-/// for progress. `run` returns the best plan found so far once the flag is set.
+/// How a caller steers a running plan: a cancel flag and an optional deadline, both polled
+/// between batches, and a sink for progress. `run` returns the best plan found so far once
+/// the flag is set or the deadline has passed; the deadline is checked exactly where the
+/// flag is, so a plan that finishes in time is the same with or without one.
 pub struct Steering<'a> {
     pub cancel: &'a AtomicBool,
     pub progress: &'a (dyn Fn(&Progress) + Sync),
+    /// Past this instant the plan stops as if cancelled, and says `deadline`.
+    pub deadline: Option<Instant>,
 }
 
 impl<'a> Steering<'a> {
+    /// Steering by `cancel` alone, reporting to `progress`.
+    pub fn new(cancel: &'a AtomicBool, progress: &'a (dyn Fn(&Progress) + Sync)) -> Self {
+        Steering {
+            cancel,
+            progress,
+            deadline: None,
+        }
+    }
+
+    /// Whether the plan should stop now: the flag is set or the deadline has passed.
     pub fn cancelled(&self) -> bool {
+        self.cancel_requested() || self.deadline_passed()
+    }
+
+    /// Whether the cancel flag itself is set (a user or a shutdown, not the clock).
+    pub fn cancel_requested(&self) -> bool {
         self.cancel.load(Ordering::Relaxed)
+    }
+
+    /// Whether the deadline, if any, has passed.
+    pub fn deadline_passed(&self) -> bool {
+        self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
+    /// The same steering with the earlier of its deadline and `at`.
+    pub fn with_deadline(&self, at: Option<Instant>) -> Steering<'a> {
+        let deadline = match (self.deadline, at) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        Steering {
+            cancel: self.cancel,
+            progress: self.progress,
+            deadline,
+        }
     }
 }
 
@@ -81,10 +119,7 @@ impl<'a> Steering<'a> {
 pub fn unsteered<R>(f: impl FnOnce(&Steering) -> R) -> R {
     let flag = AtomicBool::new(false);
     let sink = |_: &Progress| {};
-    f(&Steering {
-        cancel: &flag,
-        progress: &sink,
-    })
+    f(&Steering::new(&flag, &sink))
 }
 
 /// What one planning round returns.

@@ -3,12 +3,20 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+pub use crate::service::app::Limits;
+
 pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
 /// 16 MiB (the flag's default is written `16MiB`).
 pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
+pub const DEFAULT_MAX_JOB_S: f64 = 900.0;
+pub const DEFAULT_MAX_STEP_S: f64 = 60.0;
+/// 4 GiB (the flag's default is written `4GiB`).
+pub const DEFAULT_MAX_JOB_MEMORY: usize = 4 << 30;
+/// Seven days.
+pub const DEFAULT_RETENTION_S: f64 = 604_800.0;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -54,6 +62,22 @@ pub struct ServeArgs {
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
     pub lease_s: f64,
+    /// Most wall-clock time a job's plan may take, s: a job stops at the smaller of this and
+    /// its `deadline_s` with its best plan so far (`stop_reason: deadline`).
+    #[arg(long, env = "ABLATION_MAX_JOB_S", default_value_t = DEFAULT_MAX_JOB_S)]
+    pub max_job_s: f64,
+    /// Most time one session step's re-plan may take, s: past it the step answers with the
+    /// best cut found so far. Keep it below `--step-timeout`, which abandons the step.
+    #[arg(long, env = "ABLATION_MAX_STEP_S", default_value_t = DEFAULT_MAX_STEP_S)]
+    pub max_step_s: f64,
+    /// Largest estimated peak memory of one job or session (bytes, or with a unit: 512MiB,
+    /// 4GiB); bigger ones are refused 422 before they are queued.
+    #[arg(long, env = "ABLATION_MAX_JOB_MEMORY", default_value = "4GiB", value_parser = parse_size)]
+    pub max_job_memory: usize,
+    /// How long finished jobs and ended or idle sessions are kept, s; a background sweep
+    /// deletes older ones every min(retention / 2, 60 s).
+    #[arg(long, env = "ABLATION_RETENTION_S", default_value_t = DEFAULT_RETENTION_S)]
+    pub retention_s: f64,
 }
 
 /// The resolved configuration of a running service.
@@ -74,6 +98,8 @@ pub struct Config {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Deadlines, work limits and retention.
+    pub limits: Limits,
 }
 
 /// The number of cores, the default worker count.
@@ -97,6 +123,7 @@ impl Config {
             static_dir: PathBuf::from("static"),
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
+            limits: Limits::default(),
         }
     }
 }
@@ -156,6 +183,12 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
+            limits: Limits {
+                max_job: secs(a.max_job_s, "max-job-s")?,
+                max_step: secs(a.max_step_s, "max-step-s")?,
+                max_memory: a.max_job_memory as u64,
+                retention: secs(a.retention_s, "retention-s")?,
+            },
             ..base
         })
     }
@@ -242,5 +275,47 @@ mod tests {
         assert!(parse_size("lots").is_err());
         assert!(parse_size("3 parsecs").is_err());
         assert!(parse_size("0").is_err());
+        assert_eq!(parse_size("4GiB"), Ok(DEFAULT_MAX_JOB_MEMORY));
+    }
+
+    #[test]
+    fn limits_take_their_flags_and_refuse_nonsense() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let cfg = |extra: &[&str]| {
+            let mut v = vec!["serve"];
+            v.extend_from_slice(extra);
+            Config::try_from(&Cli::parse_from(v).serve)
+        };
+        let d = cfg(&[]).unwrap().limits;
+        assert_eq!(d, Limits::default());
+        assert_eq!(d.max_job, Duration::from_secs(900));
+        assert_eq!(d.max_memory, 4 << 30);
+        let l = cfg(&[
+            "--max-job-s",
+            "2.5",
+            "--max-step-s",
+            "1",
+            "--max-job-memory",
+            "512MiB",
+            "--retention-s",
+            "10",
+        ])
+        .unwrap()
+        .limits;
+        assert_eq!(l.max_job, Duration::from_millis(2500));
+        assert_eq!(l.max_step, Duration::from_secs(1));
+        assert_eq!(l.max_memory, 512 << 20);
+        assert_eq!(l.retention, Duration::from_secs(10));
+        assert!(cfg(&["--max-job-s", "0"])
+            .unwrap_err()
+            .contains("max-job-s"));
+        assert!(cfg(&["--retention-s=-1"])
+            .unwrap_err()
+            .contains("retention-s"));
     }
 }

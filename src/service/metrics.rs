@@ -63,6 +63,10 @@ pub struct Metrics {
     http_durations: Mutex<BTreeMap<String, Histogram>>,
     job_durations: Mutex<HashMap<JobState, Histogram>>,
     pub session_steps: AtomicU64,
+    /// Finished jobs the retention sweep deleted.
+    pub retention_jobs: AtomicU64,
+    /// Ended or idle sessions the retention sweep deleted.
+    pub retention_sessions: AtomicU64,
     started: Instant,
 }
 
@@ -73,6 +77,8 @@ impl Default for Metrics {
             http_durations: Mutex::default(),
             job_durations: Mutex::default(),
             session_steps: AtomicU64::new(0),
+            retention_jobs: AtomicU64::new(0),
+            retention_sessions: AtomicU64::new(0),
             started: Instant::now(),
         }
     }
@@ -153,6 +159,15 @@ impl Metrics {
             g.sessions,
             self.session_steps.load(Ordering::Relaxed),
             self.started.elapsed().as_secs_f64()
+        );
+        let _ = write!(
+            out,
+            "# HELP ablation_retention_deleted_total Records the retention sweep of this instance deleted.\n\
+             # TYPE ablation_retention_deleted_total counter\n\
+             ablation_retention_deleted_total{{kind=\"job\"}} {}\n\
+             ablation_retention_deleted_total{{kind=\"session\"}} {}\n",
+            self.retention_jobs.load(Ordering::Relaxed),
+            self.retention_sessions.load(Ordering::Relaxed)
         );
         out.push_str(
             "# HELP ablation_job_duration_seconds Run time of finished jobs, by final state.\n\

@@ -82,6 +82,7 @@ pub async fn serve_with_store(
         capacity: cfg.queue_capacity,
         progress_flush: cfg.progress_flush,
         lease: cfg.lease,
+        limits: cfg.limits,
     };
     let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
     let state = http::ApiState {

@@ -169,9 +169,10 @@ fn plan_round(
         lead = Lead::new(problem, state, &s, cfg.lead_robust).choose(&mut e, cfg, &shared);
     }
     let work = shared.iterations();
-    if cfg.lead_robust > 0.0 && lead.is_none() && !steer.cancelled() {
+    if cfg.lead_robust > 0.0 && lead.is_none() && !steer.cancel_requested() {
         // No cut is safe alone for the lead box (every one left would cut into the floor on
-        // some plant in it): offer none rather than a first cut that may violate.
+        // some plant in it): offer none rather than a first cut that may violate. A deadline
+        // is no excuse either: a session step past its limit still executes its cut.
         return empty(work);
     }
     let order = lead::order(&s, &e, lead);

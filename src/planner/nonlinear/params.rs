@@ -136,7 +136,7 @@ impl NlpParams {
 /// Radius beyond which no cut of this problem removes anything, for the threshold
 /// (1 - u) phi. With phi = 0 the support is unbounded in exact arithmetic; there it is
 /// where g underflows to exactly 0.
-pub(super) fn cut_radius(problem: &Problem, u: f64) -> f64 {
+pub(crate) fn cut_radius(problem: &Problem, u: f64) -> f64 {
     let l = &problem.laser;
     let phi = problem.tissue.phi * (1.0 - u);
     let r = crater_radius(l.max_power * l.dt, phi, l.w, l.order);
@@ -148,7 +148,7 @@ pub(super) fn cut_radius(problem: &Problem, u: f64) -> f64 {
 }
 
 /// Upper estimate of the number of beam-point pairs (box count on the mean spacing).
-fn estimated_pairs(problem: &Problem, u: f64) -> f64 {
+pub(crate) fn estimated_pairs(problem: &Problem, u: f64) -> f64 {
     let r = cut_radius(problem, u);
     let per_axis = |a: &[f64]| -> f64 {
         let n = a.len();

@@ -32,6 +32,10 @@ pub enum AppError {
     /// format, its content or its size is at fault.
     #[error("{0}")]
     Imaging(#[from] ImagingError),
+    /// Valid, but estimated to need more than the server allows (`--max-job-memory`): the
+    /// field to change is named, with the estimate and the limit.
+    #[error("the work is over the server's limit: {0}")]
+    WorkLimit(ValidationError),
     /// The service's own fault (a store failure, a panic, corrupt data).
     #[error("{0}")]
     Internal(String),

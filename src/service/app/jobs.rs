@@ -90,6 +90,8 @@ pub struct JobsConfig {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
+    /// Deadline cap, memory limit, retention.
+    pub limits: super::Limits,
 }
 
 /// The job side of the service.
@@ -115,13 +117,7 @@ fn empty_plan(body: &Value) -> Result<String, String> {
     let valid = job.validate().map_err(|e| e.to_string())?;
     let flag = AtomicBool::new(true);
     let sink = |_: &Progress| {};
-    let r = run_plan(
-        &valid,
-        &Steering {
-            cancel: &flag,
-            progress: &sink,
-        },
-    );
+    let r = run_plan(&valid, &Steering::new(&flag, &sink));
     serde_json::to_string(&r).map_err(|e| e.to_string())
 }
 
@@ -186,7 +182,7 @@ impl Jobs {
         let me = self.clone();
         let out = blocking(move || {
             let job: PlanJob = parse_request(body.clone())?;
-            job.validate()?;
+            me.cfg.limits.admit(&job.validate()?)?;
             let new = NewJob {
                 id: Uuid::new_v4(),
                 body,

@@ -12,6 +12,7 @@ pub mod catalog;
 pub mod error;
 pub mod imaging;
 pub mod jobs;
+pub mod limits;
 pub mod live;
 pub mod sessions;
 pub mod sync;
@@ -24,7 +25,8 @@ use tokio::sync::{watch, Semaphore};
 
 pub use error::{AppError, AppResult};
 pub use jobs::{Job, JobList, Jobs, JobsConfig};
-pub use sessions::{Session, Sessions, Summary};
+pub use limits::Limits;
+pub use sessions::{Session, Sessions, StepPage, Summary};
 
 /// The store's records and formats the application hands out as they are.
 pub use crate::service::store::{ts, JobState, ProgressSnapshot, SessionRecord, StepRecord};
@@ -69,6 +71,7 @@ impl App {
         let sessions = Arc::new(Sessions::new(
             store.clone(),
             cfg.workers.max(1),
+            cfg.limits,
             metrics.clone(),
             shutdown,
         ));

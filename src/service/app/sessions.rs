@@ -16,6 +16,7 @@ use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use chrono::Utc;
 use serde::{Deserialize, Serialize};
@@ -23,7 +24,7 @@ use serde_json::Value;
 use tokio::sync::{watch, Semaphore};
 use uuid::Uuid;
 
-use super::{blocking, panic_message, AppError, AppResult};
+use super::{blocking, panic_message, AppError, AppResult, Limits};
 use crate::control::feedback::{self, Belief, FeedbackState};
 use crate::control::{
     parse_request, ControlSpec, Mode, PlanJob, PlantSpec, ValidJob, DEFAULT_SEED,
@@ -77,6 +78,7 @@ impl SessionRequest {
                 noise_std: self.noise_std,
             }),
             seed: self.seed,
+            deadline_s: None,
         }
     }
 }
@@ -108,12 +110,20 @@ pub struct Summary {
     pub plant: bool,
 }
 
-/// A session with its history.
+/// A session with its latest step (the rest are paged by [`Sessions::steps`]).
 #[derive(Debug, Clone)]
 pub struct Session {
     pub record: SessionRecord,
     pub summary: Summary,
-    pub steps: Vec<StepRecord>,
+    pub last_step: Option<StepRecord>,
+}
+
+/// A page of a session's steps, in order.
+#[derive(Debug, Clone)]
+pub struct StepPage {
+    pub items: Vec<StepRecord>,
+    /// The step number to page after for the next page; None on the last.
+    pub next_after: Option<usize>,
 }
 
 /// The fields of a stored request a reader is shown.
@@ -155,6 +165,8 @@ fn summary(rec: &SessionRecord) -> AppResult<Summary> {
 
 pub struct Sessions {
     store: Arc<dyn Store>,
+    /// The step limit (`max_step`) and the memory limit a new session must fit.
+    limits: Limits,
     permits: Arc<Semaphore>,
     metrics: Arc<Metrics>,
     shutdown: watch::Receiver<bool>,
@@ -245,11 +257,13 @@ impl Sessions {
     pub fn new(
         store: Arc<dyn Store>,
         permits: usize,
+        limits: Limits,
         metrics: Arc<Metrics>,
         shutdown: watch::Receiver<bool>,
     ) -> Sessions {
         Sessions {
             store,
+            limits,
             permits: Arc::new(Semaphore::new(permits.max(1))),
             metrics,
             shutdown,
@@ -300,13 +314,16 @@ impl Sessions {
         }
     }
 
-    /// Steering for a decision: the request's cancel flag, no progress sink (the answer is
-    /// the progress); counts the decision.
+    /// Steering for a decision: the request's cancel flag, the step limit from now, no
+    /// progress sink (the answer is the progress); counts the decision. Past the limit the
+    /// re-plan stops and the step answers with the first cut of the best plan found so far
+    /// (or ends the session, `deadline`, when that plan improves nothing).
     fn steering<'a>(&self, flag: &'a AtomicBool) -> Steering<'a> {
         self.metrics.session_steps.fetch_add(1, Ordering::Relaxed);
         Steering {
             cancel: flag,
             progress: &NO_PROGRESS,
+            deadline: Instant::now().checked_add(self.limits.max_step),
         }
     }
 
@@ -330,6 +347,7 @@ impl Sessions {
         self.plan(move |flag| {
             let req: SessionRequest = parse_request(body.clone())?;
             let job = req.job().validate()?;
+            me.limits.admit(&job)?;
             let p = &job.problem;
             let start = p.initial_surface();
             let m0 = metrics::evaluate(p, &start, &start, job.planner.horizon().lambda);
@@ -352,7 +370,7 @@ impl Sessions {
             Ok(Session {
                 summary: summary(&rec)?,
                 record: rec,
-                steps: Vec::new(),
+                last_step: None,
             })
         })
         .await
@@ -368,12 +386,33 @@ impl Sessions {
         let me = self.clone();
         blocking(move || {
             let record = me.record(id)?;
-            let steps = me.store.session_steps(id)?;
+            let last_step = me.store.last_session_step(id)?;
             Ok(Session {
                 summary: summary(&record)?,
                 record,
-                steps,
+                last_step,
             })
+        })
+        .await
+    }
+
+    /// At most `limit` steps after step `after`; 404 for an unknown session.
+    pub async fn steps(
+        self: &Arc<Self>,
+        id: Uuid,
+        after: usize,
+        limit: usize,
+    ) -> AppResult<StepPage> {
+        let me = self.clone();
+        blocking(move || {
+            let record = me.record(id)?;
+            let items = me.store.session_steps_page(id, after, limit)?;
+            // Step k is the k-th cut: there is more while the last one shown is not the last.
+            let next_after = items
+                .last()
+                .map(|s| s.step)
+                .filter(|&last| items.len() == limit && last < record.cuts_done);
+            Ok(StepPage { items, next_after })
         })
         .await
     }
@@ -450,7 +489,7 @@ impl Sessions {
         if step >= 1 && step <= rec.cuts_done {
             let me = self.clone();
             let id = rec.id;
-            let steps = blocking(move || Ok(me.store.session_steps(id)?)).await?;
+            let steps = blocking(move || Ok(me.store.session_steps_page(id, step - 1, 1)?)).await?;
             if let Some(s) = steps.into_iter().find(|s| s.step == step) {
                 return Ok(Some(s));
             }

@@ -106,6 +106,11 @@ impl Jobs {
             .name("lease-keeper".into())
             .spawn(move || j.keeper_loop())?;
         threads.push(h);
+        let j = self.clone();
+        let h = std::thread::Builder::new()
+            .name("retention".into())
+            .spawn(move || j.retention_loop())?;
+        threads.push(h);
         if self.store.backend().is_shared() {
             let j = self.clone();
             let h = std::thread::Builder::new()
@@ -268,6 +273,8 @@ impl Jobs {
                 &Steering {
                     cancel: &live.cancel,
                     progress: &on_progress,
+                    // The server's cap; the job's own deadline_s is applied by run_plan.
+                    deadline: t0.checked_add(self.cfg.limits.max_job),
                 },
             ))
         }));

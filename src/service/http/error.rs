@@ -31,6 +31,7 @@ pub mod types {
     pub const UNAVAILABLE: &str = "urn:ablation-planner:problem:unavailable";
     pub const INTERNAL: &str = "urn:ablation-planner:problem:internal";
     pub const INVALID_IMAGE: &str = "urn:ablation-planner:problem:invalid-image";
+    pub const WORK_LIMIT: &str = "urn:ablation-planner:problem:work-limit";
 }
 
 /// The problem+json body.
@@ -92,9 +93,9 @@ impl ApiError {
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::App(e) => match e {
-                AppError::Validation(_) | AppError::IdempotencyMismatch(_) => {
-                    StatusCode::UNPROCESSABLE_ENTITY
-                }
+                AppError::Validation(_)
+                | AppError::IdempotencyMismatch(_)
+                | AppError::WorkLimit(_) => StatusCode::UNPROCESSABLE_ENTITY,
                 AppError::NotFound { .. } => StatusCode::NOT_FOUND,
                 AppError::Conflict(_) => StatusCode::CONFLICT,
                 AppError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
@@ -128,11 +129,14 @@ impl ApiError {
                     ErrorKind::Unsupported => (types::MEDIA_TYPE, "Unsupported image"),
                     ErrorKind::TooLarge => (types::TOO_LARGE, "Image too large"),
                 },
+                AppError::WorkLimit(_) => (types::WORK_LIMIT, "Work over the limit"),
                 AppError::Internal(_) => (types::INTERNAL, "Internal error"),
             },
         };
         let errors = match self {
-            ApiError::App(AppError::Validation(v)) => Some(v.errors.clone()),
+            ApiError::App(AppError::Validation(v) | AppError::WorkLimit(v)) => {
+                Some(v.errors.clone())
+            }
             ApiError::App(AppError::Imaging(i)) => Some(i.errors.clone()),
             ApiError::Malformed { errors, .. } if !errors.is_empty() => Some(errors.clone()),
             _ => None,

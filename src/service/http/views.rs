@@ -7,7 +7,9 @@ use uuid::Uuid;
 
 use crate::control::StopReason;
 use crate::model::Cut;
-use crate::service::app::{ts, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord};
+use crate::service::app::{
+    ts, Job, JobList, JobState, ProgressSnapshot, Session, StepPage, StepRecord,
+};
 
 /// Links of a job resource.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -123,6 +125,8 @@ pub struct SessionLinks {
     pub self_: String,
     pub observations: String,
     pub advance: String,
+    /// The steps, paged (`?limit=N&after=K`).
+    pub steps: String,
 }
 
 /// The session resource.
@@ -145,8 +149,34 @@ pub struct SessionView {
     pub predicted_cost: Option<f64>,
     pub work: u64,
     pub initial_metrics: Value,
-    pub history: Vec<StepView>,
+    /// The latest step; null before the first. The others: `links.steps`.
+    pub last_step: Option<StepView>,
+    /// Steps recorded (one per executed cut).
+    pub steps_total: usize,
     pub links: SessionLinks,
+}
+
+/// A page of `GET /v1/sessions/{id}/steps`.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepPageView {
+    pub items: Vec<StepView>,
+    /// The URL of the next page; null on the last.
+    pub next: Option<String>,
+}
+
+impl StepPageView {
+    pub fn of(session_id: Uuid, page: &StepPage, limit: usize) -> StepPageView {
+        StepPageView {
+            items: page
+                .items
+                .iter()
+                .map(|s| StepView::of(session_id, s))
+                .collect(),
+            next: page
+                .next_after
+                .map(|k| format!("/v1/sessions/{session_id}/steps?limit={limit}&after={k}")),
+        }
+    }
 }
 
 impl From<&Session> for SessionView {
@@ -173,10 +203,12 @@ impl From<&Session> for SessionView {
             predicted_cost: Some(rec.predicted_cost),
             work: rec.work,
             initial_metrics: rec.initial_metrics.clone(),
-            history: s.steps.iter().map(|st| StepView::of(rec.id, st)).collect(),
+            last_step: s.last_step.as_ref().map(|st| StepView::of(rec.id, st)),
+            steps_total: rec.cuts_done,
             links: SessionLinks {
                 observations: format!("{base}/observations"),
                 advance: format!("{base}/advance"),
+                steps: format!("{base}/steps"),
                 self_: base,
             },
         }

@@ -198,6 +198,13 @@ pub struct Recovered {
     pub failed: usize,
 }
 
+/// What a retention sweep deleted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Expired {
+    pub jobs: usize,
+    pub sessions: usize,
+}
+
 /// A feedback session: its request and where its controller stands (the fields of
 /// [`FeedbackState`], one column each).
 #[derive(Debug, Clone, PartialEq)]
@@ -364,6 +371,23 @@ pub trait Store: Send + Sync + 'static {
         -> StoreResult<bool>;
     fn delete_session(&self, id: Uuid) -> StoreResult<bool>;
     fn session_count(&self) -> StoreResult<u64>;
+    /// At most `limit` steps of a session after step `after` (0: from the first), in order.
+    fn session_steps_page(
+        &self,
+        id: Uuid,
+        after: usize,
+        limit: usize,
+    ) -> StoreResult<Vec<StepRecord>>;
+    /// The session's latest step, if it has one.
+    fn last_session_step(&self, id: Uuid) -> StoreResult<Option<StepRecord>>;
+
+    /// Retention: deletes the jobs that finished (succeeded, failed, cancelled) before
+    /// `cutoff` and the sessions, done or not, last stepped (or created) before it, with
+    /// their steps; then compacts the store where that pays. Queued and running jobs are
+    /// never deleted. Each deletion is one statement, so instances sweeping one store at
+    /// once delete every row once, and a step recorded meanwhile either lands first (the
+    /// session is no longer idle) or finds the session gone.
+    fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired>;
 
     /// A cheap round trip, for readiness.
     fn ping(&self) -> StoreResult<()>;

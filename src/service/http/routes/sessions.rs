@@ -1,6 +1,8 @@
 //! `/v1/sessions`: feedback sessions driven step by step by a robot or a simulated plant.
 
-use axum::extract::{Path, State};
+use std::collections::HashMap;
+
+use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -10,7 +12,7 @@ use super::{timeout, Routes};
 use crate::service::config::Config;
 use crate::service::http::error::ApiError;
 use crate::service::http::extract::{parse_id, JsonBody};
-use crate::service::http::views::{SessionView, StepView};
+use crate::service::http::views::{SessionView, StepPageView, StepView};
 use crate::service::http::ApiState;
 
 pub fn routes(cfg: &Config) -> Routes {
@@ -22,8 +24,9 @@ pub fn routes(cfg: &Config) -> Routes {
         .add(
             "/v1/sessions/{id}",
             &["GET", "DELETE"],
-            get(show).delete(delete).layer(t),
+            get(show).delete(delete).layer(t.clone()),
         )
+        .add("/v1/sessions/{id}/steps", &["GET"], get(steps).layer(t))
         .add(
             "/v1/sessions/{id}/observations",
             &["POST"],
@@ -50,6 +53,50 @@ async fn show(
 ) -> Result<Json<SessionView>, ApiError> {
     let id = parse_id(&id, "session")?;
     Ok(Json(SessionView::from(&s.app.sessions.get(id).await?)))
+}
+
+/// Most steps one page holds, and how many it holds by default.
+pub const MAX_STEPS_LIMIT: usize = 500;
+pub const DEFAULT_STEPS_LIMIT: usize = 50;
+
+/// `?limit=N&after=K`: N in 1..=500 (default 50), K a step number (default 0, the start).
+fn page_params(q: &HashMap<String, String>) -> Result<(usize, usize), ApiError> {
+    let limit = match q.get("limit") {
+        None => DEFAULT_STEPS_LIMIT,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_STEPS_LIMIT).contains(n))
+            .ok_or_else(|| {
+                ApiError::malformed(format!(
+                    "limit must be an integer 1..={MAX_STEPS_LIMIT}, got {v:?}"
+                ))
+            })?,
+    };
+    let after = match q.get("after") {
+        None => 0,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|&k| k <= u32::MAX as usize)
+            .ok_or_else(|| {
+                ApiError::malformed(format!(
+                    "after must be a step number (an integer >= 0), got {v:?}"
+                ))
+            })?,
+    };
+    Ok((limit, after))
+}
+
+async fn steps(
+    State(s): State<ApiState>,
+    Path(id): Path<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<StepPageView>, ApiError> {
+    let id = parse_id(&id, "session")?;
+    let (limit, after) = page_params(&q)?;
+    let page = s.app.sessions.steps(id, after, limit).await?;
+    Ok(Json(StepPageView::of(id, &page, limit)))
 }
 
 async fn delete(State(s): State<ApiState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {

@@ -25,8 +25,8 @@ use uuid::Uuid;
 
 use super::rows::{opt_json, to_json, JobRow, SessionRow};
 use super::{
-    Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    Backend, Expired, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot,
+    Recovered, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
@@ -631,6 +631,75 @@ impl Store for PostgresStore {
             .map_err(pg)?;
         tx.commit().map_err(pg)?;
         Ok(n == 1)
+    }
+
+    fn session_steps_page(
+        &self,
+        id: Uuid,
+        after: usize,
+        limit: usize,
+    ) -> StoreResult<Vec<StepRecord>> {
+        let (after, limit) = (int(after, "after")?, int(limit, "limit")?);
+        self.conn()?
+            .query(
+                &format!(
+                    "SELECT {STEP_COLS} FROM session_steps WHERE session_id = $1 AND step > $2 \
+                     ORDER BY step LIMIT $3"
+                ),
+                &[&id.to_string(), &after, &limit],
+            )
+            .map_err(pg)?
+            .iter()
+            .map(|r| rows::step(r)?.decode(id))
+            .collect()
+    }
+
+    fn last_session_step(&self, id: Uuid) -> StoreResult<Option<StepRecord>> {
+        self.conn()?
+            .query_opt(
+                &format!(
+                    "SELECT {STEP_COLS} FROM session_steps WHERE session_id = $1 \
+                     ORDER BY step DESC LIMIT 1"
+                ),
+                &[&id.to_string()],
+            )
+            .map_err(pg)?
+            .map(|r| rows::step(&r)?.decode(id))
+            .transpose()
+    }
+
+    fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired> {
+        let cutoff = ms(cutoff);
+        let mut c = self.conn()?;
+        let mut tx = c.transaction().map_err(pg)?;
+        let jobs = tx
+            .execute(
+                "DELETE FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') \
+                 AND finished_at IS NOT NULL AND finished_at < $1",
+                &[&cutoff],
+            )
+            .map_err(pg)?;
+        // The session rows first: a step being recorded waits on the row lock, then finds
+        // the session gone and records nothing.
+        let ids: Vec<String> = tx
+            .query(
+                "DELETE FROM sessions WHERE updated_at < $1 RETURNING id",
+                &[&cutoff],
+            )
+            .map_err(pg)?
+            .iter()
+            .map(|r| r.get(0))
+            .collect();
+        tx.execute(
+            "DELETE FROM session_steps WHERE session_id = ANY($1)",
+            &[&ids],
+        )
+        .map_err(pg)?;
+        tx.commit().map_err(pg)?;
+        Ok(Expired {
+            jobs: jobs as usize,
+            sessions: ids.len(),
+        })
     }
 
     fn session_count(&self) -> StoreResult<u64> {

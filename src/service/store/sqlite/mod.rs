@@ -20,8 +20,8 @@ mod rows;
 use super::rows::{opt_json, to_json, JobRow, SessionRow};
 
 use super::{
-    ts, Backend, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot, Recovered,
-    Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
+    ts, Backend, Expired, Finish, JobRecord, JobState, Lease, NewJob, NewStep, ProgressSnapshot,
+    Recovered, Renewal, SessionRecord, StepRecord, Store, StoreError, StoreResult, Submitted,
 };
 use crate::service::lock;
 
@@ -110,6 +110,20 @@ impl SqliteStore {
     fn write<T>(&self, f: impl FnOnce(&mut Connection) -> StoreResult<T>) -> StoreResult<T> {
         f(&mut lock(&self.writer))
     }
+}
+
+/// Gives the pages freed by deletions back to the file system once they are a quarter of
+/// the database: `VACUUM` rewrites the file (it holds the writer meanwhile, so it runs only
+/// when that much is free), then the WAL is truncated.
+fn compact(c: &Connection) -> StoreResult<()> {
+    let pages: i64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+    let free: i64 = c.query_row("PRAGMA freelist_count", [], |r| r.get(0))?;
+    if free > 0 && free * 4 >= pages {
+        c.execute_batch("VACUUM")?;
+        c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()))?;
+        tracing::info!(pages, freed = free, "store compacted");
+    }
+    Ok(())
 }
 
 /// Applies the migrations `user_version` has not seen, in one transaction.
@@ -576,6 +590,69 @@ impl Store for SqliteStore {
         self.read(|c| {
             let n: i64 = c.query_row("SELECT COUNT(*) FROM sessions", [], |r| r.get(0))?;
             Ok(n.max(0) as u64)
+        })
+    }
+
+    fn session_steps_page(
+        &self,
+        id: Uuid,
+        after: usize,
+        limit: usize,
+    ) -> StoreResult<Vec<StepRecord>> {
+        self.read(|c| {
+            let mut st = c.prepare_cached(&format!(
+                "SELECT {STEP_COLS} FROM session_steps WHERE session_id = ?1 AND step > ?2 \
+                 ORDER BY step LIMIT ?3"
+            ))?;
+            let rows = st.query_map(
+                params![id.to_string(), int(after, "after")?, int(limit, "limit")?],
+                rows::step,
+            )?;
+            rows.map(|r| r.map_err(StoreError::from).and_then(|r| r.decode(id)))
+                .collect()
+        })
+    }
+
+    fn last_session_step(&self, id: Uuid) -> StoreResult<Option<StepRecord>> {
+        self.read(|c| {
+            c.prepare_cached(&format!(
+                "SELECT {STEP_COLS} FROM session_steps WHERE session_id = ?1 \
+                 ORDER BY step DESC LIMIT 1"
+            ))?
+            .query_row([id.to_string()], rows::step)
+            .optional()?
+            .map(|r| r.decode(id))
+            .transpose()
+        })
+    }
+
+    fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired> {
+        let cutoff = ts(cutoff);
+        self.write(|c| {
+            let tx = c.transaction_with_behavior(TransactionBehavior::Immediate)?;
+            let jobs = tx.execute(
+                "DELETE FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') \
+                 AND finished_at IS NOT NULL AND finished_at < ?1",
+                [&cutoff],
+            )?;
+            let ids: Vec<String> = tx
+                .prepare("DELETE FROM sessions WHERE updated_at < ?1 RETURNING id")?
+                .query_map([&cutoff], |r| r.get(0))?
+                .collect::<Result<_, _>>()?;
+            {
+                let mut del = tx.prepare("DELETE FROM session_steps WHERE session_id = ?1")?;
+                for id in &ids {
+                    del.execute([id])?;
+                }
+            }
+            tx.commit()?;
+            if jobs + ids.len() > 0 {
+                compact(c)?;
+            }
+            Ok(Expired {
+                jobs,
+                sessions: ids.len(),
+            })
         })
     }
 
