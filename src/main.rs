@@ -32,8 +32,12 @@ enum Command {
     /// Forward model: reads {"problem" | "scenario", "cuts"} on stdin, writes points and metrics.
     Simulate,
     /// Plans a job read on stdin ({"problem" | "scenario", "planner", "control"?, "seed"?}) and
-    /// writes {"cuts", "points", "metrics", "stats"}.
+    /// writes {"cuts", "points", "metrics", "stats"}. `deadline_s` stops it with its best plan
+    /// so far.
     Plan,
+    /// Sizes a job read on stdin without running it: writes the estimate the service checks
+    /// against `--max-job-memory` ({"memory_bytes", "seconds"}, seconds of one round).
+    Estimate,
     /// Runs the paper's experiments (Tables I and II) with both planners and prints them
     /// beside the paper's figures.
     Reproduce {
@@ -211,6 +215,23 @@ fn main() -> ExitCode {
                 Ok(r) => print_json(&r),
                 Err(e) => bad_input(&e),
             }
+        }
+        Some(Command::Estimate) => {
+            let text = match read_stdin() {
+                Ok(t) => t,
+                Err(e) => {
+                    eprintln!("{e}");
+                    return ExitCode::FAILURE;
+                }
+            };
+            let job = match from_json_str::<serde_json::Value>(&text)
+                .and_then(ablation_planner::control::parse_job)
+                .and_then(|j| j.validate())
+            {
+                Ok(j) => j,
+                Err(e) => return bad_input(&e),
+            };
+            print_json(&ablation_planner::control::cost::estimate(&job))
         }
         Some(Command::Import { options, file }) => import(&options, &file),
         Some(Command::Export { out, dz }) => export(&out, dz),

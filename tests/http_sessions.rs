@@ -35,6 +35,25 @@ async fn measure(s: &TestServer, cuts: &[Value]) -> Vec<Value> {
     v["points"].as_array().unwrap().clone()
 }
 
+/// Every step of a session, read page by page (`limit` per page) through the `next` links.
+async fn all_steps(s: &TestServer, id: &str, limit: usize) -> Vec<Value> {
+    let mut url = format!("/v1/sessions/{id}/steps?limit={limit}");
+    let mut out = Vec::new();
+    loop {
+        let page = s.get_json(&url).await;
+        let items = page["items"].as_array().unwrap();
+        assert!(items.len() <= limit, "{page}");
+        out.extend(items.iter().cloned());
+        match page["next"].as_str() {
+            Some(next) => {
+                assert_eq!(items.len(), limit, "only a full page has a next: {page}");
+                url = next.to_string();
+            }
+            None => return out,
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator() {
     let s = TestServer::start(|_| {}).await;
@@ -43,7 +62,9 @@ async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator(
     assert_eq!(sess["state"], "active");
     assert_eq!(sess["cuts_done"], 0);
     assert_eq!(sess["initial_metrics"]["cost"], 240.0);
-    assert_eq!(sess["history"].as_array().unwrap().len(), 0);
+    assert!(sess["last_step"].is_null(), "{sess}");
+    assert_eq!(sess["steps_total"], 0);
+    assert_eq!(sess["links"]["steps"], format!("/v1/sessions/{id}/steps"));
     let mut next = sess["next_cut"].clone();
     assert!(next["power"].as_f64().unwrap() > 0.0, "{sess}");
 
@@ -93,7 +114,11 @@ async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator(
     let full = s.get_json(&format!("/v1/sessions/{id}")).await;
     assert_eq!(full["state"], "done");
     assert_eq!(full["done"], true);
-    let hist = full["history"].as_array().unwrap();
+    assert_eq!(full["steps_total"], cuts.len());
+    assert_eq!(full["last_step"]["step"], last["step"], "the summary carries the last step");
+    assert_eq!(full["last_step"]["cut"], last["cut"]);
+    assert!(full.get("history").is_none(), "the history is paged: {full}");
+    let hist = all_steps(&s, &id, 2).await;
     assert_eq!(hist.len(), cuts.len());
     assert_eq!(full["cuts_done"], cuts.len());
     for (k, h) in hist.iter().enumerate() {
@@ -158,7 +183,14 @@ async fn a_plant_session_advances_to_done_on_the_simulated_plant() {
     assert_eq!(steps.len(), 6);
     assert!(last["metrics"]["cost"].as_f64().unwrap() < 240.0);
     let full = s.get_json(&format!("/v1/sessions/{id}")).await;
-    assert_eq!(full["history"].as_array().unwrap().len(), 6);
+    assert_eq!(full["steps_total"], 6);
+    assert_eq!(full["last_step"]["step"], 6);
+    let paged = all_steps(&s, &id, 50).await;
+    let key = |v: &Value| (v["step"].clone(), v["cut"].clone());
+    assert_eq!(
+        paged.iter().map(key).collect::<Vec<_>>(),
+        steps.iter().map(key).collect::<Vec<_>>()
+    );
     // The robot's route is closed for a plant session; advancing a done one is 409.
     problem(
         s.post(
@@ -471,5 +503,57 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
             "{planner}: both stop for the same reason"
         );
     }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn steps_page_with_limit_and_after_and_refuse_bad_ones() {
+    let s = TestServer::start(|_| {}).await;
+    let mut req = session_req();
+    req["plant"] = json!({"beta": 2.995, "phi": 1.939});
+    req["planner"]["max_cuts"] = json!(5);
+    let id = create(&s, &req).await["id"].as_str().unwrap().to_string();
+    let empty = s.get_json(&format!("/v1/sessions/{id}/steps")).await;
+    assert_eq!(empty, json!({"items": [], "next": null}));
+    for _ in 0..5 {
+        let r = s.post(&format!("/v1/sessions/{id}/advance"), &json!({})).await;
+        assert_eq!(r.status(), 200);
+    }
+    let page = s
+        .get_json(&format!("/v1/sessions/{id}/steps?limit=2&after=1"))
+        .await;
+    let steps: Vec<_> = page["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![2, 3]);
+    assert_eq!(
+        page["next"],
+        format!("/v1/sessions/{id}/steps?limit=2&after=3")
+    );
+    // The last page (exactly full) has no next; past the end is empty.
+    let tail = s
+        .get_json(&format!("/v1/sessions/{id}/steps?limit=2&after=3"))
+        .await;
+    assert_eq!(tail["items"].as_array().unwrap().len(), 2);
+    assert!(tail["next"].is_null(), "{tail}");
+    let past = s
+        .get_json(&format!("/v1/sessions/{id}/steps?after=99"))
+        .await;
+    assert_eq!(past, json!({"items": [], "next": null}));
+    assert_eq!(all_steps(&s, &id, 1).await.len(), 5);
+    for bad in ["limit=0", "limit=501", "limit=x", "after=-1", "after=1.5"] {
+        let p = problem(s.get(&format!("/v1/sessions/{id}/steps?{bad}")).await, 400).await;
+        let name = bad.split('=').next().unwrap();
+        assert!(p["detail"].as_str().unwrap().contains(name), "{bad}: {p}");
+    }
+    problem(
+        s.get("/v1/sessions/00000000-0000-4000-8000-000000000000/steps")
+            .await,
+        404,
+    )
+    .await;
     s.stop().await;
 }

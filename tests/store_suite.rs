@@ -515,6 +515,80 @@ pub mod suite {
         assert_eq!(s.session_count().unwrap(), 0);
         s.ping().unwrap();
     }
+
+    /// Steps page in order after a step number; the last step is the latest one.
+    pub fn steps_page_after_a_step(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let rec = new_session();
+        s.insert_session(&rec).unwrap();
+        assert!(s.last_session_step(rec.id).unwrap().is_none());
+        assert!(s.session_steps_page(rec.id, 0, 10).unwrap().is_empty());
+        let steps: Vec<_> = (1..=5).map(|k| new_step(k, Some(cut(k as f64)), None)).collect();
+        for (k, st) in steps.iter().enumerate() {
+            assert!(s.record_step(rec.id, k, st).unwrap());
+        }
+        let page = s.session_steps_page(rec.id, 1, 2).unwrap();
+        assert_eq!(page, [steps[1].step.clone(), steps[2].step.clone()]);
+        assert_eq!(s.session_steps_page(rec.id, 4, 10).unwrap(), [steps[4].step.clone()]);
+        assert!(s.session_steps_page(rec.id, 5, 10).unwrap().is_empty());
+        assert_eq!(s.last_session_step(rec.id).unwrap(), Some(steps[4].step.clone()));
+        assert!(s.last_session_step(Uuid::new_v4()).unwrap().is_none());
+    }
+
+    /// Retention deletes jobs finished before the cutoff and sessions idle since before it,
+    /// steps and all; never a queued or running job, nothing newer; twice is harmless.
+    pub fn retention_deletes_only_what_expired(make: Make) {
+        let f = make();
+        let s = &*f.store;
+        let (done, failed, running, queued) = (
+            submit(s, json!({"n": 1})),
+            submit(s, json!({"n": 2})),
+            submit(s, json!({"n": 3})),
+            submit(s, json!({"n": 4})),
+        );
+        let me = Uuid::new_v4();
+        let until = t0() + Duration::days(30);
+        for _ in 0..3 {
+            s.claim_next_job(lease(me, until), t0()).unwrap();
+        }
+        assert!(s.finish_job(done, me, &finish(JobState::Succeeded, Some("{}"))).unwrap());
+        assert!(s.finish_job(failed, me, &finish(JobState::Failed, None)).unwrap());
+        let late = submit(s, json!({"n": 5}));
+        assert!(s
+            .cancel_queued(late, Some("{}"), None, t0() + Duration::hours(2))
+            .unwrap());
+        let idle = new_session();
+        s.insert_session(&idle).unwrap();
+        assert!(s.record_step(idle.id, 0, &new_step(1, Some(cut(1.0)), None)).unwrap());
+        let fresh = SessionRecord {
+            id: Uuid::new_v4(),
+            created_at: t0() + Duration::hours(2),
+            updated_at: t0() + Duration::hours(2),
+            ..new_session()
+        };
+        s.insert_session(&fresh).unwrap();
+
+        let cutoff = t0() + Duration::hours(1);
+        let gone = s.delete_expired(cutoff).unwrap();
+        assert_eq!((gone.jobs, gone.sessions), (2, 1));
+        assert!(s.job(done).unwrap().is_none());
+        assert!(s.job(failed).unwrap().is_none());
+        assert!(s.job_result(done).unwrap().is_none());
+        assert_eq!(s.job(running).unwrap().unwrap().state, JobState::Running);
+        assert_eq!(s.job(queued).unwrap().unwrap().state, JobState::Queued);
+        assert_eq!(s.job(late).unwrap().unwrap().state, JobState::Cancelled);
+        assert!(s.session(idle.id).unwrap().is_none());
+        assert!(s.session_steps(idle.id).unwrap().is_empty());
+        assert!(s.session(fresh.id).unwrap().is_some());
+        let again = s.delete_expired(cutoff).unwrap();
+        assert_eq!((again.jobs, again.sessions), (0, 0));
+        // Even long past its creation, a running job stays.
+        let much_later = s.delete_expired(t0() + Duration::days(365)).unwrap();
+        assert_eq!((much_later.jobs, much_later.sessions), (1, 1));
+        assert_eq!(s.job(running).unwrap().unwrap().state, JobState::Running);
+        assert_eq!(s.job(queued).unwrap().unwrap().state, JobState::Queued);
+    }
 }
 
 /// The checks every backend runs.
@@ -532,6 +606,8 @@ macro_rules! all_checks {
             cancels_queued_and_running_jobs,
             cancel_requests_reach_the_owner,
             sessions_record_steps_optimistically,
+            steps_page_after_a_step,
+            retention_deletes_only_what_expired,
         );
     };
 }

@@ -9,14 +9,16 @@
 //! on the high side; it is a gate, not a promise.
 //!
 //! - Graph search: the tree of one round holds k_F nodes; each keeps the points its cut
-//!   moved (40-byte entries, about the crater's footprint) and, every 8 levels, a checkpoint
-//!   of the whole overlay (n points, at most 6M entries in all). Time: expansions (about 12
-//!   per node) times the cost of one, which grows with the footprint.
+//!   moved (about the crater's footprint) and, every 8 levels, a checkpoint of the whole
+//!   overlay (n points, at most 6M entries in all). 2-D trees are deep, so there the
+//!   checkpoints dominate (about 5 n bytes per node); 3-D trees are shallow at first and
+//!   cost more per node once deeper. Time: about 45 us per node.
 //! - Nonlinear: one variable per candidate cut, the QP's matrix holding every beam-point
 //!   pair (bounded by the planner's own `max_pairs` check): memory and time grow with the
-//!   pairs, time faster (n^2 to n^2.5 in README's table).
-//! - Hybrid (a graph search that debulks): the nonlinear round, then the search; the peak
-//!   is the larger of the two, the time their sum.
+//!   pairs (n^2 on a 2-D grid of fixed extent).
+//! - Hybrid (a graph search that debulks): the nonlinear round, then the search, which
+//!   gives up after about a tenth of k_F (most children of a debulked state violate); the
+//!   peak is the larger of the two, the time their sum.
 //! - Feedback plans one round per cut; rounds run one after another, so the peak is one
 //!   round's, whatever the number of rounds or cuts.
 
@@ -29,28 +31,35 @@ use crate::planner::nonlinear::params::estimated_pairs;
 use crate::planner::policy::{self, Execution};
 use crate::planner::{hybrid, PlannerSpec};
 
-/// Bytes of one tree entry (a moved point: position, error, index).
-const ENTRY_BYTES: f64 = 40.0;
-/// Bytes of one tree node besides its entries (the node, its weight, its children list).
-const NODE_BYTES: f64 = 96.0;
-/// Checkpoint entries a round may hold (the tree's own budget).
-const CHECKPOINT_ENTRIES: f64 = 6.0e6;
-/// Levels between checkpoints.
-const CHECKPOINT_EVERY: f64 = 8.0;
-/// Expansions per node kept (most children violate the floor and are dropped).
-const EXPANSIONS_PER_NODE: f64 = 12.0;
-/// Seconds of one expansion per point of the crater's footprint (README: about 0.8 us on
-/// two-cut, whose footprint is a few points).
-const EXPANSION_S_PER_POINT: f64 = 0.15e-6;
-/// Bytes per beam-point pair the nonlinear planner holds (matrix entries, their index and
-/// the QP's factor).
-const PAIR_BYTES: f64 = 160.0;
-/// Seconds per beam-point pair and trust-region step, times the steps of a round.
-const PAIR_S: f64 = 2.5e-6;
+/// 2-D graph search, bytes per node besides its checkpoints, and per footprint point.
+const NODE_BYTES_2D: f64 = 100.0;
+const NODE_BYTES_2D_PER_POINT: f64 = 2.0;
+/// 2-D: checkpoint bytes per node and grid point (a checkpoint of n 40-byte entries every 8
+/// levels: 2-D trees are deep), up to the tree's budget of 6M entries.
+const CHECKPOINT_BYTES_PER_NODE_POINT: f64 = 5.0;
+const CHECKPOINT_BUDGET_BYTES: f64 = 6.0e6 * 40.0;
+/// 3-D graph search, bytes per node and footprint point: the first 1e4 nodes, then every
+/// node after them (deeper trees keep checkpoints too). Fitted to tumor-3d (footprint 21
+/// points): 37 MiB at k_F = 1e4, 0.7 GiB at 1e5.
+const NODE_BYTES_3D_PER_POINT: f64 = 140.0;
+const NODE_BYTES_3D_PER_POINT_DEEP: f64 = 380.0;
+const SHALLOW_NODES_3D: f64 = 1.0e4;
+/// Seconds per node of a graph-search round (22-47 us measured, 2-D and 3-D).
+const NODE_S: f64 = 45.0e-6;
+/// Bytes per beam-point pair the nonlinear planner holds (its QP's matrix and factor):
+/// 2-D grids give each candidate cut more pairs to couple with than 3-D ones.
+const PAIR_BYTES_2D: f64 = 1400.0;
+const PAIR_BYTES_3D: f64 = 450.0;
+/// Seconds per beam-point pair of a nonlinear round (27-66 us measured).
+const PAIR_S: f64 = 60.0e-6;
+/// Share of k_F a search grows after a debulk before it gives up (most children of the
+/// debulked state violate): measured, the hybrid's peak is the nonlinear round's (tumor-3d
+/// default 78 MiB against 0.7 GiB for the search alone at the same k_F).
+const HYBRID_TREE_SHARE: f64 = 0.1;
 /// Bytes per grid point that any plan holds (problem, surfaces, metrics, the result).
 const POINT_BYTES: f64 = 600.0;
-/// What a plan holds whatever its size (buffers, thread stacks of the pool).
-const BASE_BYTES: f64 = 4.0 * 1024.0 * 1024.0;
+/// The process's own resident memory whatever the job (measured: 7.9 MiB for a tiny one).
+const BASE_BYTES: f64 = 8.0 * 1024.0 * 1024.0;
 
 /// What a job is estimated to cost.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -75,17 +84,26 @@ fn graph_round(problem: &Problem, k_f: usize, lead: f64) -> (f64, f64) {
     let n = problem.len() as f64;
     let k = footprint(problem, lead);
     let nodes = k_f as f64;
-    let checkpoints = (nodes / CHECKPOINT_EVERY * n).min(CHECKPOINT_ENTRIES);
-    let bytes = nodes * (NODE_BYTES + k * ENTRY_BYTES) + checkpoints * ENTRY_BYTES;
-    let seconds = nodes * EXPANSIONS_PER_NODE * EXPANSION_S_PER_POINT * (k + 4.0);
-    (bytes, seconds)
+    let bytes = if problem.is_3d() {
+        let shallow = nodes.min(SHALLOW_NODES_3D);
+        k * (shallow * NODE_BYTES_3D_PER_POINT + (nodes - shallow) * NODE_BYTES_3D_PER_POINT_DEEP)
+    } else {
+        let checkpoints =
+            (nodes * n * CHECKPOINT_BYTES_PER_NODE_POINT).min(CHECKPOINT_BUDGET_BYTES);
+        nodes * (NODE_BYTES_2D + k * NODE_BYTES_2D_PER_POINT) + checkpoints
+    };
+    (bytes, nodes * NODE_S)
 }
 
 /// One nonlinear round: (bytes, seconds).
 fn nonlinear_round(problem: &Problem, u: f64) -> (f64, f64) {
     let pairs = estimated_pairs(problem, u);
-    let candidates = problem.len() as f64;
-    (pairs * PAIR_BYTES, pairs * PAIR_S * candidates.sqrt())
+    let per_pair = if problem.is_3d() {
+        PAIR_BYTES_3D
+    } else {
+        PAIR_BYTES_2D
+    };
+    (pairs * per_pair, pairs * PAIR_S)
 }
 
 /// The estimate of a validated job.
@@ -100,10 +118,14 @@ pub fn estimate(job: &ValidJob) -> Estimate {
         PlannerSpec::GraphSearch(g) => {
             let lead = policy::lead_robust(g.lead_robust, exec);
             let k_f = g.k_f.unwrap_or(DEFAULT_K_F);
-            let (gb, gs) = graph_round(p, k_f, lead);
             match policy::debulk(g, p, lambda, lead, exec) {
-                Debulk::None => (gb, gs, "planner.k_f"),
+                Debulk::None => {
+                    let (gb, gs) = graph_round(p, k_f, lead);
+                    (gb, gs, "planner.k_f")
+                }
                 Debulk::NonlinearOpt => {
+                    let share = (k_f as f64 * HYBRID_TREE_SHARE).ceil() as usize;
+                    let (gb, gs) = graph_round(p, share, lead);
                     let nlp = hybrid::debulk_params(g, lambda, Some(lead));
                     let u = nlp.robust.unwrap_or(0.0).max(lead);
                     let (nb, ns) = nonlinear_round(p, u);
