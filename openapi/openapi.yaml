@@ -50,7 +50,10 @@ paths:
       summary: Submit a plan job
       description: |
         The body is the job of `ablation-planner plan`. The job is validated (422 names
-        every bad field), committed to the store, and queued. Send an `Idempotency-Key` to
+        every bad field), sized (422 `work-limit` naming the field to lower when its
+        estimated peak memory is over `--max-job-memory`), committed to the store, and
+        queued. Its plan stops at `deadline_s` (capped by `--max-job-s`) with its best plan
+        so far: `succeeded`, `stats.stop_reason: deadline`. Send an `Idempotency-Key` to
         make retries safe: the same key with the same body answers the same job (with
         `Idempotent-Replayed: true`); the same key with another body is 422.
       parameters:
@@ -239,6 +242,10 @@ paths:
         Plans from the initial surface and answers the first `next_cut`. Without `plant`,
         post the measured surface after each cut to `/observations`; with `plant`, step it
         with `/advance`.
+        The request is sized first (422 `work-limit` when over `--max-job-memory`). Every
+        decision (this one and each step's) re-plans for at most `--max-step-s`: past it the
+        answer is the first cut of the best plan found so far, or, when that plan improves
+        nothing, the session ends with `reason: deadline`.
       requestBody:
         required: true
         content:
@@ -269,10 +276,10 @@ paths:
     get:
       tags: [sessions]
       operationId: getSession
-      summary: A session and its whole history
+      summary: A session, its summary and its last step
       responses:
         '200':
-          description: The session; `history` holds every step (cut, observation, metrics).
+          description: The session with `last_step` and `steps_total`; the steps are paged at `links.steps`.
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Session'}
@@ -286,6 +293,33 @@ paths:
       responses:
         '204':
           description: Deleted.
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/sessions/{id}/steps:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    get:
+      tags: [sessions]
+      operationId: listSessionSteps
+      summary: A session's steps, in order, a page at a time
+      parameters:
+        - name: limit
+          in: query
+          description: Steps per page (default 50).
+          schema: {type: integer, minimum: 1, maximum: 500, default: 50}
+        - name: after
+          in: query
+          description: The step number to start after (default 0, the first step).
+          schema: {type: integer, minimum: 0, maximum: 4294967295, default: 0}
+      responses:
+        '200':
+          description: Up to `limit` steps after `after`; `next` is the URL of the next page, null on the last.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/StepPage'}
+        '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/NotFound'}
         '503': {$ref: '#/components/responses/Unavailable'}
@@ -576,7 +610,11 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
     Invalid:
-      description: Well-formed but invalid; `errors` names every bad field.
+      description: |
+        Well-formed but invalid; `errors` names every bad field. For jobs and sessions also
+        work over the server's limit (type `urn:ablation-planner:problem:work-limit`):
+        `errors` names the field to lower (e.g. `planner.k_f`) and says the estimated peak
+        memory and the limit (`--max-job-memory`).
       content:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
@@ -808,6 +846,15 @@ components:
         planner: {$ref: '#/components/schemas/Planner'}
         control: {$ref: '#/components/schemas/Control'}
         seed: {$ref: '#/components/schemas/Seed'}
+        deadline_s:
+          type: ['number', 'null']
+          exclusiveMinimum: 0
+          maximum: 3.2e7
+          description: |
+            Wall-clock limit of the plan, s, counted from the start of its run. Past it the
+            plan stops with its best so far: state `succeeded`, `stats.stop_reason:
+            deadline`. The service caps it by `--max-job-s` (default 900). A plan that
+            finishes in time is the same with or without it.
     JobState:
       enum: [queued, running, succeeded, failed, cancelled]
     Timestamp:
@@ -943,7 +990,11 @@ components:
                   beta_sd: {type: number}
                   phi_sd: {type: number}
     StopReason:
-      enum: [converged, max_cuts, max_rounds, cancelled]
+      description: |
+        Why a plan stopped. `deadline`: a job past its `deadline_s` or the server's
+        `--max-job-s` (its best plan so far), or a session step whose re-plan ran past
+        `--max-step-s` without finding a cut worth executing.
+      enum: [converged, max_cuts, max_rounds, cancelled, deadline]
 
     SessionRequest:
       type: object
@@ -991,7 +1042,7 @@ components:
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, cuts_done, next_cut,
-                 done, reason, predicted_cost, work, initial_metrics, history, links]
+                 done, reason, predicted_cost, work, initial_metrics, last_step, steps_total, links]
       properties:
         id: {type: string, format: uuid}
         state: {enum: [active, done]}
@@ -1010,16 +1061,26 @@ components:
         predicted_cost: {type: ['number', 'null']}
         work: {type: integer, minimum: 0}
         initial_metrics: {$ref: '#/components/schemas/Metrics'}
-        history:
-          type: array
-          items: {$ref: '#/components/schemas/Step'}
+        last_step:
+          description: The latest step; null before the first.
+          oneOf: [{$ref: '#/components/schemas/Step'}, {type: 'null'}]
+        steps_total: {type: integer, minimum: 0, description: 'Steps recorded (one per executed cut).'}
         links:
           type: object
-          required: [self, observations, advance]
+          required: [self, observations, advance, steps]
           properties:
             self: {type: string}
             observations: {type: string}
             advance: {type: string}
+            steps: {type: string, description: 'The steps, paged with `?limit=N&after=K`.'}
+    StepPage:
+      type: object
+      required: [items, next]
+      properties:
+        items:
+          type: array
+          items: {$ref: '#/components/schemas/Step'}
+        next: {type: ['string', 'null'], description: 'The URL of the next page; null on the last.'}
 
     SimulateRequest:
       type: object

@@ -26,11 +26,18 @@ async fn a_job_past_its_deadline_succeeds_with_its_best_plan_so_far() {
     let r = result(&s, &id).await;
     assert_eq!(r["stats"]["stop_reason"], "deadline", "{}", r["stats"]);
     let runtime = r["stats"]["runtime_s"].as_f64().unwrap();
-    assert!((1.0..10.0).contains(&runtime), "stopped near 1 s: {runtime}");
+    assert!(
+        (1.0..10.0).contains(&runtime),
+        "stopped near 1 s: {runtime}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(30));
     // Its best so far: the cuts of the partial tree, the metrics of where they lead.
     assert_eq!(r["points"].as_array().unwrap().len(), 100);
-    assert!(r["metrics"]["cost"].as_f64().unwrap() <= 240.0, "{}", r["metrics"]);
+    assert!(
+        r["metrics"]["cost"].as_f64().unwrap() <= 240.0,
+        "{}",
+        r["metrics"]
+    );
     s.stop().await;
 }
 
@@ -38,7 +45,10 @@ async fn a_job_past_its_deadline_succeeds_with_its_best_plan_so_far() {
 async fn the_server_caps_every_job_and_a_job_in_time_is_unchanged() {
     let s = TestServer::start(|c| c.limits.max_job = Duration::from_millis(800)).await;
     // No deadline of its own, and one longer than the cap: the cap stops both.
-    let a = s.submit(&slow_job()).await["id"].as_str().unwrap().to_string();
+    let a = s.submit(&slow_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let mut long = slow_job();
     long["deadline_s"] = json!(3600);
     let b = s.submit(&long).await["id"].as_str().unwrap().to_string();
@@ -53,7 +63,10 @@ async fn the_server_caps_every_job_and_a_job_in_time_is_unchanged() {
 
     // A job that finishes in time gives the plan it gives without a deadline.
     let s = TestServer::start(|_| {}).await;
-    let plain = s.submit(&fast_job()).await["id"].as_str().unwrap().to_string();
+    let plain = s.submit(&fast_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let mut timed = fast_job();
     timed["deadline_s"] = json!(600);
     let timed = s.submit(&timed).await["id"].as_str().unwrap().to_string();
@@ -104,7 +117,9 @@ async fn a_session_step_past_the_step_limit_answers_with_the_best_cut_so_far() {
     let mut steps = 0;
     while reasons.last().unwrap().is_null() {
         let t = Instant::now();
-        let r = s.post(&format!("/v1/sessions/{id}/advance"), &json!({})).await;
+        let r = s
+            .post(&format!("/v1/sessions/{id}/advance"), &json!({}))
+            .await;
         assert_eq!(r.status(), 200);
         let v: Value = r.json().await.unwrap();
         assert!(t.elapsed() < Duration::from_secs(20), "{:?}", t.elapsed());
@@ -115,7 +130,10 @@ async fn a_session_step_past_the_step_limit_answers_with_the_best_cut_so_far() {
     }
     // Each decision either found a cut in time or ended the session saying why.
     let end = reasons.last().unwrap().as_str().unwrap();
-    assert!(matches!(end, "deadline" | "max_cuts" | "converged"), "{reasons:?}");
+    assert!(
+        matches!(end, "deadline" | "max_cuts" | "converged"),
+        "{reasons:?}"
+    );
     s.stop().await;
 }
 
@@ -155,7 +173,10 @@ async fn metric(s: &TestServer, line: &str) -> Option<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn retention_deletes_finished_jobs_and_idle_sessions_then_404() {
     let s = TestServer::start(|c| c.limits.retention = Duration::from_secs(2)).await;
-    let id = s.submit(&fast_job()).await["id"].as_str().unwrap().to_string();
+    let id = s.submit(&fast_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     s.wait_finished(&id, Duration::from_secs(60)).await;
     let r = s
         .post(
@@ -178,7 +199,10 @@ async fn retention_deletes_finished_jobs_and_idle_sessions_then_404() {
         if j == 404 && ss == 404 {
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(15), "still there: {j} {ss}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "still there: {j} {ss}"
+        );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     problem(s.get(&format!("/v1/jobs/{id}/result")).await, 404).await;
@@ -196,14 +220,28 @@ async fn retention_never_deletes_queued_or_running_jobs() {
         c.workers = 1;
     })
     .await;
-    let running = s.submit(&slow_job()).await["id"].as_str().unwrap().to_string();
-    let queued = s.submit(&fast_job()).await["id"].as_str().unwrap().to_string();
-    s.wait_job(&running, Duration::from_secs(30), |v| v["state"] == "running")
-        .await;
+    let running = s.submit(&slow_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let queued = s.submit(&fast_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    s.wait_job(&running, Duration::from_secs(30), |v| {
+        v["state"] == "running"
+    })
+    .await;
     // Several sweeps go by.
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    assert_eq!(s.get_json(&format!("/v1/jobs/{running}")).await["state"], "running");
-    assert_eq!(s.get_json(&format!("/v1/jobs/{queued}")).await["state"], "queued");
+    assert_eq!(
+        s.get_json(&format!("/v1/jobs/{running}")).await["state"],
+        "running"
+    );
+    assert_eq!(
+        s.get_json(&format!("/v1/jobs/{queued}")).await["state"],
+        "queued"
+    );
     let jobs = "ablation_retention_deleted_total{kind=\"job\"}";
     assert_eq!(metric(&s, jobs).await, Some(0.0));
     assert_eq!(s.delete(&format!("/v1/jobs/{running}")).await.status(), 202);

@@ -115,9 +115,15 @@ async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator(
     assert_eq!(full["state"], "done");
     assert_eq!(full["done"], true);
     assert_eq!(full["steps_total"], cuts.len());
-    assert_eq!(full["last_step"]["step"], last["step"], "the summary carries the last step");
+    assert_eq!(
+        full["last_step"]["step"], last["step"],
+        "the summary carries the last step"
+    );
     assert_eq!(full["last_step"]["cut"], last["cut"]);
-    assert!(full.get("history").is_none(), "the history is paged: {full}");
+    assert!(
+        full.get("history").is_none(),
+        "the history is paged: {full}"
+    );
     let hist = all_steps(&s, &id, 2).await;
     assert_eq!(hist.len(), cuts.len());
     assert_eq!(full["cuts_done"], cuts.len());
@@ -516,7 +522,9 @@ async fn steps_page_with_limit_and_after_and_refuse_bad_ones() {
     let empty = s.get_json(&format!("/v1/sessions/{id}/steps")).await;
     assert_eq!(empty, json!({"items": [], "next": null}));
     for _ in 0..5 {
-        let r = s.post(&format!("/v1/sessions/{id}/advance"), &json!({})).await;
+        let r = s
+            .post(&format!("/v1/sessions/{id}/advance"), &json!({}))
+            .await;
         assert_eq!(r.status(), 200);
     }
     let page = s

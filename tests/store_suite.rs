@@ -524,15 +524,23 @@ pub mod suite {
         s.insert_session(&rec).unwrap();
         assert!(s.last_session_step(rec.id).unwrap().is_none());
         assert!(s.session_steps_page(rec.id, 0, 10).unwrap().is_empty());
-        let steps: Vec<_> = (1..=5).map(|k| new_step(k, Some(cut(k as f64)), None)).collect();
+        let steps: Vec<_> = (1..=5)
+            .map(|k| new_step(k, Some(cut(k as f64)), None))
+            .collect();
         for (k, st) in steps.iter().enumerate() {
             assert!(s.record_step(rec.id, k, st).unwrap());
         }
         let page = s.session_steps_page(rec.id, 1, 2).unwrap();
         assert_eq!(page, [steps[1].step.clone(), steps[2].step.clone()]);
-        assert_eq!(s.session_steps_page(rec.id, 4, 10).unwrap(), [steps[4].step.clone()]);
+        assert_eq!(
+            s.session_steps_page(rec.id, 4, 10).unwrap(),
+            [steps[4].step.clone()]
+        );
         assert!(s.session_steps_page(rec.id, 5, 10).unwrap().is_empty());
-        assert_eq!(s.last_session_step(rec.id).unwrap(), Some(steps[4].step.clone()));
+        assert_eq!(
+            s.last_session_step(rec.id).unwrap(),
+            Some(steps[4].step.clone())
+        );
         assert!(s.last_session_step(Uuid::new_v4()).unwrap().is_none());
     }
 
@@ -552,15 +560,21 @@ pub mod suite {
         for _ in 0..3 {
             s.claim_next_job(lease(me, until), t0()).unwrap();
         }
-        assert!(s.finish_job(done, me, &finish(JobState::Succeeded, Some("{}"))).unwrap());
-        assert!(s.finish_job(failed, me, &finish(JobState::Failed, None)).unwrap());
+        assert!(s
+            .finish_job(done, me, &finish(JobState::Succeeded, Some("{}")))
+            .unwrap());
+        assert!(s
+            .finish_job(failed, me, &finish(JobState::Failed, None))
+            .unwrap());
         let late = submit(s, json!({"n": 5}));
         assert!(s
             .cancel_queued(late, Some("{}"), None, t0() + Duration::hours(2))
             .unwrap());
         let idle = new_session();
         s.insert_session(&idle).unwrap();
-        assert!(s.record_step(idle.id, 0, &new_step(1, Some(cut(1.0)), None)).unwrap());
+        assert!(s
+            .record_step(idle.id, 0, &new_step(1, Some(cut(1.0)), None))
+            .unwrap());
         let fresh = SessionRecord {
             id: Uuid::new_v4(),
             created_at: t0() + Duration::hours(2),
