@@ -110,8 +110,9 @@ async fn mutated_requests_get_no_5xx_and_the_server_lives() {
         .as_str()
         .unwrap()
         .to_string();
-    let mut plant = session();
-    plant["plant"] = json!({"beta": 2.9, "phi": 1.9});
+    let plant = json!({"scenario": "square-well", "seed": 5,
+        "planner": {"kind": "graph-search", "k_f": 300, "max_cuts": 200},
+        "plant": {"beta": 2.9, "phi": 1.9}});
     let plant = s.post("/v1/sessions", &plant).await;
     assert_eq!(plant.status(), 201);
     let plant = plant.json::<Value>().await.unwrap()["id"]
