@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use super::keys::{read_keys_file, ApiKey, KeyRing};
+pub use crate::service::app::Limits;
 
 pub const DEFAULT_QUEUE_CAPACITY: usize = 1024;
 /// 16 MiB (the flag's default is written `16MiB`).
@@ -13,6 +14,12 @@ pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
 /// Planner threads run this much nicer than the HTTP threads (Linux).
 pub const DEFAULT_PLANNER_NICE: i32 = 10;
+pub const DEFAULT_MAX_JOB_S: f64 = 900.0;
+pub const DEFAULT_MAX_STEP_S: f64 = 60.0;
+/// 4 GiB (the flag's default is written `4GiB`).
+pub const DEFAULT_MAX_JOB_MEMORY: usize = 4 << 30;
+/// Seven days.
+pub const DEFAULT_RETENTION_S: f64 = 604_800.0;
 
 /// `ablation-planner serve` flags. Every flag has an environment fallback.
 #[derive(Debug, Clone, clap::Args)]
@@ -73,6 +80,22 @@ pub struct ServeArgs {
     /// (Linux; elsewhere ignored).
     #[arg(long, env = "ABLATION_PLANNER_NICE", default_value_t = DEFAULT_PLANNER_NICE)]
     pub planner_nice: i32,
+    /// Most wall-clock time a job's plan may take, s: a job stops at the smaller of this and
+    /// its `deadline_s` with its best plan so far (`stop_reason: deadline`).
+    #[arg(long, env = "ABLATION_MAX_JOB_S", default_value_t = DEFAULT_MAX_JOB_S)]
+    pub max_job_s: f64,
+    /// Most time one session step's re-plan may take, s: past it the step answers with the
+    /// best cut found so far. Keep it below `--step-timeout`, which abandons the step.
+    #[arg(long, env = "ABLATION_MAX_STEP_S", default_value_t = DEFAULT_MAX_STEP_S)]
+    pub max_step_s: f64,
+    /// Largest estimated peak memory of one job or session (bytes, or with a unit: 512MiB,
+    /// 4GiB); bigger ones are refused 422 before they are queued.
+    #[arg(long, env = "ABLATION_MAX_JOB_MEMORY", default_value = "4GiB", value_parser = parse_size)]
+    pub max_job_memory: usize,
+    /// How long finished jobs and ended or idle sessions are kept, s; a background sweep
+    /// deletes older ones every min(retention / 2, 60 s).
+    #[arg(long, env = "ABLATION_RETENTION_S", default_value_t = DEFAULT_RETENTION_S)]
+    pub retention_s: f64,
 }
 
 /// The resolved configuration of a running service.
@@ -99,6 +122,8 @@ pub struct Config {
     pub lease: Duration,
     /// Nice value of the planner threads (0: as the HTTP threads).
     pub planner_nice: i32,
+    /// Deadlines, work limits and retention.
+    pub limits: Limits,
 }
 
 /// The number of cores, the default worker count.
@@ -125,6 +150,7 @@ impl Config {
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
             planner_nice: DEFAULT_PLANNER_NICE,
+            limits: Limits::default(),
         }
     }
 }
@@ -202,6 +228,12 @@ impl TryFrom<&ServeArgs> for Config {
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
             planner_nice: a.planner_nice,
+            limits: Limits {
+                max_job: secs(a.max_job_s, "max-job-s")?,
+                max_step: secs(a.max_step_s, "max-step-s")?,
+                max_memory: a.max_job_memory as u64,
+                retention: secs(a.retention_s, "retention-s")?,
+            },
             ..base
         })
     }
@@ -296,5 +328,47 @@ mod tests {
         assert!(parse_size("lots").is_err());
         assert!(parse_size("3 parsecs").is_err());
         assert!(parse_size("0").is_err());
+        assert_eq!(parse_size("4GiB"), Ok(DEFAULT_MAX_JOB_MEMORY));
+    }
+
+    #[test]
+    fn limits_take_their_flags_and_refuse_nonsense() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let cfg = |extra: &[&str]| {
+            let mut v = vec!["serve"];
+            v.extend_from_slice(extra);
+            Config::try_from(&Cli::parse_from(v).serve)
+        };
+        let d = cfg(&[]).unwrap().limits;
+        assert_eq!(d, Limits::default());
+        assert_eq!(d.max_job, Duration::from_secs(900));
+        assert_eq!(d.max_memory, 4 << 30);
+        let l = cfg(&[
+            "--max-job-s",
+            "2.5",
+            "--max-step-s",
+            "1",
+            "--max-job-memory",
+            "512MiB",
+            "--retention-s",
+            "10",
+        ])
+        .unwrap()
+        .limits;
+        assert_eq!(l.max_job, Duration::from_millis(2500));
+        assert_eq!(l.max_step, Duration::from_secs(1));
+        assert_eq!(l.max_memory, 512 << 20);
+        assert_eq!(l.retention, Duration::from_secs(10));
+        assert!(cfg(&["--max-job-s", "0"])
+            .unwrap_err()
+            .contains("max-job-s"));
+        assert!(cfg(&["--retention-s=-1"])
+            .unwrap_err()
+            .contains("retention-s"));
     }
 }

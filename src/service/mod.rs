@@ -102,6 +102,7 @@ pub async fn serve_with_store(
         progress_flush: cfg.progress_flush,
         lease: cfg.lease,
         planner_nice: cfg.planner_nice,
+        limits: cfg.limits,
     };
     let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
     let state = http::ApiState {

@@ -102,6 +102,8 @@ pub struct JobsConfig {
     pub lease: Duration,
     /// Nice value of the worker threads (see [`crate::service::lower_priority`]).
     pub planner_nice: i32,
+    /// Deadline cap, memory limit, retention.
+    pub limits: super::Limits,
 }
 
 /// The job side of the service.
@@ -129,13 +131,7 @@ fn empty_plan(body: &Value) -> Result<String, String> {
     let valid = job.validate().map_err(|e| e.to_string())?;
     let flag = AtomicBool::new(true);
     let sink = |_: &Progress| {};
-    let r = run_plan(
-        &valid,
-        &Steering {
-            cancel: &flag,
-            progress: &sink,
-        },
-    );
+    let r = run_plan(&valid, &Steering::new(&flag, &sink));
     serde_json::to_string(&r).map_err(|e| e.to_string())
 }
 
@@ -202,7 +198,7 @@ impl Jobs {
         let me = self.clone();
         let out = blocking(move || {
             let job: PlanJob = parse_request(body.clone())?;
-            job.validate()?;
+            me.cfg.limits.admit(&job.validate()?)?;
             let new = NewJob {
                 id: Uuid::new_v4(),
                 body,

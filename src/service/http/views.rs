@@ -9,7 +9,7 @@ use crate::control::identify::EstimateReport;
 use crate::control::StopReason;
 use crate::model::Cut;
 use crate::service::app::{
-    ts, AuditEntry, Job, JobList, JobState, ProgressSnapshot, Session, StepRecord,
+    ts, AuditEntry, Job, JobList, JobState, ProgressSnapshot, Session, StepPage, StepRecord,
 };
 
 /// Links of a job resource.
@@ -139,6 +139,8 @@ pub struct SessionLinks {
     pub self_: String,
     pub observations: String,
     pub advance: String,
+    /// The steps, paged (`?limit=N&after=K`).
+    pub steps: String,
 }
 
 /// The session resource.
@@ -165,8 +167,34 @@ pub struct SessionView {
     pub initial_metrics: Value,
     /// With identification: the current tissue estimate and its credible box; null without.
     pub identification: Option<EstimateReport>,
-    pub history: Vec<StepView>,
+    /// The latest step; null before the first. The others: `links.steps`.
+    pub last_step: Option<StepView>,
+    /// Steps recorded (one per executed cut).
+    pub steps_total: usize,
     pub links: SessionLinks,
+}
+
+/// A page of `GET /v1/sessions/{id}/steps`.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepPageView {
+    pub items: Vec<StepView>,
+    /// The URL of the next page; null on the last.
+    pub next: Option<String>,
+}
+
+impl StepPageView {
+    pub fn of(session_id: Uuid, page: &StepPage, limit: usize) -> StepPageView {
+        StepPageView {
+            items: page
+                .items
+                .iter()
+                .map(|s| StepView::of(session_id, s))
+                .collect(),
+            next: page
+                .next_after
+                .map(|k| format!("/v1/sessions/{session_id}/steps?limit={limit}&after={k}")),
+        }
+    }
 }
 
 impl From<&Session> for SessionView {
@@ -199,10 +227,12 @@ impl From<&Session> for SessionView {
                 .as_ref()
                 .and_then(|b| b.estimator.as_ref())
                 .map(|e| EstimateReport::from(&e.estimate())),
-            history: s.steps.iter().map(|st| StepView::of(rec.id, st)).collect(),
+            last_step: s.last_step.as_ref().map(|st| StepView::of(rec.id, st)),
+            steps_total: rec.cuts_done,
             links: SessionLinks {
                 observations: format!("{base}/observations"),
                 advance: format!("{base}/advance"),
+                steps: format!("{base}/steps"),
                 self_: base,
             },
         }
