@@ -24,7 +24,7 @@ pub fn routes(cfg: &Config) -> Routes {
         .add(
             "/v1/sessions/{id}",
             &["GET", "DELETE"],
-            get(show).delete(delete).layer(t.clone()),
+            get(show).delete(delete).layer(t),
         )
         .add("/v1/sessions/{id}/steps", &["GET"], get(steps).layer(t))
         .add(
