@@ -420,7 +420,7 @@ async fn pages_assets_and_the_api_carry_the_security_headers() {
     let static_dir = dir.path().to_path_buf();
     let s = TestServer::start(move |c| {
         c.workers = 0;
-        c.static_dir = static_dir;
+        c.static_dir = Some(static_dir);
     })
     .await;
     let common = |r: &Response, what: &str| {
@@ -471,15 +471,19 @@ async fn pages_assets_and_the_api_carry_the_security_headers() {
         common(&r, path);
         assert_eq!(r.headers()["cache-control"], "no-store", "{path}");
     }
-    // The page built into the binary (its inline script) gets its hash too.
+    // The UI built into the binary has no inline script: its pages get the policy
+    // without hashes.
     let r = TestServer::start(|c| {
         c.workers = 0;
-        c.static_dir = "/nonexistent-static".into();
+        c.static_dir = None;
     })
     .await;
-    let resp = r.get("/").await;
+    let resp = r.get("/jobs/x").await;
     let csp = csp_of(&resp);
-    assert!(csp.contains("script-src 'self' 'sha256-"), "{csp}");
+    assert!(
+        csp.starts_with("default-src 'self'; script-src 'self';") && !csp.contains("sha256-"),
+        "{csp}"
+    );
     r.stop().await;
     s.stop().await;
 }
