@@ -125,9 +125,8 @@ async fn the_page_the_spec_scenarios_and_compression() {
         .unwrap()
         .starts_with("text/html"));
     let html = r.text().await.unwrap();
-    assert!(
-        html.contains("/v1/scenarios") && html.contains("/v1/jobs") && html.contains("<canvas")
-    );
+    // The UI's shell: the app module and the element it renders into.
+    assert!(html.contains(r#"src="/js/app.js""#) && html.contains(r#"id="main""#));
     let r = s.get("/openapi.yaml").await;
     assert_eq!(r.headers()["content-type"], "application/yaml");
     assert!(r.text().await.unwrap().starts_with("openapi: 3.1"));
