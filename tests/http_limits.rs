@@ -199,8 +199,10 @@ async fn retention_deletes_finished_jobs_and_idle_sessions_then_404() {
         if j == 404 && ss == 404 {
             break;
         }
+        // Deleted within retention (2 s) + one sweep (1 s) of finishing, and the status cache
+        // forgets it at that sweep: well before the cache's own 10 s re-check.
         assert!(
-            t0.elapsed() < Duration::from_secs(15),
+            t0.elapsed() < Duration::from_secs(8),
             "still there: {j} {ss}"
         );
         tokio::time::sleep(Duration::from_millis(200)).await;

@@ -122,6 +122,17 @@ impl StatusCache {
         self.write(id).remove(&id);
     }
 
+    /// Forgets every job that finished before `cutoff`: the retention sweep deleted them
+    /// from the store, and a read must answer 404 at once, not a finished view.
+    pub fn forget_finished_before(&self, cutoff: chrono::DateTime<chrono::Utc>) {
+        self.removals.fetch_add(1, Ordering::SeqCst);
+        for s in &self.shards {
+            s.write()
+                .unwrap_or_else(|e| e.into_inner())
+                .retain(|_, e| !(e.job.state.is_terminal() && e.job.finished_at < Some(cutoff)));
+        }
+    }
+
     /// Forgets every job that has not finished: after a recovery sweep moved jobs this
     /// cache may hold.
     pub fn forget_unfinished(&self) {
@@ -259,6 +270,24 @@ mod tests {
             planner: None,
             submitted_by: None,
         }
+    }
+
+    #[test]
+    fn retention_forgets_what_finished_before_the_cutoff_only() {
+        let c = StatusCache::default();
+        let now = Utc::now();
+        let mut old = job(JobState::Succeeded);
+        old.finished_at = Some(now - chrono::Duration::hours(2));
+        let mut new = job(JobState::Cancelled);
+        new.finished_at = Some(now);
+        let running = job(JobState::Running);
+        for j in [&old, &new, &running] {
+            c.put(j.clone());
+        }
+        c.forget_finished_before(now - chrono::Duration::hours(1));
+        assert!(c.get(old.id).is_none());
+        assert!(c.get(new.id).is_some());
+        assert!(c.get(running.id).is_some());
     }
 
     #[test]

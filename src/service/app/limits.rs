@@ -91,6 +91,9 @@ impl Jobs {
             if let Some(cutoff) = cutoff {
                 match self.store.delete_expired(cutoff) {
                     Ok(d) => {
+                        // Always, not only when this sweep deleted some: another instance's
+                        // sweep may have deleted what this cache still holds.
+                        self.cache.forget_finished_before(cutoff);
                         let m = &self.metrics;
                         m.retention_jobs.fetch_add(d.jobs as u64, Ordering::Relaxed);
                         m.retention_sessions
