@@ -34,13 +34,13 @@ export function sessionPage(root, id) {
 
   async function loadSteps(s) {
     if (Array.isArray(s.history)) return s.history;
+    // The service's `next` is the URL of the following page (null on the last one).
     const out = [];
-    let after = 0;
-    for (let guard = 0; guard < 10000; guard++) {
-      const page = await api(`${base}/steps?limit=100&after=${after}`);
+    let url = `${base}/steps?limit=100&after=0`;
+    for (let guard = 0; url && guard < 10000; guard++) {
+      const page = await api(url);
       out.push(...page.items);
-      if (page.next === null || page.next === undefined || page.items.length === 0) break;
-      after = page.next;
+      url = page.items.length ? page.next : null;
     }
     return out;
   }

@@ -138,8 +138,9 @@ test("live progress from the event stream, then cancel", async () => {
   await withPage("/", async (page) => {
     await pickScenario(page, "tumor-3d");
     await page.getByLabel("Planner", { exact: true }).selectOption("graph-search");
-    // Minutes of work unless cancelled: large trees, many rounds.
-    await page.getByLabel("k_f: tree size per round").fill("1000000");
+    // Minutes of work unless cancelled: large trees, many rounds (k_f 2e5 keeps the
+    // estimate, about 1.5 GiB, under the server's --max-job-memory of 4 GiB).
+    await page.getByLabel("k_f: tree size per round").fill("200000");
     await page.getByLabel("Max rounds").fill("500");
     await page.getByLabel("Debulk first").selectOption("none");
     const events = page.waitForRequest((r) => r.url().endsWith("/events"));
@@ -186,49 +187,40 @@ test("a feedback session: three steps on the simulated plant", async () => {
   });
 });
 
-// The session summary without `history` and the paged /steps (the limits change), and a
-// per-step `estimate` (the adaptive change), are not on this branch's service yet: this test
-// reshapes the real session's answers into them in the browser's network layer, so the page's
-// handling of both shapes is tested now. Real fields, where present, are left as they are.
+// A session that identifies the tissue: the page reads its steps from the paged /steps
+// (forced to two a page here, so that it must follow the service's `next` links) and shows
+// each step's estimate and credible box.
 test("a session page reads paged steps and shows each step's estimate and box", async () => {
   const created = await fetch(server.url + "/v1/sessions", {
     method: "POST", headers: { "content-type": "application/json" },
-    body: JSON.stringify({ scenario: "square-well", planner: { kind: "graph-search", k_f: 1000 }, plant: { beta: 2.9, phi: 1.9 } }),
+    body: JSON.stringify({ scenario: "square-well", planner: { kind: "graph-search", k_f: 1000 }, identify: true, plant: { beta: 2.9, phi: 1.9 } }),
   }).then((r) => r.json());
-  for (let i = 0; i < 3; i++) await fetch(`${server.url}/v1/sessions/${created.id}/advance`, { method: "POST" });
+  assert.ok(created.identification, "the session identifies");
+  for (let i = 0; i < 3; i++) {
+    const r = await fetch(`${server.url}/v1/sessions/${created.id}/advance`, { method: "POST" });
+    assert.equal(r.status, 200);
+  }
   const g = await openPage(browser, server.url);
   try {
-    let history = [];
     const pages = [];
-    const est = (k) => ({ beta: 2.9 + 0.01 * k, phi: 1.9 - 0.01 * k, beta_sd: 0.1 / k, phi_sd: 0.05 / k, box: { beta: [2.7, 3.1], phi: [1.8, 2.0] } });
-    await g.page.route((u) => u.pathname === `/v1/sessions/${created.id}`, async (route) => {
-      const r = await route.fetch();
-      const v = await r.json();
-      if (Array.isArray(v.history)) {
-        history = v.history.map((st) => ("estimate" in st ? st : { ...st, estimate: est(st.step) }));
-        delete v.history;
-        v.last_step = history.length;
-        v.steps_total = history.length;
-      }
-      await route.fulfill({ response: r, json: v });
-    });
     await g.page.route((u) => u.pathname === `/v1/sessions/${created.id}/steps`, async (route) => {
-      const q = new URL(route.request().url()).searchParams;
-      pages.push(q.toString());
-      const after = Number(q.get("after")), limit = 2; // two a page, whatever was asked
-      const items = history.filter((st) => st.step > after).slice(0, limit);
-      const next = items.length && items[items.length - 1].step < history.length ? items[items.length - 1].step : null;
-      await route.fulfill({ json: { items, next } });
+      const u = new URL(route.request().url());
+      pages.push(u.searchParams.get("after"));
+      u.searchParams.set("limit", "2");
+      await route.continue({ url: u.toString() });
     });
     await g.page.goto(`${server.url}/sessions/${created.id}`);
     await g.page.getByTestId("session-step-count").filter({ hasText: /^3$/ }).waitFor();
+    const rows = g.page.locator('[data-testid="estimate"] tbody tr');
+    await rows.nth(2).waitFor();
+    assert.equal(await rows.count(), 3);
     const text = await g.page.getByTestId("estimate").innerText();
-    assert.match(text, /\[2\.7, 3\.1\]/);
-    assert.match(text, /\[1\.8, 2\]/);
-    assert.equal((await g.page.locator('[data-testid="estimate"] tbody tr').count()), 3);
+    // Each row: the estimate ± its sd and its box [lo, hi] for beta and phi.
+    assert.match(text, /±/);
+    assert.match(text, /\[\d+(\.\d+)?, \d+(\.\d+)?\]/);
     await drawn(g.page, "plot-estimate");
     await drawn(g.page, "plot-cost-history");
-    assert.deepEqual(pages.map((p) => new URLSearchParams(p).get("after")), ["0", "2"]);
+    assert.deepEqual(pages, ["0", "2"]);
     await shot(g.page, "12-session-estimate");
     g.check();
   } finally {
