@@ -164,6 +164,15 @@ async fn a_job_tells_its_scenario_planner_and_request() {
     assert_eq!(job["planner"], "graph-search");
     let req = s.get_json(&format!("/v1/jobs/{id}/request")).await;
     assert_eq!(req, fast_job());
+    // A member sent as null (accepted as absent) is left out, as the PlanJob document has it.
+    let mut with_null = fast_job();
+    with_null["problem"] = Value::Null;
+    let nid = s.submit(&with_null).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let req = s.get_json(&format!("/v1/jobs/{nid}/request")).await;
+    assert_eq!(req, fast_job());
     let list = s.get_json("/v1/jobs").await;
     assert_eq!(list["jobs"][0]["scenario"], "square-well");
     s.wait_finished(id, Duration::from_secs(60)).await;

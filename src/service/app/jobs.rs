@@ -252,9 +252,11 @@ impl Jobs {
     }
 
     /// The request body job `id` was submitted with (so a client can draw its problem).
+    /// The body as a `PlanJob` document: the stored form writes absent options as `null`
+    /// (`"problem": null` beside a scenario), which the document spells by leaving them out.
     pub async fn request(self: &Arc<Self>, id: Uuid) -> AppResult<serde_json::Value> {
         let me = self.clone();
-        blocking(move || Ok(me.record(id)?.body)).await
+        blocking(move || Ok(without_nulls(me.record(id)?.body))).await
     }
 
     /// A job's status: from memory (the live snapshot of a run here, else the status
@@ -437,5 +439,20 @@ impl Jobs {
     /// Drops the live entry of a job nobody watches any more.
     pub fn unwatch(&self, id: Uuid) {
         self.hub.release(id);
+    }
+}
+
+/// `v` with every object member whose value is `null` left out, at any depth.
+fn without_nulls(v: serde_json::Value) -> serde_json::Value {
+    use serde_json::Value;
+    match v {
+        Value::Object(m) => Value::Object(
+            m.into_iter()
+                .filter(|(_, v)| !v.is_null())
+                .map(|(k, v)| (k, without_nulls(v)))
+                .collect(),
+        ),
+        Value::Array(a) => Value::Array(a.into_iter().map(without_nulls).collect()),
+        other => other,
     }
 }
