@@ -12,6 +12,21 @@ use super::ApiState;
 use crate::model::problem::{FieldError, ValidationError};
 
 /// A path id: anything that is not a UUID is an unknown id (404).
+/// The `?limit=` of a paged list: absent means `default`, else an integer in 1..=`max`
+/// (400 naming it otherwise). One rule for every paged route.
+pub fn page_limit(v: Option<&String>, default: usize, max: usize) -> Result<usize, ApiError> {
+    match v {
+        None => Ok(default),
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=max).contains(n))
+            .ok_or_else(|| {
+                ApiError::malformed(format!("limit must be an integer 1..={max}, got {v:?}"))
+            }),
+    }
+}
+
 pub fn parse_id(s: &str, what: &'static str) -> Result<Uuid, ApiError> {
     Uuid::parse_str(s).map_err(|_| ApiError::not_found(what, s))
 }

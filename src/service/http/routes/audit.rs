@@ -10,6 +10,7 @@ use axum::Json;
 use super::{timeout, Routes};
 use crate::service::config::Config;
 use crate::service::http::error::ApiError;
+use crate::service::http::extract::page_limit;
 use crate::service::http::views::AuditPage;
 use crate::service::http::ApiState;
 
@@ -35,18 +36,7 @@ async fn list(
             "unknown query parameter {k:?}: the audit log takes limit and after"
         )));
     }
-    let limit = match q.get("limit") {
-        None => DEFAULT_LIMIT,
-        Some(v) => v
-            .parse::<usize>()
-            .ok()
-            .filter(|n| (1..=MAX_LIMIT).contains(n))
-            .ok_or_else(|| {
-                ApiError::malformed(format!(
-                    "limit must be an integer 1..={MAX_LIMIT}, got {v:?}"
-                ))
-            })?,
-    };
+    let limit = page_limit(q.get("limit"), DEFAULT_LIMIT, MAX_LIMIT)?;
     let after = match q.get("after").map(String::as_str) {
         None | Some("") => None,
         Some(v) => Some(v.parse::<i64>().ok().filter(|n| *n >= 0).ok_or_else(|| {

@@ -13,7 +13,7 @@ use crate::service::app::JobState;
 use crate::service::config::Config;
 use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::{parse_id, JsonBody};
+use crate::service::http::extract::{page_limit, parse_id, JsonBody};
 use crate::service::http::sse::events;
 use crate::service::http::views::{JobPage, JobView};
 use crate::service::http::ApiState;
@@ -177,18 +177,7 @@ async fn list(
             ))
         })?),
     };
-    let limit = match q.get("limit") {
-        None => DEFAULT_LIMIT,
-        Some(v) => v
-            .parse::<usize>()
-            .ok()
-            .filter(|n| (1..=MAX_LIMIT).contains(n))
-            .ok_or_else(|| {
-                ApiError::malformed(format!(
-                    "limit must be an integer 1..={MAX_LIMIT}, got {v:?}"
-                ))
-            })?,
-    };
+    let limit = page_limit(q.get("limit"), DEFAULT_LIMIT, MAX_LIMIT)?;
     let before = match q.get("cursor").map(String::as_str) {
         None | Some("") => None,
         Some(v) => Some(v.parse::<i64>().ok().filter(|n| *n > 0).ok_or_else(|| {

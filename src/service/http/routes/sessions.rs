@@ -13,7 +13,7 @@ use super::{timeout, Routes};
 use crate::service::config::Config;
 use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::{parse_id, JsonBody};
+use crate::service::http::extract::{page_limit, parse_id, JsonBody};
 use crate::service::http::views::{SessionView, StepPageView, StepView};
 use crate::service::http::ApiState;
 
@@ -67,18 +67,7 @@ pub const DEFAULT_STEPS_LIMIT: usize = 50;
 
 /// `?limit=N&after=K`: N in 1..=500 (default 50), K a step number (default 0, the start).
 fn page_params(q: &HashMap<String, String>) -> Result<(usize, usize), ApiError> {
-    let limit = match q.get("limit") {
-        None => DEFAULT_STEPS_LIMIT,
-        Some(v) => v
-            .parse::<usize>()
-            .ok()
-            .filter(|n| (1..=MAX_STEPS_LIMIT).contains(n))
-            .ok_or_else(|| {
-                ApiError::malformed(format!(
-                    "limit must be an integer 1..={MAX_STEPS_LIMIT}, got {v:?}"
-                ))
-            })?,
-    };
+    let limit = page_limit(q.get("limit"), DEFAULT_STEPS_LIMIT, MAX_STEPS_LIMIT)?;
     let after = match q.get("after") {
         None => 0,
         Some(v) => v
