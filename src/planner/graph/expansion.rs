@@ -195,7 +195,7 @@ fn simulate(
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
     let moved = &mut sc.moved;
-    let (stamp, slot, t, gen) = (&sc.stamp, &sc.slot, &sc.t, sc.gen);
+    let (stamp, slot, t, gen) = (&sc.stamp, &sc.slot, &sc.t[..sc.len], sc.gen);
     root.index.around(swath.xs, swath.ys, reach, |i| {
         if violated {
             return;
@@ -239,7 +239,7 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
     if !depth.is_multiple_of(CHECKPOINT_EVERY) || tree.checkpoint_entries >= CHECKPOINT_BUDGET {
         return None;
     }
-    let mut all = sc.t.clone();
+    let mut all = sc.overlay().to_vec();
     for en in &sc.moved {
         let i = en.idx as usize;
         if sc.stamp[i] == sc.gen {

@@ -22,8 +22,11 @@ pub(super) struct Scratch {
     pub stamp: Vec<u32>,
     pub slot: Vec<u32>,
     pub gen: u32,
-    /// The overlay: every point the node's path moved, at its latest position.
+    /// The overlay: every point the node's path moved, at its latest position, in
+    /// `t[..len]` (a node moves each point at most once per level, so n slots suffice
+    /// and a build writes into them without growing a vector).
     pub t: Vec<Entry>,
+    pub len: usize,
     /// Cumulative position weights over `t`.
     tcum: Vec<f64>,
     /// Sum of the root's position weights over the overlay's points.
@@ -34,6 +37,10 @@ pub(super) struct Scratch {
     pub moved: Vec<Entry>,
     /// Robust rounds: every point of the node's state on the robust box's low corner.
     pub shadow: Vec<Point3<f64>>,
+    /// (tree id, node) of the overlay held, and of the shadow held: a node's state never
+    /// changes, so drawing the same node again reuses them.
+    built: Option<(u64, u32)>,
+    shadow_of: Option<(u64, u32)>,
 }
 
 impl Scratch {
@@ -43,11 +50,37 @@ impl Scratch {
             slot: Vec::new(),
             gen: 0,
             t: Vec::new(),
+            len: 0,
             tcum: Vec::new(),
             root_w_t: 0.0,
             sorted: None,
             moved: Vec::new(),
             shadow: Vec::new(),
+            built: None,
+            shadow_of: None,
+        }
+    }
+
+    /// The overlay of `node` (and in robust rounds its low corner's state, from the
+    /// round's low-corner start `shadow`), unless this scratch holds them already.
+    pub fn prepare(
+        &mut self,
+        tree: &Tree,
+        root: &Root,
+        node: u32,
+        eps_l: f64,
+        shadow: Option<(&[Point3<f64>], &Tissue)>,
+    ) {
+        let key = Some((tree.id, node));
+        if self.built != key {
+            self.build(tree, root, node, eps_l);
+            self.built = key;
+        }
+        if let Some((start, worst)) = shadow {
+            if self.shadow_of != key {
+                self.build_shadow(tree, root.problem, start, node, worst);
+                self.shadow_of = key;
+            }
         }
     }
 
@@ -62,6 +95,7 @@ impl Scratch {
         node: u32,
         worst: &Tissue,
     ) {
+        self.shadow_of = None;
         self.shadow.clear();
         self.shadow.extend_from_slice(start);
         for cut in tree.path(node) {
@@ -79,8 +113,23 @@ impl Scratch {
         if self.stamp.len() != n {
             self.stamp = vec![0; n];
             self.slot = vec![0; n];
+            self.t = vec![
+                Entry {
+                    pos: Point3::origin(),
+                    e: 0.0,
+                    idx: 0,
+                };
+                n
+            ];
+            self.tcum = vec![0.0; n];
             self.gen = 0;
         }
+    }
+
+    /// The overlay: every point the node's path moved, at its latest position.
+    #[inline]
+    pub fn overlay(&self) -> &[Entry] {
+        &self.t[..self.len]
     }
 
     fn next_gen(&mut self) {
@@ -92,47 +141,50 @@ impl Scratch {
     }
 
     /// Builds the overlay of `node`: each point its path moved, at its latest position.
+    /// Walking up the path, the first entry met for a point is its latest position; the
+    /// overlay keeps the points in the order they are first met (the position draw and
+    /// the checkpoints depend on that order).
     pub fn build(&mut self, tree: &Tree, root: &Root, node: u32, eps_l: f64) {
         self.ensure(root.pts.len());
         self.next_gen();
-        self.t.clear();
         self.sorted = None;
+        self.built = None;
+        let gen = self.gen;
+        let (stamp, slot, t) = (&mut self.stamp[..], &mut self.slot[..], &mut self.t[..]);
+        let mut len = 0usize;
         let mut cur = node;
         loop {
             let nd = &tree.nodes[cur as usize];
-            if nd.cp != NO_CHECKPOINT {
+            let (entries, last) = if nd.cp != NO_CHECKPOINT {
                 // The checkpoint holds the whole overlay at `cur`: take what is not newer.
-                self.take(&tree.checkpoints[nd.cp as usize]);
-                break;
+                (&tree.checkpoints[nd.cp as usize][..], true)
+            } else {
+                let s = nd.start as usize;
+                (&tree.entries[s..s + nd.len as usize], cur == 0)
+            };
+            for en in entries {
+                let i = en.idx as usize;
+                if stamp[i] != gen {
+                    stamp[i] = gen;
+                    slot[i] = len as u32;
+                    t[len] = *en;
+                    len += 1;
+                }
             }
-            self.take(&tree.entries[nd.start as usize..(nd.start + nd.len) as usize]);
-            if cur == 0 {
+            if last {
                 break;
             }
             cur = nd.parent;
         }
-        self.tcum.clear();
+        self.len = len;
         let mut acc = 0.0;
         let mut rw = 0.0;
-        for en in &self.t {
+        for (c, en) in self.tcum[..len].iter_mut().zip(&self.t[..len]) {
             acc += position_weight(en.e, eps_l);
-            self.tcum.push(acc);
+            *c = acc;
             rw += root.w[en.idx as usize];
         }
         self.root_w_t = rw;
-    }
-
-    /// Adds the entries of points not in the overlay yet (walking up the path, the first
-    /// entry met for a point is its latest position).
-    fn take(&mut self, entries: &[Entry]) {
-        for en in entries {
-            let i = en.idx as usize;
-            if self.stamp[i] != self.gen {
-                self.stamp[i] = self.gen;
-                self.slot[i] = self.t.len() as u32;
-                self.t.push(*en);
-            }
-        }
     }
 
     #[inline]
@@ -150,11 +202,12 @@ impl Scratch {
     /// (the root's weights), then the point.
     pub fn sample_position(&mut self, root: &Root, rng: &mut ChaCha8Rng) -> (Point3<f64>, f64) {
         let total_root = root.cum[root.cum.len() - 1];
-        let in_t = self.tcum.last().copied().unwrap_or(0.0);
+        let len = self.len;
+        let in_t = if len > 0 { self.tcum[len - 1] } else { 0.0 };
         let outside = (total_root - self.root_w_t).max(0.0);
         let u = rng.random::<f64>() * (in_t + outside);
         if u < in_t {
-            let k = self.tcum.partition_point(|&c| c <= u).min(self.t.len() - 1);
+            let k = self.tcum[..len].partition_point(|&c| c <= u).min(len - 1);
             let en = &self.t[k];
             return (en.pos, en.e);
         }
@@ -175,7 +228,7 @@ impl Scratch {
     /// Exact draw from the points outside the overlay: C(i) = cum[i+1] - (root weight of
     /// overlay points <= i) is non-decreasing; the first i with C(i) > v.
     fn draw_outside(&mut self, root: &Root, v: f64) -> usize {
-        let t = &self.t;
+        let t = &self.t[..self.len];
         let (idx, c) = self.sorted.get_or_insert_with(|| {
             let mut idx: Vec<u32> = t.iter().map(|e| e.idx).collect();
             idx.sort_unstable();

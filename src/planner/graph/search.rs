@@ -16,22 +16,18 @@ use rayon::prelude::*;
 use super::expansion::{expand, Levels};
 use super::overlay::SCRATCH;
 use super::params::Settings;
-use super::sampling::{Fenwick, PowerSampler};
+use super::sampling::PowerSampler;
 use super::tree::{Child, Root, Tree};
 use crate::metrics;
 use crate::model::{Problem, Surface};
 use crate::planner::{Progress, RoundPlan, Steering};
 
-/// Expansions sharing one overlay build (same node, consecutive in the batch).
-const CHUNK: usize = 16;
 /// A round gives up after this many expansions per node of k_F: nearly every child then
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
-
-/// Expansion k of a batch: the node drawn and its stream right after that draw.
-type Draw = (u32, ChaCha8Rng);
-/// (node, k): a batch's expansions in the order they run, grouped by node.
-type Key = (u32, u32);
+/// Fewest expansions a rayon task runs: one expansion is about a microsecond, and a
+/// smaller task costs more in hand-overs than it does in work.
+const MIN_TASK: usize = 4;
 
 /// Where a round starts: the nominal state, and for a robust round the low corner's.
 #[derive(Clone, Copy)]
@@ -85,10 +81,9 @@ fn run_round(
         && n > 0
     {
         let b = bsize.min(prm.k_f - tree.nodes.len()).max(1);
-        let (draws, order) = draw_nodes(&tree.fen, &base, expansions, b);
         let batch = Batch {
-            draws: &draws,
-            order: &order,
+            base: &base,
+            len: b,
             first: expansions,
             shadow: start.shadow,
         };
@@ -105,38 +100,18 @@ fn run_round(
     best_plan(problem, state, &tree, &root, prm, expansions)
 }
 
-/// The nodes of expansions `first..first + b`, each drawn first from its own stream (which
-/// the expansion then goes on drawing from), and the expansions sorted by node and then
-/// number. Only the small keys are sorted: a stream is copied once more, by its expansion.
-fn draw_nodes(fen: &Fenwick, base: &ChaCha8Rng, first: u64, b: usize) -> (Vec<Draw>, Vec<Key>) {
-    let draws: Vec<Draw> = (0..b as u64)
-        .into_par_iter()
-        .map(|k| {
-            let mut rng = base.clone();
-            rng.set_stream(first + k);
-            (fen.sample(rng.random::<f64>()) as u32, rng)
-        })
-        .collect();
-    let mut order: Vec<Key> = draws
-        .iter()
-        .enumerate()
-        .map(|(k, d)| (d.0, k as u32))
-        .collect();
-    order.sort_unstable();
-    (draws, order)
-}
-
-/// A batch of expansions: the nodes drawn, their order, the number of the first, and the
-/// round's low-corner start (robust rounds).
+/// A batch of expansions: the round's base stream, how many, the number of the first, and
+/// the round's low-corner start (robust rounds).
 struct Batch<'a> {
-    draws: &'a [Draw],
-    order: &'a [Key],
+    base: &'a ChaCha8Rng,
+    len: usize,
     first: u64,
     shadow: Option<&'a [Point3<f64>]>,
 }
 
-/// Runs a batch's expansions in parallel, one overlay build per chunk of the same node,
-/// and returns the children in expansion order (numbered from `first`).
+/// Runs a batch's expansions in parallel and returns the children in expansion order
+/// (numbered from `first`). Expansion k draws its node, then everything else, from its
+/// own stream; the nodes come from the tree as it stood before the batch.
 fn expand_batch(
     tree: &Tree,
     root: &Root,
@@ -144,53 +119,27 @@ fn expand_batch(
     levels: &Levels,
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
-    let (draws, first) = (batch.draws, batch.first);
-    let per_chunk: Vec<Vec<(u32, Child)>> = chunks(batch.order)
+    let first = batch.first;
+    let children: Vec<Option<Child>> = (0..batch.len)
         .into_par_iter()
-        .map(|chunk| {
+        .with_min_len(MIN_TASK)
+        .map(|k| {
+            let mut rng = batch.base.clone();
+            rng.set_stream(first + k as u64);
+            let node = tree.fen.sample(rng.random::<f64>()) as u32;
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
-                sc.build(tree, root, chunk[0].0, prm.eps_l);
-                if let (Some(lo), Some(sh)) = (&prm.robust_tissue, batch.shadow) {
-                    sc.build_shadow(tree, root.problem, sh, chunk[0].0, lo);
-                }
-                // Most expansions add no child: allocate only for one that does.
-                let mut out = Vec::new();
-                for &(node, k) in chunk {
-                    let mut rng = draws[k as usize].1.clone();
-                    if let Some(c) = expand(tree, root, prm, levels, &mut sc, node, &mut rng) {
-                        out.push((k, c));
-                    }
-                }
-                out
+                let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+                sc.prepare(tree, root, node, prm.eps_l, shadow);
+                expand(tree, root, prm, levels, &mut sc, node, &mut rng)
             })
         })
         .collect();
-    let mut slots: Vec<Option<Child>> = (0..draws.len()).map(|_| None).collect();
-    for (k, c) in per_chunk.into_iter().flatten() {
-        slots[k as usize] = Some(c);
-    }
-    slots
+    children
         .into_iter()
         .zip(first..)
         .filter_map(|(c, k)| Some((k, c?)))
         .collect()
-}
-
-/// Splits sorted keys into runs of the same node, at most CHUNK long.
-fn chunks(order: &[Key]) -> Vec<&[Key]> {
-    let mut out: Vec<&[Key]> = Vec::new();
-    let mut rest = order;
-    while !rest.is_empty() {
-        let mut t = 1;
-        while t < rest.len() && t < CHUNK && rest[t].0 == rest[0].0 {
-            t += 1;
-        }
-        let (head, tail) = rest.split_at(t);
-        out.push(head);
-        rest = tail;
-    }
-    out
 }
 
 /// The round's result: the path to the best node and the state it reaches.
@@ -208,7 +157,7 @@ fn best_plan(
         SCRATCH.with(|cell| {
             let mut sc = cell.borrow_mut();
             sc.build(tree, root, tree.best, prm.eps_l);
-            for en in &sc.t {
+            for en in sc.overlay() {
                 out.points[en.idx as usize] = en.pos;
             }
         });

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
-use super::tree::{Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
+use super::tree::{next_tree_id, Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
@@ -59,6 +59,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
     }
     let c0 = 10.0;
     let tree = Tree {
+        id: next_tree_id(),
         nodes: vec![
             Node {
                 parent: 0,

@@ -3,6 +3,8 @@
 //! Every [`CHECKPOINT_EVERY`] levels a node also keeps its whole overlay, so rebuilding a
 //! state walks a bounded number of levels.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use nalgebra::Point3;
 
 use super::params::Settings;
@@ -96,6 +98,8 @@ impl<'a> Root<'a> {
 }
 
 pub(super) struct Tree {
+    /// Unique among the trees of this process: keys the overlays cached per thread.
+    pub id: u64,
     pub nodes: Vec<Node>,
     pub entries: Vec<Entry>,
     pub checkpoints: Vec<Vec<Entry>>,
@@ -112,6 +116,12 @@ pub(super) struct Tree {
     pub z_min: f64,
 }
 
+/// A new tree's [`Tree::id`].
+pub(super) fn next_tree_id() -> u64 {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    NEXT.fetch_add(1, Ordering::Relaxed)
+}
+
 /// A child computed in parallel, inserted later in expansion order.
 pub(super) struct Child {
     pub parent: u32,
@@ -126,6 +136,7 @@ impl Tree {
     /// The tree holding only the root, of cost `root_cost`.
     pub fn new(root: &Root, root_cost: f64, prm: &Settings) -> Self {
         Tree {
+            id: next_tree_id(),
             nodes: vec![Node {
                 parent: 0,
                 cut: Cut::vertical(0.0, 0.0, 0.0),
