@@ -49,7 +49,7 @@ pub(super) fn expand(
     rng: &mut ChaCha8Rng,
 ) -> Option<Child> {
     let p = root.problem;
-    let (cut, level) = draw_cut(root, prm, &lv.power, sc, rng);
+    let (cut, level) = draw_cut(tree, root, prm, &lv.power, sc, rng);
     // The tilts' tangents, once: the kernel's direction and the swath both use them.
     let tans = (cut.theta_x.tan(), cut.theta_y.tan());
     let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
@@ -63,19 +63,27 @@ pub(super) fn expand(
         }
     }
     let reach = k.radius * swath.stretch + tree.drift + EDGE_MARGIN;
-    let delta = simulate(root, prm, sc, &k, &swath, reach)?;
+    let delta = simulate(tree, root, prm, sc, &k, &swath, reach)?;
     if let Some(lo) = &prm.robust_tissue {
         if !shadow_safe(p, &sc.shadow, &cut, tans, lo) {
             return None;
         }
     }
     let pn = &tree.nodes[parent as usize];
+    let checkpoint = checkpoint(tree, sc, pn.depth + 1);
+    let sums = sc.child_sums(tree, root, prm.eps_l, false);
+    let checkpoint_sums = match checkpoint {
+        Some(_) => sc.child_sums(tree, root, prm.eps_l, true),
+        None => sums,
+    };
     Some(Child {
         parent,
         cut,
         cost: pn.cost + delta,
         entries: sc.moved.clone(),
-        checkpoint: checkpoint(tree, sc, pn.depth + 1),
+        checkpoint,
+        sums,
+        checkpoint_sums,
     })
 }
 
@@ -83,6 +91,7 @@ pub(super) fn expand(
 /// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
 /// as `aim` says; with the index of its power level.
 fn draw_cut(
+    tree: &Tree,
     root: &Root,
     prm: &Settings,
     power: &PowerSampler,
@@ -91,7 +100,7 @@ fn draw_cut(
 ) -> (Cut, usize) {
     let p = root.problem;
     let three_d = p.is_3d();
-    let (pos, e) = sc.sample_position(root, rng);
+    let (pos, e) = sc.sample_position(tree, root, prm.eps_l, rng);
     let th = prm.theta_max;
     let mut draw_angle = || {
         if th > 0.0 {
@@ -182,6 +191,7 @@ fn shadow_safe(
 /// ones in `sc.moved` (in the bucket grid's order) and returning the change of C*; None if
 /// a moved point violates the floor or the planning floor, or nothing moves.
 fn simulate(
+    tree: &Tree,
     root: &Root,
     prm: &Settings,
     sc: &mut Scratch,
@@ -189,20 +199,20 @@ fn simulate(
     swath: &Swath,
     reach: f64,
 ) -> Option<f64> {
-    sc.moved.clear();
+    sc.clear_moved();
     let mut delta = 0.0;
     let mut violated = false;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
-    let moved = &mut sc.moved;
-    let (stamp, slot, t, gen) = (&sc.stamp, &sc.slot, &sc.t[..sc.len], sc.gen);
+    let (moved, mstamp, mslot, mgen) = (&mut sc.moved, &mut sc.mstamp, &mut sc.mslot, sc.mgen);
+    let (stamp, slot, gen, cp) = (&sc.stamp, &sc.slot, sc.gen, sc.cp);
     root.index.around(swath.xs, swath.ys, reach, |i| {
         if violated {
             return;
         }
         let iu = i as usize;
         let (q, e_old) = if stamp[iu] == gen {
-            let en = &t[slot[iu] as usize];
+            let en = tree.entry(slot[iu], cp);
             (en.pos, en.e)
         } else {
             (root.pts[iu], root.e[iu])
@@ -223,6 +233,8 @@ fn simulate(
             }
             let e_new = np.z - zd;
             delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
+            mstamp[iu] = mgen;
+            mslot[iu] = moved.len() as u32;
             moved.push(Entry {
                 pos: np,
                 e: e_new,
@@ -234,17 +246,23 @@ fn simulate(
 }
 
 /// The child's whole overlay, when its depth calls for a checkpoint and the round's budget
-/// has room: the parent's overlay (in `sc`) with the cut's moves applied on top.
+/// has room: the parent's overlay (in `sc`) with the cut's moves applied on top, in place,
+/// and the points it moves first after it.
 fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
     if !depth.is_multiple_of(CHECKPOINT_EVERY) || tree.checkpoint_entries >= CHECKPOINT_BUDGET {
         return None;
     }
-    let mut all = sc.overlay().to_vec();
-    for en in &sc.moved {
+    let mut all = Vec::with_capacity(sc.refs.len() + sc.moved.len());
+    for en in sc.overlay(tree) {
         let i = en.idx as usize;
-        if sc.stamp[i] == sc.gen {
-            all[sc.slot[i] as usize] = *en;
+        all.push(if sc.mstamp[i] == sc.mgen {
+            sc.moved[sc.mslot[i] as usize]
         } else {
+            *en
+        });
+    }
+    for en in &sc.moved {
+        if sc.stamp[en.idx as usize] != sc.gen {
             all.push(*en);
         }
     }

@@ -1,6 +1,13 @@
 //! The per-thread overlay of the node being expanded: which points its path moved and
-//! where they are now, rebuilt from the tree's diffs (or a checkpoint) in a stamp array
+//! where they are now, marked from the tree's diffs (or a checkpoint) in a stamp array
 //! that is reset in O(1) per build; and the draw of a laser position among its points.
+//!
+//! A build copies nothing: each point's slot refers to the tree's entry that holds its
+//! latest position, and `refs` lists those entries in the order the walk up the path
+//! first meets them (the order the position draw and the checkpoints use). A node's
+//! total position weight over its overlay and the root's weight over the same points
+//! are kept in the node itself (computed once, when the child is made), so the draw
+//! walks the overlay only as far as the point it lands on.
 
 use std::cell::RefCell;
 
@@ -9,7 +16,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::sampling::position_weight;
-use super::tree::{Entry, Root, Tree, NO_CHECKPOINT};
+use super::tree::{Entry, Root, Tree, CP_REF, NO_CHECKPOINT};
 use crate::model::beam::CutKernel;
 use crate::model::{Problem, Tissue};
 
@@ -18,23 +25,27 @@ const MAX_REJECTIONS: usize = 64;
 
 /// Per-thread scratch: the overlay of the node being expanded.
 pub(super) struct Scratch {
-    /// `stamp[i] == gen`: point i is in the overlay, at `t[slot[i]]`.
+    /// `stamp[i] == gen`: point i is in the overlay, at the tree's entry `slot[i]`
+    /// ([`Tree::entry`], with the checkpoint `cp`).
     pub stamp: Vec<u32>,
     pub slot: Vec<u32>,
     pub gen: u32,
-    /// The overlay: every point the node's path moved, at its latest position, in
-    /// `t[..len]` (a node moves each point at most once per level, so n slots suffice
-    /// and a build writes into them without growing a vector).
-    pub t: Vec<Entry>,
-    pub len: usize,
-    /// Cumulative position weights over `t`.
-    tcum: Vec<f64>,
-    /// Sum of the root's position weights over the overlay's points.
+    /// The checkpoint the build took (its entries are referred to with CP_REF set).
+    pub cp: u32,
+    /// The overlay's entries, in the order the walk first met them.
+    pub refs: Vec<u32>,
+    /// The node built, and its sums (position weight over the overlay, root weight over
+    /// the overlay's points).
+    in_t: f64,
     root_w_t: f64,
     /// (sorted indices, cumulative root weights) for the exact complement draw.
     sorted: Option<(Vec<u32>, Vec<f64>)>,
-    /// The points the cut being expanded moves.
+    /// The points the cut being expanded moves, and which they are: `mstamp[i] == mgen`
+    /// when point i is `moved[mslot[i]]`.
     pub moved: Vec<Entry>,
+    pub mstamp: Vec<u32>,
+    pub mslot: Vec<u32>,
+    pub mgen: u32,
     /// Robust rounds: every point of the node's state on the robust box's low corner.
     pub shadow: Vec<Point3<f64>>,
     /// (tree id, node) of the overlay held, and of the shadow held: a node's state never
@@ -49,12 +60,15 @@ impl Scratch {
             stamp: Vec::new(),
             slot: Vec::new(),
             gen: 0,
-            t: Vec::new(),
-            len: 0,
-            tcum: Vec::new(),
+            cp: NO_CHECKPOINT,
+            refs: Vec::new(),
+            in_t: 0.0,
             root_w_t: 0.0,
             sorted: None,
             moved: Vec::new(),
+            mstamp: Vec::new(),
+            mslot: Vec::new(),
+            mgen: 0,
             shadow: Vec::new(),
             built: None,
             shadow_of: None,
@@ -68,12 +82,11 @@ impl Scratch {
         tree: &Tree,
         root: &Root,
         node: u32,
-        eps_l: f64,
         shadow: Option<(&[Point3<f64>], &Tissue)>,
     ) {
         let key = Some((tree.id, node));
         if self.built != key {
-            self.build(tree, root, node, eps_l);
+            self.build(tree, root, node);
             self.built = key;
         }
         if let Some((start, worst)) = shadow {
@@ -113,23 +126,11 @@ impl Scratch {
         if self.stamp.len() != n {
             self.stamp = vec![0; n];
             self.slot = vec![0; n];
-            self.t = vec![
-                Entry {
-                    pos: Point3::origin(),
-                    e: 0.0,
-                    idx: 0,
-                };
-                n
-            ];
-            self.tcum = vec![0.0; n];
+            self.mstamp = vec![0; n];
+            self.mslot = vec![0; n];
             self.gen = 0;
+            self.mgen = 0;
         }
-    }
-
-    /// The overlay: every point the node's path moved, at its latest position.
-    #[inline]
-    pub fn overlay(&self) -> &[Entry] {
-        &self.t[..self.len]
     }
 
     fn next_gen(&mut self) {
@@ -140,76 +141,155 @@ impl Scratch {
         }
     }
 
+    /// Starts a new set of moved points (`moved` empty, no point marked).
+    pub fn clear_moved(&mut self) {
+        self.moved.clear();
+        self.mgen = self.mgen.wrapping_add(1);
+        if self.mgen == 0 {
+            self.mstamp.iter_mut().for_each(|s| *s = 0);
+            self.mgen = 1;
+        }
+    }
+
     /// Builds the overlay of `node`: each point its path moved, at its latest position.
-    /// Walking up the path, the first entry met for a point is its latest position; the
-    /// overlay keeps the points in the order they are first met (the position draw and
-    /// the checkpoints depend on that order).
-    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32, eps_l: f64) {
+    /// Walking up the path, the first entry met for a point is its latest position.
+    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32) {
         self.ensure(root.pts.len());
         self.next_gen();
         self.sorted = None;
         self.built = None;
+        self.cp = NO_CHECKPOINT;
+        self.refs.clear();
         let gen = self.gen;
-        let (stamp, slot, t) = (&mut self.stamp[..], &mut self.slot[..], &mut self.t[..]);
-        let mut len = 0usize;
+        let (stamp, slot, refs) = (&mut self.stamp[..], &mut self.slot[..], &mut self.refs);
         let mut cur = node;
         loop {
             let nd = &tree.nodes[cur as usize];
-            let (entries, last) = if nd.cp != NO_CHECKPOINT {
+            if nd.cp != NO_CHECKPOINT {
                 // The checkpoint holds the whole overlay at `cur`: take what is not newer.
-                (&tree.checkpoints[nd.cp as usize][..], true)
-            } else {
-                let s = nd.start as usize;
-                (&tree.entries[s..s + nd.len as usize], cur == 0)
-            };
-            for en in entries {
+                self.cp = nd.cp;
+                for (j, en) in tree.checkpoints[nd.cp as usize].iter().enumerate() {
+                    let i = en.idx as usize;
+                    if stamp[i] != gen {
+                        stamp[i] = gen;
+                        slot[i] = j as u32 | CP_REF;
+                        refs.push(j as u32 | CP_REF);
+                    }
+                }
+                break;
+            }
+            let s = nd.start as usize;
+            for (j, en) in tree.entries[s..s + nd.len as usize].iter().enumerate() {
                 let i = en.idx as usize;
                 if stamp[i] != gen {
                     stamp[i] = gen;
-                    slot[i] = len as u32;
-                    t[len] = *en;
-                    len += 1;
+                    slot[i] = (s + j) as u32;
+                    refs.push((s + j) as u32);
                 }
             }
-            if last {
+            if cur == 0 {
                 break;
             }
             cur = nd.parent;
         }
-        self.len = len;
-        let mut acc = 0.0;
-        let mut rw = 0.0;
-        for (c, en) in self.tcum[..len].iter_mut().zip(&self.t[..len]) {
-            acc += position_weight(en.e, eps_l);
-            *c = acc;
-            rw += root.w[en.idx as usize];
-        }
-        self.root_w_t = rw;
+        let nd = &tree.nodes[node as usize];
+        self.in_t = nd.in_t;
+        self.root_w_t = nd.root_w_t;
     }
 
+    /// The overlay's entries, in order.
+    pub fn overlay<'t>(&'t self, tree: &'t Tree) -> impl Iterator<Item = &'t Entry> + 't {
+        self.refs.iter().map(move |&r| tree.entry(r, self.cp))
+    }
+
+    /// The point's position and error in the node's state.
     #[inline]
-    pub fn current(&self, root: &Root, i: usize) -> (Point3<f64>, f64) {
+    pub fn current(&self, tree: &Tree, root: &Root, i: usize) -> (Point3<f64>, f64) {
         if self.stamp[i] == self.gen {
-            let en = &self.t[self.slot[i] as usize];
+            let en = tree.entry(self.slot[i], self.cp);
             (en.pos, en.e)
         } else {
             (root.pts[i], root.e[i])
         }
     }
 
+    /// The sums a child of this node keeps ([`super::tree::Node::in_t`]): the position
+    /// weight and the root's weight over its overlay, which is the moved points (in their
+    /// order) followed by this overlay's other points; or, as a checkpoint lists it
+    /// (`as_checkpoint`), this overlay with the moved points in place and the new ones
+    /// after it. Summed in that order, so that the draws equal a walk's.
+    pub fn child_sums(
+        &self,
+        tree: &Tree,
+        root: &Root,
+        eps_l: f64,
+        as_checkpoint: bool,
+    ) -> (f64, f64) {
+        let (mut acc, mut rw) = (0.0, 0.0);
+        let moved_here = |i: usize| self.mstamp[i] == self.mgen;
+        if as_checkpoint {
+            for en in self.overlay(tree) {
+                let i = en.idx as usize;
+                let e = if moved_here(i) {
+                    self.moved[self.mslot[i] as usize].e
+                } else {
+                    en.e
+                };
+                acc += position_weight(e, eps_l);
+                rw += root.w[i];
+            }
+            for en in &self.moved {
+                let i = en.idx as usize;
+                if self.stamp[i] != self.gen {
+                    acc += position_weight(en.e, eps_l);
+                    rw += root.w[i];
+                }
+            }
+        } else {
+            for en in &self.moved {
+                acc += position_weight(en.e, eps_l);
+                rw += root.w[en.idx as usize];
+            }
+            for en in self.overlay(tree) {
+                let i = en.idx as usize;
+                if !moved_here(i) {
+                    acc += position_weight(en.e, eps_l);
+                    rw += root.w[i];
+                }
+            }
+        }
+        (acc, rw)
+    }
+
     /// Draws a laser position among the node's points, weight max(0, e)^2 + eps_L: first
     /// whether it lies in the overlay (whose weights are the node's own) or outside it
     /// (the root's weights), then the point.
-    pub fn sample_position(&mut self, root: &Root, rng: &mut ChaCha8Rng) -> (Point3<f64>, f64) {
+    pub fn sample_position(
+        &mut self,
+        tree: &Tree,
+        root: &Root,
+        eps_l: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> (Point3<f64>, f64) {
         let total_root = root.cum[root.cum.len() - 1];
-        let len = self.len;
-        let in_t = if len > 0 { self.tcum[len - 1] } else { 0.0 };
+        let in_t = self.in_t;
         let outside = (total_root - self.root_w_t).max(0.0);
         let u = rng.random::<f64>() * (in_t + outside);
         if u < in_t {
-            let k = self.tcum[..len].partition_point(|&c| c <= u).min(len - 1);
-            let en = &self.t[k];
-            return (en.pos, en.e);
+            // The first point of the overlay whose cumulative weight exceeds u (the last
+            // one if rounding leaves none).
+            let mut acc = 0.0;
+            let mut last = None;
+            for en in self.overlay(tree) {
+                acc += position_weight(en.e, eps_l);
+                if acc > u {
+                    return (en.pos, en.e);
+                }
+                last = Some(en);
+            }
+            if let Some(en) = last {
+                return (en.pos, en.e);
+            }
         }
         // Outside the overlay: the root's draw, rejecting overlay points (a few tries unless
         // the overlay holds most of the root's weight).
@@ -221,16 +301,16 @@ impl Scratch {
                 return (root.pts[i], root.e[i]);
             }
         }
-        let i = self.draw_outside(root, rng.random::<f64>() * outside);
-        self.current(root, i)
+        let i = self.draw_outside(tree, root, rng.random::<f64>() * outside);
+        self.current(tree, root, i)
     }
 
     /// Exact draw from the points outside the overlay: C(i) = cum[i+1] - (root weight of
     /// overlay points <= i) is non-decreasing; the first i with C(i) > v.
-    fn draw_outside(&mut self, root: &Root, v: f64) -> usize {
-        let t = &self.t[..self.len];
+    fn draw_outside(&mut self, tree: &Tree, root: &Root, v: f64) -> usize {
+        let (refs, cp) = (&self.refs, self.cp);
         let (idx, c) = self.sorted.get_or_insert_with(|| {
-            let mut idx: Vec<u32> = t.iter().map(|e| e.idx).collect();
+            let mut idx: Vec<u32> = refs.iter().map(|&r| tree.entry(r, cp).idx).collect();
             idx.sort_unstable();
             let mut c = Vec::with_capacity(idx.len());
             let mut acc = 0.0;

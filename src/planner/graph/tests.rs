@@ -36,7 +36,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         pts,
         e: e.clone(),
         cum,
-        w,
+        w: w.clone(),
         index: BucketGrid::new(pts, false),
         z_max: 0.0,
         shared_grid: false,
@@ -69,6 +69,8 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
                 len: 0,
                 depth: 0,
                 cp: NO_CHECKPOINT,
+                in_t: 0.0,
+                root_w_t: 0.0,
             },
             Node {
                 parent: 0,
@@ -78,6 +80,10 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
                 len: 2,
                 depth: 1,
                 cp: NO_CHECKPOINT,
+                in_t: entries
+                    .iter()
+                    .fold(0.0, |acc, en| acc + position_weight(en.e, 1e-8)),
+                root_w_t: entries.iter().fold(0.0, |acc, en| acc + w[en.idx as usize]),
             },
         ],
         entries,
@@ -103,12 +109,12 @@ fn positions_are_drawn_with_the_nodes_own_weights() {
     let want: Vec<f64> = child_e.iter().map(|&x| position_weight(x, 1e-8)).collect();
     let total: f64 = want.iter().sum();
     let mut sc = Scratch::new();
-    sc.build(&tree, &root, 1, 1e-8);
+    sc.build(&tree, &root, 1);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let m = 100_000;
     let mut counts = [0usize; 6];
     for _ in 0..m {
-        let (pos, e) = sc.sample_position(&root, &mut rng);
+        let (pos, e) = sc.sample_position(&tree, &root, 1e-8, &mut rng);
         let i = (pos.x / 0.5).round() as usize;
         assert_eq!(e, child_e[i], "the node's error, not the root's");
         counts[i] += 1;
@@ -133,6 +139,8 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
         cost: 11.0,
         entries: vec![],
         checkpoint: None,
+        sums: (0.0, 0.0),
+        checkpoint_sums: (0.0, 0.0),
     };
     let better = Child {
         parent: 1,
@@ -140,6 +148,8 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
         cost: 7.0,
         entries: vec![],
         checkpoint: None,
+        sums: (0.0, 0.0),
+        checkpoint_sums: (0.0, 0.0),
     };
     tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);

@@ -32,9 +32,16 @@ pub(super) struct Node {
     pub depth: u32,
     /// Index into `Tree::checkpoints`, or NO_CHECKPOINT.
     pub cp: u32,
+    /// Sum of the position weights over the node's overlay, in the overlay's order.
+    pub in_t: f64,
+    /// Sum of the root's position weights over the same points, in the same order.
+    pub root_w_t: f64,
 }
 
 pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
+/// Set in a reference to an entry of the overlay's checkpoint ([`Tree::entry`]); clear,
+/// the reference is an index into `Tree::entries`.
+pub(super) const CP_REF: u32 = 1 << 31;
 /// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
 /// walks at most this many levels (a 2-D path touches the same points again and again).
 pub(super) const CHECKPOINT_EVERY: u32 = 8;
@@ -130,6 +137,10 @@ pub(super) struct Child {
     pub entries: Vec<Entry>,
     /// The child's whole overlay when its depth calls for a checkpoint.
     pub checkpoint: Option<Vec<Entry>>,
+    /// [`Node::in_t`] and [`Node::root_w_t`] of the child, as a diff; and as a checkpoint
+    /// lists its overlay, when it has one.
+    pub sums: (f64, f64),
+    pub checkpoint_sums: (f64, f64),
 }
 
 impl Tree {
@@ -145,6 +156,8 @@ impl Tree {
                 len: 0,
                 depth: 0,
                 cp: NO_CHECKPOINT,
+                in_t: 0.0,
+                root_w_t: 0.0,
             }],
             entries: Vec::new(),
             checkpoints: Vec::new(),
@@ -189,6 +202,8 @@ impl Tree {
 
     /// Appends one child's node, diff and checkpoint; tracks drift, z_min and the best.
     fn push(&mut self, root: &Root, c: Child) {
+        // References to entries keep their top bit for CP_REF: far beyond any memory.
+        assert!(self.entries.len() + c.entries.len() < CP_REF as usize);
         let start = self.entries.len() as u32;
         for en in &c.entries {
             let r = &root.pts[en.idx as usize];
@@ -201,13 +216,13 @@ impl Tree {
         let id = self.nodes.len() as u32;
         // Kept only while the budget allows: decided here, in expansion order, so the
         // tree is the same whatever the thread count (and plans never depend on it).
-        let cp = match c.checkpoint {
+        let (cp, (in_t, root_w_t)) = match c.checkpoint {
             Some(all) if self.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
                 self.checkpoint_entries += all.len();
                 self.checkpoints.push(all);
-                (self.checkpoints.len() - 1) as u32
+                ((self.checkpoints.len() - 1) as u32, c.checkpoint_sums)
             }
-            _ => NO_CHECKPOINT,
+            _ => (NO_CHECKPOINT, c.sums),
         };
         self.nodes.push(Node {
             parent: c.parent,
@@ -217,9 +232,21 @@ impl Tree {
             len: c.entries.len() as u32,
             depth: self.nodes[c.parent as usize].depth + 1,
             cp,
+            in_t,
+            root_w_t,
         });
         if c.cost < self.best_node().cost {
             self.best = id;
+        }
+    }
+
+    /// The entry an overlay's reference `r` names, `cp` being the checkpoint it took.
+    #[inline]
+    pub fn entry(&self, r: u32, cp: u32) -> &Entry {
+        if r & CP_REF != 0 {
+            &self.checkpoints[cp as usize][(r & !CP_REF) as usize]
+        } else {
+            &self.entries[r as usize]
         }
     }
 
