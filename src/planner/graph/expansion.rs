@@ -252,7 +252,7 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
     if !depth.is_multiple_of(CHECKPOINT_EVERY) || tree.checkpoint_entries >= CHECKPOINT_BUDGET {
         return None;
     }
-    let mut all = Vec::with_capacity(sc.refs.len() + sc.moved.len());
+    let mut all = Vec::with_capacity(sc.len() + sc.moved.len());
     for en in sc.overlay(tree) {
         let i = en.idx as usize;
         all.push(if sc.mstamp[i] == sc.mgen {

@@ -32,8 +32,12 @@ pub(super) struct Scratch {
     pub gen: u32,
     /// The checkpoint the build took (its entries are referred to with CP_REF set).
     pub cp: u32,
-    /// The overlay's entries, in the order the walk first met them.
-    pub refs: Vec<u32>,
+    /// The overlay's entries, in the order the walk first met them: `refs[..nrefs]`, the
+    /// diffs' entries first (`..ndiff`) and the checkpoint's after them (n slots, so a
+    /// build writes without growing a vector).
+    refs: Vec<u32>,
+    nrefs: usize,
+    ndiff: usize,
     /// The node built, and its sums (position weight over the overlay, root weight over
     /// the overlay's points).
     in_t: f64,
@@ -62,6 +66,8 @@ impl Scratch {
             gen: 0,
             cp: NO_CHECKPOINT,
             refs: Vec::new(),
+            nrefs: 0,
+            ndiff: 0,
             in_t: 0.0,
             root_w_t: 0.0,
             sorted: None,
@@ -128,6 +134,7 @@ impl Scratch {
             self.slot = vec![0; n];
             self.mstamp = vec![0; n];
             self.mslot = vec![0; n];
+            self.refs = vec![0; n];
             self.gen = 0;
             self.mgen = 0;
         }
@@ -159,21 +166,23 @@ impl Scratch {
         self.sorted = None;
         self.built = None;
         self.cp = NO_CHECKPOINT;
-        self.refs.clear();
         let gen = self.gen;
-        let (stamp, slot, refs) = (&mut self.stamp[..], &mut self.slot[..], &mut self.refs);
+        let (stamp, slot, refs) = (&mut self.stamp[..], &mut self.slot[..], &mut self.refs[..]);
+        let mut len = 0usize;
         let mut cur = node;
         loop {
             let nd = &tree.nodes[cur as usize];
             if nd.cp != NO_CHECKPOINT {
                 // The checkpoint holds the whole overlay at `cur`: take what is not newer.
                 self.cp = nd.cp;
+                self.ndiff = len;
                 for (j, en) in tree.checkpoints[nd.cp as usize].iter().enumerate() {
                     let i = en.idx as usize;
                     if stamp[i] != gen {
                         stamp[i] = gen;
                         slot[i] = j as u32 | CP_REF;
-                        refs.push(j as u32 | CP_REF);
+                        refs[len] = j as u32;
+                        len += 1;
                     }
                 }
                 break;
@@ -184,14 +193,17 @@ impl Scratch {
                 if stamp[i] != gen {
                     stamp[i] = gen;
                     slot[i] = (s + j) as u32;
-                    refs.push((s + j) as u32);
+                    refs[len] = (s + j) as u32;
+                    len += 1;
                 }
             }
             if cur == 0 {
+                self.ndiff = len;
                 break;
             }
             cur = nd.parent;
         }
+        self.nrefs = len;
         let nd = &tree.nodes[node as usize];
         self.in_t = nd.in_t;
         self.root_w_t = nd.root_w_t;
@@ -199,7 +211,22 @@ impl Scratch {
 
     /// The overlay's entries, in order.
     pub fn overlay<'t>(&'t self, tree: &'t Tree) -> impl Iterator<Item = &'t Entry> + 't {
-        self.refs.iter().map(move |&r| tree.entry(r, self.cp))
+        let diffs = self.refs[..self.ndiff]
+            .iter()
+            .map(|&r| &tree.entries[r as usize]);
+        let cp: &[Entry] = match self.cp {
+            NO_CHECKPOINT => &[],
+            c => &tree.checkpoints[c as usize],
+        };
+        let taken = self.refs[self.ndiff..self.nrefs]
+            .iter()
+            .map(move |&j| &cp[j as usize]);
+        diffs.chain(taken)
+    }
+
+    /// How many points the overlay holds.
+    pub fn len(&self) -> usize {
+        self.nrefs
     }
 
     /// The point's position and error in the node's state.
@@ -308,9 +335,12 @@ impl Scratch {
     /// Exact draw from the points outside the overlay: C(i) = cum[i+1] - (root weight of
     /// overlay points <= i) is non-decreasing; the first i with C(i) > v.
     fn draw_outside(&mut self, tree: &Tree, root: &Root, v: f64) -> usize {
-        let (refs, cp) = (&self.refs, self.cp);
+        let overlay: Vec<u32> = match self.sorted {
+            Some(_) => Vec::new(),
+            None => self.overlay(tree).map(|en| en.idx).collect(),
+        };
         let (idx, c) = self.sorted.get_or_insert_with(|| {
-            let mut idx: Vec<u32> = refs.iter().map(|&r| tree.entry(r, cp).idx).collect();
+            let mut idx = overlay;
             idx.sort_unstable();
             let mut c = Vec::with_capacity(idx.len());
             let mut acc = 0.0;
