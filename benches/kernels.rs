@@ -8,7 +8,7 @@ use std::time::Duration;
 use ablation_planner::metrics::DEFAULT_LAMBDA;
 use ablation_planner::model::{Cut, Problem};
 use ablation_planner::planner::graph::bench::OneExpansion;
-use ablation_planner::planner::graph::{Debulk, GraphParams};
+use ablation_planner::planner::graph::{Aim, Debulk, GraphParams};
 use ablation_planner::planner::nonlinear::bench::OneQpStep;
 use ablation_planner::planner::nonlinear::params::NlpParams;
 use ablation_planner::scenario;
@@ -24,6 +24,8 @@ fn problem(name: &str) -> Problem {
 fn paper_search() -> GraphParams {
     GraphParams {
         debulk: Some(Debulk::None),
+        aim: Some(Aim::Plane),
+        pseudo_constraint: Some(0.0),
         ..GraphParams::default()
     }
 }

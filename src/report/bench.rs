@@ -123,9 +123,12 @@ pub fn bench(args: BenchArgs) -> ExitCode {
             Err(e) => println!("peer_graph.py: {e}"),
             Ok(peers) => {
                 let p = &peers[0];
+                // Like for like: the peer is the paper's Algorithm 1 (no debulking, the
+                // beam aimed through the point's (x, y) at z = 0, the floor itself).
                 let job: crate::control::PlanJob = crate::model::problem::from_value(
                     serde_json::json!({"scenario": args.scenario, "seed": 1,
-                        "planner": {"kind": "graph-search", "debulk": "none", "k_f": args.k_f, "max_rounds": args.rounds}}),
+                        "planner": {"kind": "graph-search", "debulk": "none", "aim": "plane",
+                            "pseudo_constraint": 0, "k_f": args.k_f, "max_rounds": args.rounds}}),
                 )
                 .expect("bench job");
                 let (r, secs) = report::timed(|| report::run(&job));
