@@ -70,20 +70,12 @@ pub(super) fn expand(
         }
     }
     let pn = &tree.nodes[parent as usize];
-    let checkpoint = checkpoint(tree, sc, pn.depth + 1);
-    let sums = sc.child_sums(tree, root, prm.eps_l, false);
-    let checkpoint_sums = match checkpoint {
-        Some(_) => sc.child_sums(tree, root, prm.eps_l, true),
-        None => sums,
-    };
     Some(Child {
         parent,
         cut,
         cost: pn.cost + delta,
         entries: sc.moved.clone(),
-        checkpoint,
-        sums,
-        checkpoint_sums,
+        checkpoint: checkpoint(tree, sc, pn.depth + 1),
     })
 }
 

@@ -6,8 +6,8 @@
 //! latest position, and `refs` lists those entries in the order the walk up the path
 //! first meets them (the order the position draw and the checkpoints use). A node's
 //! total position weight over its overlay and the root's weight over the same points
-//! are kept in the node itself (computed once, when the child is made), so the draw
-//! walks the overlay only as far as the point it lands on.
+//! are kept in the tree (computed by the node's first build), so the draw walks the
+//! overlay only as far as the point it lands on.
 
 use std::cell::RefCell;
 
@@ -88,11 +88,12 @@ impl Scratch {
         tree: &Tree,
         root: &Root,
         node: u32,
+        eps_l: f64,
         shadow: Option<(&[Point3<f64>], &Tissue)>,
     ) {
         let key = Some((tree.id, node));
         if self.built != key {
-            self.build(tree, root, node);
+            self.build(tree, root, node, eps_l);
             self.built = key;
         }
         if let Some((start, worst)) = shadow {
@@ -160,7 +161,7 @@ impl Scratch {
 
     /// Builds the overlay of `node`: each point its path moved, at its latest position.
     /// Walking up the path, the first entry met for a point is its latest position.
-    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32) {
+    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32, eps_l: f64) {
         self.ensure(root.pts.len());
         self.next_gen();
         self.sorted = None;
@@ -204,9 +205,17 @@ impl Scratch {
             cur = nd.parent;
         }
         self.nrefs = len;
-        let nd = &tree.nodes[node as usize];
-        self.in_t = nd.in_t;
-        self.root_w_t = nd.root_w_t;
+        // The node's sums, computed by the first build of the node.
+        let (in_t, rw) = *tree.sums[node as usize].get_or_init(|| {
+            let (mut acc, mut rw) = (0.0, 0.0);
+            for en in self.overlay(tree) {
+                acc += position_weight(en.e, eps_l);
+                rw += root.w[en.idx as usize];
+            }
+            (acc, rw)
+        });
+        self.in_t = in_t;
+        self.root_w_t = rw;
     }
 
     /// The overlay's entries, in order.
@@ -238,54 +247,6 @@ impl Scratch {
         } else {
             (root.pts[i], root.e[i])
         }
-    }
-
-    /// The sums a child of this node keeps ([`super::tree::Node::in_t`]): the position
-    /// weight and the root's weight over its overlay, which is the moved points (in their
-    /// order) followed by this overlay's other points; or, as a checkpoint lists it
-    /// (`as_checkpoint`), this overlay with the moved points in place and the new ones
-    /// after it. Summed in that order, so that the draws equal a walk's.
-    pub fn child_sums(
-        &self,
-        tree: &Tree,
-        root: &Root,
-        eps_l: f64,
-        as_checkpoint: bool,
-    ) -> (f64, f64) {
-        let (mut acc, mut rw) = (0.0, 0.0);
-        let moved_here = |i: usize| self.mstamp[i] == self.mgen;
-        if as_checkpoint {
-            for en in self.overlay(tree) {
-                let i = en.idx as usize;
-                let e = if moved_here(i) {
-                    self.moved[self.mslot[i] as usize].e
-                } else {
-                    en.e
-                };
-                acc += position_weight(e, eps_l);
-                rw += root.w[i];
-            }
-            for en in &self.moved {
-                let i = en.idx as usize;
-                if self.stamp[i] != self.gen {
-                    acc += position_weight(en.e, eps_l);
-                    rw += root.w[i];
-                }
-            }
-        } else {
-            for en in &self.moved {
-                acc += position_weight(en.e, eps_l);
-                rw += root.w[en.idx as usize];
-            }
-            for en in self.overlay(tree) {
-                let i = en.idx as usize;
-                if !moved_here(i) {
-                    acc += position_weight(en.e, eps_l);
-                    rw += root.w[i];
-                }
-            }
-        }
-        (acc, rw)
     }
 
     /// Draws a laser position among the node's points, weight max(0, e)^2 + eps_L: first

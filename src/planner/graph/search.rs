@@ -130,7 +130,7 @@ fn expand_batch(
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
                 let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-                sc.prepare(tree, root, node, shadow);
+                sc.prepare(tree, root, node, prm.eps_l, shadow);
                 expand(tree, root, prm, levels, &mut sc, node, &mut rng)
             })
         })
@@ -156,7 +156,7 @@ fn best_plan(
     if tree.best != 0 {
         SCRATCH.with(|cell| {
             let mut sc = cell.borrow_mut();
-            sc.build(tree, root, tree.best);
+            sc.build(tree, root, tree.best, prm.eps_l);
             for en in sc.overlay(tree) {
                 out.points[en.idx as usize] = en.pos;
             }

@@ -1,5 +1,7 @@
 //! The tree and the overlay on a hand-built two-node tree.
 
+use std::sync::OnceLock;
+
 use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,7 +38,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         pts,
         e: e.clone(),
         cum,
-        w: w.clone(),
+        w,
         index: BucketGrid::new(pts, false),
         z_max: 0.0,
         shared_grid: false,
@@ -69,8 +71,6 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
                 len: 0,
                 depth: 0,
                 cp: NO_CHECKPOINT,
-                in_t: 0.0,
-                root_w_t: 0.0,
             },
             Node {
                 parent: 0,
@@ -80,14 +80,11 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
                 len: 2,
                 depth: 1,
                 cp: NO_CHECKPOINT,
-                in_t: entries
-                    .iter()
-                    .fold(0.0, |acc, en| acc + position_weight(en.e, 1e-8)),
-                root_w_t: entries.iter().fold(0.0, |acc, en| acc + w[en.idx as usize]),
             },
         ],
         entries,
         checkpoints: vec![],
+        sums: vec![OnceLock::new(), OnceLock::new()],
         checkpoint_entries: 0,
         fen: Fenwick::from_weights(&[
             node_weight(c0, c0, 6.0, 1e-6),
@@ -109,7 +106,7 @@ fn positions_are_drawn_with_the_nodes_own_weights() {
     let want: Vec<f64> = child_e.iter().map(|&x| position_weight(x, 1e-8)).collect();
     let total: f64 = want.iter().sum();
     let mut sc = Scratch::new();
-    sc.build(&tree, &root, 1);
+    sc.build(&tree, &root, 1, 1e-8);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let m = 100_000;
     let mut counts = [0usize; 6];
@@ -139,8 +136,6 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
         cost: 11.0,
         entries: vec![],
         checkpoint: None,
-        sums: (0.0, 0.0),
-        checkpoint_sums: (0.0, 0.0),
     };
     let better = Child {
         parent: 1,
@@ -148,8 +143,6 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
         cost: 7.0,
         entries: vec![],
         checkpoint: None,
-        sums: (0.0, 0.0),
-        checkpoint_sums: (0.0, 0.0),
     };
     tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);

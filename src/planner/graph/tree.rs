@@ -4,6 +4,7 @@
 //! state walks a bounded number of levels.
 
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
 
 use nalgebra::Point3;
 
@@ -32,10 +33,6 @@ pub(super) struct Node {
     pub depth: u32,
     /// Index into `Tree::checkpoints`, or NO_CHECKPOINT.
     pub cp: u32,
-    /// Sum of the position weights over the node's overlay, in the overlay's order.
-    pub in_t: f64,
-    /// Sum of the root's position weights over the same points, in the same order.
-    pub root_w_t: f64,
 }
 
 pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
@@ -111,6 +108,10 @@ pub(super) struct Tree {
     pub entries: Vec<Entry>,
     pub checkpoints: Vec<Vec<Entry>>,
     pub checkpoint_entries: usize,
+    /// Per node, once it has been expanded: the sum of the position weights over its
+    /// overlay and the sum of the root's weights over the same points, each in the
+    /// overlay's order (what the position draw needs before it walks the overlay).
+    pub sums: Vec<OnceLock<(f64, f64)>>,
     /// Node weights, for drawing the node to expand.
     pub fen: Fenwick,
     /// Largest C* of any node.
@@ -137,10 +138,6 @@ pub(super) struct Child {
     pub entries: Vec<Entry>,
     /// The child's whole overlay when its depth calls for a checkpoint.
     pub checkpoint: Option<Vec<Entry>>,
-    /// [`Node::in_t`] and [`Node::root_w_t`] of the child, as a diff; and as a checkpoint
-    /// lists its overlay, when it has one.
-    pub sums: (f64, f64),
-    pub checkpoint_sums: (f64, f64),
 }
 
 impl Tree {
@@ -156,9 +153,8 @@ impl Tree {
                 len: 0,
                 depth: 0,
                 cp: NO_CHECKPOINT,
-                in_t: 0.0,
-                root_w_t: 0.0,
             }],
+            sums: vec![OnceLock::new()],
             entries: Vec::new(),
             checkpoints: Vec::new(),
             checkpoint_entries: 0,
@@ -216,14 +212,15 @@ impl Tree {
         let id = self.nodes.len() as u32;
         // Kept only while the budget allows: decided here, in expansion order, so the
         // tree is the same whatever the thread count (and plans never depend on it).
-        let (cp, (in_t, root_w_t)) = match c.checkpoint {
+        let cp = match c.checkpoint {
             Some(all) if self.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
                 self.checkpoint_entries += all.len();
                 self.checkpoints.push(all);
-                ((self.checkpoints.len() - 1) as u32, c.checkpoint_sums)
+                (self.checkpoints.len() - 1) as u32
             }
-            _ => (NO_CHECKPOINT, c.sums),
+            _ => NO_CHECKPOINT,
         };
+        self.sums.push(OnceLock::new());
         self.nodes.push(Node {
             parent: c.parent,
             cut: c.cut,
@@ -232,8 +229,6 @@ impl Tree {
             len: c.entries.len() as u32,
             depth: self.nodes[c.parent as usize].depth + 1,
             cp,
-            in_t,
-            root_w_t,
         });
         if c.cost < self.best_node().cost {
             self.best = id;
