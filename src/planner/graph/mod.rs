@@ -7,16 +7,19 @@
 //! What makes it fast:
 //! - a cut moves only the points within its finite crater radius, so a node stores just
 //!   the points its cut moved (a *diff*, `tree`); a node's state is the root plus the
-//!   diffs on its path, rebuilt into a per-thread overlay (stamp array, `overlay`) when
-//!   the node is expanded;
+//!   diffs on its path, marked in a per-thread overlay (stamp array, `overlay`) when the
+//!   node is expanded. The overlay copies no entry: each point's slot refers to the
+//!   tree's entry with its latest position. A node's total position weight (and the
+//!   root's over the same points) is kept in the tree after its first expansion, so a
+//!   draw walks the overlay only up to the point it lands on;
 //! - a child's cost is its parent's plus the change over the moved points (`expansion`);
 //! - the candidate points of a cut come from a bucket grid of the root's points
 //!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
 //!   in this tree;
-//! - expansions run in batches on rayon (`search`). Nodes of a batch are drawn from the
-//!   tree as it stood before the batch, and expansion k of a round draws from its own
-//!   ChaCha stream (seed, round, k), so the same job and seed give the same plan for any
-//!   thread count.
+//! - expansions run in batches on rayon (`search`), one parallel pass per batch: each
+//!   expansion draws its node in its own task, from the tree as it stood before the
+//!   batch, and expansion k of a round draws from its own ChaCha stream (seed, round, k),
+//!   so the same job and seed give the same plan for any thread count.
 //!
 //! Two small departures from the paper, both documented in the API: a cut that moves no
 //! point (power at or below threshold) adds no node, and a round gives up after
