@@ -44,6 +44,10 @@ pub struct BenchArgs {
     /// Sweep: cut budget of every run.
     #[arg(long, default_value_t = 60)]
     pub sweep_max_cuts: usize,
+    /// Runs of each side of the nonlinear comparison, interleaved (peer, ours, peer, ...);
+    /// the best and the median of each side are printed, and their ratios.
+    #[arg(long, default_value_t = 3)]
+    pub nlp_reps: usize,
     /// Internal: plan tumor-3d with PLANNER in this process and print time and peak memory.
     #[arg(long, hide = true)]
     pub tumor_child: Option<String>,
@@ -82,37 +86,7 @@ pub fn bench(args: BenchArgs) -> ExitCode {
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
     if !args.no_peers {
-        println!("\n== nonlinear optimisation vs scipy SLSQP (peer_nlp.py) ==");
-        match report::run_peer("peer_nlp.py", &["square-well", "sawtooth", "two-cut"]) {
-            Err(e) => println!("peer_nlp.py: {e}"),
-            Ok(peers) => {
-                for p in peers {
-                    let name = p["scenario"].as_str().unwrap_or("?").to_string();
-                    let ps = p["seconds"].as_f64().unwrap_or(f64::NAN);
-                    let pm = p["mse"].as_f64().unwrap_or(f64::NAN);
-                    println!(
-                        "{name:<12} peer (one solve)   mse {pm:.4e} viol {:.3} {ps:.3}s",
-                        p["violation_fraction"].as_f64().unwrap_or(f64::NAN)
-                    );
-                    // Like for like (one solve from the initial surface), then the full job.
-                    for (label, rounds) in [("ours, one round", Some(1)), ("ours, full job", None)]
-                    {
-                        let mut j = serde_json::json!({"scenario": name, "seed": 1,
-                            "planner": {"kind": "nonlinear-opt"}});
-                        if let Some(r) = rounds {
-                            j["planner"]["max_rounds"] = serde_json::json!(r);
-                        }
-                        let job: crate::control::PlanJob =
-                            crate::model::problem::from_value(j).expect("bench job");
-                        let (r, secs) = report::timed(|| report::run(&job));
-                        println!(
-                            "{name:<12} {label:<17} mse {:.4e} viol {:.3} {secs:.3}s | peer/ours time {:.1}x, mse ours/peer {:.3}",
-                            r.metrics.mse, r.metrics.violation_fraction, ps / secs, r.metrics.mse / pm
-                        );
-                    }
-                }
-            }
-        }
+        nlp_vs_slsqp(args.nlp_reps.max(1));
         println!(
             "\n== graph search vs numpy Algorithm 1 (peer_graph.py), {} k_f={} rounds={} ==",
             args.scenario, args.k_f, args.rounds
@@ -170,4 +144,91 @@ pub fn bench(args: BenchArgs) -> ExitCode {
         }
     }
     ExitCode::SUCCESS
+}
+
+/// BLAS thread variables the nonlinear peer runs with unless the caller set them: one
+/// thread. On this size (100 x 100) threading gains nothing, and on a loaded machine
+/// OpenBLAS's spinning threads made the peer's time drift by 10x between runs; one thread
+/// is also the peer's fastest, so the ratio is conservative.
+const PEER_BLAS_THREADS: [&str; 3] = [
+    "OPENBLAS_NUM_THREADS",
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+];
+
+/// Best and median of a list of seconds.
+fn best_median(v: &mut [f64]) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let med = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    (v[0], med)
+}
+
+/// One nonlinear round (and the full job) against scipy SLSQP on each 2-D scenario: `reps`
+/// runs of each side, interleaved so that both see the same load, best and median.
+fn nlp_vs_slsqp(reps: usize) {
+    let envs: Vec<(&str, &str)> = PEER_BLAS_THREADS
+        .iter()
+        .filter(|v| std::env::var_os(v).is_none())
+        .map(|v| (*v, "1"))
+        .collect();
+    println!(
+        "\n== nonlinear optimisation vs scipy SLSQP (peer_nlp.py{}), {reps} runs each side, interleaved ==",
+        if envs.is_empty() { "" } else { ", BLAS on 1 thread" }
+    );
+    for name in ["square-well", "sawtooth", "two-cut"] {
+        let mut peer_s = Vec::new();
+        let mut peer = None;
+        let mut ours: [(Vec<f64>, Option<crate::control::PlanResult>); 2] =
+            [(Vec::new(), None), (Vec::new(), None)];
+        for _ in 0..reps {
+            match report::run_peer_with("peer_nlp.py", &[name], &envs) {
+                Err(e) => {
+                    println!("peer_nlp.py: {e}");
+                    return;
+                }
+                Ok(mut p) if !p.is_empty() => {
+                    let p = p.swap_remove(0);
+                    peer_s.push(p["seconds"].as_f64().unwrap_or(f64::NAN));
+                    peer = Some(p);
+                }
+                Ok(_) => {
+                    println!("peer_nlp.py printed nothing");
+                    return;
+                }
+            }
+            // Like for like (one solve from the initial surface), then the full job.
+            for (i, rounds) in [Some(1), None].into_iter().enumerate() {
+                let mut j = serde_json::json!({"scenario": name, "seed": 1,
+                    "planner": {"kind": "nonlinear-opt"}});
+                if let Some(r) = rounds {
+                    j["planner"]["max_rounds"] = serde_json::json!(r);
+                }
+                let job: crate::control::PlanJob =
+                    crate::model::problem::from_value(j).expect("bench job");
+                let (r, secs) = report::timed(|| report::run(&job));
+                ours[i].0.push(secs);
+                ours[i].1 = Some(r);
+            }
+        }
+        let Some(p) = peer else { return };
+        let (pb, pmed) = best_median(&mut peer_s);
+        let pm = p["mse"].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{name:<12} peer (one solve)   mse {pm:.4e} viol {:.3} best {pb:.3}s median {pmed:.3}s",
+            p["violation_fraction"].as_f64().unwrap_or(f64::NAN)
+        );
+        for ((times, r), label) in ours.iter_mut().zip(["ours, one round", "ours, full job"]) {
+            let Some(r) = r else { continue };
+            let (ob, omed) = best_median(times);
+            println!(
+                "{name:<12} {label:<17} mse {:.4e} viol {:.3} best {ob:.4}s median {omed:.4}s | peer/ours time best {:.1}x median {:.1}x, mse ours/peer {:.3}",
+                r.metrics.mse, r.metrics.violation_fraction, pb / ob, pmed / omed, r.metrics.mse / pm
+            );
+        }
+    }
 }

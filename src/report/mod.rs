@@ -74,6 +74,15 @@ pub fn shared_dir() -> PathBuf {
 
 /// Runs a peer script and returns its JSON lines; says so when the peers are not here.
 pub fn run_peer(script: &str, args: &[&str]) -> Result<Vec<Value>, String> {
+    run_peer_with(script, args, &[])
+}
+
+/// [`run_peer`] with extra environment variables for the script.
+pub fn run_peer_with(
+    script: &str,
+    args: &[&str],
+    envs: &[(&str, &str)],
+) -> Result<Vec<Value>, String> {
     let path = shared_dir().join("peers").join(script);
     if !path.is_file() {
         return Err(format!(
@@ -85,6 +94,7 @@ pub fn run_peer(script: &str, args: &[&str]) -> Result<Vec<Value>, String> {
     let out = Command::new("python3")
         .arg(&path)
         .args(args)
+        .envs(envs.iter().copied())
         .output()
         .map_err(|e| format!("cannot run python3 {}: {e}", path.display()))?;
     if !out.status.success() {
