@@ -9,11 +9,24 @@ use super::{robust, Planner, Progress, RoundPlan, Steering};
 use crate::metrics::DEFAULT_LAMBDA;
 use crate::model::{FieldError, Problem, Surface};
 
+/// Starting guesses the debulk runs: the first ("locally uniform") only. The search
+/// finishes whatever the debulk leaves, so a second start buys nothing there: measured on
+/// tumor-3d and the 2-D scenarios, the plans with one start end at equal or lower MSE
+/// (two-cut 1.42e-5 against 1.77e-5, tumor-3d remaining 1.997 % against 2.002 %), and the
+/// debulk's time and peak memory (two Clarabel workspaces) roughly halve.
+pub const DEBULK_STARTS: usize = 1;
+/// The debulk's stopping tolerance (the planner alone: 1e-6): its last, tiny improvements
+/// are what the search's cuts supersede.
+pub const DEBULK_TOL: f64 = 1e-5;
+
 /// The nonlinear planner's parameters when it debulks for a search with `params`: the
-/// search's lambda, pseudo-constraint and lead box, every other setting at its default.
+/// search's lambda, pseudo-constraint and lead box, one start ([`DEBULK_STARTS`]) and a
+/// looser tolerance ([`DEBULK_TOL`]), every other setting at its default.
 pub fn debulk_params(params: &GraphParams, lambda: f64, lead_robust: Option<f64>) -> NlpParams {
     NlpParams {
         lambda: Some(lambda),
+        starts: Some(DEBULK_STARTS),
+        tol: Some(DEBULK_TOL),
         pseudo_constraint: Some(
             params
                 .pseudo_constraint
@@ -136,5 +149,34 @@ impl Planner for Hybrid {
             cost: finish.cost,
             work: bulk.work + finish.work,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_debulk_inherits_the_search_and_runs_one_start_at_its_own_tolerance() {
+        let params = GraphParams {
+            pseudo_constraint: Some(0.5),
+            robust: Some(0.1),
+            ..GraphParams::default()
+        };
+        let nlp = debulk_params(&params, 3.0, Some(0.05));
+        assert_eq!(nlp.lambda, Some(3.0));
+        assert_eq!(nlp.pseudo_constraint, Some(0.5));
+        assert_eq!(nlp.robust, Some(0.1));
+        assert_eq!(nlp.lead_robust, Some(0.05));
+        assert_eq!(nlp.starts, Some(DEBULK_STARTS));
+        assert_eq!(nlp.tol, Some(DEBULK_TOL));
+        // The defaults of a search debulk the tumour: the nonlinear planner accepts them.
+        let tumour = crate::scenario::problem("tumor-3d")
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert!(debulk_params(&GraphParams::default(), DEFAULT_LAMBDA, None)
+            .validate(&tumour)
+            .is_ok());
     }
 }

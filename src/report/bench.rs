@@ -48,6 +48,9 @@ pub struct BenchArgs {
     /// the best and the median of each side are printed, and their ratios.
     #[arg(long, default_value_t = 3)]
     pub nlp_reps: usize,
+    /// Run only the nonlinear comparison against SLSQP and print it.
+    #[arg(long)]
+    pub nlp_only: bool,
     /// Internal: plan tumor-3d with PLANNER in this process and print time and peak memory.
     #[arg(long, hide = true)]
     pub tumor_child: Option<String>,
@@ -63,6 +66,10 @@ pub fn bench(args: BenchArgs) -> ExitCode {
             max_cuts: args.sweep_max_cuts,
             seed: 1,
         });
+        return ExitCode::SUCCESS;
+    }
+    if args.nlp_only {
+        nlp_vs_slsqp(args.nlp_reps.max(1));
         return ExitCode::SUCCESS;
     }
     if let Some(planner) = args.tumor_child {
@@ -150,11 +157,7 @@ pub fn bench(args: BenchArgs) -> ExitCode {
 /// thread. On this size (100 x 100) threading gains nothing, and on a loaded machine
 /// OpenBLAS's spinning threads made the peer's time drift by 10x between runs; one thread
 /// is also the peer's fastest, so the ratio is conservative.
-const PEER_BLAS_THREADS: [&str; 3] = [
-    "OPENBLAS_NUM_THREADS",
-    "OMP_NUM_THREADS",
-    "MKL_NUM_THREADS",
-];
+const PEER_BLAS_THREADS: [&str; 3] = ["OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"];
 
 /// Best and median of a list of seconds.
 fn best_median(v: &mut [f64]) -> (f64, f64) {
