@@ -2,9 +2,12 @@
 # Load figures of one instance, against 127.0.0.1 only and bounded in time:
 #   1. submit throughput: POST /v1/jobs (202, committed) with no workers, 4000 requests;
 #   2. status latency: GET /v1/jobs/{id} at 1,000 req/s for 10 s while every worker plans;
-#   3. status latency: GET /v1/jobs/{id} at 3,000 req/s for 10 s while both workers plan
-#      tumor-3d (the search alone, so that they plan throughout).
+#   3. status latency: GET /v1/jobs/{id} at 3,000 req/s (20 connections x 150 req/s) for
+#      10 s while both workers plan tumor-3d (the search alone, so that they plan throughout).
+# The status phases also print the CPU time the server's tokio threads spent per request.
 # Usage: deploy/load.sh [BIN] [postgres://... | sqlite] [submit,status,status3d]
+# The serve flags' environment variables (ABLATION_PLANNER_SCHED, ABLATION_PLANNER_NICE, ...)
+# reach the server; deploy/ab.sh alternates binaries or settings for a fair comparison.
 # (needs `hey`: apt-get install hey). With a postgres:// URL the script makes and drops a
 # database of its own on that server. Each figure is printed with the machine's load
 # (uptime) beside it: on a shared machine, repeat when the load is low.
@@ -51,11 +54,27 @@ submit() {
         | sed -n 's/.*"id":"\([^"]*\)".*/\1/p')
   [ -n "$id" ] || { echo "submission failed"; exit 1; }
 }
-# status RATE_PER_WORKER CONNECTIONS
+# CPU time (ns) the server's tokio threads (the runtime's workers and its blocking pool)
+# have used so far: what serving costs, apart from the planner threads.
+runtime_ns() {
+  local pid=${pids[-1]} sum=0 t
+  for t in /proc/"$pid"/task/*; do
+    case "$(cat "$t/comm" 2>/dev/null)" in
+      tokio-*) sum=$((sum + $(cut -d' ' -f1 "$t/schedstat" 2>/dev/null || echo 0))) ;;
+    esac
+  done
+  echo "$sum"
+}
+# status RATE_PER_CONNECTION CONNECTIONS
 status() {
   load
-  hey -z 10s -c "$2" -q "$1" -t 10 "http://$addr/v1/jobs/$id" \
-    | grep -E "Requests/sec|50% in|99% in|responses|Error"
+  local cpu0 out n
+  cpu0=$(runtime_ns)
+  out=$(hey -z 10s -c "$2" -q "$1" -t 10 "http://$addr/v1/jobs/$id")
+  echo "$out" | grep -E "Requests/sec|50% in|90% in|99% in|responses|Error"
+  n=$(echo "$out" | sed -n 's/.*\[200\][[:space:]]*\([0-9]*\) responses.*/\1/p')
+  [ -n "$n" ] && [ "$n" -gt 0 ] &&
+    echo "   runtime CPU per request: $(( ($(runtime_ns) - cpu0) / n / 1000 )) us ($n answered 200)"
   load
   curl -s "http://$addr/readyz"; echo
 }
@@ -85,6 +104,6 @@ if has status3d; then
   for _ in 1 2; do submit "$tumor"; done
   sleep 3
   curl -s "http://$addr/readyz"; echo
-  status 100 30
+  status 150 20
   kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
 fi

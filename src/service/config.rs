@@ -12,8 +12,20 @@ pub const DEFAULT_BODY_LIMIT: usize = 16 << 20;
 pub const DEFAULT_REQUEST_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_STEP_TIMEOUT_S: f64 = 300.0;
 pub const DEFAULT_LEASE_S: f64 = 30.0;
-/// Planner threads run this much nicer than the HTTP threads (Linux).
+/// Planner threads run this much nicer than the HTTP threads (Linux), under
+/// `--planner-sched normal`.
 pub const DEFAULT_PLANNER_NICE: i32 = 10;
+
+/// How the planner threads (workers and rayon's pool) are scheduled beside the HTTP
+/// threads (Linux; elsewhere both are ignored).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlannerSched {
+    /// `SCHED_IDLE`: a planner thread runs only on a core nothing else wants, and any
+    /// other thread that wakes (an HTTP request) takes its core at once.
+    Idle,
+    /// The normal policy at `--planner-nice`: planners still get a share of a busy core.
+    Normal,
+}
 pub const DEFAULT_MAX_JOB_S: f64 = 900.0;
 pub const DEFAULT_MAX_STEP_S: f64 = 60.0;
 /// 4 GiB (the flag's default is written `4GiB`).
@@ -75,9 +87,14 @@ pub struct ServeArgs {
     /// renews it a few times per period; a job whose owner died runs again once it expires.
     #[arg(long, env = "ABLATION_LEASE_S", default_value_t = DEFAULT_LEASE_S)]
     pub lease_s: f64,
-    /// Nice value the planner threads (workers and rayon's pool) add to their own, 0 to 19,
-    /// so that with every core planning the HTTP threads still get a core at once
-    /// (Linux; elsewhere ignored).
+    /// Scheduling of the planner threads (workers and rayon's pool): `idle` (SCHED_IDLE,
+    /// the default) yields a core to any other thread at once, so that status reads wait
+    /// for no planner; `normal` runs them at `--planner-nice` (Linux; elsewhere ignored).
+    #[arg(long, env = "ABLATION_PLANNER_SCHED", value_enum, default_value_t = PlannerSched::Idle)]
+    pub planner_sched: PlannerSched,
+    /// Nice value the planner threads add to their own, 0 to 19, under `--planner-sched
+    /// normal` (and where SCHED_IDLE is refused), so that with every core planning the
+    /// HTTP threads still get most of a core (Linux; elsewhere ignored).
     #[arg(long, env = "ABLATION_PLANNER_NICE", default_value_t = DEFAULT_PLANNER_NICE)]
     pub planner_nice: i32,
     /// Most wall-clock time a job's plan may take, s: a job stops at the smaller of this and
@@ -120,10 +137,28 @@ pub struct Config {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
-    /// Nice value of the planner threads (0: as the HTTP threads).
-    pub planner_nice: i32,
+    /// How the planner threads are scheduled.
+    pub planner: PlannerPriority,
     /// Deadlines, work limits and retention.
     pub limits: Limits,
+}
+
+/// The scheduling of the planner threads (see [`crate::service::lower_priority`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlannerPriority {
+    pub sched: PlannerSched,
+    /// Nice value under [`PlannerSched::Normal`] (0: as the HTTP threads), and the fallback
+    /// where SCHED_IDLE is refused.
+    pub nice: i32,
+}
+
+impl Default for PlannerPriority {
+    fn default() -> Self {
+        PlannerPriority {
+            sched: PlannerSched::Idle,
+            nice: DEFAULT_PLANNER_NICE,
+        }
+    }
 }
 
 /// The number of cores, the default worker count.
@@ -149,7 +184,7 @@ impl Config {
             static_dir: None,
             progress_flush: Duration::from_secs(1),
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
-            planner_nice: DEFAULT_PLANNER_NICE,
+            planner: PlannerPriority::default(),
             limits: Limits::default(),
         }
     }
@@ -227,7 +262,10 @@ impl TryFrom<&ServeArgs> for Config {
             step_timeout: secs(a.step_timeout, "step-timeout")?,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
-            planner_nice: a.planner_nice,
+            planner: PlannerPriority {
+                sched: a.planner_sched,
+                nice: a.planner_nice,
+            },
             limits: Limits {
                 max_job: secs(a.max_job_s, "max-job-s")?,
                 max_step: secs(a.max_step_s, "max-step-s")?,
@@ -309,10 +347,21 @@ mod tests {
         assert_eq!(pg.progress_flush, SHARED_PROGRESS_FLUSH);
         let err = Config::try_from(&args(&["--database-url", "mysql://x"])).unwrap_err();
         assert!(err.contains("postgres://"), "{err}");
-        // The planner threads' nice value: 10 by default, 0 to 19 accepted.
-        assert_eq!(sqlite.planner_nice, DEFAULT_PLANNER_NICE);
-        let calm = Config::try_from(&args(&["--planner-nice", "0"])).unwrap();
-        assert_eq!(calm.planner_nice, 0);
+        // The planner threads: SCHED_IDLE by default; under normal, nice 10 by default,
+        // 0 to 19 accepted.
+        assert_eq!(sqlite.planner, PlannerPriority::default());
+        assert_eq!(sqlite.planner.sched, PlannerSched::Idle);
+        assert_eq!(sqlite.planner.nice, DEFAULT_PLANNER_NICE);
+        let calm = Config::try_from(&args(&["--planner-sched", "normal", "--planner-nice", "0"]))
+            .unwrap();
+        assert_eq!(
+            calm.planner,
+            PlannerPriority {
+                sched: PlannerSched::Normal,
+                nice: 0
+            }
+        );
+        assert!(Cli::try_parse_from(["serve", "--planner-sched", "fifo"]).is_err());
         for bad in ["--planner-nice=-1", "--planner-nice=20"] {
             let err = Config::try_from(&args(&[bad])).unwrap_err();
             assert!(err.contains("--planner-nice"), "{bad}: {err}");

@@ -28,7 +28,7 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use app::{App, JobsConfig};
-pub use config::{Config, ServeArgs};
+pub use config::{Config, PlannerPriority, PlannerSched, ServeArgs};
 use store::{PostgresStore, SqliteStore, Store, StoreError};
 
 #[derive(Debug, thiserror::Error)]
@@ -45,22 +45,38 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Makes the calling thread `nice` steps nicer: planner threads call it so that, with every
-/// core planning, the scheduler still runs the HTTP threads at once (a status read then
-/// waits for no planner's time slice). Linux only, where the nice value is per thread;
-/// elsewhere it would slow the whole process, so it does nothing. Raising one's own nice
-/// value needs no privilege; a failure is logged and ignored.
-pub fn lower_priority(nice: i32) {
+/// Puts the calling planner thread behind the HTTP threads: planner threads (the workers
+/// and rayon's pool) call it at start, so that with every core planning a status read still
+/// runs the moment it arrives instead of waiting for a planner's time slice.
+///
+/// Under [`PlannerSched::Idle`] the thread moves to `SCHED_IDLE`: the scheduler runs it only
+/// when no normal thread wants the core, and a normal thread that wakes preempts it at once
+/// (a nice value only shrinks its share, and the waking thread may still wait up to a slice
+/// of the planner's). Where that is refused the thread falls back to `nice`; under
+/// [`PlannerSched::Normal`] it only adds `nice`. Linux only, where the policy and the nice
+/// value are per thread; elsewhere it would slow the whole process, so it does nothing.
+/// Neither needs a privilege; a failure is logged and ignored.
+pub fn lower_priority(p: PlannerPriority) {
     #[cfg(target_os = "linux")]
-    if nice > 0 {
-        // SAFETY: setpriority only reads its arguments; who = 0 is the calling thread.
-        let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
-        if r != 0 {
-            tracing::warn!(nice, error = %std::io::Error::last_os_error(), "cannot lower the planner thread's priority");
+    {
+        if p.sched == PlannerSched::Idle {
+            let param = libc::sched_param { sched_priority: 0 };
+            // SAFETY: sched_setscheduler only reads `param`; pid 0 is the calling thread.
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0 {
+                return;
+            }
+            tracing::warn!(error = %std::io::Error::last_os_error(), nice = p.nice, "SCHED_IDLE refused for a planner thread; it runs nicer instead");
+        }
+        if p.nice > 0 {
+            // SAFETY: setpriority only reads its arguments; who = 0 is the calling thread.
+            let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, p.nice) };
+            if r != 0 {
+                tracing::warn!(nice = p.nice, error = %std::io::Error::last_os_error(), "cannot lower the planner thread's priority");
+            }
         }
     }
     #[cfg(not(target_os = "linux"))]
-    let _ = nice;
+    let _ = p;
 }
 
 /// Connections a PostgreSQL store keeps beside one per worker: HTTP handlers, the lease
@@ -101,7 +117,7 @@ pub async fn serve_with_store(
         capacity: cfg.queue_capacity,
         progress_flush: cfg.progress_flush,
         lease: cfg.lease,
-        planner_nice: cfg.planner_nice,
+        planner: cfg.planner,
         limits: cfg.limits,
     };
     let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
@@ -176,9 +192,9 @@ pub fn run(args: ServeArgs) -> ExitCode {
         }
     };
     // rayon's pool does the planners' heavy lifting: its threads run nicer than tokio's.
-    let nice = cfg.planner_nice;
+    let planner = cfg.planner;
     if let Err(e) = rayon::ThreadPoolBuilder::new()
-        .start_handler(move |_| lower_priority(nice))
+        .start_handler(move |_| lower_priority(planner))
         .build_global()
     {
         tracing::warn!(error = %e, "rayon's pool was already set up; its priority is unchanged");

@@ -100,8 +100,8 @@ pub struct JobsConfig {
     pub progress_flush: Duration,
     /// How long a claim on a running job lasts unless renewed.
     pub lease: Duration,
-    /// Nice value of the worker threads (see [`crate::service::lower_priority`]).
-    pub planner_nice: i32,
+    /// Scheduling of the worker threads (see [`crate::service::lower_priority`]).
+    pub planner: crate::service::PlannerPriority,
     /// Deadline cap, memory limit, retention.
     pub limits: super::Limits,
 }

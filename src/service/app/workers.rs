@@ -167,7 +167,7 @@ impl Jobs {
     }
 
     fn worker_loop(self: Arc<Self>) {
-        crate::service::lower_priority(self.cfg.planner_nice);
+        crate::service::lower_priority(self.cfg.planner);
         while !self.is_stopping() {
             let seen = self.bell.generation();
             match self.store.claim_next_job(self.lease(), Utc::now()) {
