@@ -4,8 +4,10 @@
 #   2. status latency: GET /v1/jobs/{id} at 1,000 req/s for 10 s while every worker plans;
 #   3. status latency: GET /v1/jobs/{id} at 3,000 req/s (20 connections x 150 req/s) for
 #      10 s while both workers plan tumor-3d (the search alone, so that they plan throughout).
+#   cpu (not run by default): GET /v1/jobs/{id} at 3,000 req/s with no worker, for the
+#      serving cost alone.
 # The status phases also print the CPU time the server's tokio threads spent per request.
-# Usage: deploy/load.sh [BIN] [postgres://... | sqlite] [submit,status,status3d]
+# Usage: deploy/load.sh [BIN] [postgres://... | sqlite] [submit,status,status3d,cpu]
 # The serve flags' environment variables (ABLATION_PLANNER_SCHED, ABLATION_PLANNER_NICE, ...)
 # reach the server; deploy/ab.sh alternates binaries or settings for a fair comparison.
 # (needs `hey`: apt-get install hey). With a postgres:// URL the script makes and drops a
@@ -95,6 +97,14 @@ if has status; then
   sleep 2
   curl -s "http://$addr/readyz"; echo
   status 50 20
+  kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
+fi
+
+if has cpu; then
+  echo "== status cost ($store): 3,000 req/s for 10 s, no worker (the serving work alone)"
+  start 0 cpu
+  submit "$small"
+  status 150 20
   kill "${pids[-1]}"; wait "${pids[-1]}" 2>/dev/null || true
 fi
 

@@ -55,12 +55,19 @@ impl Histogram {
     }
 }
 
+/// The requests of one route: counts by method and status, and their durations.
+#[derive(Debug, Default)]
+struct RouteStats {
+    /// (method, status, count): a route sees few of each, so a short list.
+    counts: Vec<(String, u16, u64)>,
+    durations: Histogram,
+}
+
 /// The service's own counters.
 pub struct Metrics {
-    /// (method, route, status) -> count
-    http: Mutex<BTreeMap<(String, String, u16), u64>>,
-    /// route -> request durations
-    http_durations: Mutex<BTreeMap<String, Histogram>>,
+    /// route -> its requests. One lock and, once a route, method and status have been
+    /// seen, no allocation per request.
+    http: Mutex<HashMap<String, RouteStats>>,
     job_durations: Mutex<HashMap<JobState, Histogram>>,
     pub session_steps: AtomicU64,
     /// Requests refused with 429 by the per-key rate limit (`--rate-limit`).
@@ -76,7 +83,6 @@ impl Default for Metrics {
     fn default() -> Self {
         Metrics {
             http: Mutex::default(),
-            http_durations: Mutex::default(),
             job_durations: Mutex::default(),
             session_steps: AtomicU64::new(0),
             rate_limited: AtomicU64::new(0),
@@ -108,13 +114,20 @@ fn escape(s: &str) -> String {
 
 impl Metrics {
     pub fn record_http(&self, method: &str, route: &str, status: u16, took: Duration) {
-        *lock(&self.http)
-            .entry((method.to_string(), route.to_string(), status))
-            .or_default() += 1;
-        lock(&self.http_durations)
-            .entry(route.to_string())
-            .or_default()
-            .observe(&HTTP_BUCKETS, took.as_secs_f64());
+        let mut http = lock(&self.http);
+        let r = match http.get_mut(route) {
+            Some(r) => r,
+            None => http.entry(route.to_string()).or_default(),
+        };
+        match r
+            .counts
+            .iter_mut()
+            .find(|(m, s, _)| *s == status && m == method)
+        {
+            Some((_, _, n)) => *n += 1,
+            None => r.counts.push((method.to_string(), status, 1)),
+        }
+        r.durations.observe(&HTTP_BUCKETS, took.as_secs_f64());
     }
 
     pub fn record_job(&self, state: JobState, took: Duration) {
@@ -193,7 +206,25 @@ impl Metrics {
             "# HELP ablation_http_requests_total HTTP requests by method, route and status.\n\
              # TYPE ablation_http_requests_total counter\n",
         );
-        for ((m, r, s), n) in lock(&self.http).iter() {
+        // Sorted (by method, route, status; then by route) so that scrapes read alike.
+        let (counts, durations) = {
+            let http = lock(&self.http);
+            let mut counts: Vec<(String, String, u16, u64)> = http
+                .iter()
+                .flat_map(|(r, st)| {
+                    st.counts
+                        .iter()
+                        .map(move |(m, s, n)| (m.clone(), r.clone(), *s, *n))
+                })
+                .collect();
+            counts.sort_unstable();
+            let durations: BTreeMap<String, Histogram> = http
+                .iter()
+                .map(|(r, st)| (r.clone(), st.durations.clone()))
+                .collect();
+            (counts, durations)
+        };
+        for (m, r, s, n) in &counts {
             let _ = writeln!(
                 out,
                 "ablation_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{s}\"}} {n}",
@@ -205,7 +236,7 @@ impl Metrics {
             "# HELP ablation_http_request_duration_seconds Time to the response head, by route.\n\
              # TYPE ablation_http_request_duration_seconds histogram\n",
         );
-        for (r, h) in lock(&self.http_durations).iter() {
+        for (r, h) in &durations {
             h.render(
                 &mut out,
                 "ablation_http_request_duration_seconds",

@@ -121,11 +121,7 @@ pub async fn serve_with_store(
         limits: cfg.limits,
     };
     let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
-    let state = http::ApiState {
-        cfg: Arc::new(cfg),
-        app: app.clone(),
-        shutdown: stop_rx,
-    };
+    let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop_rx);
     let router = http::app(state).map_err(ServiceError::Config)?;
     tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");
     let on_stop = {
@@ -140,7 +136,9 @@ pub async fn serve_with_store(
     // With the peer address: rate limits and the audit log know the client's IP.
     let served = axum::serve(
         listener,
-        router.into_make_service_with_connect_info::<std::net::SocketAddr>(),
+        axum::ServiceExt::<axum::extract::Request>::into_make_service_with_connect_info::<
+            std::net::SocketAddr,
+        >(router),
     )
     .with_graceful_shutdown(on_stop)
     .await;

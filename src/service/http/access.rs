@@ -50,6 +50,13 @@ impl Access {
     }
 }
 
+/// The state of [`guard`]: the handlers' state and the [`Access`] built for it, in one
+/// `Arc` (cloned for every request).
+pub struct Guarded {
+    pub state: ApiState,
+    pub access: Access,
+}
+
 /// The caller of a protected route, as [`guard`] identified it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Caller {
@@ -157,17 +164,12 @@ fn audit_target(route: &str, path: &str, resp: &Response) -> Option<String> {
     })
 }
 
-/// The middleware described in the module's comment; its state is the handlers' state and
-/// the [`Access`] built for it.
-pub async fn guard(
-    State((s, access)): State<(ApiState, Arc<Access>)>,
-    mut req: Request,
-    next: Next,
-) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(String::new, |p| p.as_str().to_string());
+/// The middleware described in the module's comment.
+pub async fn guard(State(g): State<Arc<Guarded>>, mut req: Request, next: Next) -> Response {
+    let (s, access) = (&g.state, &g.access);
+    // A reference count, not a copy of the path: reads (most calls) need no string.
+    let matched = req.extensions().get::<MatchedPath>().cloned();
+    let route = matched.as_ref().map_or("", MatchedPath::as_str);
     let ip = req
         .extensions()
         .get::<ConnectInfo<SocketAddr>>()
@@ -200,9 +202,10 @@ pub async fn guard(
         scope: key.map(|k| k.scope),
         ip,
     };
-    let action = audit_action(&method, &route);
-    let path = req.uri().path().to_string();
-    let need = required_scope(&method, &route);
+    let action = audit_action(&method, route);
+    // Only an audited call needs the path after the handler has taken the request.
+    let path = action.map(|_| req.uri().path().to_string());
+    let need = required_scope(&method, route);
     let resp = match caller.scope {
         Some(have) if have < need => ApiError::Forbidden(format!(
             "the key {:?} has scope {}; {method} {route} needs {}",
@@ -216,13 +219,13 @@ pub async fn guard(
             next.run(req).await
         }
     };
-    if let Some(action) = action {
+    if let (Some(action), Some(path)) = (action, path) {
         let entry = NewAudit {
             at: Utc::now(),
             actor: caller.name,
             client_ip: caller.ip.map(|i| i.to_string()),
             action: action.to_string(),
-            target: audit_target(&route, &path, &resp),
+            target: audit_target(route, &path, &resp),
             status: resp.status().as_u16(),
         };
         // The call has happened either way: a failed write is logged, not the caller's

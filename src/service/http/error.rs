@@ -4,9 +4,7 @@
 //! the router, 413 from the body limit, 503 from a timeout) into the same shape.
 
 use axum::body::Body;
-use axum::extract::Request;
 use axum::http::{header, HeaderValue, StatusCode};
-use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
@@ -220,11 +218,10 @@ pub fn no_route(method: &axum::http::Method, path: &str) -> Response {
     .into_response_with(StatusCode::NOT_FOUND)
 }
 
-/// Rewrites every error response that is not problem+json yet (axum's 405, the body-limit
+/// Rewrites every error answer that is not problem+json yet (axum's 405, the body-limit
 /// layer's 413, the timeout layer's 503, extractor rejections) into problem+json, keeping
 /// its status and headers (Allow, Retry-After).
-pub async fn problemize(req: Request, next: Next) -> Response {
-    let resp = next.run(req).await;
+pub async fn problemize(resp: Response) -> Response {
     let status = resp.status();
     if !(status.is_client_error() || status.is_server_error()) {
         return resp;

@@ -1,4 +1,5 @@
-//! Security headers, one layer over every answer ([`security_headers`]):
+//! Security headers over every answer ([`security_headers`], in the envelope of
+//! [`super::app`]):
 //!
 //! - every answer: `X-Content-Type-Options: nosniff`, `Referrer-Policy: no-referrer`,
 //!   `X-Frame-Options: DENY`;
@@ -11,9 +12,7 @@
 //!   plotting library sets them) and images may be `data:` or `blob:` (plot downloads).
 
 use axum::body::{Body, HttpBody};
-use axum::extract::Request;
 use axum::http::{header, HeaderValue};
-use axum::middleware::Next;
 use axum::response::Response;
 use base64::Engine;
 use sha2::{Digest, Sha256};
@@ -78,10 +77,15 @@ fn is_html(resp: &Response) -> bool {
         .is_some_and(|v| v.trim_start().to_ascii_lowercase().starts_with("text/html"))
 }
 
-/// The layer described in the module's comment.
-pub async fn security_headers(req: Request, next: Next) -> Response {
-    let api = req.uri().path().starts_with("/v1/") || req.uri().path() == "/v1";
-    let resp = next.run(req).await;
+/// Whether `path` is the API's (`/v1`): its answers are `no-store`, the others carry the
+/// CSP.
+pub fn is_api(path: &str) -> bool {
+    path.starts_with("/v1/") || path == "/v1"
+}
+
+/// The headers described in the module's comment, on the answer to a request to the API
+/// ([`is_api`]) or not.
+pub async fn security_headers(api: bool, resp: Response) -> Response {
     let mut resp = if !api && is_html(&resp) {
         with_page_csp(resp).await
     } else {

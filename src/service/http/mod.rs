@@ -25,9 +25,9 @@ use std::time::{Duration, Instant};
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, HeaderValue, Method};
 use axum::middleware::{self, Next};
-use axum::response::Response;
-use axum::Router;
+use axum::response::{IntoResponse, Response};
 use tokio::sync::watch;
+use tower::{Service, ServiceBuilder};
 use tower_http::compression::predicate::{DefaultPredicate, Predicate, SizeAbove};
 use tower_http::compression::CompressionLayer;
 use tower_http::cors::{AllowOrigin, CorsLayer};
@@ -37,13 +37,30 @@ use tower_http::trace::TraceLayer;
 use super::app::App;
 use super::config::Config;
 
-/// What the handlers share.
+/// What the handlers share: one `Arc`, since axum clones the state of every layer and
+/// handler for every request (a clone is one reference count, not four).
 #[derive(Clone)]
-pub struct ApiState {
+pub struct ApiState(Arc<Shared>);
+
+/// The contents of [`ApiState`] (its fields read through it: `state.app`).
+pub struct Shared {
     pub cfg: Arc<Config>,
     pub app: Arc<App>,
     /// Turns true when the service begins to shut down (ends SSE streams).
     pub shutdown: watch::Receiver<bool>,
+}
+
+impl ApiState {
+    pub fn new(cfg: Arc<Config>, app: Arc<App>, shutdown: watch::Receiver<bool>) -> ApiState {
+        ApiState(Arc::new(Shared { cfg, app, shutdown }))
+    }
+}
+
+impl std::ops::Deref for ApiState {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.0
+    }
 }
 
 /// CORS for the configured origins; none configured, no CORS layer (same origin only).
@@ -73,32 +90,64 @@ fn cors(cfg: &Config) -> Result<Option<CorsLayer>, String> {
 
 /// The whole application over HTTP: routes, keys and scopes, rate limits, audit, metrics,
 /// errors as problem+json, security headers, and the tower-http layers (tracing, CORS,
-/// compression, body limit; timeouts per route).
-pub fn app(state: ApiState) -> Result<Router, String> {
+/// compression, body limit; timeouts per route), as the service `axum::serve` runs.
+///
+/// The layers that do not need the matched route sit around the router, built once with
+/// `ServiceBuilder` (no box between them), and the three answer rules (drain an unread
+/// body, problem+json, security headers) are one middleware ([`envelope`]): axum's
+/// `Router::layer` would box every layer around every route and clone the whole boxed
+/// stack below each `from_fn` middleware for every request, which on the status route
+/// (tens of microseconds of CPU in all) was a good part of the work.
+pub fn app(
+    state: ApiState,
+) -> Result<
+    impl Service<
+            Request,
+            Response = Response,
+            Error = std::convert::Infallible,
+            Future = impl Send + 'static,
+        > + Clone
+        + Send
+        + Sync
+        + 'static,
+    String,
+> {
     let cfg = state.cfg.clone();
-    let access = Arc::new(access::Access::new(&cfg)?);
+    let guarded = Arc::new(access::Guarded {
+        state: state.clone(),
+        access: access::Access::new(&cfg)?,
+    });
     let api = routes::protected(&cfg)
         .router
-        .route_layer(middleware::from_fn_with_state(
-            (state.clone(), access),
-            access::guard,
-        ));
+        .route_layer(middleware::from_fn_with_state(guarded, access::guard));
     let router = api
         .merge(routes::open(&cfg).router)
         .fallback(routes::ops::fallback)
+        // Inside the router: it counts by the matched route.
         .layer(middleware::from_fn_with_state(state.clone(), track))
-        .layer(DefaultBodyLimit::max(cfg.body_limit))
-        .layer(RequestBodyLimitLayer::new(cfg.body_limit))
-        .layer(middleware::from_fn(drain::drain_unread))
-        .layer(middleware::from_fn(error::problemize))
+        .with_state(state);
+    Ok(ServiceBuilder::new()
+        .map_response(IntoResponse::into_response)
+        .layer(TraceLayer::new_for_http())
+        .option_layer(cors(&cfg)?)
+        .map_response(IntoResponse::into_response)
+        .layer(CompressionLayer::new().compress_when(compress_when()))
         // Inside compression: the page's inline scripts are hashed as written.
-        .layer(middleware::from_fn(headers::security_headers))
-        .layer(CompressionLayer::new().compress_when(compress_when()));
-    let router = match cors(&cfg)? {
-        Some(c) => router.layer(c),
-        None => router,
-    };
-    Ok(router.layer(TraceLayer::new_for_http()).with_state(state))
+        .layer(middleware::from_fn(envelope))
+        .layer(RequestBodyLimitLayer::new(cfg.body_limit))
+        .layer(DefaultBodyLimit::max(cfg.body_limit))
+        .service(router))
+}
+
+/// The rules every answer passes, innermost first: the body the handler did not read is
+/// read and dropped ([`drain::drain_unread`]), an error that is not problem+json yet is
+/// made so ([`error::problemize`]), and the security headers are set
+/// ([`headers::security_headers`]).
+async fn envelope(req: Request, next: Next) -> Response {
+    let api = headers::is_api(req.uri().path());
+    let resp = drain::drain_unread(req, next).await;
+    let resp = error::problemize(resp).await;
+    headers::security_headers(api, resp).await
 }
 
 /// Bodies worth gzip: below a kilobyte (a job's status, an error) the encoder's set-up
@@ -112,16 +161,14 @@ pub const COMPRESS_ABOVE: u64 = 1024;
 
 /// Counts every request by its route template (`/v1/jobs/{id}`, not the id).
 async fn track(State(state): State<ApiState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(|| "fallback".to_string(), |p| p.as_str().to_string());
+    // A reference count, not a copy of the path (this runs on every request).
+    let route = req.extensions().get::<MatchedPath>().cloned();
     let method = req.method().clone();
     let t0 = Instant::now();
     let resp = next.run(req).await;
     state.app.metrics.record_http(
         method.as_str(),
-        &route,
+        route.as_ref().map_or("fallback", MatchedPath::as_str),
         resp.status().as_u16(),
         t0.elapsed(),
     );

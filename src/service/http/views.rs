@@ -51,6 +51,13 @@ pub fn job_url(id: Uuid) -> String {
 
 impl From<&Job> for JobView {
     fn from(j: &Job) -> JobView {
+        JobView::of(j.clone())
+    }
+}
+
+impl JobView {
+    /// The view of a job the caller no longer needs (its strings move, not copied).
+    pub fn of(j: Job) -> JobView {
         let base = job_url(j.id);
         JobView {
             id: j.id,
@@ -59,12 +66,12 @@ impl From<&Job> for JobView {
             started_at: j.started_at.map(ts),
             finished_at: j.finished_at.map(ts),
             progress: j.progress,
-            error: j.error.clone(),
+            error: j.error,
             cancel_requested: j.cancel_requested,
             attempts: j.attempts,
-            scenario: j.scenario.clone(),
-            planner: j.planner.clone(),
-            submitted_by: j.submitted_by.clone(),
+            scenario: j.scenario,
+            planner: j.planner,
+            submitted_by: j.submitted_by,
             links: JobLinks {
                 result: format!("{base}/result"),
                 events: format!("{base}/events"),

@@ -84,7 +84,7 @@ async fn status(
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
     let id = parse_id(&id, "job")?;
-    Ok(Json(JobView::from(&s.app.jobs.get(id).await?)))
+    Ok(Json(JobView::of(s.app.jobs.get(id).await?)))
 }
 
 async fn result(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Response, ApiError> {
