@@ -51,6 +51,10 @@ pub struct ServeArgs {
     /// without running them.
     #[arg(long, env = "ABLATION_WORKERS")]
     pub workers: Option<usize>,
+    /// Threads of the async runtime that serves HTTP (default: the number of cores). The
+    /// store calls and the session steps run on its blocking pool, the jobs on the workers.
+    #[arg(long, env = "ABLATION_HTTP_THREADS")]
+    pub http_threads: Option<usize>,
     /// Most jobs waiting in the queue; one more is answered 429.
     #[arg(long, env = "ABLATION_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
     pub queue_capacity: usize,
@@ -122,6 +126,8 @@ pub struct Config {
     /// PostgreSQL shared by the instances; None: SQLite in `data_dir`.
     pub database_url: Option<String>,
     pub workers: usize,
+    /// Worker threads of the async runtime (`serve` builds it; tests bring their own).
+    pub http_threads: usize,
     pub queue_capacity: usize,
     pub body_limit: usize,
     pub api_key: Option<String>,
@@ -173,6 +179,7 @@ impl Config {
             data_dir: data_dir.into(),
             database_url: None,
             workers: cores(),
+            http_threads: cores(),
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
             body_limit: DEFAULT_BODY_LIMIT,
             api_key: None,
@@ -237,6 +244,9 @@ impl TryFrom<&ServeArgs> for Config {
         };
         // Refuses a clash of the file with --api-key at start-up.
         KeyRing::new(&api_keys, a.api_key.as_deref())?;
+        if a.http_threads == Some(0) {
+            return Err("--http-threads must be at least 1".into());
+        }
         if a.rate_limit == Some(0) {
             return Err("--rate-limit must be at least 1 request per second".into());
         }
@@ -247,6 +257,7 @@ impl TryFrom<&ServeArgs> for Config {
         Ok(Config {
             database_url,
             workers: a.workers.unwrap_or_else(cores),
+            http_threads: a.http_threads.unwrap_or_else(cores),
             queue_capacity: a.queue_capacity,
             body_limit: a.body_limit,
             api_key: a.api_key.clone(),
@@ -362,6 +373,11 @@ mod tests {
             }
         );
         assert!(Cli::try_parse_from(["serve", "--planner-sched", "fifo"]).is_err());
+        assert_eq!(sqlite.http_threads, cores());
+        let one = Config::try_from(&args(&["--http-threads", "1"])).unwrap();
+        assert_eq!(one.http_threads, 1);
+        let err = Config::try_from(&args(&["--http-threads", "0"])).unwrap_err();
+        assert!(err.contains("--http-threads"), "{err}");
         for bad in ["--planner-nice=-1", "--planner-nice=20"] {
             let err = Config::try_from(&args(&[bad])).unwrap_err();
             assert!(err.contains("--planner-nice"), "{bad}: {err}");

@@ -198,6 +198,7 @@ pub fn run(args: ServeArgs) -> ExitCode {
         tracing::warn!(error = %e, "rayon's pool was already set up; its priority is unchanged");
     }
     let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(cfg.http_threads)
         .enable_all()
         .build()
     {

@@ -210,11 +210,17 @@ pub struct Binary {
 
 impl Binary {
     pub fn start(data_dir: &Path, extra: &[&str]) -> Binary {
+        Binary::start_env(data_dir, extra, &[])
+    }
+
+    /// [`Binary::start`] with these environment variables set too.
+    pub fn start_env(data_dir: &Path, extra: &[&str], env: &[(&str, &str)]) -> Binary {
         let mut child = Command::new(env!("CARGO_BIN_EXE_ablation-planner"))
             .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
             .env("RUST_LOG", "warn")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
