@@ -3,19 +3,28 @@
 //! doorbell (condvar) wakes an idle worker when a job arrives; workers also poll the store
 //! every half second, which is what a shared queue needs.
 //!
+//! Planner threads (the workers and rayon's pool) run under `SCHED_IDLE` or a nice value
+//! (`--planner-sched`, [`crate::service::lower_priority`]) and take no lock that anything
+//! else waits for: a run's progress goes into its [`super::live::ProgressCell`], and the
+//! progress thread (normal priority) publishes it to the status reads and event streams
+//! every [`PUBLISH_EVERY`] and writes it to the store every `progress_flush`.
+//!
 //! Each claim is a lease for this instance. Progress writes renew it, and a lease keeper
 //! thread renews every lease this instance holds a few times per lease period (a planner
 //! may go quiet for longer than one) and takes back the jobs of other owners whose lease
 //! has run out. A shutdown hands the running jobs back at once.
 
+use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use chrono::Utc;
+use uuid::Uuid;
 
 use super::jobs::{Job, Jobs, MAX_ATTEMPTS};
+use super::live::Live;
 use super::panic_message;
 use crate::control::{run_plan, PlanJob, PlanResult, StopReason};
 use crate::model::problem::from_value;
@@ -24,6 +33,10 @@ use crate::service::lock;
 use crate::service::store::{
     Finish, JobRecord, JobState, Lease, ProgressSnapshot, Renewal, StoreError,
 };
+
+/// How often the progress thread publishes the runs' progress to their watchers (status
+/// reads and event streams see it at most this late).
+pub const PUBLISH_EVERY: Duration = Duration::from_millis(20);
 
 /// Wakes idle workers. The generation counter closes the gap between "the queue looked
 /// empty" and "went to sleep".
@@ -101,6 +114,13 @@ impl Jobs {
                 .spawn(move || j.worker_loop())?;
             threads.push(h);
         }
+        // From this (normal) thread: a thread inherits its creator's policy, and this one
+        // must not run as a planner does.
+        let j = self.clone();
+        let h = std::thread::Builder::new()
+            .name("progress".into())
+            .spawn(move || j.progress_loop())?;
+        threads.push(h);
         let j = self.clone();
         let h = std::thread::Builder::new()
             .name("lease-keeper".into())
@@ -228,6 +248,70 @@ impl Jobs {
         }
     }
 
+    /// Moves the progress the planners report ([`super::live::ProgressCell`]) on to the
+    /// runs' watch channels every [`PUBLISH_EVERY`], and to the store every
+    /// `progress_flush` (which renews the lease and brings back a cancel made elsewhere),
+    /// so that no planner thread ever holds a lock that a status read or a submission
+    /// waits for (see [`super::live`]).
+    fn progress_loop(self: Arc<Self>) {
+        // id -> (the progress published last, by its number; when the store last had it)
+        let mut seen: HashMap<Uuid, (u64, Instant)> = HashMap::new();
+        loop {
+            let mut running = HashSet::new();
+            for (id, l) in self.hub.all_with_ids() {
+                if !l.running_here.load(Ordering::SeqCst) {
+                    continue;
+                }
+                running.insert(id);
+                let Some((n, snap)) = l.progress.load() else {
+                    continue;
+                };
+                let e = seen.entry(id).or_insert((0, Instant::now()));
+                if n == 0 || n == e.0 {
+                    continue;
+                }
+                e.0 = n;
+                l.tx.send_if_modified(|v| {
+                    let news = v.state == JobState::Running && v.progress != snap;
+                    if news {
+                        v.progress = snap;
+                    }
+                    news
+                });
+                if e.1.elapsed() >= self.cfg.progress_flush {
+                    e.1 = Instant::now();
+                    self.flush_progress(id, &l, &snap);
+                }
+            }
+            seen.retain(|id, _| running.contains(id));
+            if self.stop.wait(PUBLISH_EVERY) {
+                break;
+            }
+        }
+    }
+
+    /// Writes a run's progress to the store, renewing its lease, and acts on what the
+    /// store says back: a cancel made through the store, or the run no longer ours.
+    fn flush_progress(&self, id: Uuid, live: &Live, snap: &ProgressSnapshot) {
+        let _g = lock(&live.flushing);
+        if !live.planning.load(Ordering::SeqCst) {
+            return;
+        }
+        match self.store.update_progress(id, self.lease(), snap) {
+            // Cancelled through the store (another instance, or a restart).
+            Ok(Renewal::Held {
+                cancel_requested: true,
+            }) => {
+                // Status reads of a run here answer from its snapshot: it says so.
+                live.cancel_by_user();
+                live.tx.send_modify(|v| v.cancel_requested = true);
+            }
+            Ok(Renewal::Held { .. }) => {}
+            Ok(Renewal::Lost) => live.lose(),
+            Err(e) => tracing::warn!(job = %id, error = %e, "progress flush failed"),
+        }
+    }
+
     fn run_job(&self, rec: JobRecord) {
         let id = rec.id;
         let t0 = Instant::now();
@@ -244,35 +328,17 @@ impl Jobs {
         let busy = BusyGuard::new(&self.busy);
         tracing::info!(job = %id, attempt = rec.attempts, "job started");
 
-        let last_flush = Mutex::new(Instant::now());
+        // Into the run's cell only: the progress thread takes it on from there.
         let on_progress = |p: &Progress| {
-            let snap = ProgressSnapshot {
+            live.progress.store(&ProgressSnapshot {
                 round: p.round,
                 nodes_expanded: p.nodes_expanded,
                 best_cost: Some(p.best_cost),
                 cuts: p.cuts,
                 elapsed_s: t0.elapsed().as_secs_f64(),
-            };
-            live.tx.send_modify(|v| v.progress = snap);
-            let mut lf = lock(&last_flush);
-            if lf.elapsed() >= self.cfg.progress_flush {
-                *lf = Instant::now();
-                drop(lf);
-                match self.store.update_progress(id, self.lease(), &snap) {
-                    // Cancelled through the store (another instance, or a restart).
-                    Ok(Renewal::Held {
-                        cancel_requested: true,
-                    }) => {
-                        // Status reads of a run here answer from its snapshot: it says so.
-                        live.cancel_by_user();
-                        live.tx.send_modify(|v| v.cancel_requested = true);
-                    }
-                    Ok(Renewal::Held { .. }) => {}
-                    Ok(Renewal::Lost) => live.lose(),
-                    Err(e) => tracing::warn!(job = %id, error = %e, "progress flush failed"),
-                }
-            }
+            });
         };
+        live.planning.store(true, Ordering::SeqCst);
         let outcome = catch_unwind(AssertUnwindSafe(|| -> Result<PlanResult, String> {
             let job: PlanJob =
                 from_value(rec.body.clone()).map_err(|e| format!("invalid job: {e}"))?;
@@ -287,6 +353,9 @@ impl Jobs {
                 },
             ))
         }));
+        // No progress write from here on (one under way ends first).
+        live.planning.store(false, Ordering::SeqCst);
+        drop(lock(&live.flushing));
         drop(busy);
         let took = t0.elapsed();
         let user_cancelled = live.user_cancel.load(Ordering::SeqCst);
