@@ -6,7 +6,8 @@
 #      10 s while both workers plan tumor-3d (the search alone, so that they plan throughout).
 #   cpu (not run by default): GET /v1/jobs/{id} at 3,000 req/s with no worker, for the
 #      serving cost alone.
-# The status phases also print the CPU time the server's tokio threads spent per request.
+# The status phases also print the CPU time the server's tokio threads spent per request,
+# and how long they waited runnable for a core per request.
 # Usage: deploy/load.sh [BIN] [postgres://... | sqlite] [submit,status,status3d,cpu]
 # The serve flags' environment variables (ABLATION_PLANNER_SCHED, ABLATION_PLANNER_NICE, ...)
 # reach the server; deploy/ab.sh alternates binaries or settings for a fair comparison.
@@ -56,13 +57,15 @@ submit() {
         | sed -n 's/.*"id":"\([^"]*\)".*/\1/p')
   [ -n "$id" ] || { echo "submission failed"; exit 1; }
 }
-# CPU time (ns) the server's tokio threads (the runtime's workers and its blocking pool)
-# have used so far: what serving costs, apart from the planner threads.
+# Field F of /proc/PID/task/*/schedstat summed over the server's tokio threads (the
+# runtime's workers and its blocking pool): 1, the CPU time (ns) they have used so far
+# (what serving costs, apart from the planner threads); 2, the time (ns) they have waited
+# runnable for a core (what the planner threads and everything else cost them).
 runtime_ns() {
-  local pid=${pids[-1]} sum=0 t
+  local pid=${pids[-1]} f=${1:-1} sum=0 t
   for t in /proc/"$pid"/task/*; do
     case "$(cat "$t/comm" 2>/dev/null)" in
-      tokio-*) sum=$((sum + $(cut -d' ' -f1 "$t/schedstat" 2>/dev/null || echo 0))) ;;
+      tokio-*) sum=$((sum + $(cut -d' ' -f"$f" "$t/schedstat" 2>/dev/null || echo 0))) ;;
     esac
   done
   echo "$sum"
@@ -70,13 +73,14 @@ runtime_ns() {
 # status RATE_PER_CONNECTION CONNECTIONS
 status() {
   load
-  local cpu0 out n
-  cpu0=$(runtime_ns)
+  local cpu0 wait0 out n
+  cpu0=$(runtime_ns 1)
+  wait0=$(runtime_ns 2)
   out=$(hey -z 10s -c "$2" -q "$1" -t 10 "http://$addr/v1/jobs/$id")
   echo "$out" | grep -E "Requests/sec|50% in|90% in|99% in|responses|Error"
   n=$(echo "$out" | sed -n 's/.*\[200\][[:space:]]*\([0-9]*\) responses.*/\1/p')
   [ -n "$n" ] && [ "$n" -gt 0 ] &&
-    echo "   runtime CPU per request: $(( ($(runtime_ns) - cpu0) / n / 1000 )) us ($n answered 200)"
+    echo "   runtime CPU per request: $(( ($(runtime_ns 1) - cpu0) / n / 1000 )) us, waiting for a core: $(( ($(runtime_ns 2) - wait0) / n / 1000 )) us ($n answered 200)"
   load
   curl -s "http://$addr/readyz"; echo
 }

@@ -55,11 +55,7 @@ async fn same_job_and_seed_same_plan_for_1_2_and_3_planner_threads() {
     let mut plans = Vec::new();
     for n in ["1", "2", "3"] {
         let dir = tempfile::tempdir().unwrap();
-        let b = Binary::start_env(
-            dir.path(),
-            &["--workers", n],
-            &[("RAYON_NUM_THREADS", n)],
-        );
+        let b = Binary::start_env(dir.path(), &["--workers", n], &[("RAYON_NUM_THREADS", n)]);
         // Three copies: with more than one worker they plan side by side.
         let mut ids = Vec::new();
         for _ in 0..3 {
@@ -72,6 +68,9 @@ async fn same_job_and_seed_same_plan_for_1_2_and_3_planner_threads() {
     }
     let (_, first) = &plans[0];
     for (n, p) in &plans {
-        assert_eq!(p, first, "the plan with {n} planner threads differs from 1 thread's");
+        assert_eq!(
+            p, first,
+            "the plan with {n} planner threads differs from 1 thread's"
+        );
     }
 }

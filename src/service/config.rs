@@ -363,8 +363,8 @@ mod tests {
         assert_eq!(sqlite.planner, PlannerPriority::default());
         assert_eq!(sqlite.planner.sched, PlannerSched::Idle);
         assert_eq!(sqlite.planner.nice, DEFAULT_PLANNER_NICE);
-        let calm = Config::try_from(&args(&["--planner-sched", "normal", "--planner-nice", "0"]))
-            .unwrap();
+        let calm =
+            Config::try_from(&args(&["--planner-sched", "normal", "--planner-nice", "0"])).unwrap();
         assert_eq!(
             calm.planner,
             PlannerPriority {

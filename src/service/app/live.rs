@@ -46,8 +46,7 @@ impl ProgressCell {
         self.cost
             .store(p.best_cost.unwrap_or(f64::NAN).to_bits(), Ordering::Relaxed);
         self.cuts.store(p.cuts as u64, Ordering::Relaxed);
-        self.elapsed
-            .store(p.elapsed_s.to_bits(), Ordering::Relaxed);
+        self.elapsed.store(p.elapsed_s.to_bits(), Ordering::Relaxed);
         self.seq.store(s + 2, Ordering::Release);
     }
 
