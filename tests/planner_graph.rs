@@ -97,7 +97,8 @@ fn nominal_plans_never_violate_the_constraint() {
 #[test]
 fn the_default_debulks_and_the_search_then_improves_on_the_nonlinear_plan() {
     // docs/model.md 5.4's hybrid is the default; the search finishes from the nonlinear plan's
-    // state, so a round is never worse than the nonlinear planner with the same floor.
+    // state, so a round is never worse than the nonlinear planner with the same floor (and
+    // the debulk's settings: one start, tol 1e-5).
     for (scenario, pseudo) in [("square-well", 1.0), ("two-cut", 0.0)] {
         let hybrid = control::plan(&job(json!({"scenario": scenario, "seed": 2,
             "planner": {"kind": "graph-search", "k_f": 3000, "max_rounds": 1,
@@ -105,7 +106,7 @@ fn the_default_debulks_and_the_search_then_improves_on_the_nonlinear_plan() {
         .unwrap();
         let nlp = control::plan(&job(json!({"scenario": scenario,
             "planner": {"kind": "nonlinear-opt", "max_rounds": 1, "lead_robust": 0.0,
-                        "pseudo_constraint": pseudo}})))
+                        "pseudo_constraint": pseudo, "starts": 1, "tol": 1e-5}})))
         .unwrap();
         assert_eq!(hybrid.metrics.violating_points, 0);
         assert!(
