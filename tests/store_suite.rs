@@ -117,6 +117,11 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
             }),
         },
         next_cut: next,
+        // Odd states hold a batch (observe_every above 1): it survives the store too.
+        next_cuts: match next {
+            Some(c) if cuts_done % 2 == 1 => vec![c, cut(0.25)],
+            _ => Vec::new(),
+        },
         reason,
         predicted_cost: 3.25,
     }
@@ -136,6 +141,12 @@ fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep 
             predicted_cost: st.predicted_cost,
             work: 100,
             estimate: st.estimate(),
+            cuts: if k % 2 == 0 {
+                vec![cut(k as f64), cut(k as f64 + 0.5)]
+            } else {
+                Vec::new()
+            },
+            next_cuts: st.next_cuts.clone(),
         },
         state: st,
         truth: Some(vec![[0.0, 0.0, -(k as f64)]]),

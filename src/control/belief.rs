@@ -87,6 +87,42 @@ impl Belief {
         out
     }
 
+    /// [`Belief::predict`] through a batch of cuts in order: each point follows the cuts
+    /// that reach it, and the variance its height gains is that of the summed depth, whose
+    /// errors all come from the same theta (h C h^T with h summed over the cuts).
+    pub fn predict_batch(&self, cuts: &[Cut], est: &Estimator, laser: &Laser) -> Belief {
+        let e = est.estimate();
+        let (_, cov) = est.theta();
+        let kernels: Vec<CutKernel> = cuts
+            .iter()
+            .map(|c| CutKernel::new(c, &e.tissue(), laser))
+            .filter(|k| k.radius > 0.0)
+            .collect();
+        let mut out = self.clone();
+        if out.var.len() != out.surface.len() {
+            out.var = vec![0.0; out.surface.len()];
+        }
+        let pts = self.surface();
+        for (i, p0) in pts.points.iter().enumerate() {
+            let (mut p, mut h, mut moved) = (*p0, [0.0, 0.0], false);
+            for k in &kernels {
+                let Some(q) = k.displaced(&p) else { continue };
+                let a = k.delivered_at_distance(k.distance(&p));
+                h[0] += k.dir.z * a;
+                h[1] -= k.dir.z;
+                p = q;
+                moved = true;
+            }
+            if moved {
+                out.surface[i] = [p.x, p.y, p.z];
+                let dv =
+                    h[0] * (cov[0] * h[0] + cov[1] * h[1]) + h[1] * (cov[2] * h[0] + cov[3] * h[1]);
+                out.var[i] += dv.max(0.0);
+            }
+        }
+        out
+    }
+
     /// Fuses a measurement with sd `noise_sd` into this (predicted) belief: each z becomes
     /// the variance-weighted mean of prediction and measurement; x and y are the measured
     /// ones. A noiseless measurement replaces the belief.

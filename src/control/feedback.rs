@@ -12,9 +12,12 @@
 use serde::{Deserialize, Serialize};
 
 pub use super::belief::Belief;
-use super::identify::{EstimateAt, EstimateReport, Estimator, Identification, BOX_SDS};
-use crate::model::Problem;
-use crate::planner::PlannerSpec;
+use super::identify::{
+    Estimate, EstimateAt, EstimateReport, Estimator, Identification, Range, BOX_SDS,
+};
+use super::{Observe, MAX_OBSERVE_EVERY};
+use crate::model::{Problem, Tissue};
+use crate::planner::{robust, PlannerSpec};
 
 /// The widest lead box a decision plans with (the planners take u below 0.5).
 const MAX_LEAD_U: f64 = 0.45;
@@ -38,6 +41,10 @@ pub struct FeedbackState {
     pub belief: Belief,
     /// The cut to execute next; None once done.
     pub next_cut: Option<Cut>,
+    /// With `observe_every` above 1: the batch to execute before the next observation, in
+    /// order (`next_cut` is its first); empty when one cut is observed at a time.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub next_cuts: Vec<Cut>,
     /// Why the controller is done; None while it goes on.
     pub reason: Option<StopReason>,
     /// C* the nominal model predicts if the whole last re-plan were executed.
@@ -65,6 +72,16 @@ impl FeedbackState {
     /// Whether there is no next cut.
     pub fn is_done(&self) -> bool {
         self.next_cut.is_none()
+    }
+
+    /// The cuts to execute before the next observation: the batch, else `next_cut` alone
+    /// (empty once done).
+    pub fn pending(&self) -> Vec<Cut> {
+        if self.next_cuts.is_empty() {
+            self.next_cut.into_iter().collect()
+        } else {
+            self.next_cuts.clone()
+        }
     }
 
     /// The tissue estimate the last decision planned with and its credible box; None
@@ -103,14 +120,16 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         rounds: 0,
         belief: Belief::of(&start),
         next_cut: None,
+        next_cuts: Vec::new(),
         reason: None,
         predicted_cost: c0,
     };
     if let Some(id) = &job.identify {
         state.belief.estimator = Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd));
     }
-    let (d, planned) = decide(job, &state, &start, steer);
+    let (d, planned, batch) = decide_observing(job, &state, &start, steer);
     state.apply(&d, planned);
+    state.next_cuts = batch;
     (state, d)
 }
 
@@ -182,13 +201,17 @@ pub fn step(
         return (state.clone(), d);
     }
     let mut next = state.clone();
-    next.cuts_done += 1;
-    if let Some(cut) = state.next_cut {
+    let batch = state.pending();
+    next.cuts_done += batch.len().max(1);
+    if batch.len() > 1 {
+        next.belief = update_belief_batch(job, &state.belief, &batch, &observed);
+    } else if let Some(cut) = state.next_cut {
         next.belief = update_belief(job, &state.belief, &cut, &observed);
     }
     let now = next.belief.surface();
-    let (d, planned) = decide(job, &next, &now, steer);
+    let (d, planned, batch) = decide_observing(job, &next, &now, steer);
     next.apply(&d, planned);
+    next.next_cuts = batch;
     (next, d)
 }
 
@@ -298,6 +321,206 @@ pub fn noise_gain(belief: &Belief) -> f64 {
     s1 / 2.0 + BOX_SDS * (1.25 * s2).sqrt()
 }
 
+/// [`Observe::Settled`]: the estimate has settled once each side of its credible box lies
+/// within this fraction of the estimate (the 3 % after 5 cuts).
+pub const SETTLED_REL: f64 = 0.03;
+/// [`Observe::Settled`]: single cuts before batches, whether or not the estimate settled
+/// (a batch is safe for whatever box the estimate has; a narrow one only makes it bolder).
+pub const SETTLE_MAX_CUTS: usize = 5;
+
+/// Cuts the schedule asks the next decision to execute before observing (before budgets).
+pub fn scheduled_batch(job: &ValidJob, state: &FeedbackState) -> usize {
+    match job.observe {
+        Observe::Every(n) => n.max(1),
+        Observe::Settled => {
+            let settled = match &state.belief.estimator {
+                None => true,
+                Some(est) => {
+                    let e = est.estimate();
+                    let rel =
+                        |r: Range, v: f64| (v - r.lo).max(r.hi - v) / v.max(f64::MIN_POSITIVE);
+                    state.cuts_done >= SETTLE_MAX_CUTS
+                        || (rel(e.bounds.beta, e.beta) <= SETTLED_REL
+                            && rel(e.bounds.phi, e.phi) <= SETTLED_REL)
+                }
+            };
+            if settled {
+                MAX_OBSERVE_EVERY
+            } else {
+                1
+            }
+        }
+    }
+}
+
+/// The next decision and the batch to execute before the next observation: one cut at a
+/// time ([`decide`], the paper's loop) where the schedule asks for one, else
+/// [`decide_batch`]. The batch is empty when it is the decision's cut alone.
+fn decide_observing(
+    job: &ValidJob,
+    state: &FeedbackState,
+    now: &Surface,
+    steer: &Steering,
+) -> (Decision, bool, Vec<Cut>) {
+    let want = scheduled_batch(job, state);
+    if want <= 1 {
+        let (d, planned) = decide(job, state, now, steer);
+        return (d, planned, Vec::new());
+    }
+    let (d, planned, mut batch) = decide_batch(job, state, now, steer, want);
+    if batch.len() <= 1 {
+        batch.clear();
+    }
+    (d, planned, batch)
+}
+
+/// The relative width u of a lead or robust box (the box's low corner is (1 - u) of the
+/// estimate) that holds the estimate's credible box: the deeper of its two low edges.
+fn box_u(e: &Estimate) -> f64 {
+    (1.0 - e.bounds.beta.lo / e.beta)
+        .max(1.0 - e.bounds.phi.lo / e.phi.max(f64::MIN_POSITIVE))
+        .clamp(0.0, MAX_LEAD_U)
+}
+
+/// `spec` with every cut of its plans kept safe for a box at least `u` wide (`robust`).
+fn with_robust_at_least(spec: &PlannerSpec, u: f64) -> PlannerSpec {
+    let widen = |set: Option<f64>| Some(set.map_or(u, |v| v.max(u)));
+    match spec {
+        PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(crate::planner::GraphParams {
+            robust: widen(g.robust),
+            ..g.clone()
+        }),
+        PlannerSpec::NonlinearOpt(n) => PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
+            robust: widen(n.robust),
+            ..n.clone()
+        }),
+    }
+}
+
+/// What a batch decision plans with: [`planning`]'s problem (the estimate, the floor raised
+/// for the noise) and a planner whose *every* cut keeps that floor for the box's low corner
+/// (`robust`), the box being the estimate's credible box, or without identification the
+/// lead box (`lead_robust`, default 5 %). Returns the low corner too.
+fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
+    let (problem, spec) = planning(job, belief);
+    let u = match &belief.estimator {
+        Some(est) => box_u(&est.estimate()),
+        None => {
+            let set = match &job.planner {
+                PlannerSpec::GraphSearch(g) => g.lead_robust,
+                PlannerSpec::NonlinearOpt(n) => n.lead_robust,
+            };
+            policy::lead_robust(set, Execution::FirstCutOnly)
+        }
+    };
+    let spec = with_robust_at_least(&spec, u);
+    let worst = problem.tissue.low_corner(spec.robust().unwrap_or(u));
+    (problem, spec, worst)
+}
+
+/// A decision that executes up to `want` cuts before the next observation (docs/model.md
+/// 5.5, "Observing every n cuts"): one planning round as feed-forward plans it (every cut
+/// of it executed: the hybrid debulk by default), robust for the box, from the belief's
+/// surface. The batch is the plan's first `want` cuts (fewer where the cut budget ends),
+/// cut back further to the prefix that [`robust::safe_prefix`] accepts on the box's low
+/// corner, whatever the planner did. `max_rounds` counts decisions here, not cuts.
+fn decide_batch(
+    job: &ValidJob,
+    state: &FeedbackState,
+    now: &Surface,
+    steer: &Steering,
+    want: usize,
+) -> (Decision, bool, Vec<Cut>) {
+    let h = job.planner.horizon();
+    let cost_now = metrics::cost(&job.problem, now, h.lambda);
+    let done = |r: StopReason, work: u64| Decision {
+        next: Next::Done(r),
+        work,
+        predicted_cost: cost_now,
+    };
+    if steer.cancelled() {
+        return (done(StopReason::stopped(steer), 0), false, Vec::new());
+    }
+    if state.cuts_done >= h.max_cuts {
+        return (done(StopReason::MaxCuts, 0), false, Vec::new());
+    }
+    if state.rounds >= h.max_rounds {
+        return (done(StopReason::MaxRounds, 0), false, Vec::new());
+    }
+    let n = want.min(h.max_cuts - state.cuts_done);
+    let progress = Progress {
+        round: state.cuts_done + 1,
+        nodes_expanded: state.work,
+        best_cost: cost_now,
+        cuts: state.cuts_done,
+    };
+    let (problem, spec, worst) = batch_planning(job, &state.belief);
+    let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
+    let mut r = planner.plan_round_shadowed(
+        &problem,
+        now,
+        now,
+        job.seed,
+        state.cuts_done + 1,
+        steer,
+        progress,
+    );
+    if steer.cancel_requested() {
+        return (done(StopReason::Cancelled, r.work), true, Vec::new());
+    }
+    let (k, _) = robust::safe_prefix(&problem, now, &r.cuts, &worst);
+    if k < r.cuts.len() {
+        r.cuts.truncate(k);
+        r.state = now.clone();
+        r.state.apply_all(&r.cuts, &problem.tissue, &problem.laser);
+        r.cost = metrics::cost(&problem, &r.state, h.lambda);
+    }
+    if r.cuts.is_empty() || !worth_cutting(job, state, now, &r) {
+        let why = if steer.deadline_passed() {
+            StopReason::Deadline
+        } else {
+            StopReason::Converged
+        };
+        return (done(why, r.work), true, Vec::new());
+    }
+    let batch: Vec<Cut> = r.cuts[..n.min(r.cuts.len())].to_vec();
+    let d = Decision {
+        next: Next::Cut(batch[0]),
+        work: r.work,
+        predicted_cost: r.cost,
+    };
+    (d, true, batch)
+}
+
+/// [`update_belief`] after a batch of cuts observed once: the estimator learns from the
+/// points the batch moved in a way linear in theta ([`Estimator::observe_batch`]), then the
+/// belief is predicted through every cut of the batch and fused with the measurement.
+fn update_belief_batch(
+    job: &ValidJob,
+    before: &Belief,
+    cuts: &[Cut],
+    observed: &Surface,
+) -> Belief {
+    let Some(est) = &before.estimator else {
+        return Belief::of(observed);
+    };
+    let mut est = est.clone();
+    let laser = &job.problem.laser;
+    let sd = est.estimate().noise_sd;
+    let believed = before.surface();
+    let (fired_on, rel) = match est.last_measured(&believed) {
+        Some(s) => (s, 1.0),
+        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
+        None => (believed, 0.0),
+    };
+    est.observe_batch(&fired_on, observed, cuts, laser, rel);
+    est.remember(observed);
+    let sensor = est.estimate().noise_sd;
+    let mut predicted = before.predict_batch(cuts, &est, laser);
+    predicted.estimator = Some(est);
+    predicted.fuse(observed, sensor)
+}
+
 /// What a feedback run did.
 pub struct Run {
     pub cuts: Vec<Cut>,
@@ -320,10 +543,14 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut cuts = Vec::new();
     let (mut state, mut d) = begin(job, steer);
     let mut history = Vec::new();
-    while let Next::Cut(cut) = d.next {
-        let (t, observed) = plant.step(&truth, &cut, cuts.len());
-        truth = t;
-        cuts.push(cut);
+    while let Next::Cut(_) = d.next {
+        // Execute the batch (one cut unless `observe_every` says more), then measure once:
+        // the noise of the measurement after cut k is drawn from stream k, as per cut.
+        for cut in state.pending() {
+            truth = plant.execute(&truth, &cut);
+            cuts.push(cut);
+        }
+        let observed = plant.observe(&truth, cuts.len() - 1);
         (steer.progress)(&Progress {
             round: state.rounds,
             nodes_expanded: state.work,

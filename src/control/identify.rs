@@ -275,6 +275,69 @@ impl Estimator {
         added
     }
 
+    /// [`Estimator::observe_cut`] for a batch of cuts observed once, after the last:
+    /// `before` is the surface the first was fired on, `observed` the measurement after the
+    /// batch. A point's height change is linear in theta when every cut of the batch either
+    /// cuts it for every tissue of the box or for none, and the cuts that do are vertical
+    /// (a vertical beam's reach does not depend on how deep earlier cuts took the point) or
+    /// are a single cut (fired on the point where `before` has it). Such a point gives one
+    /// row: the sum of the single-cut rows. Other points are left out. The point's path
+    /// through the batch is followed with the current estimate, to tell which later cuts
+    /// reach it. Returns the rows added.
+    pub fn observe_batch(
+        &mut self,
+        before: &Surface,
+        observed: &Surface,
+        cuts: &[Cut],
+        laser: &Laser,
+        before_rel_sd: f64,
+    ) -> usize {
+        let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
+        let e = self.estimate();
+        let bounds = e.bounds;
+        let deepest = bounds.deepest();
+        // Kernels of the deepest tissue: their reach is the box's widest.
+        let kernels: Vec<(CutKernel, bool)> = cuts
+            .iter()
+            .map(|c| {
+                let vertical = c.theta_x == 0.0 && c.theta_y == 0.0;
+                (CutKernel::new(c, &deepest, laser), vertical)
+            })
+            .filter(|(k, _)| k.radius > 0.0)
+            .collect();
+        let mut added = 0;
+        'points: for (p0, q) in before.points.iter().zip(&observed.points) {
+            let mut p = *p0;
+            let (mut h, mut clear, mut angled) = ([0.0, 0.0], 0usize, false);
+            for (k, vertical) in &kernels {
+                let d = k.distance(&p);
+                if d >= k.radius {
+                    continue;
+                }
+                let a = k.delivered_at_distance(d);
+                if a <= bounds.phi.lo {
+                    continue;
+                }
+                let least = (a - bounds.phi.hi) / bounds.beta.hi;
+                if least <= MIN_DEPTH {
+                    continue 'points;
+                }
+                h[0] += k.dir.z * a;
+                h[1] -= k.dir.z;
+                clear += 1;
+                angled |= !vertical;
+                let depth = ((a - e.phi) / e.beta).max(0.0);
+                p += depth * k.dir;
+            }
+            if clear == 0 || (clear > 1 && angled) {
+                continue;
+            }
+            self.add_row([scale * h[0], scale * h[1]], scale * (q.z - p0.z));
+            added += 1;
+        }
+        added
+    }
+
     fn add_row(&mut self, h: [f64; 2], y: f64) {
         self.hh[0] += h[0] * h[0];
         self.hh[1] += h[0] * h[1];

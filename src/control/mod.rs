@@ -54,6 +54,37 @@ pub struct ControlSpec {
     /// without either, estimated from the residuals).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise_std: Option<f64>,
+    /// Feedback only: cuts executed between two observations, the first `observe_every`
+    /// cuts of each re-plan (integer in 1..=[`MAX_OBSERVE_EVERY`]). Default
+    /// ([`Observe::default_for`]): 1 in 2-D (observe after every cut); in 3-D one cut at a
+    /// time until the tissue estimate has settled, then every cut of each re-plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observe_every: Option<usize>,
+}
+
+/// The largest `observe_every` accepted (the default cut budget: a batch never needs more).
+pub const MAX_OBSERVE_EVERY: usize = crate::planner::DEFAULT_MAX_CUTS;
+
+/// How many cuts a feedback controller executes between two observations, resolved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Observe {
+    /// The first n cuts of every re-plan (n >= 1; 1 is the paper's loop).
+    Every(usize),
+    /// One cut per re-plan until the tissue estimate has settled (or a few cuts have run,
+    /// or without identification at once), then every cut of each re-plan: the 3-D default.
+    Settled,
+}
+
+impl Observe {
+    /// The default of a problem: one cut at a time in 2-D (the paper's loop: a re-plan is
+    /// cheap there), [`Observe::Settled`] in 3-D, where a plan holds thousands of cuts.
+    pub fn default_for(problem: &Problem) -> Observe {
+        if problem.is_3d() {
+            Observe::Settled
+        } else {
+            Observe::Every(1)
+        }
+    }
 }
 
 /// Default relative uncertainty of the tissue for identification.
@@ -103,6 +134,8 @@ pub struct ValidJob {
     pub identify: Option<IdentifySpec>,
     /// The job's own time limit, counted from the start of [`run_plan`].
     pub deadline: Option<Duration>,
+    /// Cuts between observations (feedback only).
+    pub observe: Observe,
 }
 
 impl PlanJob {
@@ -125,6 +158,7 @@ impl PlanJob {
             },
         };
         let identify = control.identify(&plant, &mut errors);
+        let observe = control.observe(&problem, &mut errors);
         let deadline = match self.deadline_s {
             None => None,
             Some(d) if d.is_finite() && d > 0.0 && d <= MAX_DEADLINE_S => {
@@ -151,11 +185,32 @@ impl PlanJob {
             seed,
             identify,
             deadline,
+            observe,
         })
     }
 }
 
 impl ControlSpec {
+    /// The observation schedule this control asks for, `observe_every` checked.
+    fn observe(&self, problem: &Problem, errors: &mut Vec<FieldError>) -> Observe {
+        let Some(n) = self.observe_every else {
+            return Observe::default_for(problem);
+        };
+        if !(1..=MAX_OBSERVE_EVERY).contains(&n) {
+            errors.push(FieldError {
+                field: "control.observe_every".into(),
+                message: format!("must be an integer in 1..={MAX_OBSERVE_EVERY}, got {n}"),
+            });
+        } else if self.mode != Mode::Feedback {
+            errors.push(FieldError {
+                field: "control.observe_every".into(),
+                message: "observations need feedback (mode: feedback): feed-forward never observes"
+                    .into(),
+            });
+        }
+        Observe::Every(n.clamp(1, MAX_OBSERVE_EVERY))
+    }
+
     /// The identification this control asks for, its fields checked.
     fn identify(
         &self,

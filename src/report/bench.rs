@@ -27,6 +27,14 @@ pub struct BenchArgs {
     /// planners, the 2-D scenarios and an unseen problem) and print its table.
     #[arg(long)]
     pub feedback_sweep: bool,
+    /// Run only tumor-3d in identifying feedback against issue 9's plant (beta 10 % and phi
+    /// 8 % below nominal, noise 0.01 mm), graph search defaults, `observe_every` at its 3-D
+    /// default, and print time, violations, remaining, overcut and the estimate.
+    #[arg(long)]
+    pub feedback_3d: bool,
+    /// With `--feedback-3d`: `control.observe_every` (default: the 3-D default).
+    #[arg(long)]
+    pub observe_every: Option<usize>,
     /// Sweep: relative offsets of the plant's beta and phi from nominal, in percent.
     #[arg(
         long,
@@ -49,6 +57,44 @@ pub struct BenchArgs {
     pub tumor_child: Option<String>,
 }
 
+/// `bench --feedback-3d`: issue 9's 3-D closed-loop target, printed.
+fn feedback_3d(observe_every: Option<usize>) {
+    let t = crate::model::Tissue::default();
+    let (beta, phi) = (t.beta * 0.90, t.phi * 0.92);
+    let mut j = serde_json::json!({"scenario": "tumor-3d", "planner": {"kind": "graph-search"},
+        "control": {"mode": "feedback", "identify": true,
+                    "plant": {"beta": beta, "phi": phi, "noise_std": 0.01}}, "seed": 1});
+    if let Some(n) = observe_every {
+        j["control"]["observe_every"] = serde_json::json!(n);
+    }
+    println!("== tumor-3d feedback + identification, plant beta {beta:.4} phi {phi:.4}, noise 0.01 mm ==");
+    println!("{j}");
+    let job: crate::control::PlanJob = crate::model::problem::from_value(j).expect("bench job");
+    let (r, secs) = report::timed(|| report::run(&job));
+    let m = &r.metrics;
+    let observations = r.identification.as_ref().map_or(0, |i| i.history.len());
+    println!(
+        "seconds {secs:.1} | cuts {} | observations {observations} | decisions {} | stop {:?} | violating {} | remaining {:.2} % | overcut {:.2} % | within 1 mm {:.1} % | mse {:.3e}",
+        r.cuts.len(), r.stats.rounds, r.stats.stop_reason, m.violating_points, m.remaining_pct,
+        m.overcut_pct, 100.0 * m.within_1mm, m.mse
+    );
+    if let Some(id) = &r.identification {
+        println!(
+            "estimate beta {:.4} ({:+.2} % of the plant's) sd {:.1e}, phi {:.4} ({:+.2} %) sd {:.1e}; box beta [{:.4}, {:.4}] phi [{:.4}, {:.4}]",
+            id.beta, 100.0 * (id.beta / beta - 1.0), id.beta_sd, id.phi,
+            100.0 * (id.phi / phi - 1.0), id.phi_sd, id.bounds.beta.lo, id.bounds.beta.hi,
+            id.bounds.phi.lo, id.bounds.phi.hi
+        );
+        let shown: Vec<String> = id
+            .history
+            .iter()
+            .take(8)
+            .map(|h| format!("{}: beta {:.4} phi {:.4}", h.cuts, h.beta, h.phi))
+            .collect();
+        println!("first observations (cuts: estimate): {}", shown.join("; "));
+    }
+}
+
 /// Runs the benchmark and prints its figures.
 pub fn bench(args: BenchArgs) -> ExitCode {
     if args.feedback_sweep {
@@ -59,6 +105,10 @@ pub fn bench(args: BenchArgs) -> ExitCode {
             max_cuts: args.sweep_max_cuts,
             seed: 1,
         });
+        return ExitCode::SUCCESS;
+    }
+    if args.feedback_3d {
+        feedback_3d(args.observe_every);
         return ExitCode::SUCCESS;
     }
     if let Some(planner) = args.tumor_child {

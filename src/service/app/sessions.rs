@@ -62,6 +62,10 @@ pub struct SessionRequest {
     /// The sensor's noise sd, mm, when the robot knows it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise_std: Option<f64>,
+    /// Cuts executed between observations (as a feedback job's `control.observe_every`):
+    /// each step then answers the batch `next_cuts` to execute before the next observation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observe_every: Option<usize>,
 }
 
 impl SessionRequest {
@@ -76,6 +80,7 @@ impl SessionRequest {
                 identify: self.identify,
                 uncertainty: self.uncertainty,
                 noise_std: self.noise_std,
+                observe_every: self.observe_every,
             }),
             seed: self.seed,
             deadline_s: None,
@@ -93,8 +98,9 @@ pub struct Observation {
     /// The surface points `[[x, y, z]]`, one per grid point, in grid order.
     #[serde(default)]
     pub points: Option<Vec<[f64; 3]>>,
-    /// Cuts executed including the one observed (cuts_done + 1). With it, a retried post
-    /// of the same step answers the recorded step instead of counting the cut twice.
+    /// Cuts executed including those observed (cuts_done + the batch's length; + 1 when one
+    /// cut is observed at a time). With it, a retried post of the same step answers the
+    /// recorded step instead of counting the cuts twice.
     #[serde(default)]
     pub step: Option<usize>,
 }
@@ -234,6 +240,15 @@ impl Drop for CancelOnDrop {
         if !self.1 {
             self.0.store(true, Ordering::SeqCst);
         }
+    }
+}
+
+/// The cuts a session executes before its next observation: its batch, else `next_cut`.
+fn pending(rec: &SessionRecord) -> Vec<crate::model::Cut> {
+    if rec.next_cuts.is_empty() {
+        rec.next_cut.into_iter().collect()
+    } else {
+        rec.next_cuts.clone()
     }
 }
 
@@ -480,10 +495,15 @@ impl Sessions {
             let Some(plant) = &job.plant else {
                 return Err(AppError::internal("plant session without a plant"));
             };
-            let Some(cut) = rec.next_cut else {
+            let batch = pending(&rec);
+            if batch.is_empty() {
                 return Err(done_error(&rec));
-            };
-            let (truth, observed) = plant.step(&Surface::from_triples(&truth), &cut, rec.cuts_done);
+            }
+            // The whole batch runs, then one measurement (noise stream of the last cut).
+            let truth = batch
+                .iter()
+                .fold(Surface::from_triples(&truth), |t, c| plant.execute(&t, c));
+            let observed = plant.observe(&truth, rec.cuts_done + batch.len() - 1);
             me.step(&rec, &job, observed, Some(truth), flag)
         })
         .await
@@ -496,7 +516,8 @@ impl Sessions {
         step: Option<usize>,
     ) -> AppResult<Option<StepRecord>> {
         let Some(step) = step else { return Ok(None) };
-        if step == rec.cuts_done + 1 && rec.reason.is_none() {
+        let next = rec.cuts_done + pending(rec).len().max(1);
+        if step == next && rec.reason.is_none() {
             return Ok(None);
         }
         if step >= 1 && step <= rec.cuts_done {
@@ -511,9 +532,8 @@ impl Sessions {
             return Err(done_error(rec));
         }
         Err(AppError::Conflict(format!(
-            "step {step} does not follow: the session has {} cut(s) done, so the next observation is step {}",
+            "step {step} does not follow: the session has {} cut(s) done, so the next observation is step {next}",
             rec.cuts_done,
-            rec.cuts_done + 1
         )))
     }
 
@@ -526,7 +546,8 @@ impl Sessions {
         truth: Option<Surface>,
         flag: &AtomicBool,
     ) -> AppResult<StepRecord> {
-        let Some(cut) = rec.next_cut else {
+        let batch = pending(rec);
+        let Some(&cut) = batch.first() else {
             return Err(done_error(rec));
         };
         let p = &job.problem;
@@ -553,6 +574,8 @@ impl Sessions {
             predicted_cost: d.predicted_cost,
             work: d.work,
             estimate: state.estimate(),
+            cuts: if batch.len() > 1 { batch } else { Vec::new() },
+            next_cuts: state.next_cuts.clone(),
         };
         let new = NewStep {
             step,

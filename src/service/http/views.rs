@@ -90,14 +90,26 @@ impl From<&JobList> for JobPage {
     }
 }
 
+/// A stored batch as shown: the batch, else the next cut alone, else nothing.
+fn batch(next: Option<Cut>, batch: &[Cut]) -> Vec<Cut> {
+    if batch.is_empty() {
+        next.into_iter().collect()
+    } else {
+        batch.to_vec()
+    }
+}
+
 /// One step of a session (also the answer to an observation).
 #[derive(Debug, Clone, Serialize)]
 pub struct StepView {
     pub session_id: Uuid,
     pub step: usize,
     pub at: String,
-    /// The cut executed.
+    /// The cut executed (the first of `cuts`).
     pub cut: Cut,
+    /// Every cut this step executed before its observation, in order: `cut` alone unless
+    /// the session observes every n cuts (`observe_every`).
+    pub cuts: Vec<Cut>,
     /// The observed surface `[[x, y, z]]`.
     pub observed: Vec<[f64; 3]>,
     /// Metrics of the observed surface.
@@ -105,6 +117,9 @@ pub struct StepView {
     pub done: bool,
     pub reason: Option<StopReason>,
     pub next_cut: Option<Cut>,
+    /// The cuts to execute before the next observation, in order (`next_cut` is the first;
+    /// more than one with `observe_every` above 1); empty once done.
+    pub next_cuts: Vec<Cut>,
     /// C* the nominal model predicts if the whole re-plan were executed.
     pub predicted_cost: f64,
     /// Planner work spent on this decision.
@@ -121,11 +136,17 @@ impl StepView {
             step: s.step,
             at: ts(s.at),
             cut: s.cut,
+            cuts: if s.cuts.is_empty() {
+                vec![s.cut]
+            } else {
+                s.cuts.clone()
+            },
             observed: s.observed.clone(),
             metrics: s.metrics.clone(),
             done: s.reason.is_some(),
             reason: s.reason,
             next_cut: s.next_cut,
+            next_cuts: batch(s.next_cut, &s.next_cuts),
             predicted_cost: s.predicted_cost,
             work: s.work,
             estimate: s.estimate,
@@ -160,6 +181,8 @@ pub struct SessionView {
     pub submitted_by: Option<String>,
     pub cuts_done: usize,
     pub next_cut: Option<Cut>,
+    /// The cuts to execute before the next observation (`next_cut` first); empty once done.
+    pub next_cuts: Vec<Cut>,
     pub done: bool,
     pub reason: Option<StopReason>,
     pub predicted_cost: Option<f64>,
@@ -169,7 +192,9 @@ pub struct SessionView {
     pub identification: Option<EstimateReport>,
     /// The latest step; null before the first. The others: `links.steps`.
     pub last_step: Option<StepView>,
-    /// Steps recorded (one per executed cut).
+    /// Cuts executed so far: the steps recorded when one cut is observed at a time (with
+    /// `observe_every` above 1 a step executes a batch, and steps are numbered by the cuts
+    /// done after them).
     pub steps_total: usize,
     pub links: SessionLinks,
 }
@@ -217,6 +242,7 @@ impl From<&Session> for SessionView {
             submitted_by: rec.submitted_by.clone(),
             cuts_done: rec.cuts_done,
             next_cut: rec.next_cut,
+            next_cuts: batch(rec.next_cut, &rec.next_cuts),
             done: rec.reason.is_some(),
             reason: rec.reason,
             predicted_cost: Some(rec.predicted_cost),

@@ -241,6 +241,9 @@ pub struct SessionRecord {
     pub truth: Option<Vec<[f64; 3]>>,
     /// The name of the API key that created it (None without keys).
     pub submitted_by: Option<String>,
+    /// The batch to execute before the next observation (`observe_every` above 1; its
+    /// first is `next_cut`); empty when one cut is observed at a time.
+    pub next_cuts: Vec<Cut>,
 }
 
 impl SessionRecord {
@@ -269,6 +272,7 @@ impl SessionRecord {
             belief: Some(state.belief),
             truth,
             submitted_by: None,
+            next_cuts: state.next_cuts,
         }
     }
 
@@ -281,6 +285,7 @@ impl SessionRecord {
             rounds: self.rounds,
             belief: self.belief.clone().unwrap_or_else(initial),
             next_cut: self.next_cut,
+            next_cuts: self.next_cuts.clone(),
             reason: self.reason,
             predicted_cost: self.predicted_cost,
         }
@@ -305,6 +310,11 @@ pub struct StepRecord {
     pub work: u64,
     /// With identification: the tissue estimate this decision planned with and its box.
     pub estimate: Option<EstimateReport>,
+    /// The batch this step executed when it was more than `cut` alone (`cut` is its
+    /// first); empty otherwise.
+    pub cuts: Vec<Cut>,
+    /// The batch decided next when more than `next_cut` alone; empty otherwise.
+    pub next_cuts: Vec<Cut>,
 }
 
 /// A step to record and where the controller stands after it (`state.cuts_done` is

@@ -55,6 +55,15 @@ pub(super) fn opt_json<T: Serialize>(v: Option<&T>) -> StoreResult<Option<String
     v.map(to_json).transpose()
 }
 
+/// A batch of cuts as a column: NULL when empty (one cut at a time).
+pub(super) fn opt_cuts(v: &[crate::model::Cut]) -> StoreResult<Option<String>> {
+    if v.is_empty() {
+        Ok(None)
+    } else {
+        to_json(&v).map(Some)
+    }
+}
+
 /// A jobs row as the store holds it, before decoding.
 pub(super) struct JobRow {
     pub(super) id: String,
@@ -116,6 +125,8 @@ pub(super) struct SessionRow {
     pub(super) rounds: i64,
     pub(super) belief: Option<String>,
     pub(super) submitted_by: Option<String>,
+    /// JSON of the pending batch; NULL when one cut is observed at a time.
+    pub(super) next_cuts: Option<String>,
 }
 
 impl SessionRow {
@@ -139,6 +150,7 @@ impl SessionRow {
             belief: d.opt_json("belief", self.belief)?,
             truth: d.opt_json("truth", self.truth)?,
             submitted_by: self.submitted_by,
+            next_cuts: d.opt_json("next_cuts", self.next_cuts)?.unwrap_or_default(),
         })
     }
 }
@@ -156,6 +168,9 @@ pub(super) struct StepRow {
     pub(super) work: i64,
     /// JSON of the estimate; NULL without identification (and in steps stored before it).
     pub(super) estimate: Option<String>,
+    /// JSON of the batch executed and the one decided; NULL when one cut at a time.
+    pub(super) cuts: Option<String>,
+    pub(super) next_cuts: Option<String>,
 }
 
 impl StepRow {
@@ -172,6 +187,8 @@ impl StepRow {
             predicted_cost: self.predicted_cost,
             work: d.count("work", self.work)?,
             estimate: d.opt_json("estimate", self.estimate)?,
+            cuts: d.opt_json("cuts", self.cuts)?.unwrap_or_default(),
+            next_cuts: d.opt_json("next_cuts", self.next_cuts)?.unwrap_or_default(),
         })
     }
 }

@@ -23,7 +23,7 @@ use r2d2::{Pool, PooledConnection};
 use r2d2_postgres::PostgresConnectionManager;
 use uuid::Uuid;
 
-use super::rows::{opt_json, to_json, JobRow, SessionRow};
+use super::rows::{opt_cuts, opt_json, to_json, JobRow, SessionRow};
 use super::{
     AuditEntry, Backend, Expired, Finish, JobRecord, JobState, Lease, NewAudit, NewJob, NewStep,
     ProgressSnapshot, Recovered, Renewal, SessionRecord, StepRecord, Store, StoreError,
@@ -31,10 +31,11 @@ use super::{
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
-const MIGRATIONS: [&str; 3] = [
+const MIGRATIONS: [&str; 4] = [
     include_str!("../migrations/postgres/0001_initial.sql"),
     include_str!("../migrations/postgres/0002_access_keys_audit.sql"),
     include_str!("../migrations/postgres/0003_adaptive_step_estimate.sql"),
+    include_str!("../migrations/postgres/0004_fb3d_observe_batches.sql"),
 ];
 
 /// The schema version this code writes.
@@ -48,10 +49,11 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
                         lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief, submitted_by";
+                            rounds, belief, submitted_by, next_cuts";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const STEP_COLS: &str =
-    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate, \
+     cuts, next_cuts";
 
 type Manager = PostgresConnectionManager<NoTls>;
 
@@ -526,7 +528,7 @@ impl Store for PostgresStore {
             .execute(
                 &format!(
                     "INSERT INTO sessions ({SESSION_COLS}) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15)"
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16)"
                 ),
                 &[
                     &s.id.to_string(),
@@ -544,6 +546,7 @@ impl Store for PostgresStore {
                     &int(s.rounds, "rounds")?,
                     &belief,
                     &s.submitted_by,
+                    &opt_cuts(&s.next_cuts)?,
                 ],
             )
             .map_err(pg)?;
@@ -601,7 +604,7 @@ impl Store for PostgresStore {
             .execute(
                 "UPDATE sessions SET cuts_done = $3, updated_at = $4, \
                  truth = COALESCE($5, truth), next_cut = $6, reason = $7, \
-                 predicted_cost = $8, work = $9, rounds = $10, belief = $11 \
+                 predicted_cost = $8, work = $9, rounds = $10, belief = $11, next_cuts = $12 \
                  WHERE id = $1 AND cuts_done = $2 AND reason IS NULL",
                 &[
                     &id.to_string(),
@@ -615,6 +618,7 @@ impl Store for PostgresStore {
                     &int(st.work, "work")?,
                     &int(st.rounds, "rounds")?,
                     &belief,
+                    &opt_cuts(&st.next_cuts)?,
                 ],
             )
             .map_err(pg)?;
@@ -624,7 +628,7 @@ impl Store for PostgresStore {
         tx.execute(
             &format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)"
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
             ),
             &[
                 &id.to_string(),
@@ -638,6 +642,8 @@ impl Store for PostgresStore {
                 &s.predicted_cost,
                 &int(s.work, "work")?,
                 &estimate,
+                &opt_cuts(&s.cuts)?,
+                &opt_cuts(&s.next_cuts)?,
             ],
         )
         .map_err(pg)?;

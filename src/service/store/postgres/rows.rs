@@ -55,6 +55,7 @@ pub(super) fn session(r: &Row) -> StoreResult<SessionRow> {
         rounds: r.try_get(12).map_err(pg)?,
         belief: r.try_get(13).map_err(pg)?,
         submitted_by: r.try_get(14).map_err(pg)?,
+        next_cuts: r.try_get(15).map_err(pg)?,
     })
 }
 
@@ -70,6 +71,8 @@ pub(super) fn step(r: &Row) -> StoreResult<StepRow> {
         predicted_cost: r.try_get(7).map_err(pg)?,
         work: r.try_get(8).map_err(pg)?,
         estimate: r.try_get(9).map_err(pg)?,
+        cuts: r.try_get(10).map_err(pg)?,
+        next_cuts: r.try_get(11).map_err(pg)?,
     })
 }
 

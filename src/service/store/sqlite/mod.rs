@@ -17,7 +17,7 @@ use uuid::Uuid;
 
 mod rows;
 
-use super::rows::{opt_json, to_json, AuditRow, JobRow, SessionRow};
+use super::rows::{opt_cuts, opt_json, to_json, AuditRow, JobRow, SessionRow};
 
 use super::{
     ts, AuditEntry, Backend, Expired, Finish, JobRecord, JobState, Lease, NewAudit, NewJob,
@@ -27,11 +27,12 @@ use super::{
 use crate::service::lock;
 
 /// The migrations in order; `user_version` is how many have been applied.
-const MIGRATIONS: [&str; 4] = [
+const MIGRATIONS: [&str; 5] = [
     include_str!("../migrations/0001_initial.sql"),
     include_str!("../migrations/0002_leases_and_beliefs.sql"),
     include_str!("../migrations/0003_access_keys_audit.sql"),
     include_str!("../migrations/0004_adaptive_step_estimate.sql"),
+    include_str!("../migrations/0005_fb3d_observe_batches.sql"),
 ];
 
 /// The schema version this code writes.
@@ -42,9 +43,10 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
                         lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief, submitted_by";
+                            rounds, belief, submitted_by, next_cuts";
 const STEP_COLS: &str =
-    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate";
+    "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate, \
+     cuts, next_cuts";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const READERS: usize = 4;
 
@@ -471,7 +473,7 @@ impl Store for SqliteStore {
         self.write(|c| {
             c.prepare_cached(&format!(
                 "INSERT INTO sessions ({SESSION_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)"
             ))?
             .execute(params![
                 s.id.to_string(),
@@ -488,7 +490,8 @@ impl Store for SqliteStore {
                 int(s.work, "work")?,
                 int(s.rounds, "rounds")?,
                 belief,
-                s.submitted_by
+                s.submitted_by,
+                opt_cuts(&s.next_cuts)?
             ])?;
             Ok(())
         })
@@ -541,7 +544,7 @@ impl Store for SqliteStore {
                 .prepare_cached(
                     "UPDATE sessions SET cuts_done = ?3, updated_at = ?4, \
                      truth = COALESCE(?5, truth), next_cut = ?6, reason = ?7, \
-                     predicted_cost = ?8, work = ?9, rounds = ?10, belief = ?11 \
+                     predicted_cost = ?8, work = ?9, rounds = ?10, belief = ?11, next_cuts = ?12 \
                      WHERE id = ?1 AND cuts_done = ?2 AND reason IS NULL",
                 )?
                 .execute(params![
@@ -555,14 +558,15 @@ impl Store for SqliteStore {
                     st.predicted_cost,
                     int(st.work, "work")?,
                     int(st.rounds, "rounds")?,
-                    belief
+                    belief,
+                    opt_cuts(&st.next_cuts)?
                 ])?;
             if updated != 1 {
                 return Ok(false);
             }
             tx.prepare_cached(&format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)"
             ))?
             .execute(params![
                 id.to_string(),
@@ -575,7 +579,9 @@ impl Store for SqliteStore {
                 step_reason,
                 s.predicted_cost,
                 int(s.work, "work")?,
-                estimate
+                estimate,
+                opt_cuts(&s.cuts)?,
+                opt_cuts(&s.next_cuts)?
             ])?;
             tx.commit()?;
             Ok(true)

@@ -41,6 +41,7 @@ pub(super) fn session(r: &Row) -> rusqlite::Result<SessionRow> {
         rounds: r.get(12)?,
         belief: r.get(13)?,
         submitted_by: r.get(14)?,
+        next_cuts: r.get(15)?,
     })
 }
 
@@ -56,6 +57,8 @@ pub(super) fn step(r: &Row) -> rusqlite::Result<StepRow> {
         predicted_cost: r.get(7)?,
         work: r.get(8)?,
         estimate: r.get(9)?,
+        cuts: r.get(10)?,
+        next_cuts: r.get(11)?,
     })
 }
 
