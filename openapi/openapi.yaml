@@ -388,7 +388,8 @@ paths:
       summary: Report the surface measured after the last `next_cut`
       description: |
         Answers the metrics of the observed state and the next cut, or `done: true` with the
-        reason. Give `step` (cuts executed including this one) to make retries safe: a step
+        reason. With `observe_every` the session answers a batch, `next_cuts`, to execute
+        before observing. Give `step` (cuts executed including these) to make retries safe: a step
         already recorded is answered again instead of being counted twice. 409 when the
         session is done, is driven by its plant, or `step` does not follow.
       requestBody:
@@ -420,7 +421,7 @@ paths:
       tags: [sessions]
       operationId: advanceSession
       summary: Execute the next cut on the session's simulated plant
-      description: Executes `next_cut` on the plant, observes it (with the plant's noise) and answers as an observation does. 409 for a session without a plant or one that is done. Takes no body.
+      description: Executes `next_cut` (every cut of `next_cuts`) on the plant, observes it (with the plant's noise) and answers as an observation does. 409 for a session without a plant or one that is done. Takes no body.
       responses:
         '200':
           description: The step.
@@ -1041,6 +1042,7 @@ components:
         identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
+        observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'feedback only: cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
     Seed:
       type: integer
       minimum: 0
@@ -1243,6 +1245,7 @@ components:
         identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
+        observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
     Observation:
       type: object
       description: Exactly one of `heights` and `points`.
@@ -1253,16 +1256,20 @@ components:
           type: array
           description: One point per grid point, in grid order.
           items: {$ref: '#/components/schemas/Point'}
-        step: {type: integer, minimum: 0, description: 'Cuts executed including the one observed.'}
+        step: {type: integer, minimum: 0, description: 'Cuts executed including those observed (cuts_done + the length of next_cuts).'}
     Step:
       type: object
-      required: [session_id, step, at, cut, observed, metrics, done, reason, next_cut, predicted_cost, work,
-                 estimate]
+      required: [session_id, step, at, cut, cuts, observed, metrics, done, reason, next_cut, next_cuts,
+                 predicted_cost, work, estimate]
       properties:
         session_id: {type: string, format: uuid}
-        step: {type: integer, minimum: 1}
+        step: {type: integer, minimum: 1, description: 'Cuts executed after this step.'}
         at: {$ref: '#/components/schemas/Timestamp'}
         cut: {$ref: '#/components/schemas/Cut'}
+        cuts:
+          type: array
+          description: Every cut this step executed before its observation, in order (`cut` is the first; more than one with `observe_every`).
+          items: {$ref: '#/components/schemas/Cut'}
         observed:
           type: array
           items: {$ref: '#/components/schemas/Point'}
@@ -1272,6 +1279,10 @@ components:
           oneOf: [{$ref: '#/components/schemas/StopReason'}, {type: 'null'}]
         next_cut:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
+        next_cuts:
+          type: array
+          description: The cuts to execute before the next observation, in order (`next_cut` is the first; more than one with `observe_every`); empty once done.
+          items: {$ref: '#/components/schemas/Cut'}
         predicted_cost: {type: number}
         work: {type: integer, minimum: 0}
         estimate:
@@ -1295,7 +1306,7 @@ components:
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, submitted_by, cuts_done,
-                 next_cut, done, reason, predicted_cost, work, initial_metrics, last_step, steps_total, links]
+                 next_cut, next_cuts, done, reason, predicted_cost, work, initial_metrics, last_step, steps_total, links]
       properties:
         id: {type: string, format: uuid}
         state: {enum: [active, done]}
@@ -1309,6 +1320,10 @@ components:
         cuts_done: {type: integer, minimum: 0}
         next_cut:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
+        next_cuts:
+          type: array
+          description: The cuts to execute before the next observation (`next_cut` first); empty once done.
+          items: {$ref: '#/components/schemas/Cut'}
         done: {type: boolean}
         reason:
           oneOf: [{$ref: '#/components/schemas/StopReason'}, {type: 'null'}]
@@ -1321,7 +1336,7 @@ components:
         last_step:
           description: The latest step; null before the first.
           oneOf: [{$ref: '#/components/schemas/Step'}, {type: 'null'}]
-        steps_total: {type: integer, minimum: 0, description: 'Steps recorded (one per executed cut).'}
+        steps_total: {type: integer, minimum: 0, description: 'Cuts executed: the steps recorded when one cut is observed at a time (with `observe_every` a step executes a batch, and steps are numbered by the cuts done after them).'}
         links:
           type: object
           required: [self, observations, advance, steps]

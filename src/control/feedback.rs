@@ -382,25 +382,14 @@ fn box_u(e: &Estimate) -> f64 {
         .clamp(0.0, MAX_LEAD_U)
 }
 
-/// `spec` with every cut of its plans kept safe for a box at least `u` wide (`robust`).
-fn with_robust_at_least(spec: &PlannerSpec, u: f64) -> PlannerSpec {
-    let widen = |set: Option<f64>| Some(set.map_or(u, |v| v.max(u)));
-    match spec {
-        PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(crate::planner::GraphParams {
-            robust: widen(g.robust),
-            ..g.clone()
-        }),
-        PlannerSpec::NonlinearOpt(n) => PlannerSpec::NonlinearOpt(crate::planner::NlpParams {
-            robust: widen(n.robust),
-            ..n.clone()
-        }),
-    }
-}
-
 /// What a batch decision plans with: [`planning`]'s problem (the estimate, the floor raised
-/// for the noise) and a planner whose *every* cut keeps that floor for the box's low corner
-/// (`robust`), the box being the estimate's credible box, or without identification the
-/// lead box (`lead_robust`, default 5 %). Returns the low corner too.
+/// for the noise) and planner (its first cut safe for the box), and the box's low corner
+/// that every executed cut of the batch must keep the floor for ([`safe_batch`]): the box
+/// is the estimate's credible box, or without identification the lead box (`lead_robust`,
+/// default 5 %), or the request's `robust` box where wider. The planner is not made robust
+/// itself: a robust search replays each node's whole path on every point (its cost grows
+/// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
+/// afterwards costs one pass per cut.
 fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
     let (problem, spec) = planning(job, belief);
     let u = match &belief.estimator {
@@ -413,17 +402,39 @@ fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tis
             policy::lead_robust(set, Execution::FirstCutOnly)
         }
     };
-    let spec = with_robust_at_least(&spec, u);
-    let worst = problem.tissue.low_corner(spec.robust().unwrap_or(u));
+    let worst = problem.tissue.low_corner(spec.robust().map_or(u, |r| r.max(u)));
     (problem, spec, worst)
+}
+
+/// The cuts of `plan`, in order, that the batch executes: each one kept only if, fired on
+/// the low corner's state after the cuts kept before it (from `now`), it moves no point
+/// that respected the floor below it, nor one that did not deeper
+/// ([`robust::respects`]); a cut that would is left out and the next one tried. At most
+/// `n` cuts. Depth grows as beta and phi shrink, so a batch safe on the low corner is safe
+/// for every tissue of the box.
+pub fn safe_batch(problem: &Problem, now: &Surface, plan: &[Cut], worst: &Tissue, n: usize) -> Vec<Cut> {
+    let mut shadow = now.clone();
+    let mut kept = Vec::new();
+    for c in plan {
+        if kept.len() >= n {
+            break;
+        }
+        let mut next = shadow.clone();
+        next.apply(c, worst, &problem.laser);
+        if robust::respects(problem, &shadow, &next) {
+            shadow = next;
+            kept.push(*c);
+        }
+    }
+    kept
 }
 
 /// A decision that executes up to `want` cuts before the next observation (docs/model.md
 /// 5.5, "Observing every n cuts"): one planning round as feed-forward plans it (every cut
-/// of it executed: the hybrid debulk by default), robust for the box, from the belief's
-/// surface. The batch is the plan's first `want` cuts (fewer where the cut budget ends),
-/// cut back further to the prefix that [`robust::safe_prefix`] accepts on the box's low
-/// corner, whatever the planner did. `max_rounds` counts decisions here, not cuts.
+/// of it executed: the hybrid debulk by default), from the belief's surface, its first cut
+/// safe for the box. The batch is the plan's first `want` cuts that [`safe_batch`] keeps
+/// on the box's low corner (fewer where the cut budget ends), whatever the planner did.
+/// `max_rounds` counts decisions here, not cuts.
 fn decide_batch(
     job: &ValidJob,
     state: &FeedbackState,
@@ -468,14 +479,22 @@ fn decide_batch(
     if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true, Vec::new());
     }
-    let (k, _) = robust::safe_prefix(&problem, now, &r.cuts, &worst);
-    if k < r.cuts.len() {
-        r.cuts.truncate(k);
+    let batch = safe_batch(&problem, now, &r.cuts, &worst, n);
+    if batch.len() < n.min(r.cuts.len()) {
+        // What the safe batch alone is predicted to reach is what it is worth.
         r.state = now.clone();
-        r.state.apply_all(&r.cuts, &problem.tissue, &problem.laser);
+        r.state.apply_all(&batch, &problem.tissue, &problem.laser);
         r.cost = metrics::cost(&problem, &r.state, h.lambda);
+        r.cuts = batch.clone();
     }
-    if r.cuts.is_empty() || !worth_cutting(job, state, now, &r) {
+    // A batch decision is a feed-forward round: it also stops as one does, once the round
+    // gains less than eps_c of the initial C* (without it, 3-D batches go on adding
+    // hundreds of cuts for gains of a few parts in 10^4 until the cut budget).
+    let round_gain = cost_now - r.cost;
+    if batch.is_empty()
+        || !worth_cutting(job, state, now, &r)
+        || round_gain < h.eps_c * state.initial_cost
+    {
         let why = if steer.deadline_passed() {
             StopReason::Deadline
         } else {
@@ -483,7 +502,6 @@ fn decide_batch(
         };
         return (done(why, r.work), true, Vec::new());
     }
-    let batch: Vec<Cut> = r.cuts[..n.min(r.cuts.len())].to_vec();
     let d = Decision {
         next: Next::Cut(batch[0]),
         work: r.work,
@@ -561,6 +579,14 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         if let Some(est) = &state.belief.estimator {
             history.push(EstimateAt::of(cuts.len(), &est.estimate()));
         }
+        tracing::debug!(
+            cuts = cuts.len(),
+            next_batch = state.pending().len(),
+            decisions = state.rounds,
+            predicted_cost = state.predicted_cost,
+            estimate = ?state.estimate().map(|e| (e.beta, e.phi, e.bounds)),
+            "feedback observation"
+        );
     }
     let stop = state.reason.unwrap_or(StopReason::Converged);
     let identification = state.belief.estimator.as_ref().map(|est| {
