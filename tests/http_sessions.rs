@@ -657,3 +657,86 @@ async fn steps_page_with_limit_and_after_and_refuse_bad_ones() {
     .await;
     s.stop().await;
 }
+
+/// A session with `observe_every`: each step answers a batch `next_cuts` (at most n cuts,
+/// `next_cut` its first); the robot executes them all and observes once, `step` counts the
+/// cuts; a retried observation answers the recorded step; a bad value is 422 naming the
+/// field; a plant session's advance runs the whole batch.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_observing_every_n_cuts_answers_batches() {
+    let s = TestServer::start(|_| {}).await;
+    let mut req = session_req();
+    req["observe_every"] = json!(3);
+    let sess = create(&s, &req).await;
+    let id = sess["id"].as_str().unwrap().to_string();
+    let mut batch = sess["next_cuts"].as_array().unwrap().clone();
+    assert!(!batch.is_empty() && batch.len() <= 3, "{sess}");
+    assert_eq!(sess["next_cut"], batch[0]);
+    let mut cuts: Vec<Value> = Vec::new();
+    let mut last = Value::Null;
+    for _ in 0..6 {
+        cuts.extend(batch.iter().cloned());
+        let body = json!({"points": measure(&s, &cuts).await, "step": cuts.len()});
+        let url = format!("/v1/sessions/{id}/observations");
+        let r = s.post(&url, &body).await;
+        assert_eq!(r.status(), 200);
+        last = r.json().await.unwrap();
+        assert_eq!(last["step"], cuts.len(), "{last}");
+        assert_eq!(last["cuts"], json!(batch), "the step executed the batch");
+        assert_eq!(last["cut"], batch[0]);
+        // The same observation again answers the recorded step.
+        let again: Value = s.post(&url, &body).await.json().await.unwrap();
+        assert_eq!(again["step"], last["step"]);
+        assert_eq!(again["next_cuts"], last["next_cuts"]);
+        if last["done"] == true {
+            assert_eq!(last["next_cuts"], json!([]));
+            break;
+        }
+        batch = last["next_cuts"].as_array().unwrap().clone();
+        assert!(!batch.is_empty() && batch.len() <= 3, "{last}");
+        assert_eq!(last["next_cut"], batch[0]);
+    }
+    assert!(
+        cuts.len() > 6,
+        "batches of more than one cut: {}",
+        cuts.len()
+    );
+    let full = s.get_json(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(full["cuts_done"], cuts.len());
+    assert_eq!(full["next_cuts"], last["next_cuts"]);
+    let steps = all_steps(&s, &id, 2).await;
+    assert!(steps.len() < cuts.len(), "one step per batch");
+    let executed: Vec<Value> = steps
+        .iter()
+        .flat_map(|st| st["cuts"].as_array().unwrap().clone())
+        .collect();
+    assert_eq!(executed, cuts, "the steps hold every executed cut in order");
+
+    // A plant session advances a whole batch per step.
+    let mut preq = req.clone();
+    preq["plant"] = json!({"beta": 2.85, "phi": 1.84, "noise_std": 0.01});
+    preq["identify"] = json!(true);
+    let p = create(&s, &preq).await;
+    let pid = p["id"].as_str().unwrap();
+    let n = p["next_cuts"].as_array().unwrap().len();
+    let a: Value = s
+        .post(&format!("/v1/sessions/{pid}/advance"), &json!({}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(a["step"], n, "{a}");
+    assert_eq!(a["cuts"], p["next_cuts"]);
+    assert!(a["estimate"]["beta"].is_number(), "{a}");
+
+    for bad in [json!(0), json!(2.5), json!(100_001)] {
+        let mut b = session_req();
+        b["observe_every"] = bad.clone();
+        let pr = problem(s.post("/v1/sessions", &b).await, 422).await;
+        assert!(
+            fields(&pr).iter().any(|f| f.contains("observe_every")),
+            "{bad}: {pr}"
+        );
+    }
+    s.stop().await;
+}

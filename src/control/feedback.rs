@@ -402,32 +402,69 @@ fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tis
             policy::lead_robust(set, Execution::FirstCutOnly)
         }
     };
-    let worst = problem.tissue.low_corner(spec.robust().map_or(u, |r| r.max(u)));
+    let worst = problem
+        .tissue
+        .low_corner(spec.robust().map_or(u, |r| r.max(u)));
     (problem, spec, worst)
 }
 
 /// The cuts of `plan`, in order, that the batch executes: each one kept only if, fired on
 /// the low corner's state after the cuts kept before it (from `now`), it moves no point
 /// that respected the floor below it, nor one that did not deeper
-/// ([`robust::respects`]); a cut that would is left out and the next one tried. At most
+/// ([`robust::respects`]). A cut that would is fired at the highest power that does not
+/// (bisection, [`SAFE_POWER_STEPS`] halvings), or left out where even that ablates
+/// nothing; then the next one is tried. Dropping the cut would leave a hole in a plan of
+/// superposed cuts, while a slightly weaker one keeps most of what it removes. At most
 /// `n` cuts. Depth grows as beta and phi shrink, so a batch safe on the low corner is safe
 /// for every tissue of the box.
-pub fn safe_batch(problem: &Problem, now: &Surface, plan: &[Cut], worst: &Tissue, n: usize) -> Vec<Cut> {
+pub fn safe_batch(
+    problem: &Problem,
+    now: &Surface,
+    plan: &[Cut],
+    worst: &Tissue,
+    n: usize,
+) -> Vec<Cut> {
     let mut shadow = now.clone();
     let mut kept = Vec::new();
+    let fired = |shadow: &Surface, c: &Cut| {
+        let mut next = shadow.clone();
+        next.apply(c, worst, &problem.laser);
+        robust::respects(problem, shadow, &next).then_some(next)
+    };
+    // Below this power the low corner ablates nothing.
+    let threshold = worst.phi / problem.laser.dt;
     for c in plan {
         if kept.len() >= n {
             break;
         }
-        let mut next = shadow.clone();
-        next.apply(c, worst, &problem.laser);
-        if robust::respects(problem, &shadow, &next) {
+        if let Some(next) = fired(&shadow, c) {
             shadow = next;
             kept.push(*c);
+            continue;
+        }
+        let (mut lo, mut hi) = (threshold, c.power);
+        let mut best = None;
+        for _ in 0..SAFE_POWER_STEPS {
+            let mid = 0.5 * (lo + hi);
+            let weaker = Cut { power: mid, ..*c };
+            match fired(&shadow, &weaker) {
+                Some(next) => {
+                    best = Some((weaker, next));
+                    lo = mid;
+                }
+                None => hi = mid,
+            }
+        }
+        if let Some((weaker, next)) = best {
+            shadow = next;
+            kept.push(weaker);
         }
     }
     kept
 }
+
+/// Halvings of the power range when [`safe_batch`] weakens a cut.
+pub const SAFE_POWER_STEPS: usize = 8;
 
 /// A decision that executes up to `want` cuts before the next observation (docs/model.md
 /// 5.5, "Observing every n cuts"): one planning round as feed-forward plans it (every cut
@@ -467,33 +504,18 @@ fn decide_batch(
     };
     let (problem, spec, worst) = batch_planning(job, &state.belief);
     let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
-    let mut r = planner.plan_round_shadowed(
-        &problem,
-        now,
-        now,
-        job.seed,
-        state.cuts_done + 1,
-        steer,
-        progress,
+    let (batch, r) = plan_batch(
+        &*planner, &problem, now, &worst, n, job, state, steer, progress,
     );
     if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true, Vec::new());
     }
-    let batch = safe_batch(&problem, now, &r.cuts, &worst, n);
-    if batch.len() < n.min(r.cuts.len()) {
-        // What the safe batch alone is predicted to reach is what it is worth.
-        r.state = now.clone();
-        r.state.apply_all(&batch, &problem.tissue, &problem.laser);
-        r.cost = metrics::cost(&problem, &r.state, h.lambda);
-        r.cuts = batch.clone();
-    }
-    // A batch decision is a feed-forward round: it also stops as one does, once the round
-    // gains less than eps_c of the initial C* (without it, 3-D batches go on adding
-    // hundreds of cuts for gains of a few parts in 10^4 until the cut budget).
-    let round_gain = cost_now - r.cost;
+    // A batch decision is a feed-forward plan: it also ends the controller as one ends,
+    // once what it gains is below eps_c of the initial C* (without this, 3-D batches go
+    // on adding hundreds of cuts for gains of a few parts in 10^4 until the cut budget).
     if batch.is_empty()
         || !worth_cutting(job, state, now, &r)
-        || round_gain < h.eps_c * state.initial_cost
+        || cost_now - r.cost < h.eps_c * state.initial_cost
     {
         let why = if steer.deadline_passed() {
             StopReason::Deadline
@@ -508,6 +530,71 @@ fn decide_batch(
         predicted_cost: r.cost,
     };
     (d, true, batch)
+}
+
+/// The most planning rounds one batch decision runs.
+pub const MAX_BATCH_ROUNDS: usize = 1;
+
+/// A batch decision's plan: feed-forward rounds from `now` ([`super::feedforward`]'s loop,
+/// on the planning problem), each round's cuts kept only as [`safe_batch`] keeps them (the
+/// low corner's state carried from round to round), until a round gains less than eps_c
+/// of the initial C*, the batch holds `n` cuts, or [`MAX_BATCH_ROUNDS`]. The next round
+/// plans from the state the kept cuts reach. Returns the batch and, as one round, its
+/// cuts, predicted state, cost and the work of every round.
+#[allow(clippy::too_many_arguments)]
+fn plan_batch(
+    planner: &dyn crate::planner::Planner,
+    problem: &Problem,
+    now: &Surface,
+    worst: &Tissue,
+    n: usize,
+    job: &ValidJob,
+    state: &FeedbackState,
+    steer: &Steering,
+    mut progress: Progress,
+) -> (Vec<Cut>, RoundPlan) {
+    let h = job.planner.horizon();
+    let mut out = RoundPlan {
+        cuts: Vec::new(),
+        state: now.clone(),
+        cost: metrics::cost(problem, now, h.lambda),
+        work: 0,
+    };
+    let mut shadow = now.clone();
+    for k in 0..MAX_BATCH_ROUNDS {
+        if out.cuts.len() >= n || steer.cancelled() {
+            break;
+        }
+        let r = planner.plan_round(
+            problem,
+            &out.state,
+            job.seed,
+            state.cuts_done + 1 + k,
+            steer,
+            progress,
+        );
+        out.work += r.work;
+        progress.nodes_expanded += r.work;
+        let before = out.cost;
+        let room = n - out.cuts.len();
+        let kept = safe_batch(problem, &shadow, &r.cuts, worst, room);
+        shadow.apply_all(&kept, worst, &problem.laser);
+        out.state.apply_all(&kept, &problem.tissue, &problem.laser);
+        out.cost = metrics::cost(problem, &out.state, h.lambda);
+        out.cuts.extend_from_slice(&kept);
+        tracing::debug!(
+            round = k,
+            planned = r.cuts.len(),
+            planned_cost = r.cost,
+            kept = kept.len(),
+            cost = out.cost,
+            "batch round"
+        );
+        if kept.is_empty() || before - out.cost < h.eps_c * state.initial_cost {
+            break;
+        }
+    }
+    (out.cuts.clone(), out)
 }
 
 /// [`update_belief`] after a batch of cuts observed once: the estimator learns from the
