@@ -141,7 +141,7 @@ fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep 
             predicted_cost: st.predicted_cost,
             work: 100,
             estimate: st.estimate(),
-            cuts: if k % 2 == 0 {
+            cuts: if k.is_multiple_of(2) {
                 vec![cut(k as f64), cut(k as f64 + 0.5)]
             } else {
                 Vec::new()
