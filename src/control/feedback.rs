@@ -12,9 +12,12 @@
 use serde::{Deserialize, Serialize};
 
 pub use super::belief::Belief;
-use super::identify::{EstimateAt, EstimateReport, Estimator, Identification, BOX_SDS};
-use crate::model::Problem;
-use crate::planner::PlannerSpec;
+use super::identify::{
+    Estimate, EstimateAt, EstimateReport, Estimator, Identification, Range, BOX_SDS,
+};
+use super::{Observe, MAX_OBSERVE_EVERY};
+use crate::model::{Problem, Tissue};
+use crate::planner::{robust, PlannerSpec};
 
 /// The widest lead box a decision plans with (the planners take u below 0.5).
 const MAX_LEAD_U: f64 = 0.45;
@@ -38,6 +41,10 @@ pub struct FeedbackState {
     pub belief: Belief,
     /// The cut to execute next; None once done.
     pub next_cut: Option<Cut>,
+    /// With `observe_every` above 1: the batch to execute before the next observation, in
+    /// order (`next_cut` is its first); empty when one cut is observed at a time.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub next_cuts: Vec<Cut>,
     /// Why the controller is done; None while it goes on.
     pub reason: Option<StopReason>,
     /// C* the nominal model predicts if the whole last re-plan were executed.
@@ -65,6 +72,16 @@ impl FeedbackState {
     /// Whether there is no next cut.
     pub fn is_done(&self) -> bool {
         self.next_cut.is_none()
+    }
+
+    /// The cuts to execute before the next observation: the batch, else `next_cut` alone
+    /// (empty once done).
+    pub fn pending(&self) -> Vec<Cut> {
+        if self.next_cuts.is_empty() {
+            self.next_cut.into_iter().collect()
+        } else {
+            self.next_cuts.clone()
+        }
     }
 
     /// The tissue estimate the last decision planned with and its credible box; None
@@ -103,14 +120,16 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         rounds: 0,
         belief: Belief::of(&start),
         next_cut: None,
+        next_cuts: Vec::new(),
         reason: None,
         predicted_cost: c0,
     };
     if let Some(id) = &job.identify {
         state.belief.estimator = Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd));
     }
-    let (d, planned) = decide(job, &state, &start, steer);
+    let (d, planned, batch) = decide_observing(job, &state, &start, steer);
     state.apply(&d, planned);
+    state.next_cuts = batch;
     (state, d)
 }
 
@@ -182,13 +201,17 @@ pub fn step(
         return (state.clone(), d);
     }
     let mut next = state.clone();
-    next.cuts_done += 1;
-    if let Some(cut) = state.next_cut {
+    let batch = state.pending();
+    next.cuts_done += batch.len().max(1);
+    if batch.len() > 1 {
+        next.belief = update_belief_batch(job, &state.belief, &batch, &observed);
+    } else if let Some(cut) = state.next_cut {
         next.belief = update_belief(job, &state.belief, &cut, &observed);
     }
     let now = next.belief.surface();
-    let (d, planned) = decide(job, &next, &now, steer);
+    let (d, planned, batch) = decide_observing(job, &next, &now, steer);
     next.apply(&d, planned);
+    next.next_cuts = batch;
     (next, d)
 }
 
@@ -298,6 +321,311 @@ pub fn noise_gain(belief: &Belief) -> f64 {
     s1 / 2.0 + BOX_SDS * (1.25 * s2).sqrt()
 }
 
+/// [`Observe::Settled`]: the estimate has settled once each side of its credible box lies
+/// within this fraction of the estimate (the 3 % after 5 cuts).
+pub const SETTLED_REL: f64 = 0.03;
+/// [`Observe::Settled`]: single cuts before batches, whether or not the estimate settled
+/// (a batch is safe for whatever box the estimate has; a narrow one only makes it bolder).
+pub const SETTLE_MAX_CUTS: usize = 5;
+
+/// Cuts the schedule asks the next decision to execute before observing (before budgets).
+pub fn scheduled_batch(job: &ValidJob, state: &FeedbackState) -> usize {
+    match job.observe {
+        Observe::Every(n) => n.max(1),
+        Observe::Settled => {
+            let settled = match &state.belief.estimator {
+                None => true,
+                Some(est) => {
+                    let e = est.estimate();
+                    let rel =
+                        |r: Range, v: f64| (v - r.lo).max(r.hi - v) / v.max(f64::MIN_POSITIVE);
+                    state.cuts_done >= SETTLE_MAX_CUTS
+                        || (rel(e.bounds.beta, e.beta) <= SETTLED_REL
+                            && rel(e.bounds.phi, e.phi) <= SETTLED_REL)
+                }
+            };
+            if settled {
+                MAX_OBSERVE_EVERY
+            } else {
+                1
+            }
+        }
+    }
+}
+
+/// The next decision and the batch to execute before the next observation: one cut at a
+/// time ([`decide`], the paper's loop) where the schedule asks for one, else
+/// [`decide_batch`]. The batch is empty when it is the decision's cut alone.
+fn decide_observing(
+    job: &ValidJob,
+    state: &FeedbackState,
+    now: &Surface,
+    steer: &Steering,
+) -> (Decision, bool, Vec<Cut>) {
+    let want = scheduled_batch(job, state);
+    if want <= 1 {
+        let (d, planned) = decide(job, state, now, steer);
+        return (d, planned, Vec::new());
+    }
+    let (d, planned, mut batch) = decide_batch(job, state, now, steer, want);
+    if batch.len() <= 1 {
+        batch.clear();
+    }
+    (d, planned, batch)
+}
+
+/// The relative width u of a lead or robust box (the box's low corner is (1 - u) of the
+/// estimate) that holds the estimate's credible box: the deeper of its two low edges.
+fn box_u(e: &Estimate) -> f64 {
+    (1.0 - e.bounds.beta.lo / e.beta)
+        .max(1.0 - e.bounds.phi.lo / e.phi.max(f64::MIN_POSITIVE))
+        .clamp(0.0, MAX_LEAD_U)
+}
+
+/// What a batch decision plans with: [`planning`]'s problem (the estimate, the floor raised
+/// for the noise) and planner (its first cut safe for the box), and the box's low corner
+/// that every executed cut of the batch must keep the floor for ([`safe_batch`]): the box
+/// is the estimate's credible box, or without identification the lead box (`lead_robust`,
+/// default 5 %), or the request's `robust` box where wider. The planner is not made robust
+/// itself: a robust search replays each node's whole path on every point (its cost grows
+/// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
+/// afterwards costs one pass per cut.
+fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
+    let (problem, spec) = planning(job, belief);
+    let u = match &belief.estimator {
+        Some(est) => box_u(&est.estimate()),
+        None => {
+            let set = match &job.planner {
+                PlannerSpec::GraphSearch(g) => g.lead_robust,
+                PlannerSpec::NonlinearOpt(n) => n.lead_robust,
+            };
+            policy::lead_robust(set, Execution::FirstCutOnly)
+        }
+    };
+    let worst = problem
+        .tissue
+        .low_corner(spec.robust().map_or(u, |r| r.max(u)));
+    (problem, spec, worst)
+}
+
+/// The cuts of `plan`, in order, that the batch executes: each one kept only if, fired on
+/// the low corner's state after the cuts kept before it (from `now`), it moves no point
+/// that respected the floor below it, nor one that did not deeper
+/// ([`robust::respects`]). A cut that would is fired at the highest power that does not
+/// (bisection, [`SAFE_POWER_STEPS`] halvings), or left out where even that ablates
+/// nothing; then the next one is tried. Dropping the cut would leave a hole in a plan of
+/// superposed cuts, while a slightly weaker one keeps most of what it removes. At most
+/// `n` cuts. Depth grows as beta and phi shrink, so a batch safe on the low corner is safe
+/// for every tissue of the box.
+pub fn safe_batch(
+    problem: &Problem,
+    now: &Surface,
+    plan: &[Cut],
+    worst: &Tissue,
+    n: usize,
+) -> Vec<Cut> {
+    let mut shadow = now.clone();
+    let mut kept = Vec::new();
+    let fired = |shadow: &Surface, c: &Cut| {
+        let mut next = shadow.clone();
+        next.apply(c, worst, &problem.laser);
+        robust::respects(problem, shadow, &next).then_some(next)
+    };
+    // Below this power the low corner ablates nothing.
+    let threshold = worst.phi / problem.laser.dt;
+    for c in plan {
+        if kept.len() >= n {
+            break;
+        }
+        if let Some(next) = fired(&shadow, c) {
+            shadow = next;
+            kept.push(*c);
+            continue;
+        }
+        let (mut lo, mut hi) = (threshold, c.power);
+        let mut best = None;
+        for _ in 0..SAFE_POWER_STEPS {
+            let mid = 0.5 * (lo + hi);
+            let weaker = Cut { power: mid, ..*c };
+            match fired(&shadow, &weaker) {
+                Some(next) => {
+                    best = Some((weaker, next));
+                    lo = mid;
+                }
+                None => hi = mid,
+            }
+        }
+        if let Some((weaker, next)) = best {
+            shadow = next;
+            kept.push(weaker);
+        }
+    }
+    kept
+}
+
+/// Halvings of the power range when [`safe_batch`] weakens a cut.
+pub const SAFE_POWER_STEPS: usize = 8;
+
+/// A decision that executes up to `want` cuts before the next observation (docs/model.md
+/// 5.5, "Observing every n cuts"): one planning round as feed-forward plans it (every cut
+/// of it executed: the hybrid debulk by default), from the belief's surface, its first cut
+/// safe for the box. The batch is the plan's first `want` cuts that [`safe_batch`] keeps
+/// on the box's low corner (fewer where the cut budget ends), whatever the planner did.
+/// `max_rounds` counts decisions here, not cuts.
+fn decide_batch(
+    job: &ValidJob,
+    state: &FeedbackState,
+    now: &Surface,
+    steer: &Steering,
+    want: usize,
+) -> (Decision, bool, Vec<Cut>) {
+    let h = job.planner.horizon();
+    let cost_now = metrics::cost(&job.problem, now, h.lambda);
+    let done = |r: StopReason, work: u64| Decision {
+        next: Next::Done(r),
+        work,
+        predicted_cost: cost_now,
+    };
+    if steer.cancelled() {
+        return (done(StopReason::stopped(steer), 0), false, Vec::new());
+    }
+    if state.cuts_done >= h.max_cuts {
+        return (done(StopReason::MaxCuts, 0), false, Vec::new());
+    }
+    if state.rounds >= h.max_rounds {
+        return (done(StopReason::MaxRounds, 0), false, Vec::new());
+    }
+    let n = want.min(h.max_cuts - state.cuts_done);
+    let progress = Progress {
+        round: state.cuts_done + 1,
+        nodes_expanded: state.work,
+        best_cost: cost_now,
+        cuts: state.cuts_done,
+    };
+    let (problem, spec, worst) = batch_planning(job, &state.belief);
+    let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
+    let (batch, r) = plan_batch(
+        &*planner, &problem, now, &worst, n, job, state, steer, progress,
+    );
+    if steer.cancel_requested() {
+        return (done(StopReason::Cancelled, r.work), true, Vec::new());
+    }
+    // A batch decision is a feed-forward plan: it also ends the controller as one ends,
+    // once what it gains is below eps_c of the initial C* (without this, 3-D batches go
+    // on adding hundreds of cuts for gains of a few parts in 10^4 until the cut budget).
+    if batch.is_empty()
+        || !worth_cutting(job, state, now, &r)
+        || cost_now - r.cost < h.eps_c * state.initial_cost
+    {
+        let why = if steer.deadline_passed() {
+            StopReason::Deadline
+        } else {
+            StopReason::Converged
+        };
+        return (done(why, r.work), true, Vec::new());
+    }
+    let d = Decision {
+        next: Next::Cut(batch[0]),
+        work: r.work,
+        predicted_cost: r.cost,
+    };
+    (d, true, batch)
+}
+
+/// The most planning rounds one batch decision runs.
+pub const MAX_BATCH_ROUNDS: usize = 1;
+
+/// A batch decision's plan: feed-forward rounds from `now` ([`super::feedforward`]'s loop,
+/// on the planning problem), each round's cuts kept only as [`safe_batch`] keeps them (the
+/// low corner's state carried from round to round), until a round gains less than eps_c
+/// of the initial C*, the batch holds `n` cuts, or [`MAX_BATCH_ROUNDS`]. The next round
+/// plans from the state the kept cuts reach. Returns the batch and, as one round, its
+/// cuts, predicted state, cost and the work of every round.
+#[allow(clippy::too_many_arguments)]
+fn plan_batch(
+    planner: &dyn crate::planner::Planner,
+    problem: &Problem,
+    now: &Surface,
+    worst: &Tissue,
+    n: usize,
+    job: &ValidJob,
+    state: &FeedbackState,
+    steer: &Steering,
+    mut progress: Progress,
+) -> (Vec<Cut>, RoundPlan) {
+    let h = job.planner.horizon();
+    let mut out = RoundPlan {
+        cuts: Vec::new(),
+        state: now.clone(),
+        cost: metrics::cost(problem, now, h.lambda),
+        work: 0,
+    };
+    let mut shadow = now.clone();
+    for k in 0..MAX_BATCH_ROUNDS {
+        if out.cuts.len() >= n || steer.cancelled() {
+            break;
+        }
+        let r = planner.plan_round(
+            problem,
+            &out.state,
+            job.seed,
+            state.cuts_done + 1 + k,
+            steer,
+            progress,
+        );
+        out.work += r.work;
+        progress.nodes_expanded += r.work;
+        let before = out.cost;
+        let room = n - out.cuts.len();
+        let kept = safe_batch(problem, &shadow, &r.cuts, worst, room);
+        shadow.apply_all(&kept, worst, &problem.laser);
+        out.state.apply_all(&kept, &problem.tissue, &problem.laser);
+        out.cost = metrics::cost(problem, &out.state, h.lambda);
+        out.cuts.extend_from_slice(&kept);
+        tracing::debug!(
+            round = k,
+            planned = r.cuts.len(),
+            planned_cost = r.cost,
+            kept = kept.len(),
+            cost = out.cost,
+            "batch round"
+        );
+        if kept.is_empty() || before - out.cost < h.eps_c * state.initial_cost {
+            break;
+        }
+    }
+    (out.cuts.clone(), out)
+}
+
+/// [`update_belief`] after a batch of cuts observed once: the estimator learns from the
+/// points the batch moved in a way linear in theta ([`Estimator::observe_batch`]), then the
+/// belief is predicted through every cut of the batch and fused with the measurement.
+fn update_belief_batch(
+    job: &ValidJob,
+    before: &Belief,
+    cuts: &[Cut],
+    observed: &Surface,
+) -> Belief {
+    let Some(est) = &before.estimator else {
+        return Belief::of(observed);
+    };
+    let mut est = est.clone();
+    let laser = &job.problem.laser;
+    let sd = est.estimate().noise_sd;
+    let believed = before.surface();
+    let (fired_on, rel) = match est.last_measured(&believed) {
+        Some(s) => (s, 1.0),
+        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
+        None => (believed, 0.0),
+    };
+    est.observe_batch(&fired_on, observed, cuts, laser, rel);
+    est.remember(observed);
+    let sensor = est.estimate().noise_sd;
+    let mut predicted = before.predict_batch(cuts, &est, laser);
+    predicted.estimator = Some(est);
+    predicted.fuse(observed, sensor)
+}
+
 /// What a feedback run did.
 pub struct Run {
     pub cuts: Vec<Cut>,
@@ -320,10 +648,14 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut cuts = Vec::new();
     let (mut state, mut d) = begin(job, steer);
     let mut history = Vec::new();
-    while let Next::Cut(cut) = d.next {
-        let (t, observed) = plant.step(&truth, &cut, cuts.len());
-        truth = t;
-        cuts.push(cut);
+    while let Next::Cut(_) = d.next {
+        // Execute the batch (one cut unless `observe_every` says more), then measure once:
+        // the noise of the measurement after cut k is drawn from stream k, as per cut.
+        for cut in state.pending() {
+            truth = plant.execute(&truth, &cut);
+            cuts.push(cut);
+        }
+        let observed = plant.observe(&truth, cuts.len() - 1);
         (steer.progress)(&Progress {
             round: state.rounds,
             nodes_expanded: state.work,
@@ -334,6 +666,14 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         if let Some(est) = &state.belief.estimator {
             history.push(EstimateAt::of(cuts.len(), &est.estimate()));
         }
+        tracing::debug!(
+            cuts = cuts.len(),
+            next_batch = state.pending().len(),
+            decisions = state.rounds,
+            predicted_cost = state.predicted_cost,
+            estimate = ?state.estimate().map(|e| (e.beta, e.phi, e.bounds)),
+            "feedback observation"
+        );
     }
     let stop = state.reason.unwrap_or(StopReason::Converged);
     let identification = state.belief.estimator.as_ref().map(|est| {
