@@ -152,6 +152,7 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let e = est.estimate();
     let mut p = job.problem.clone();
     p.tissue = e.tissue();
+    relevel(&mut p, &job.problem, e.bounds.phi.lo);
     let margin = BOX_SDS * belief.max_sd();
     if margin > 0.0 {
         if let Some(c) = &mut p.constraint {
@@ -161,8 +162,26 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let u = (1.0 - e.bounds.beta.lo / e.beta)
         .max(1.0 - e.bounds.phi.lo / e.phi.max(f64::MIN_POSITIVE))
         .clamp(0.0, MAX_LEAD_U);
-    let spec = job.planner.with_lead_robust_at_least(u);
+    let mut spec = job.planner.with_lead_robust_at_least(u);
+    if let PlannerSpec::GraphSearch(g) = &mut spec {
+        g.lead_on_planning_floor = true;
+    }
     (p, spec)
+}
+
+/// The graph search's power levels for a tissue whose threshold may be as low as `phi_lo`:
+/// where the job's levels are the default count spread from the nominal threshold to
+/// E_max (docs/model.md 5.2), they are spread from `phi_lo` instead, so that the search can
+/// still fire shallow cuts on a tissue that ablates at a lower threshold than nominal
+/// (levels from the nominal phi cut at least (phi - phi_lo) / beta deep). Levels the
+/// request lists are kept as they are.
+fn relevel(p: &mut Problem, nominal: &Problem, phi_lo: f64) {
+    let l = &nominal.laser;
+    let n = l.power_levels.len();
+    let default = crate::model::Laser::default_levels(nominal.tissue.phi, l.dt, l.max_power, n);
+    if n > 1 && l.power_levels == default && phi_lo > 0.0 && phi_lo / l.dt < l.max_power {
+        p.laser.power_levels = crate::model::Laser::default_levels(phi_lo, l.dt, l.max_power, n);
+    }
 }
 
 /// The pending `next_cut` was executed and `observed` measured: update the belief, re-plan

@@ -58,7 +58,7 @@ pub(super) fn expand(
     }
     let swath = Swath::new(&cut, tans, root.z_max, tree.z_min);
     if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
-        if !safe_alone(root, &cut, tans, lo, &swath) {
+        if !safe_alone(root, &cut, tans, lo, &swath, prm.lead_pseudo) {
             return None;
         }
     }
@@ -145,8 +145,16 @@ impl Swath {
 }
 
 /// Whether a first cut, fired alone on the root, respects the floor for the lead box's
-/// low corner `lo` (a wider, deeper crater than nominal).
-fn safe_alone(root: &Root, cut: &Cut, tans: (f64, f64), lo: &Tissue, swath: &Swath) -> bool {
+/// low corner `lo` (a wider, deeper crater than nominal), and, when `pseudo` > 0, the
+/// planning floor of that pseudo-constraint too.
+fn safe_alone(
+    root: &Root,
+    cut: &Cut,
+    tans: (f64, f64),
+    lo: &Tissue,
+    swath: &Swath,
+    pseudo: f64,
+) -> bool {
     let p = root.problem;
     let kl = CutKernel::with_tans(cut, tans, lo, &p.laser);
     let reach = kl.radius * swath.stretch + EDGE_MARGIN;
@@ -154,7 +162,10 @@ fn safe_alone(root: &Root, cut: &Cut, tans: (f64, f64), lo: &Tissue, swath: &Swa
     root.index.around(swath.xs, swath.ys, reach, |i| {
         if !unsafe_ {
             if let Some(np) = kl.displaced(&root.pts[i as usize]) {
-                unsafe_ = p.violates(np.x, np.y, np.z);
+                let (zc, zd) = root.heights(np.x, np.y);
+                unsafe_ = np.z < zc - VIOLATION_TOL
+                    || (pseudo > 0.0
+                        && np.z < Problem::floor_between(zc, zd, pseudo) - VIOLATION_TOL);
             }
         }
     });

@@ -100,6 +100,13 @@ pub struct GraphParams {
     pub max_cuts: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_rounds: Option<usize>,
+    /// Not a request field: the lead box's low corner must keep the planning floor (the
+    /// pseudo-constraint's), not only the true floor. Identifying feedback sets it
+    /// (docs/model.md 5.5): its box shrinks as the estimate tightens, and a first cut that
+    /// overcuts the objective for a tissue of the box would leave points below the planning
+    /// floor, which no later cut may touch.
+    #[serde(skip)]
+    pub lead_on_planning_floor: bool,
 }
 
 /// Whether a graph-search round starts with a nonlinear-optimisation debulk.
@@ -143,6 +150,8 @@ pub struct Settings {
     pub aim_surface: bool,
     /// The root's children must be safe for this tissue too (the lead box's low corner).
     pub lead_tissue: Option<Tissue>,
+    /// The pseudo-constraint the lead box's low corner must keep too (0: the true floor only).
+    pub lead_pseudo: f64,
     /// Every child must keep the plan safe for this tissue (the robust box's low corner).
     pub robust_tissue: Option<Tissue>,
 }
@@ -164,6 +173,11 @@ impl GraphParams {
             pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
             lead_tissue: (lead_robust > 0.0).then_some(problem.tissue.low_corner(lead_robust)),
+            lead_pseudo: if self.lead_on_planning_floor {
+                self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT)
+            } else {
+                0.0
+            },
             robust_tissue: self.robust().map(|u| problem.tissue.low_corner(u)),
         }
     }
