@@ -199,13 +199,20 @@ fn feedback_with_identification_learns_the_tissue_and_stays_safe() {
         );
         assert!(id.beta_sd > 0.0 && id.phi_sd > 0.0);
     }
-    // Without identification the result has none; feed-forward cannot identify.
-    let r = control::plan(&job(
-        json!({"scenario": "two-cut", "planner": gs(json!({"max_cuts": 2})),
-        "control": {"mode": "feedback"}}),
-    ))
-    .unwrap();
-    assert!(r.identification.is_none());
+    // Feedback identifies by default; `identify: false` has no identification, and
+    // feed-forward cannot identify (asking for it is an error, not asking plans without).
+    let fb = |control: serde_json::Value| {
+        control::plan(&job(
+            json!({"scenario": "two-cut", "planner": gs(json!({"max_cuts": 2})),
+            "control": control}),
+        ))
+        .unwrap()
+    };
+    assert!(fb(json!({"mode": "feedback"})).identification.is_some());
+    assert!(fb(json!({"mode": "feedback", "identify": false}))
+        .identification
+        .is_none());
+    assert!(fb(json!({"mode": "feedforward"})).identification.is_none());
     let e = job(json!({"scenario": "two-cut", "control": {"identify": true, "uncertainty": 0.7}}))
         .validate()
         .unwrap_err();

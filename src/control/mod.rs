@@ -44,7 +44,8 @@ pub struct ControlSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plant: Option<PlantSpec>,
     /// Feedback only: identify the tissue online and plan with the estimate, safe for its
-    /// credible box (docs/model.md 5.5). Default false.
+    /// credible box (docs/model.md 5.5). Default true in feedback; `false` plans every cut
+    /// with the nominal tissue and the fixed lead box, as the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub identify: Option<bool>,
     /// The relative uncertainty of beta and phi the identification starts from (default 0.2).
@@ -177,8 +178,8 @@ impl ControlSpec {
                 });
             }
         }
-        let on = self.identify.unwrap_or(false);
-        if on && self.mode != Mode::Feedback {
+        let on = self.identify.unwrap_or(self.mode == Mode::Feedback);
+        if self.identify == Some(true) && self.mode != Mode::Feedback {
             errors.push(FieldError {
                 field: "control.identify".into(),
                 message:
@@ -186,7 +187,7 @@ impl ControlSpec {
                         .into(),
             });
         }
-        on.then(|| IdentifySpec {
+        (on && self.mode == Mode::Feedback).then(|| IdentifySpec {
             uncertainty: u,
             noise_sd: self
                 .noise_std

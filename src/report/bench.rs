@@ -41,8 +41,9 @@ pub struct BenchArgs {
     /// Sweep: graph-search tree size per decision.
     #[arg(long, default_value_t = 2_000)]
     pub sweep_k_f: usize,
-    /// Sweep: cut budget of every run.
-    #[arg(long, default_value_t = 60)]
+    /// Sweep: cut budget of every run (the nominal plans need 60-100 cuts to converge at
+    /// the sweep's k_f; at 60 the comparison measured the budget, not the controller).
+    #[arg(long, default_value_t = 200)]
     pub sweep_max_cuts: usize,
     /// Internal: plan tumor-3d with PLANNER in this process and print time and peak memory.
     #[arg(long, hide = true)]

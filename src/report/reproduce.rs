@@ -55,10 +55,9 @@ pub fn reproduce(seed: u64) {
             "feedback"
         };
         let mut job = report::paper_job("two-cut", planner, Some(mode), seed);
-        if i >= 6 {
-            if let Some(c) = job.control.as_mut() {
-                c.identify = Some(true);
-            }
+        // The paper's rows plan with the nominal tissue (`identify: false`); ours identify.
+        if let Some(c) = job.control.as_mut() {
+            c.identify = Some(i >= 6);
         }
         let r = report::run(&job);
         bar.inc(1);

@@ -2,8 +2,9 @@
 //! with and without sensor noise, both planners, on the 2-D scenarios and on a problem no
 //! fixture holds (an asymmetric two-lobe basin). Prints one row per run: violating points
 //! of the plant's true surface, MSE, MSE over the same planner's nominal MSE (feedback on the
-//! exact nominal plant, no noise, no identification), and the estimate's relative error once
-//! 5 cuts have been executed. Figures are printed, never asserted.
+//! exact nominal plant, no noise, no identification: `identify: false`, the same planner,
+//! budget and seed), and the estimate's relative error once 5 cuts have been executed.
+//! Figures are printed, never asserted.
 
 use serde_json::{json, Value};
 
@@ -97,7 +98,8 @@ pub fn run(s: &Sweep) {
         for pl in planners {
             let pj = planner(pl, s.k_f, s.max_cuts);
             let nominal = run_json(with_problem(
-                json!({"planner": pj, "seed": s.seed, "control": {"mode": "feedback"}}),
+                json!({"planner": pj, "seed": s.seed,
+                       "control": {"mode": "feedback", "identify": false}}),
                 sc,
             ));
             let nom = nominal.metrics.mse;
