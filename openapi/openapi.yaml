@@ -1038,7 +1038,7 @@ components:
       properties:
         mode: {enum: [feedforward, feedback], default: feedforward}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
     Seed:
@@ -1240,7 +1240,7 @@ components:
         planner: {$ref: '#/components/schemas/Planner'}
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
     Observation:

@@ -27,6 +27,18 @@ fn new_violations(p: &Problem, before: &Surface, after: &Surface) -> usize {
         .count()
 }
 
+/// Points of `after` below the planning floor of the default pseudo-constraint (the
+/// objective, or the floor where it rises above it) that were not below it in `before`.
+fn new_below_objective(p: &Problem, before: &Surface, after: &Surface) -> usize {
+    let below = |x: f64, y: f64, z: f64| z < p.planning_floor(x, y, 1.0) - 1e-9;
+    before
+        .points
+        .iter()
+        .zip(&after.points)
+        .filter(|(b, a)| !below(b.x, b.y, b.z) && below(a.x, a.y, a.z))
+        .count()
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
 
@@ -65,6 +77,12 @@ proptest! {
                     s.apply(&cut, &Tissue { beta, phi }, &p.laser);
                     prop_assert_eq!(new_violations(p, &believed, &s), 0,
                         "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
+                    // The graph search (pseudo-constraint 1) keeps the objective too, for
+                    // every tissue of the box: no corner overcuts it.
+                    if !nonlinear {
+                        prop_assert_eq!(new_below_objective(p, &believed, &s), 0,
+                            "cut {} {:?} overcuts on corner ({}, {})", k, cut, beta, phi);
+                    }
                 }
             }
             let (t, observed) = plant.step(&true_surface, &cut, k);
@@ -74,6 +92,30 @@ proptest! {
         }
         prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
     }
+}
+
+/// Identifying graph-search feedback on a plant whose threshold is 20 % below nominal:
+/// its power levels follow the estimated threshold, so it fires cuts below the nominal
+/// phi (which the nominal levels, phi / dt to E_max, never offer) and keeps cutting to its
+/// budget instead of stopping early with most of the shallow work undone; nothing violates.
+#[test]
+fn identifying_search_levels_follow_the_estimated_threshold() {
+    let nominal_phi = 1.939;
+    let v = job(json!({"scenario": "two-cut", "seed": 1,
+        "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 30},
+        "control": {"mode": "feedback",
+                    "plant": {"beta": 2.995 * 0.8, "phi": nominal_phi * 0.8, "noise_std": 0.0}}}))
+    .validate()
+    .unwrap();
+    assert!(v.identify.is_some(), "feedback identifies by default");
+    let r = feedback_run(&v);
+    assert_eq!(r.stop, StopReason::MaxCuts, "{} cuts", r.cuts.len());
+    assert!(
+        r.cuts.iter().any(|c| c.power < nominal_phi),
+        "some cut below the nominal threshold: {:?}",
+        r.cuts.iter().map(|c| c.power).collect::<Vec<_>>()
+    );
+    assert_eq!(metrics::violating_points(&v.problem, &r.truth), 0);
 }
 
 /// The corners of the box beta, phi in [(1 - u), (1 + u)] x nominal, and `n` seeded tissues
@@ -154,16 +196,19 @@ fn robust_feedforward_holds_for_plants_anywhere_in_the_box() {
 #[test]
 fn identifying_feedback_stops_when_the_gain_is_within_the_noise() {
     // The graph search: the nonlinear planner's safe lead cuts shrink to near its
-    // threshold and can go on past any budget (seed 2 did not converge in 400 cuts).
+    // threshold and can go on past any budget (seed 2 did not converge in 400 cuts). Since
+    // the search's levels follow the estimated threshold it finishes the plant's low-phi
+    // tissue instead of stopping after ~20 cuts, so the budget is well above the ~75 cuts
+    // this run takes.
     let j = job(json!({"scenario": "two-cut", "seed": 1,
-        "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 40},
+        "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 120},
         "control": {"mode": "feedback", "identify": true,
                     "plant": {"beta": 2.995 * 1.2, "phi": 1.939 * 0.8, "noise_std": 0.01}}}));
     let v = j.validate().unwrap();
     let r = feedback_run(&v);
     assert_eq!(r.stop, StopReason::Converged);
     assert!(
-        r.cuts.len() < 40 && r.cuts.len() >= 5,
+        r.cuts.len() < 120 && r.cuts.len() >= 5,
         "{} cuts",
         r.cuts.len()
     );
