@@ -586,8 +586,11 @@ async fn identifying_session_steps_report_the_estimate_across_a_restart() {
     assert_eq!(stored.len(), steps.len());
     assert_eq!(stored.last().unwrap()["estimate"], last["estimate"]);
 
-    // Without identification a step's estimate is null.
-    let plain = create(&s, &session_req()).await;
+    // Without identification (`identify: false`; sessions identify by default) a step's
+    // estimate is null.
+    let mut plain_req = session_req();
+    plain_req["identify"] = json!(false);
+    let plain = create(&s, &plain_req).await;
     assert!(plain["identification"].is_null(), "{plain}");
     let pid = plain["id"].as_str().unwrap().to_string();
     let cut = plain["next_cut"].clone();
