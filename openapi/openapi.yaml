@@ -1039,7 +1039,7 @@ components:
       properties:
         mode: {enum: [feedforward, feedback], default: feedforward}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'feedback only: cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
@@ -1242,7 +1242,7 @@ components:
         planner: {$ref: '#/components/schemas/Planner'}
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: false, description: 'feedback only: identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5)'}
+        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
