@@ -142,22 +142,26 @@ fn update_belief(job: &ValidJob, before: &Belief, cut: &Cut, observed: &Surface)
     };
     let mut est = est.clone();
     let laser = &job.problem.laser;
-    let sd = est.estimate().noise_sd;
-    // The rows difference two raw measurements (each of the sensor's sd), or, before the
-    // first, the measurement against the surface the cut was fired on (known exactly, or
-    // as uncertain as the belief says, relative to the sensor).
-    let believed = before.surface();
-    let (fired_on, rel) = match est.last_measured(&believed) {
-        Some(s) => (s, 1.0),
-        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
-        None => (believed, 0.0),
-    };
+    let (fired_on, rel) = fired_on(&est, before);
     est.observe_cut(&fired_on, observed, cut, laser, rel);
     est.remember(observed);
     let sensor = est.estimate().noise_sd;
     let mut predicted = before.predict(cut, &est, laser);
     predicted.estimator = Some(est);
     predicted.fuse(observed, sensor)
+}
+
+/// The surface the estimator's next rows difference against, and its sd relative to the
+/// sensor's: the last raw measurement (each of the sensor's sd), or, before the first, the
+/// surface the cuts were fired on (known exactly, or as uncertain as the belief says).
+fn fired_on(est: &Estimator, before: &Belief) -> (Surface, f64) {
+    let sd = est.estimate().noise_sd;
+    let believed = before.surface();
+    match est.last_measured(&believed) {
+        Some(s) => (s, 1.0),
+        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
+        None => (believed, 0.0),
+    }
 }
 
 /// The problem and planner a decision plans with. Without identification, the job's. With
@@ -630,13 +634,7 @@ fn update_belief_batch(
     };
     let mut est = est.clone();
     let laser = &job.problem.laser;
-    let sd = est.estimate().noise_sd;
-    let believed = before.surface();
-    let (fired_on, rel) = match est.last_measured(&believed) {
-        Some(s) => (s, 1.0),
-        None if sd > 0.0 => (believed, before.mean_var().sqrt() / sd),
-        None => (believed, 0.0),
-    };
+    let (fired_on, rel) = fired_on(&est, before);
     est.observe_batch(&fired_on, observed, cuts, laser, rel);
     est.remember(observed);
     let sensor = est.estimate().noise_sd;
