@@ -106,7 +106,8 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_MAX_JOB_S", default_value_t = DEFAULT_MAX_JOB_S)]
     pub max_job_s: f64,
     /// Most time one session step's re-plan may take, s: past it the step answers with the
-    /// best cut found so far. Keep it below `--step-timeout`, which abandons the step.
+    /// best cut found so far. Must be below `--step-timeout` (which abandons the step): a start
+    /// with it at or above is refused.
     #[arg(long, env = "ABLATION_MAX_STEP_S", default_value_t = DEFAULT_MAX_STEP_S)]
     pub max_step_s: f64,
     /// Largest estimated peak memory of one job or session (bytes, or with a unit: 512MiB,
@@ -254,6 +255,15 @@ impl TryFrom<&ServeArgs> for Config {
         if database_url.is_some() {
             base = base.shared(database_url.clone());
         }
+        let step_timeout = secs(a.step_timeout, "step-timeout")?;
+        let max_step = secs(a.max_step_s, "max-step-s")?;
+        if max_step >= step_timeout {
+            // The step would be abandoned (504) before it could answer its best cut so far.
+            return Err(format!(
+                "--max-step-s ({} s) must be below --step-timeout ({} s)",
+                a.max_step_s, a.step_timeout
+            ));
+        }
         Ok(Config {
             database_url,
             workers: a.workers.unwrap_or_else(cores),
@@ -270,7 +280,7 @@ impl TryFrom<&ServeArgs> for Config {
                 .filter(|s| !s.is_empty())
                 .collect(),
             request_timeout: secs(a.request_timeout, "request-timeout")?,
-            step_timeout: secs(a.step_timeout, "step-timeout")?,
+            step_timeout,
             static_dir: a.static_dir.clone(),
             lease: secs(a.lease_s, "lease-s")?,
             planner: PlannerPriority {
@@ -279,7 +289,7 @@ impl TryFrom<&ServeArgs> for Config {
             },
             limits: Limits {
                 max_job: secs(a.max_job_s, "max-job-s")?,
-                max_step: secs(a.max_step_s, "max-step-s")?,
+                max_step,
                 max_memory: a.max_job_memory as u64,
                 retention: secs(a.retention_s, "retention-s")?,
             },
@@ -435,5 +445,12 @@ mod tests {
         assert!(cfg(&["--retention-s=-1"])
             .unwrap_err()
             .contains("retention-s"));
+        // A step limit the step timeout would cut short is refused, naming both.
+        let e = cfg(&["--max-step-s", "300", "--step-timeout", "300"]).unwrap_err();
+        assert!(
+            e.contains("--max-step-s") && e.contains("--step-timeout"),
+            "{e}"
+        );
+        assert!(cfg(&["--max-step-s", "10", "--step-timeout", "20"]).is_ok());
     }
 }
