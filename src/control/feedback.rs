@@ -133,24 +133,6 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
     (state, d)
 }
 
-/// The belief after the pending `cut` and the measurement `observed`. Without
-/// identification, the measurement itself. With it, the estimator first learns from the
-/// cut, then the belief is predicted with the new estimate and fused with the measurement.
-fn update_belief(job: &ValidJob, before: &Belief, cut: &Cut, observed: &Surface) -> Belief {
-    let Some(est) = &before.estimator else {
-        return Belief::of(observed);
-    };
-    let mut est = est.clone();
-    let laser = &job.problem.laser;
-    let (fired_on, rel) = fired_on(&est, before);
-    est.observe_cut(&fired_on, observed, cut, laser, rel);
-    est.remember(observed);
-    let sensor = est.estimate().noise_sd;
-    let mut predicted = before.predict(cut, &est, laser);
-    predicted.estimator = Some(est);
-    predicted.fuse(observed, sensor)
-}
-
 /// The surface the estimator's next rows difference against, and its sd relative to the
 /// sensor's: the last raw measurement (each of the sensor's sd), or, before the first, the
 /// surface the cuts were fired on (known exactly, or as uncertain as the belief says).
@@ -227,9 +209,9 @@ pub fn step(
     let batch = state.pending();
     next.cuts_done += batch.len().max(1);
     if batch.len() > 1 {
-        next.belief = update_belief_batch(job, &state.belief, &batch, &observed);
+        next.belief = update_belief(job, &state.belief, &batch, &observed);
     } else if let Some(cut) = state.next_cut {
-        next.belief = update_belief(job, &state.belief, &cut, &observed);
+        next.belief = update_belief(job, &state.belief, std::slice::from_ref(&cut), &observed);
     }
     let now = next.belief.surface();
     let (d, planned, batch) = decide_observing(job, &next, &now, steer);
@@ -620,25 +602,29 @@ fn plan_batch(
     (out.cuts.clone(), out)
 }
 
-/// [`update_belief`] after a batch of cuts observed once: the estimator learns from the
-/// points the batch moved in a way linear in theta ([`Estimator::observe_batch`]), then the
-/// belief is predicted through every cut of the batch and fused with the measurement.
-fn update_belief_batch(
-    job: &ValidJob,
-    before: &Belief,
-    cuts: &[Cut],
-    observed: &Surface,
-) -> Belief {
+/// The belief after the executed `cuts` and the measurement `observed`. Without
+/// identification, the measurement itself. With it, the estimator first learns from the
+/// cuts, then the belief is predicted with the new estimate and fused with the measurement.
+/// One cut is learnt from and predicted exactly; a batch observed once learns from the points
+/// it moved in a way linear in theta ([`Estimator::observe_batch`]) and is predicted through
+/// every cut.
+fn update_belief(job: &ValidJob, before: &Belief, cuts: &[Cut], observed: &Surface) -> Belief {
     let Some(est) = &before.estimator else {
         return Belief::of(observed);
     };
     let mut est = est.clone();
     let laser = &job.problem.laser;
     let (fired_on, rel) = fired_on(&est, before);
-    est.observe_batch(&fired_on, observed, cuts, laser, rel);
+    match cuts {
+        [cut] => est.observe_cut(&fired_on, observed, cut, laser, rel),
+        _ => est.observe_batch(&fired_on, observed, cuts, laser, rel),
+    };
     est.remember(observed);
     let sensor = est.estimate().noise_sd;
-    let mut predicted = before.predict_batch(cuts, &est, laser);
+    let mut predicted = match cuts {
+        [cut] => before.predict(cut, &est, laser),
+        _ => before.predict_batch(cuts, &est, laser),
+    };
     predicted.estimator = Some(est);
     predicted.fuse(observed, sensor)
 }
