@@ -16,18 +16,6 @@ async fn get(b: &Binary, path: &str) -> Value {
     r.json().await.unwrap()
 }
 
-async fn submit(b: &Binary, job: &Value) -> String {
-    let r = reqwest::Client::new()
-        .post(b.url("/v1/jobs"))
-        .json(job)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202);
-    let v: Value = r.json().await.unwrap();
-    v["id"].as_str().unwrap().to_string()
-}
-
 /// The plan (cuts and final points) of a job, once it has succeeded.
 async fn plan(b: &Binary, id: &str) -> (Value, Value) {
     let t0 = Instant::now();
@@ -59,7 +47,7 @@ async fn same_job_and_seed_same_plan_for_1_2_and_3_planner_threads() {
         // Three copies: with more than one worker they plan side by side.
         let mut ids = Vec::new();
         for _ in 0..3 {
-            ids.push(submit(&b, &job).await);
+            ids.push(b.submit(&job).await);
         }
         for id in &ids {
             plans.push((n, plan(&b, id).await));

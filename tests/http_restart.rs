@@ -15,18 +15,6 @@ async fn get(b: &Binary, path: &str) -> (u16, Value) {
     (status, r.json().await.unwrap_or(Value::Null))
 }
 
-async fn submit(b: &Binary, job: &Value) -> String {
-    let r = reqwest::Client::new()
-        .post(b.url("/v1/jobs"))
-        .json(job)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202);
-    let v: Value = r.json().await.unwrap();
-    v["id"].as_str().unwrap().to_string()
-}
-
 async fn wait_state(b: &Binary, id: &str, want: &[&str], timeout: Duration) -> Value {
     let t0 = Instant::now();
     loop {
@@ -49,7 +37,7 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
 
     // 1. A finished job, a queued one (no workers), then SIGKILL.
     let b = Binary::start(dir.path(), &["--workers", "1"]);
-    let done_id = submit(&b, &fast_job()).await;
+    let done_id = b.submit(&fast_job()).await;
     wait_state(&b, &done_id, &["succeeded"], Duration::from_secs(60)).await;
     let (_, before) = get(&b, &format!("/v1/jobs/{done_id}/result")).await;
     b.kill9();
@@ -57,7 +45,7 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
     let b = Binary::start(dir.path(), &["--workers", "0"]);
     let mut queued = fast_job();
     queued["seed"] = json!(1); // the default seed, spelled out: the same plan as done_id
-    let queued_id = submit(&b, &queued).await;
+    let queued_id = b.submit(&queued).await;
     b.kill9();
 
     // 2. A running job, then SIGKILL mid-run.
@@ -71,12 +59,10 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
         "{q}"
     );
     wait_state(&b, &queued_id, &["succeeded"], Duration::from_secs(60)).await;
-    let running_id = submit(
-        &b,
-        &json!({"scenario": "square-well",
-        "planner": {"kind": "graph-search", "k_f": 200_000, "max_rounds": 3}, "seed": 5}),
-    )
-    .await;
+    let running_id = b
+        .submit(&json!({"scenario": "square-well",
+        "planner": {"kind": "graph-search", "k_f": 200_000, "max_rounds": 3}, "seed": 5}))
+        .await;
     wait_state(&b, &running_id, &["running"], Duration::from_secs(30)).await;
     b.kill9();
 
@@ -101,7 +87,7 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
 async fn sigterm_shuts_down_gracefully_and_requeues_the_running_job() {
     let dir = tempfile::tempdir().unwrap();
     let b = Binary::start(dir.path(), &["--workers", "1"]);
-    let id = submit(&b, &slow_job()).await;
+    let id = b.submit(&slow_job()).await;
     wait_state(&b, &id, &["running"], Duration::from_secs(30)).await;
     let t0 = Instant::now();
     let status = b.terminate(Duration::from_secs(20));

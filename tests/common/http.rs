@@ -241,6 +241,19 @@ impl Binary {
         format!("http://{}{}", self.addr, path)
     }
 
+    /// POST /v1/jobs: asserts 202 and returns the job's id.
+    pub async fn submit(&self, job: &Value) -> String {
+        let r = Client::new()
+            .post(self.url("/v1/jobs"))
+            .json(job)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 202);
+        let v: Value = r.json().await.unwrap();
+        v["id"].as_str().unwrap().to_string()
+    }
+
     /// SIGKILL: no shutdown code runs.
     pub fn kill9(mut self) {
         self.child.kill().unwrap();
