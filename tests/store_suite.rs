@@ -589,6 +589,56 @@ pub mod suite {
         assert!(first[0].seq < first[1].seq && second[1].seq < last[0].seq);
     }
 
+    /// Appends from several threads while a reader tails the log by cursor: the reader sees
+    /// every entry exactly once (a cursor never skips a row that commits late).
+    pub fn audit_tail_loses_nothing_under_concurrent_appends(make: Make) {
+        const WRITERS: usize = 4;
+        const EACH: usize = 40;
+        let f = make();
+        let s = &*f.store;
+        let seen: Vec<String> = std::thread::scope(|sc| {
+            for w in 0..WRITERS {
+                sc.spawn(move || {
+                    for n in 0..EACH {
+                        s.append_audit(&NewAudit {
+                            at: t0(),
+                            actor: None,
+                            client_ip: None,
+                            action: "submit_job".into(),
+                            target: Some(format!("{w}-{n}")),
+                            status: 202,
+                        })
+                        .unwrap();
+                    }
+                });
+            }
+            let reader = sc.spawn(move || {
+                let (mut seen, mut after) = (Vec::new(), None);
+                // Bounded by rounds, not time: the writers finish, so the tail catches up.
+                for _ in 0..1_000_000 {
+                    let page = s.audit_log(7, after).unwrap();
+                    if let Some(last) = page.last() {
+                        after = Some(last.seq);
+                    }
+                    seen.extend(page.into_iter().filter_map(|e| e.entry.target));
+                    if seen.len() >= WRITERS * EACH {
+                        break;
+                    }
+                    std::thread::yield_now();
+                }
+                seen
+            });
+            reader.join().unwrap()
+        });
+        let mut want: Vec<String> = (0..WRITERS)
+            .flat_map(|w| (0..EACH).map(move |n| format!("{w}-{n}")))
+            .collect();
+        let mut got = seen.clone();
+        want.sort();
+        got.sort();
+        assert_eq!(got, want, "the tail skipped or repeated entries");
+    }
+
     /// Steps page in order after a step number; the last step is the latest one.
     pub fn steps_page_after_a_step(make: Make) {
         let f = make();
@@ -694,6 +744,7 @@ macro_rules! all_checks {
             cancel_requests_reach_the_owner,
             sessions_record_steps_optimistically,
             records_who_and_keeps_an_audit_log,
+            audit_tail_loses_nothing_under_concurrent_appends,
             steps_page_after_a_step,
             retention_deletes_only_what_expired,
         );

@@ -51,6 +51,8 @@ const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
                             rounds, belief, submitted_by, next_cuts";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
+/// The advisory lock key that serialises audit appends (ASCII "audit" in the low bytes).
+const AUDIT_LOCK: i64 = 0x61_75_64_69_74;
 const STEP_COLS: &str =
     "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate, \
      cuts, next_cuts";
@@ -744,21 +746,28 @@ impl Store for PostgresStore {
         Ok(n.max(0) as u64)
     }
 
+    /// Appends under a transaction-scoped advisory lock, so that `seq` order is commit order:
+    /// without it an insert that drew seq 10 could commit after one that drew 11, and a reader
+    /// paging `after = 11` would never see 10.
     fn append_audit(&self, e: &NewAudit) -> StoreResult<()> {
-        self.conn()?
-            .execute(
-                "INSERT INTO audit (at, actor, client_ip, action, target, status) \
-                 VALUES ($1, $2, $3, $4, $5, $6)",
-                &[
-                    &ms(e.at),
-                    &e.actor,
-                    &e.client_ip,
-                    &e.action,
-                    &e.target,
-                    &i32::from(e.status),
-                ],
-            )
+        let mut c = self.conn()?;
+        let mut tx = c.transaction().map_err(pg)?;
+        tx.execute("SELECT pg_advisory_xact_lock($1)", &[&AUDIT_LOCK])
             .map_err(pg)?;
+        tx.execute(
+            "INSERT INTO audit (at, actor, client_ip, action, target, status) \
+                 VALUES ($1, $2, $3, $4, $5, $6)",
+            &[
+                &ms(e.at),
+                &e.actor,
+                &e.client_ip,
+                &e.action,
+                &e.target,
+                &i32::from(e.status),
+            ],
+        )
+        .map_err(pg)?;
+        tx.commit().map_err(pg)?;
         Ok(())
     }
 
