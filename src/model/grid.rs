@@ -94,7 +94,7 @@ impl Axis {
 
     /// Clamped coordinate, cell index i (0..n-2) and fraction t in [0, 1] with
     /// value = v[i] (1 - t) + v[i+1] t. Matches numpy's interp (x >= last gives the last point).
-    #[inline]
+    #[inline(always)]
     fn locate(&self, x: f64) -> (usize, f64) {
         let v = &self.v;
         let n = v.len();
@@ -154,8 +154,32 @@ impl Field {
     /// ([`Field::same_grid`]), locating the cell once.
     #[inline]
     pub fn at_pair(&self, other: &Field, x: f64, y: f64) -> (f64, f64) {
+        if self.ay.is_none() {
+            return self.at_pair_line(other, x);
+        }
         let c = self.cell(x, y);
         (self.value(c), other.value(c))
+    }
+
+    /// [`Field::at_pair`] in 2-D, inlined: the graph search calls it for every point a
+    /// cut moves. The same arithmetic as [`Field::value`], with one bounds check per field.
+    #[inline(always)]
+    fn at_pair_line(&self, other: &Field, x: f64) -> (f64, f64) {
+        let (ix, tx) = self.ax.locate(x);
+        match (self.values.get(ix..ix + 2), other.values.get(ix..ix + 2)) {
+            (Some(a), Some(b)) => {
+                if tx == 0.0 {
+                    (a[0], b[0])
+                } else {
+                    (a[0] * (1.0 - tx) + a[1] * tx, b[0] * (1.0 - tx) + b[1] * tx)
+                }
+            }
+            // A one-point axis.
+            _ => {
+                let c = (ix, tx, 0, 0.0);
+                (self.value(c), other.value(c))
+            }
+        }
     }
 
     /// Cell and fractions of (x, y): (ix, tx, iy, ty), iy = ty = 0 in 2-D.

@@ -104,9 +104,41 @@ impl BucketGrid {
         )
     }
 
-    /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
+    /// [`BucketGrid::around`] that stops at the first point for which `f` returns false
+    /// (the graph search gives up on a cut at its first violating point); whether it ran
+    /// to the end.
     #[inline]
-    pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
+    pub fn around_while(
+        &self,
+        (xa, xb): (f64, f64),
+        (ya, yb): (f64, f64),
+        d: f64,
+        mut f: impl FnMut(u32) -> bool,
+    ) -> bool {
+        let (ix0, ix1, iy0, iy1) = self.cells(
+            xa.min(xb) - d,
+            xa.max(xb) + d,
+            ya.min(yb) - d,
+            ya.max(yb) + d,
+        );
+        for iy in iy0..=iy1 {
+            let row = iy * self.nx;
+            let (a, b) = (
+                self.start[row + ix0] as usize,
+                self.start[row + ix1 + 1] as usize,
+            );
+            for &i in &self.items[a..b] {
+                if !f(i) {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// The bucket ranges (ix0, ix1, iy0, iy1), inclusive, that meet the box.
+    #[inline]
+    fn cells(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64) -> (usize, usize, usize, usize) {
         let clampi = |v: f64, n: usize| -> usize {
             if v <= 0.0 {
                 0
@@ -124,6 +156,13 @@ impl BucketGrid {
                 clampi((ymax - self.y0) * self.inv_h, self.ny),
             )
         };
+        (ix0, ix1, iy0, iy1)
+    }
+
+    /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
+    #[inline]
+    pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
+        let (ix0, ix1, iy0, iy1) = self.cells(xmin, xmax, ymin, ymax);
         for iy in iy0..=iy1 {
             let row = iy * self.nx;
             let (a, b) = (

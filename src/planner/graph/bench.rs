@@ -9,6 +9,7 @@ use super::expansion::{expand, Levels};
 use super::overlay::Scratch;
 use super::params::{GraphParams, Settings};
 use super::sampling::PowerSampler;
+use super::stream::{Key, Stream};
 use super::tree::{Root, Tree};
 use crate::model::Problem;
 
@@ -18,7 +19,7 @@ pub struct OneExpansion<'a> {
     tree: Tree,
     prm: Settings,
     levels: Levels,
-    base: ChaCha8Rng,
+    base: Key,
     sc: Scratch,
 }
 
@@ -41,15 +42,14 @@ impl<'a> OneExpansion<'a> {
             tree,
             prm,
             levels,
-            base: ChaCha8Rng::seed_from_u64(1),
+            base: Key::of(&ChaCha8Rng::seed_from_u64(1)),
             sc,
         }
     }
 
     /// Expansion `k` of the root, from its own stream: whether it gave a child.
     pub fn run(&mut self, k: u64) -> bool {
-        let mut rng = self.base.clone();
-        rng.set_stream(k);
+        let mut rng = Stream::new(&self.base, k);
         let (tree, root, prm, levels) = (&self.tree, &self.root, &self.prm, &self.levels);
         expand(tree, root, prm, levels, &mut self.sc, 0, &mut rng).is_some()
     }

@@ -2,11 +2,11 @@
 //! on the points it can reach, and return the child unless it violates the floor.
 
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
-use super::overlay::Scratch;
+use super::overlay::{Mark, Scratch};
 use super::params::Settings;
 use super::sampling::{ideal_power, PowerSampler};
+use super::stream::Stream;
 use super::tree::{Child, Entry, Root, Tree, CHECKPOINT_BUDGET, CHECKPOINT_EVERY};
 use crate::metrics::point_cost;
 use crate::model::beam::CutKernel;
@@ -46,12 +46,12 @@ pub(super) fn expand(
     lv: &Levels,
     sc: &mut Scratch,
     parent: u32,
-    rng: &mut ChaCha8Rng,
+    rng: &mut Stream,
 ) -> Option<Child> {
     let p = root.problem;
     let (cut, level) = draw_cut(tree, root, prm, &lv.power, sc, rng);
     // The tilts' tangents, once: the kernel's direction and the swath both use them.
-    let tans = (cut.theta_x.tan(), cut.theta_y.tan());
+    let tans = (tan(cut.theta_x), tan(cut.theta_y));
     let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
@@ -79,6 +79,16 @@ pub(super) fn expand(
     })
 }
 
+/// `t.tan()`, without the call for the untilted axis (every 2-D cut's y): tan(+-0) = +-0.
+#[inline]
+fn tan(t: f64) -> f64 {
+    if t == 0.0 {
+        t
+    } else {
+        t.tan()
+    }
+}
+
 /// The cut: a position among the node's points, a tilt uniform in [-theta_max,
 /// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
 /// as `aim` says; with the index of its power level.
@@ -88,7 +98,7 @@ fn draw_cut(
     prm: &Settings,
     power: &PowerSampler,
     sc: &mut Scratch,
-    rng: &mut ChaCha8Rng,
+    rng: &mut Stream,
 ) -> (Cut, usize) {
     let p = root.problem;
     let three_d = p.is_3d();
@@ -204,18 +214,17 @@ fn simulate(
 ) -> Option<f64> {
     sc.clear_moved();
     let mut delta = 0.0;
-    let mut violated = false;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
-    let (moved, mstamp, mslot, mgen) = (&mut sc.moved, &mut sc.mstamp, &mut sc.mslot, sc.mgen);
-    let (stamp, slot, gen, cp) = (&sc.stamp, &sc.slot, sc.gen, sc.cp);
-    root.index.around(swath.xs, swath.ys, reach, |i| {
-        if violated {
-            return;
-        }
+    let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
+    let (mark, gen, cp) = (&sc.mark, sc.gen, sc.cp);
+    // The walk stops at the first violating point: most cuts violate (the round keeps one
+    // child in about eight), and the rest of their points would change nothing.
+    let kept = root.index.around_while(swath.xs, swath.ys, reach, |i| {
         let iu = i as usize;
-        let (q, e_old) = if stamp[iu] == gen {
-            let en = tree.entry(slot[iu], cp);
+        let m = mark[iu];
+        let (q, e_old) = if m.gen == gen {
+            let en = tree.entry(m.slot, cp);
             (en.pos, en.e)
         } else {
             (root.pts[iu], root.e[iu])
@@ -224,28 +233,29 @@ fn simulate(
             // As Problem::violates: below z_c by more than the tolerance (never without one).
             let (zc, zd) = root.heights(np.x, np.y);
             if np.z < zc - VIOLATION_TOL {
-                violated = true;
-                return;
+                return false;
             }
             if pseudo > 0.0 {
                 let floor = Problem::floor_between(zc, zd, pseudo);
                 if np.z < floor - VIOLATION_TOL {
-                    violated = true;
-                    return;
+                    return false;
                 }
             }
             let e_new = np.z - zd;
             delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
-            mstamp[iu] = mgen;
-            mslot[iu] = moved.len() as u32;
+            mmark[iu] = Mark {
+                gen: mgen,
+                slot: moved.len() as u32,
+            };
             moved.push(Entry {
                 pos: np,
                 e: e_new,
                 idx: i,
             });
         }
+        true
     });
-    (!violated && !sc.moved.is_empty()).then_some(delta)
+    (kept && !sc.moved.is_empty()).then_some(delta)
 }
 
 /// The child's whole overlay, when its depth calls for a checkpoint and the round's budget
@@ -258,14 +268,15 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
     let mut all = Vec::with_capacity(sc.len() + sc.moved.len());
     for en in sc.overlay(tree) {
         let i = en.idx as usize;
-        all.push(if sc.mstamp[i] == sc.mgen {
-            sc.moved[sc.mslot[i] as usize]
+        let m = sc.mmark[i];
+        all.push(if m.gen == sc.mgen {
+            sc.moved[m.slot as usize]
         } else {
             *en
         });
     }
     for en in &sc.moved {
-        if sc.stamp[en.idx as usize] != sc.gen {
+        if sc.mark[en.idx as usize].gen != sc.gen {
             all.push(*en);
         }
     }

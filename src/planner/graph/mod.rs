@@ -32,6 +32,7 @@ mod overlay;
 pub mod params;
 pub mod sampling;
 mod search;
+mod stream;
 mod tree;
 
 #[cfg(test)]

@@ -13,9 +13,9 @@ use std::cell::RefCell;
 
 use nalgebra::Point3;
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
 use super::sampling::position_weight;
+use super::stream::Stream;
 use super::tree::{Entry, Root, Tree, CP_REF, NO_CHECKPOINT};
 use crate::model::beam::CutKernel;
 use crate::model::{Problem, Tissue};
@@ -23,12 +23,19 @@ use crate::model::{Problem, Tissue};
 /// Rejection draws of a position before the exact (sorted) method takes over.
 const MAX_REJECTIONS: usize = 64;
 
+/// A point's mark in a stamp array: `gen` equal to the array's generation says the point
+/// is in the set, at `slot`. One pair, so that a lookup touches one cache line.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Mark {
+    pub gen: u32,
+    pub slot: u32,
+}
+
 /// Per-thread scratch: the overlay of the node being expanded.
 pub(super) struct Scratch {
-    /// `stamp[i] == gen`: point i is in the overlay, at the tree's entry `slot[i]`
+    /// `mark[i].gen == gen`: point i is in the overlay, at the tree's entry `mark[i].slot`
     /// ([`Tree::entry`], with the checkpoint `cp`).
-    pub stamp: Vec<u32>,
-    pub slot: Vec<u32>,
+    pub mark: Vec<Mark>,
     pub gen: u32,
     /// The checkpoint the build took (its entries are referred to with CP_REF set).
     pub cp: u32,
@@ -44,11 +51,10 @@ pub(super) struct Scratch {
     root_w_t: f64,
     /// (sorted indices, cumulative root weights) for the exact complement draw.
     sorted: Option<(Vec<u32>, Vec<f64>)>,
-    /// The points the cut being expanded moves, and which they are: `mstamp[i] == mgen`
-    /// when point i is `moved[mslot[i]]`.
+    /// The points the cut being expanded moves, and which they are: `mmark[i].gen ==
+    /// mgen` when point i is `moved[mmark[i].slot]`.
     pub moved: Vec<Entry>,
-    pub mstamp: Vec<u32>,
-    pub mslot: Vec<u32>,
+    pub mmark: Vec<Mark>,
     pub mgen: u32,
     /// Robust rounds: every point of the node's state on the robust box's low corner.
     pub shadow: Vec<Point3<f64>>,
@@ -61,8 +67,7 @@ pub(super) struct Scratch {
 impl Scratch {
     pub fn new() -> Self {
         Scratch {
-            stamp: Vec::new(),
-            slot: Vec::new(),
+            mark: Vec::new(),
             gen: 0,
             cp: NO_CHECKPOINT,
             refs: Vec::new(),
@@ -72,8 +77,7 @@ impl Scratch {
             root_w_t: 0.0,
             sorted: None,
             moved: Vec::new(),
-            mstamp: Vec::new(),
-            mslot: Vec::new(),
+            mmark: Vec::new(),
             mgen: 0,
             shadow: Vec::new(),
             built: None,
@@ -130,11 +134,9 @@ impl Scratch {
     }
 
     fn ensure(&mut self, n: usize) {
-        if self.stamp.len() != n {
-            self.stamp = vec![0; n];
-            self.slot = vec![0; n];
-            self.mstamp = vec![0; n];
-            self.mslot = vec![0; n];
+        if self.mark.len() != n {
+            self.mark = vec![Mark::default(); n];
+            self.mmark = vec![Mark::default(); n];
             self.refs = vec![0; n];
             self.gen = 0;
             self.mgen = 0;
@@ -144,7 +146,7 @@ impl Scratch {
     fn next_gen(&mut self) {
         self.gen = self.gen.wrapping_add(1);
         if self.gen == 0 {
-            self.stamp.iter_mut().for_each(|s| *s = 0);
+            self.mark.iter_mut().for_each(|m| m.gen = 0);
             self.gen = 1;
         }
     }
@@ -154,7 +156,7 @@ impl Scratch {
         self.moved.clear();
         self.mgen = self.mgen.wrapping_add(1);
         if self.mgen == 0 {
-            self.mstamp.iter_mut().for_each(|s| *s = 0);
+            self.mmark.iter_mut().for_each(|m| m.gen = 0);
             self.mgen = 1;
         }
     }
@@ -168,7 +170,7 @@ impl Scratch {
         self.built = None;
         self.cp = NO_CHECKPOINT;
         let gen = self.gen;
-        let (stamp, slot, refs) = (&mut self.stamp[..], &mut self.slot[..], &mut self.refs[..]);
+        let (mark, refs) = (&mut self.mark[..], &mut self.refs[..]);
         let mut len = 0usize;
         let mut cur = node;
         loop {
@@ -178,10 +180,12 @@ impl Scratch {
                 self.cp = nd.cp;
                 self.ndiff = len;
                 for (j, en) in tree.checkpoints[nd.cp as usize].iter().enumerate() {
-                    let i = en.idx as usize;
-                    if stamp[i] != gen {
-                        stamp[i] = gen;
-                        slot[i] = j as u32 | CP_REF;
+                    let m = &mut mark[en.idx as usize];
+                    if m.gen != gen {
+                        *m = Mark {
+                            gen,
+                            slot: j as u32 | CP_REF,
+                        };
                         refs[len] = j as u32;
                         len += 1;
                     }
@@ -190,11 +194,11 @@ impl Scratch {
             }
             let s = nd.start as usize;
             for (j, en) in tree.entries[s..s + nd.len as usize].iter().enumerate() {
-                let i = en.idx as usize;
-                if stamp[i] != gen {
-                    stamp[i] = gen;
-                    slot[i] = (s + j) as u32;
-                    refs[len] = (s + j) as u32;
+                let m = &mut mark[en.idx as usize];
+                if m.gen != gen {
+                    let r = (s + j) as u32;
+                    *m = Mark { gen, slot: r };
+                    refs[len] = r;
                     len += 1;
                 }
             }
@@ -241,8 +245,9 @@ impl Scratch {
     /// The point's position and error in the node's state.
     #[inline]
     pub fn current(&self, tree: &Tree, root: &Root, i: usize) -> (Point3<f64>, f64) {
-        if self.stamp[i] == self.gen {
-            let en = tree.entry(self.slot[i], self.cp);
+        let m = self.mark[i];
+        if m.gen == self.gen {
+            let en = tree.entry(m.slot, self.cp);
             (en.pos, en.e)
         } else {
             (root.pts[i], root.e[i])
@@ -257,7 +262,7 @@ impl Scratch {
         tree: &Tree,
         root: &Root,
         eps_l: f64,
-        rng: &mut ChaCha8Rng,
+        rng: &mut Stream,
     ) -> (Point3<f64>, f64) {
         let total_root = root.cum[root.cum.len() - 1];
         let in_t = self.in_t;
@@ -285,7 +290,7 @@ impl Scratch {
         for _ in 0..MAX_REJECTIONS {
             let v = rng.random::<f64>() * total_root;
             let i = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
-            if self.stamp[i] != self.gen {
+            if self.mark[i].gen != self.gen {
                 return (root.pts[i], root.e[i]);
             }
         }

@@ -17,6 +17,7 @@ use super::expansion::{expand, Levels};
 use super::overlay::SCRATCH;
 use super::params::Settings;
 use super::sampling::PowerSampler;
+use super::stream::{Key, Stream};
 use super::tree::{Child, Root, Tree};
 use crate::metrics;
 use crate::model::{Problem, Surface};
@@ -70,7 +71,7 @@ fn run_round(
     let levels = Levels::new(problem, PowerSampler::new(prm.levels.clone(), prm.b));
     let mut tree = Tree::new(&root, root_cost, prm);
 
-    let base = ChaCha8Rng::seed_from_u64(round_seed(seed, round));
+    let base = Key::of(&ChaCha8Rng::seed_from_u64(round_seed(seed, round)));
     let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
@@ -100,10 +101,10 @@ fn run_round(
     best_plan(problem, state, &tree, &root, prm, expansions)
 }
 
-/// A batch of expansions: the round's base stream, how many, the number of the first, and
+/// A batch of expansions: the round's key, how many, the number of the first, and
 /// the round's low-corner start (robust rounds).
 struct Batch<'a> {
-    base: &'a ChaCha8Rng,
+    base: &'a Key,
     len: usize,
     first: u64,
     shadow: Option<&'a [Point3<f64>]>,
@@ -124,8 +125,7 @@ fn expand_batch(
         .into_par_iter()
         .with_min_len(MIN_TASK)
         .map(|k| {
-            let mut rng = batch.base.clone();
-            rng.set_stream(first + k as u64);
+            let mut rng = Stream::new(batch.base, first + k as u64);
             let node = tree.fen.sample(rng.random::<f64>()) as u32;
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
