@@ -3,29 +3,18 @@
 //! noise-aware stopping rule.
 
 use ablation_planner::control::feedback::{self, Next};
-use ablation_planner::control::{self, PlanJob, StopReason};
+use ablation_planner::control::{self, StopReason};
 use ablation_planner::metrics;
-use ablation_planner::model::problem::from_value;
 use ablation_planner::model::{Problem, Surface, Tissue};
 use ablation_planner::planner::unsteered;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{json, Value};
+use serde_json::json;
 
-fn job(v: Value) -> PlanJob {
-    from_value(v).expect("valid job")
-}
-
-/// Points of `after` below the floor that were not below it in `before`.
-fn new_violations(p: &Problem, before: &Surface, after: &Surface) -> usize {
-    before
-        .points
-        .iter()
-        .zip(&after.points)
-        .filter(|(b, a)| !p.violates(b.x, b.y, b.z) && p.violates(a.x, a.y, a.z))
-        .count()
-}
+#[path = "common/feedback.rs"]
+mod fbtest;
+use fbtest::{job, new_violations};
 
 /// Points of `after` below the planning floor of the default pseudo-constraint (the
 /// objective, or the floor where it rises above it) that were not below it in `before`.

@@ -6,13 +6,13 @@ use ablation_planner::control::feedback::{self, Next};
 use ablation_planner::control::{self, Observe, PlanJob};
 use ablation_planner::metrics;
 use ablation_planner::model::problem::from_value;
-use ablation_planner::model::{Problem, Surface, Tissue};
+use ablation_planner::model::Tissue;
 use ablation_planner::planner::unsteered;
 use serde_json::{json, Value};
 
-fn job(v: Value) -> PlanJob {
-    from_value(v).expect("valid job")
-}
+#[path = "common/feedback.rs"]
+mod fbtest;
+use fbtest::{job, new_violations};
 
 /// A 16 x 16 grid over [-4, 4]^2 mm: a bowl 1.5 mm deep to remove, the floor 0.4 mm
 /// below it.
@@ -42,16 +42,6 @@ fn plant() -> Value {
 
 fn planner() -> Value {
     json!({"kind": "graph-search", "k_f": 1500, "max_cuts": 60})
-}
-
-/// Points of `after` below the floor that were not below it in `before`.
-fn new_violations(p: &Problem, before: &Surface, after: &Surface) -> usize {
-    before
-        .points
-        .iter()
-        .zip(&after.points)
-        .filter(|(b, a)| !p.violates(b.x, b.y, b.z) && p.violates(a.x, a.y, a.z))
-        .count()
 }
 
 /// With observe_every 6 the controller executes batches of at most 6 cuts (6 while the
