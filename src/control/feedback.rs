@@ -247,7 +247,7 @@ fn decide(
         return (done(StopReason::MaxRounds, 0), false);
     }
     let progress = Progress {
-        round: state.cuts_done + 1,
+        round: state.rounds + 1,
         nodes_expanded: state.work,
         best_cost: cost_now,
         cuts: state.cuts_done,
@@ -502,7 +502,7 @@ fn decide_batch(
     }
     let n = want.min(h.max_cuts - state.cuts_done);
     let progress = Progress {
-        round: state.cuts_done + 1,
+        round: state.rounds + 1,
         nodes_expanded: state.work,
         best_cost: cost_now,
         cuts: state.cuts_done,
@@ -537,15 +537,11 @@ fn decide_batch(
     (d, true, batch)
 }
 
-/// The most planning rounds one batch decision runs.
-pub const MAX_BATCH_ROUNDS: usize = 1;
-
-/// A batch decision's plan: feed-forward rounds from `now` ([`super::feedforward`]'s loop,
-/// on the planning problem), each round's cuts kept only as [`safe_batch`] keeps them (the
-/// low corner's state carried from round to round), until a round gains less than eps_c
-/// of the initial C*, the batch holds `n` cuts, or [`MAX_BATCH_ROUNDS`]. The next round
-/// plans from the state the kept cuts reach. Returns the batch and, as one round, its
-/// cuts, predicted state, cost and the work of every round.
+/// A batch decision's plan: one feed-forward round from `now` (on the planning problem),
+/// its cuts kept only as [`safe_batch`] keeps them on the low corner, at most `n`. Returns
+/// the batch and, as a round, its cuts, the state they reach, its cost and the round's
+/// work. (A second round from the state the kept cuts reach ended worse on tumor-3d: 2.59 %
+/// remaining.)
 #[allow(clippy::too_many_arguments)]
 fn plan_batch(
     planner: &dyn crate::planner::Planner,
@@ -556,49 +552,38 @@ fn plan_batch(
     job: &ValidJob,
     state: &FeedbackState,
     steer: &Steering,
-    mut progress: Progress,
+    progress: Progress,
 ) -> (Vec<Cut>, RoundPlan) {
-    let h = job.planner.horizon();
+    let lambda = job.planner.horizon().lambda;
     let mut out = RoundPlan {
         cuts: Vec::new(),
         state: now.clone(),
-        cost: metrics::cost(problem, now, h.lambda),
+        cost: metrics::cost(problem, now, lambda),
         work: 0,
     };
-    let mut shadow = now.clone();
-    for k in 0..MAX_BATCH_ROUNDS {
-        if out.cuts.len() >= n || steer.cancelled() {
-            break;
-        }
-        let r = planner.plan_round(
-            problem,
-            &out.state,
-            job.seed,
-            state.cuts_done + 1 + k,
-            steer,
-            progress,
-        );
-        out.work += r.work;
-        progress.nodes_expanded += r.work;
-        let before = out.cost;
-        let room = n - out.cuts.len();
-        let kept = safe_batch(problem, &shadow, &r.cuts, worst, room);
-        shadow.apply_all(&kept, worst, &problem.laser);
-        out.state.apply_all(&kept, &problem.tissue, &problem.laser);
-        out.cost = metrics::cost(problem, &out.state, h.lambda);
-        out.cuts.extend_from_slice(&kept);
-        tracing::debug!(
-            round = k,
-            planned = r.cuts.len(),
-            planned_cost = r.cost,
-            kept = kept.len(),
-            cost = out.cost,
-            "batch round"
-        );
-        if kept.is_empty() || before - out.cost < h.eps_c * state.initial_cost {
-            break;
-        }
+    if steer.cancelled() {
+        return (Vec::new(), out);
     }
+    let r = planner.plan_round(
+        problem,
+        now,
+        job.seed,
+        state.cuts_done + 1,
+        steer,
+        progress,
+    );
+    out.work = r.work;
+    out.cuts = safe_batch(problem, now, &r.cuts, worst, n);
+    out.state
+        .apply_all(&out.cuts, &problem.tissue, &problem.laser);
+    out.cost = metrics::cost(problem, &out.state, lambda);
+    tracing::debug!(
+        planned = r.cuts.len(),
+        planned_cost = r.cost,
+        kept = out.cuts.len(),
+        cost = out.cost,
+        "batch round"
+    );
     (out.cuts.clone(), out)
 }
 
@@ -636,6 +621,8 @@ pub struct Run {
     pub truth: Surface,
     pub state: FeedbackState,
     pub stop: StopReason,
+    /// Measurements taken: one per executed batch (per cut unless `observe_every` batches).
+    pub observations: usize,
     /// The tissue estimate after every cut, when the job identifies.
     pub identification: Option<Identification>,
 }
@@ -651,6 +638,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     let mut cuts = Vec::new();
     let (mut state, mut d) = begin(job, steer);
     let mut history = Vec::new();
+    let mut observations = 0;
     while let Next::Cut(_) = d.next {
         // Execute the batch (one cut unless `observe_every` says more), then measure once:
         // the noise of the measurement after cut k is drawn from stream k, as per cut.
@@ -659,6 +647,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             cuts.push(cut);
         }
         let observed = plant.observe(&truth, cuts.len() - 1);
+        observations += 1;
         (steer.progress)(&Progress {
             round: state.rounds,
             nodes_expanded: state.work,
@@ -695,6 +684,7 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         truth,
         state,
         stop,
+        observations,
         identification,
     }
 }

@@ -282,9 +282,14 @@ impl StopReason {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Stats {
     pub nodes_expanded: u64,
+    /// Planning rounds; in feedback, the decisions that ran the planner.
     pub rounds: usize,
     pub runtime_s: f64,
     pub stop_reason: StopReason,
+    /// Feedback only: measurements taken, one per executed batch (one per cut unless
+    /// `observe_every` batches them); the cuts are `cuts`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observations: Option<usize>,
 }
 
 /// The result of a plan: cuts in execution order, the final surface (the plant's, when a
@@ -306,15 +311,16 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let t0 = Instant::now();
     let steer = &steer.with_deadline(job.deadline.and_then(|d| t0.checked_add(d)));
     let p = &job.problem;
-    let (cuts, truth, rounds, work, stop, identification) = match job.mode {
+    let (cuts, truth, rounds, work, stop, identification, observations) = match job.mode {
         Mode::Feedforward => {
             let r = feedforward::run(job, steer);
-            (r.cuts, r.truth, r.rounds, r.work, r.stop, None)
+            (r.cuts, r.truth, r.rounds, r.work, r.stop, None, None)
         }
         Mode::Feedback => {
             let r = feedback::run(job, steer);
             let (rounds, work) = (r.state.rounds, r.state.work);
-            (r.cuts, r.truth, rounds, work, r.stop, r.identification)
+            let seen = Some(r.observations);
+            (r.cuts, r.truth, rounds, work, r.stop, r.identification, seen)
         }
     };
     let lambda = job.planner.horizon().lambda;
@@ -328,6 +334,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
             rounds,
             runtime_s: t0.elapsed().as_secs_f64(),
             stop_reason: stop,
+            observations,
         },
         identification,
     }
