@@ -1102,10 +1102,10 @@ components:
       type: object
       required: [round, nodes_expanded, best_cost, cuts, elapsed_s]
       properties:
-        round: {type: integer, minimum: 0}
+        round: {type: integer, minimum: 0, description: 'Planning rounds; in feedback, decisions (one per observation, however many cuts each executes).'}
         nodes_expanded: {type: integer, minimum: 0}
         best_cost: {type: ['number', 'null'], description: 'Lowest C* so far; null before the job starts.'}
-        cuts: {type: integer, minimum: 0}
+        cuts: {type: integer, minimum: 0, description: 'Cuts planned (feed-forward) or executed (feedback) so far.'}
         elapsed_s: {type: number, minimum: 0}
     JobPage:
       type: object
@@ -1201,9 +1201,10 @@ components:
           required: [nodes_expanded, rounds, runtime_s, stop_reason]
           properties:
             nodes_expanded: {type: integer, minimum: 0}
-            rounds: {type: integer, minimum: 0}
+            rounds: {type: integer, minimum: 0, description: 'Planning rounds; in feedback, the decisions that ran the planner.'}
             runtime_s: {type: number, minimum: 0}
             stop_reason: {$ref: '#/components/schemas/StopReason'}
+            observations: {type: integer, minimum: 0, description: 'Feedback only: measurements taken, one per executed batch (one per cut unless `control.observe_every` batches them); absent in feed-forward.'}
         identification:
           type: object
           description: Feedback with `control.identify`; the tissue estimate at the end and after every cut.
@@ -1306,7 +1307,8 @@ components:
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, submitted_by, cuts_done,
-                 next_cut, next_cuts, done, reason, predicted_cost, work, initial_metrics, last_step, steps_total, links]
+                 next_cut, next_cuts, done, reason, predicted_cost, work, initial_metrics, last_step, observations,
+                 steps_total, links]
       properties:
         id: {type: string, format: uuid}
         state: {enum: [active, done]}
@@ -1317,7 +1319,7 @@ components:
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {type: boolean}
         submitted_by: {type: ['string', 'null'], description: 'The name of the API key that created the session; null without keys.'}
-        cuts_done: {type: integer, minimum: 0}
+        cuts_done: {type: integer, minimum: 0, description: 'Cuts executed so far (every cut of every executed batch).'}
         next_cut:
           oneOf: [{$ref: '#/components/schemas/Cut'}, {type: 'null'}]
         next_cuts:
@@ -1336,7 +1338,8 @@ components:
         last_step:
           description: The latest step; null before the first.
           oneOf: [{$ref: '#/components/schemas/Step'}, {type: 'null'}]
-        steps_total: {type: integer, minimum: 0, description: 'Cuts executed: the steps recorded when one cut is observed at a time (with `observe_every` a step executes a batch, and steps are numbered by the cuts done after them).'}
+        observations: {type: integer, minimum: 0, description: 'Steps recorded so far, one per observation posted or advance (the items at `links.steps`): fewer than `cuts_done` where a step executes a batch (`observe_every`). Steps are numbered by the cuts done after them.'}
+        steps_total: {type: integer, minimum: 0, deprecated: true, description: 'Deprecated: the same as `cuts_done`, which it has always counted (it equals the number of steps only when one cut is observed at a time). Read `observations` for the steps and `cuts_done` for the cuts.'}
         links:
           type: object
           required: [self, observations, advance, steps]

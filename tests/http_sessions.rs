@@ -64,6 +64,7 @@ async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator(
     assert_eq!(sess["initial_metrics"]["cost"], 240.0);
     assert!(sess["last_step"].is_null(), "{sess}");
     assert_eq!(sess["steps_total"], 0);
+    assert_eq!(sess["observations"], 0);
     assert_eq!(sess["links"]["steps"], format!("/v1/sessions/{id}/steps"));
     let mut next = sess["next_cut"].clone();
     assert!(next["power"].as_f64().unwrap() > 0.0, "{sess}");
@@ -115,6 +116,8 @@ async fn a_feedback_session_driven_to_done_with_observations_from_the_simulator(
     assert_eq!(full["state"], "done");
     assert_eq!(full["done"], true);
     assert_eq!(full["steps_total"], cuts.len());
+    // One cut per observation: as many steps as cuts.
+    assert_eq!(full["observations"], cuts.len());
     assert_eq!(
         full["last_step"]["step"], last["step"],
         "the summary carries the last step"
@@ -190,6 +193,7 @@ async fn a_plant_session_advances_to_done_on_the_simulated_plant() {
     assert!(last["metrics"]["cost"].as_f64().unwrap() < 240.0);
     let full = s.get_json(&format!("/v1/sessions/{id}")).await;
     assert_eq!(full["steps_total"], 6);
+    assert_eq!(full["observations"], 6);
     assert_eq!(full["last_step"]["step"], 6);
     let paged = all_steps(&s, &id, 50).await;
     let key = |v: &Value| (v["step"].clone(), v["cut"].clone());
@@ -512,6 +516,52 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
     s.stop().await;
 }
 
+/// A feedback job that observes every 3 cuts counts apart what it executed and what it
+/// measured: `progress.cuts` and the result's cuts, `stats.observations` (one per batch,
+/// the session's `observations` for the same request), `progress.round` the decisions
+/// (`stats.rounds`), not the cuts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_feedback_job_in_batches_counts_observations_and_cuts_apart() {
+    let s = TestServer::start(|_| {}).await;
+    let planner = json!({"kind": "graph-search", "k_f": 2000, "max_cuts": 12});
+    let plant = json!({"beta": 2.85, "phi": 1.84, "noise_std": 0.01});
+    let job = json!({"scenario": "square-well", "planner": planner, "seed": 3,
+                     "control": {"mode": "feedback", "plant": plant, "observe_every": 3}});
+    let id = s.submit(&job).await["id"].as_str().unwrap().to_string();
+    let done = s.wait_finished(&id, Duration::from_secs(120)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let result = s.get_json(&format!("/v1/jobs/{id}/result")).await;
+    let (stats, p) = (&result["stats"], &done["progress"]);
+    let cuts = result["cuts"].as_array().unwrap().len();
+    let observations = stats["observations"].as_u64().unwrap() as usize;
+    assert!(observations < cuts, "batches of more than one cut: {stats}, {cuts} cuts");
+    assert!(cuts <= 3 * observations, "at most 3 cuts an observation: {stats}");
+    assert_eq!(p["cuts"], cuts, "{p}");
+    assert_eq!(p["round"], stats["rounds"], "rounds are decisions: {p} {stats}");
+
+    // The same request as a plant session: as many observations, the same cuts.
+    let req = json!({"scenario": "square-well", "planner": planner, "seed": 3, "plant": plant,
+                     "observe_every": 3});
+    let sid = create(&s, &req).await["id"].as_str().unwrap().to_string();
+    let mut last = Value::Null;
+    while last["done"] != true {
+        let r = s.post(&format!("/v1/sessions/{sid}/advance"), &json!({})).await;
+        assert_eq!(r.status(), 200);
+        last = r.json().await.unwrap();
+    }
+    let full = s.get_json(&format!("/v1/sessions/{sid}")).await;
+    assert_eq!(full["observations"], observations, "{full}");
+    assert_eq!(full["cuts_done"], cuts);
+
+    // Feed-forward has no observations to count.
+    let ff = json!({"scenario": "square-well", "planner": planner, "seed": 3});
+    let fid = s.submit(&ff).await["id"].as_str().unwrap().to_string();
+    s.wait_finished(&fid, Duration::from_secs(120)).await;
+    let r = s.get_json(&format!("/v1/jobs/{fid}/result")).await;
+    assert!(r["stats"].get("observations").is_none(), "{}", r["stats"]);
+    s.stop().await;
+}
+
 /// A session that identifies the tissue reports, in every step and in the session, the
 /// estimate it planned with and its credible box; the estimator is stored with the session,
 /// so after a restart the estimate is the one before it and the steps go on learning.
@@ -709,6 +759,11 @@ async fn a_session_observing_every_n_cuts_answers_batches() {
     assert_eq!(full["next_cuts"], last["next_cuts"]);
     let steps = all_steps(&s, &id, 2).await;
     assert!(steps.len() < cuts.len(), "one step per batch");
+    // The counters: one observation per step, every cut of every batch; `steps_total`
+    // (deprecated) keeps counting cuts, as it always did.
+    assert_eq!(full["observations"], steps.len(), "{full}");
+    assert_eq!(full["cuts_done"], cuts.len());
+    assert_eq!(full["steps_total"], cuts.len());
     let executed: Vec<Value> = steps
         .iter()
         .flat_map(|st| st["cuts"].as_array().unwrap().clone())

@@ -122,6 +122,8 @@ pub struct Session {
     pub record: SessionRecord,
     pub summary: Summary,
     pub last_step: Option<StepRecord>,
+    /// Steps recorded (observations): fewer than `record.cuts_done` where steps are batches.
+    pub steps: usize,
 }
 
 /// A page of a session's steps, in order.
@@ -392,6 +394,7 @@ impl Sessions {
                 summary: summary(&rec)?,
                 record: rec,
                 last_step: None,
+                steps: 0,
             })
         })
         .await
@@ -408,10 +411,12 @@ impl Sessions {
         blocking(move || {
             let record = me.record(id)?;
             let last_step = me.store.last_session_step(id)?;
+            let steps = me.store.session_step_count(id)?;
             Ok(Session {
                 summary: summary(&record)?,
                 record,
                 last_step,
+                steps,
             })
         })
         .await

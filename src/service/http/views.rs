@@ -199,9 +199,11 @@ pub struct SessionView {
     pub identification: Option<EstimateReport>,
     /// The latest step; null before the first. The others: `links.steps`.
     pub last_step: Option<StepView>,
-    /// Cuts executed so far: the steps recorded when one cut is observed at a time (with
-    /// `observe_every` above 1 a step executes a batch, and steps are numbered by the cuts
-    /// done after them).
+    /// Steps recorded so far, one per observation (the items of `links.steps`): fewer than
+    /// `cuts_done` where a step executes a batch (`observe_every`).
+    pub observations: usize,
+    /// Deprecated, kept for the clients that read it: `cuts_done` (what it always counted;
+    /// the number of steps only when every step executes one cut).
     pub steps_total: usize,
     pub links: SessionLinks,
 }
@@ -261,6 +263,7 @@ impl From<&Session> for SessionView {
                 .and_then(|b| b.estimator.as_ref())
                 .map(|e| EstimateReport::from(&e.estimate())),
             last_step: s.last_step.as_ref().map(|st| StepView::of(rec.id, st)),
+            observations: s.steps,
             steps_total: rec.cuts_done,
             links: SessionLinks {
                 observations: format!("{base}/observations"),

@@ -434,6 +434,9 @@ pub trait Store: Send + Sync + 'static {
     ) -> StoreResult<Vec<StepRecord>>;
     /// The session's latest step, if it has one.
     fn last_session_step(&self, id: Uuid) -> StoreResult<Option<StepRecord>>;
+    /// How many steps (observations) the session has recorded: its `cuts_done` only when
+    /// every step executed one cut.
+    fn session_step_count(&self, id: Uuid) -> StoreResult<usize>;
 
     /// Retention: deletes the jobs that finished (succeeded, failed, cancelled) before
     /// `cutoff` and the sessions, done or not, last stepped (or created) before it, with

@@ -701,6 +701,18 @@ impl Store for PostgresStore {
             .transpose()
     }
 
+    fn session_step_count(&self, id: Uuid) -> StoreResult<usize> {
+        let n: i64 = self
+            .conn()?
+            .query_one(
+                "SELECT COUNT(*) FROM session_steps WHERE session_id = $1",
+                &[&id.to_string()],
+            )
+            .map_err(pg)?
+            .get(0);
+        Ok(n.max(0) as usize)
+    }
+
     fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired> {
         let cutoff = ms(cutoff);
         let mut c = self.conn()?;

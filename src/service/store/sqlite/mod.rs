@@ -673,6 +673,15 @@ impl Store for SqliteStore {
         })
     }
 
+    fn session_step_count(&self, id: Uuid) -> StoreResult<usize> {
+        self.read(|c| {
+            let n: i64 = c
+                .prepare_cached("SELECT COUNT(*) FROM session_steps WHERE session_id = ?1")?
+                .query_row([id.to_string()], |r| r.get(0))?;
+            Ok(n.max(0) as usize)
+        })
+    }
+
     fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired> {
         let cutoff = ts(cutoff);
         self.write(|c| {
