@@ -3,7 +3,7 @@
 
 use rand::Rng;
 
-use super::overlay::{Mark, Scratch};
+use super::overlay::{Mark, Scratch, View};
 use super::params::Settings;
 use super::sampling::{ideal_power, PowerSampler};
 use super::stream::Stream;
@@ -217,17 +217,14 @@ fn simulate(
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
     let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
-    let (mark, gen, cp) = (&sc.mark, sc.gen, sc.cp);
+    let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
     // The walk stops at the first violating point: most cuts violate (the round keeps one
     // child in about eight), and the rest of their points would change nothing.
     let kept = root.index.around_while(swath.xs, swath.ys, reach, |i| {
         let iu = i as usize;
-        let m = mark[iu];
-        let (q, e_old) = if m.gen == gen {
-            let en = tree.entry(m.slot, cp);
-            (en.pos, en.e)
-        } else {
-            (root.pts[iu], root.e[iu])
+        let (q, e_old) = match view.get(iu) {
+            Some(en) => (en.pos, en.e),
+            None => (root.pts[iu], root.e[iu]),
         };
         if let Some(np) = k.displaced(&q) {
             // As Problem::violates: below z_c by more than the tolerance (never without one).
@@ -265,7 +262,7 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
     if !depth.is_multiple_of(CHECKPOINT_EVERY) || tree.checkpoint_entries >= CHECKPOINT_BUDGET {
         return None;
     }
-    let mut all = Vec::with_capacity(sc.len() + sc.moved.len());
+    let mut all = Vec::with_capacity(sc.len_bound(tree) + sc.moved.len());
     for en in sc.overlay(tree) {
         let i = en.idx as usize;
         let m = sc.mmark[i];
@@ -275,8 +272,9 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
             *en
         });
     }
+    let view = sc.view(tree);
     for en in &sc.moved {
-        if sc.mark[en.idx as usize].gen != sc.gen {
+        if view.get(en.idx as usize).is_none() {
             all.push(*en);
         }
     }

@@ -16,7 +16,7 @@ use rand::Rng;
 
 use super::sampling::position_weight;
 use super::stream::Stream;
-use super::tree::{Entry, Root, Tree, CP_REF, NO_CHECKPOINT};
+use super::tree::{Checkpoint, Entry, Root, Tree, NO_CHECKPOINT};
 use crate::model::beam::CutKernel;
 use crate::model::{Problem, Tissue};
 
@@ -37,13 +37,12 @@ pub(super) struct Scratch {
     /// ([`Tree::entry`], with the checkpoint `cp`).
     pub mark: Vec<Mark>,
     pub gen: u32,
-    /// The checkpoint the build took (its entries are referred to with CP_REF set).
+    /// The checkpoint the build took (its points are found through its index).
     pub cp: u32,
-    /// The overlay's entries, in the order the walk first met them: `refs[..nrefs]`, the
-    /// diffs' entries first (`..ndiff`) and the checkpoint's after them (n slots, so a
-    /// build writes without growing a vector).
+    /// The diffs' entries of the overlay, in the order the walk first met them:
+    /// `refs[..ndiff]` (n slots, so a build writes without growing a vector); the
+    /// checkpoint's entries not stamped follow them.
     refs: Vec<u32>,
-    nrefs: usize,
     ndiff: usize,
     /// The node built, and its sums (position weight over the overlay, root weight over
     /// the overlay's points).
@@ -71,7 +70,6 @@ impl Scratch {
             gen: 0,
             cp: NO_CHECKPOINT,
             refs: Vec::new(),
-            nrefs: 0,
             ndiff: 0,
             in_t: 0.0,
             root_w_t: 0.0,
@@ -176,20 +174,9 @@ impl Scratch {
         loop {
             let nd = &tree.nodes[cur as usize];
             if nd.cp != NO_CHECKPOINT {
-                // The checkpoint holds the whole overlay at `cur`: take what is not newer.
+                // The checkpoint holds the whole overlay at `cur`: its points not stamped
+                // by the diffs below are looked up in its index, not stamped.
                 self.cp = nd.cp;
-                self.ndiff = len;
-                for (j, en) in tree.checkpoints[nd.cp as usize].iter().enumerate() {
-                    let m = &mut mark[en.idx as usize];
-                    if m.gen != gen {
-                        *m = Mark {
-                            gen,
-                            slot: j as u32 | CP_REF,
-                        };
-                        refs[len] = j as u32;
-                        len += 1;
-                    }
-                }
                 break;
             }
             let s = nd.start as usize;
@@ -203,12 +190,11 @@ impl Scratch {
                 }
             }
             if cur == 0 {
-                self.ndiff = len;
                 break;
             }
             cur = nd.parent;
         }
-        self.nrefs = len;
+        self.ndiff = len;
         // The node's sums, computed by the first build of the node.
         let (in_t, rw) = *tree.sums[node as usize].get_or_init(|| {
             let (mut acc, mut rw) = (0.0, 0.0);
@@ -229,28 +215,31 @@ impl Scratch {
             .map(|&r| &tree.entries[r as usize]);
         let cp: &[Entry] = match self.cp {
             NO_CHECKPOINT => &[],
-            c => &tree.checkpoints[c as usize],
+            c => &tree.checkpoints[c as usize].entries,
         };
-        let taken = self.refs[self.ndiff..self.nrefs]
-            .iter()
-            .map(move |&j| &cp[j as usize]);
+        let (mark, gen) = (&self.mark[..], self.gen);
+        // The checkpoint's points, less those a diff below it moved again.
+        let taken = cp.iter().filter(move |en| mark[en.idx as usize].gen != gen);
         diffs.chain(taken)
     }
 
-    /// How many points the overlay holds.
-    pub fn len(&self) -> usize {
-        self.nrefs
+    /// At least as many as the points the overlay holds.
+    pub fn len_bound(&self, tree: &Tree) -> usize {
+        self.ndiff + self.view(tree).cp.map_or(0, |c| c.entries.len())
+    }
+
+    /// Where the overlay's points are, for lookups.
+    #[inline]
+    pub fn view<'t>(&'t self, tree: &'t Tree) -> View<'t> {
+        View::new(&self.mark, self.gen, self.cp, tree)
     }
 
     /// The point's position and error in the node's state.
     #[inline]
     pub fn current(&self, tree: &Tree, root: &Root, i: usize) -> (Point3<f64>, f64) {
-        let m = self.mark[i];
-        if m.gen == self.gen {
-            let en = tree.entry(m.slot, self.cp);
-            (en.pos, en.e)
-        } else {
-            (root.pts[i], root.e[i])
+        match self.view(tree).get(i) {
+            Some(en) => (en.pos, en.e),
+            None => (root.pts[i], root.e[i]),
         }
     }
 
@@ -290,7 +279,7 @@ impl Scratch {
         for _ in 0..MAX_REJECTIONS {
             let v = rng.random::<f64>() * total_root;
             let i = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
-            if self.mark[i].gen != self.gen {
+            if self.view(tree).get(i).is_none() {
                 return (root.pts[i], root.e[i]);
             }
         }
@@ -330,6 +319,40 @@ impl Scratch {
             }
         }
         lo
+    }
+}
+
+/// Where an overlay's points are: the diffs' entries it stamped, then its checkpoint's
+/// index; None: the point is where the root has it.
+#[derive(Clone, Copy)]
+pub(super) struct View<'a> {
+    mark: &'a [Mark],
+    gen: u32,
+    entries: &'a [Entry],
+    cp: Option<&'a Checkpoint>,
+}
+
+impl<'a> View<'a> {
+    /// The view of a scratch's `mark` and `gen` with the checkpoint `cp` it took.
+    #[inline]
+    pub fn new(mark: &'a [Mark], gen: u32, cp: u32, tree: &'a Tree) -> Self {
+        View {
+            mark,
+            gen,
+            entries: &tree.entries,
+            cp: (cp != NO_CHECKPOINT).then(|| &tree.checkpoints[cp as usize]),
+        }
+    }
+
+    /// Point `i`'s entry in the overlay, if the path moved it.
+    #[inline]
+    pub fn get(&self, i: usize) -> Option<&'a Entry> {
+        let m = self.mark[i];
+        if m.gen == self.gen {
+            Some(&self.entries[m.slot as usize])
+        } else {
+            self.cp.and_then(|c| c.find(i))
+        }
     }
 }
 

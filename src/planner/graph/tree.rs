@@ -36,9 +36,6 @@ pub(super) struct Node {
 }
 
 pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
-/// Set in a reference to an entry of the overlay's checkpoint ([`Tree::entry`]); clear,
-/// the reference is an index into `Tree::entries`.
-pub(super) const CP_REF: u32 = 1 << 31;
 /// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
 /// walks at most this many levels (a 2-D path touches the same points again and again).
 pub(super) const CHECKPOINT_EVERY: u32 = 8;
@@ -106,7 +103,7 @@ pub(super) struct Tree {
     pub id: u64,
     pub nodes: Vec<Node>,
     pub entries: Vec<Entry>,
-    pub checkpoints: Vec<Vec<Entry>>,
+    pub checkpoints: Vec<Checkpoint>,
     pub checkpoint_entries: usize,
     /// Per node, once it has been expanded: the sum of the position weights over its
     /// overlay and the sum of the root's weights over the same points, each in the
@@ -198,8 +195,8 @@ impl Tree {
 
     /// Appends one child's node, diff and checkpoint; tracks drift, z_min and the best.
     fn push(&mut self, root: &Root, c: Child) {
-        // References to entries keep their top bit for CP_REF: far beyond any memory.
-        assert!(self.entries.len() + c.entries.len() < CP_REF as usize);
+        // Entries are referred to by u32: far beyond any memory.
+        assert!(self.entries.len() + c.entries.len() < u32::MAX as usize);
         let start = self.entries.len() as u32;
         for en in &c.entries {
             let r = &root.pts[en.idx as usize];
@@ -215,7 +212,7 @@ impl Tree {
         let cp = match c.checkpoint {
             Some(all) if self.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
                 self.checkpoint_entries += all.len();
-                self.checkpoints.push(all);
+                self.checkpoints.push(Checkpoint::new(all, root.pts.len()));
                 (self.checkpoints.len() - 1) as u32
             }
             _ => NO_CHECKPOINT,
@@ -235,15 +232,6 @@ impl Tree {
         }
     }
 
-    /// The entry an overlay's reference `r` names, `cp` being the checkpoint it took.
-    #[inline]
-    pub fn entry(&self, r: u32, cp: u32) -> &Entry {
-        if r & CP_REF != 0 {
-            &self.checkpoints[cp as usize][(r & !CP_REF) as usize]
-        } else {
-            &self.entries[r as usize]
-        }
-    }
 
     /// Cuts on the path from the root to `node`, in execution order.
     pub fn path(&self, node: u32) -> Vec<Cut> {
@@ -256,5 +244,62 @@ impl Tree {
         }
         cuts.reverse();
         cuts
+    }
+}
+
+/// A node's whole overlay (its checkpoint), with an index of the points it holds, so that
+/// a build from it stamps nothing: a lookup asks the index (a bit test, a rank, one
+/// load). In 3-D a checkpoint holds hundreds of points and most expansions are rejected
+/// after looking at a few dozen, so stamping every entry was half of the search's time.
+pub(super) struct Checkpoint {
+    /// The overlay's entries, in the order the walk up the path met them.
+    pub entries: Vec<Entry>,
+    /// Bit i % 64 of word i / 64 set: point i is in the checkpoint.
+    bits: Vec<u64>,
+    /// Per word, how many points of the checkpoint lie before it.
+    rank: Vec<u32>,
+    /// Per point of the checkpoint, in point order, its position in `entries`.
+    at: Vec<u32>,
+}
+
+impl Checkpoint {
+    /// The checkpoint of `entries` (each point at most once) over `n` points.
+    pub fn new(entries: Vec<Entry>, n: usize) -> Self {
+        let words = n.div_ceil(64);
+        let mut bits = vec![0u64; words];
+        for en in &entries {
+            let i = en.idx as usize;
+            bits[i / 64] |= 1 << (i % 64);
+        }
+        let mut rank = Vec::with_capacity(words);
+        let mut acc = 0u32;
+        for w in &bits {
+            rank.push(acc);
+            acc += w.count_ones();
+        }
+        let mut at = vec![0u32; entries.len()];
+        for (j, en) in entries.iter().enumerate() {
+            let i = en.idx as usize;
+            let below = bits[i / 64] & ((1u64 << (i % 64)) - 1);
+            at[(rank[i / 64] + below.count_ones()) as usize] = j as u32;
+        }
+        Checkpoint {
+            entries,
+            bits,
+            rank,
+            at,
+        }
+    }
+
+    /// Point `i`'s entry in the checkpoint, if it holds the point.
+    #[inline]
+    pub fn find(&self, i: usize) -> Option<&Entry> {
+        let w = *self.bits.get(i / 64)?;
+        let bit = 1u64 << (i % 64);
+        if w & bit == 0 {
+            return None;
+        }
+        let r = self.rank[i / 64] + (w & (bit - 1)).count_ones();
+        Some(&self.entries[self.at[r as usize] as usize])
     }
 }
