@@ -87,18 +87,8 @@ export function profile(el, problem, result) {
   ];
   if (zc) data.push({ x: g.x, y: zc, name: "floor (constraint)", mode: "lines", line: { color: COLORS.constraint, dash: "dash" } });
   data.push({ x: result.points.map((p) => p[0]), y: a.z, name: "planned surface", mode: "lines", line: { color: COLORS.final, width: 2.5 } });
-  const all = [...z0, ...zd, ...a.z, ...(zc || [])];
-  const top = Math.max(...all), bottom = Math.min(...all);
-  const span = Math.max(top - bottom, 1e-3);
-  const zt = top + 0.15 * span, zb = bottom - 0.05 * span;
-  // Beam axis: through (x_L, 0) with direction (sin θ, -cos θ), so x(z) = x_L - z tan θ.
-  const bx = [], by = [];
-  for (const c of result.cuts) {
-    const t = Math.tan(c.theta_x || 0);
-    bx.push(c.x - zt * t, c.x - zb * t, null);
-    by.push(zt, zb, null);
-  }
-  if (bx.length) data.push({ x: bx, y: by, name: `cuts (${result.cuts.length} beams)`, mode: "lines", line: { color: COLORS.beam, width: 1 }, opacity: 0.45, hoverinfo: "skip" });
+  const [zb, zt] = zRange([...z0, ...zd, ...a.z, ...(zc || [])]);
+  if (result.cuts.length) data.push(beams(result.cuts, zb, zt, { name: `cuts (${result.cuts.length} beams)`, mode: "lines", line: { color: COLORS.beam, width: 1 }, opacity: 0.45, hoverinfo: "skip" }));
   const v = a.violating.map((b, i) => (b ? i : -1)).filter((i) => i >= 0);
   if (v.length) data.push({ x: v.map((i) => result.points[i][0]), y: v.map((i) => a.z[i]), name: `below the floor (${v.length})`, mode: "markers", marker: { color: "#000", symbol: "x", size: 7 } });
   return draw(el, data, {
@@ -106,6 +96,36 @@ export function profile(el, problem, result) {
     xaxis: { title: { text: "x (mm)" } }, yaxis: { title: { text: "z (mm)" }, range: [zb, zt] },
     legend: { orientation: "h", y: -0.18 },
   });
+}
+
+/** The z range a profile shows: its heights, with room above for the beams. */
+function zRange(all) {
+  const top = Math.max(...all), bottom = Math.min(...all);
+  const span = Math.max(top - bottom, 1e-3);
+  return [bottom - 0.05 * span, top + 0.15 * span];
+}
+
+/**
+ * 2-D cuts as one trace of beams from zt down to zb. The beam axis passes through (x_L, 0)
+ * with direction (sin θ, -cos θ), so x(z) = x_L - z tan θ.
+ */
+function beams(cuts, zb, zt, trace) {
+  const x = [], y = [];
+  for (const c of cuts) {
+    const t = Math.tan(c.theta_x || 0);
+    x.push(c.x - zt * t, c.x - zb * t, null);
+    y.push(zt, zb, null);
+  }
+  return Object.assign({ x, y }, trace);
+}
+
+/** Where the pending cuts aim in 3-D: the first and the rest of the batch, as markers. */
+function aims(batch) {
+  const out = [];
+  if (!batch.length) return out;
+  out.push({ type: "scatter", mode: "markers", x: [batch[0].x], y: [batch[0].y || 0], name: "next cut", marker: { symbol: "star", size: 14, color: COLORS.beam, line: { color: "#000", width: 1 } } });
+  if (batch.length > 1) out.push({ type: "scatter", mode: "markers", x: batch.slice(1).map((c) => c.x), y: batch.slice(1).map((c) => c.y || 0), name: `rest of the batch (${batch.length - 1})`, marker: { symbol: "circle-open", size: 6, color: "#fff" } });
+  return out;
 }
 
 /** 3-D: heatmaps of the objective, the planned surface and the error, violations marked. */
@@ -152,8 +172,12 @@ export function lines(el, series, lay) {
   return draw(el, data, Object.assign({ height: 300, legend: { orientation: "h", y: -0.3 } }, lay));
 }
 
-/** Session surfaces: the objective (and floor) with the observed surfaces so far, latest solid. */
-export function sessionProfile(el, problem, steps, initial) {
+/**
+ * Session surfaces: the objective (and floor) with the observed surfaces so far, latest
+ * solid, and the cuts pending before the next observation as beams (the next one bold, the
+ * rest of its batch thin and dashed).
+ */
+export function sessionProfile(el, problem, steps, initial, batch = []) {
   const data = [];
   if (problem) {
     const g = gridOf(problem);
@@ -166,13 +190,23 @@ export function sessionProfile(el, problem, steps, initial) {
     const last = i === steps.length - 1;
     data.push({ x: s.observed.map((p) => p[0]), y: s.observed.map((p) => p[2]), name: last ? `observed after cut ${s.step}` : `cut ${s.step}`, mode: "lines", showlegend: last, line: { color: last ? COLORS.final : "#9bd4c0", width: last ? 2.5 : 1 } });
   });
-  return draw(el, data, { title: { text: "Surface as it changes" }, height: 380, xaxis: { title: { text: "x (mm)" } }, yaxis: { title: { text: "z (mm)" } }, legend: { orientation: "h", y: -0.2 } });
+  const yaxis = { title: { text: "z (mm)" } };
+  if (batch.length) {
+    const [zb, zt] = zRange(data.flatMap((t) => t.y));
+    yaxis.range = [zb, zt];
+    if (batch.length > 1) data.push(beams(batch.slice(1), zb, zt, { name: `rest of the batch (${batch.length - 1})`, mode: "lines", line: { color: COLORS.beam, width: 1, dash: "dot" }, opacity: 0.6, hoverinfo: "skip" }));
+    data.push(beams(batch.slice(0, 1), zb, zt, { name: "next cut", mode: "lines", line: { color: COLORS.beam, width: 3 } }));
+  }
+  return draw(el, data, { title: { text: "Surface as it changes" }, height: 380, xaxis: { title: { text: "x (mm)" } }, yaxis, legend: { orientation: "h", y: -0.2 } });
 }
 
-/** Session surface in 3-D problems: the latest observed heights as a heatmap. */
-export function sessionHeatmap(el, problem, step) {
+/**
+ * Session surface in 3-D problems: the latest observed heights (the initial surface before
+ * the first step) as a heatmap, where the pending cuts aim marked on it.
+ */
+export function sessionHeatmap(el, problem, step, batch = []) {
   const g = gridOf(problem);
-  const z = step.observed.map((p) => p[2]);
-  return draw(el, [{ type: "heatmap", x: g.x, y: g.y, z: rows(z, g.nx, g.ny), colorscale: "Viridis", colorbar: { title: { text: "z (mm)" }, thickness: 12 } }],
-    { title: { text: `Observed surface after cut ${step.step}` }, height: 380, xaxis: { title: { text: "x (mm)" } }, yaxis: { title: { text: "y (mm)" }, scaleanchor: "x" } });
+  const z = step ? step.observed.map((p) => p[2]) : flatHeights(problem.initial, g.nx * g.ny) || new Array(g.nx * g.ny).fill(0);
+  return draw(el, [{ type: "heatmap", x: g.x, y: g.y, z: rows(z, g.nx, g.ny), colorscale: "Viridis", colorbar: { title: { text: "z (mm)" }, thickness: 12 } }, ...aims(batch)],
+    { title: { text: step ? `Observed surface after cut ${step.step}` : "Initial surface" }, height: 380, xaxis: { title: { text: "x (mm)" } }, yaxis: { title: { text: "y (mm)" }, scaleanchor: "x" }, legend: { orientation: "h", y: -0.2 } });
 }

@@ -187,6 +187,42 @@ test("a feedback session: three steps on the simulated plant", async () => {
   });
 });
 
+// A session that observes every 4 cuts: the page draws the whole pending batch on the
+// surface (the next cut bold, the rest of its batch dashed), says how many cuts the next
+// advance executes, counts cuts and observations apart, and shows the box the batch was
+// planned for.
+test("a session that observes in batches draws the whole pending batch", async () => {
+  const created = await fetch(server.url + "/v1/sessions", {
+    method: "POST", headers: { "content-type": "application/json" },
+    body: JSON.stringify({ scenario: "square-well", planner: { kind: "graph-search", k_f: 1000 }, observe_every: 4, plant: { beta: 2.9, phi: 1.9 }, seed: 3 }),
+  }).then((r) => r.json());
+  const n = created.next_cuts.length;
+  assert.ok(n >= 2 && n <= 4, `a batch of 2 to 4 cuts: ${n}`);
+  await withPage(`/sessions/${created.id}`, async (page) => {
+    const traces = () => page.evaluate(() => (document.querySelector('[data-testid="plot-session-surface"]').data || []).map((t) => t.name));
+    await drawn(page, "plot-session-surface");
+    assert.deepEqual((await traces()).filter((t) => /next cut|rest of the batch/.test(t)), [`rest of the batch (${n - 1})`, "next cut"]);
+    // The beams of the rest of the batch: one segment (3 entries: top, bottom, gap) a cut.
+    const rest = await page.evaluate(() => document.querySelector('[data-testid="plot-session-surface"]').data.find((t) => /rest of the batch/.test(t.name)).x.length);
+    assert.equal(rest, 3 * (n - 1));
+    assert.match(await page.getByTestId("session-next").innerText(), new RegExp(`^Next batch: ${n} cuts before the next observation`));
+    assert.match(await page.getByTestId("session-next").innerText(), /planned for β in \[/);
+    assert.equal(await page.getByTestId("session-advance").innerText(), `Advance ${n} cuts`);
+    await page.getByTestId("session-observation-count").filter({ hasText: /^0$/ }).waitFor();
+    await page.getByTestId("session-advance").click();
+    await page.getByTestId("session-step-count").filter({ hasText: new RegExp(`^${n}$`) }).waitFor({ timeout: 60000 });
+    await page.getByTestId("session-observation-count").filter({ hasText: /^1$/ }).waitFor();
+    const after = await fetch(`${server.url}/v1/sessions/${created.id}`).then((r) => r.json());
+    assert.equal(after.observations, 1);
+    assert.equal(after.cuts_done, n);
+    if (!after.done && after.next_cuts.length > 1) {
+      await page.waitForFunction((m) => (document.querySelector('[data-testid="plot-session-surface"]').data || []).some((t) => t.name === `rest of the batch (${m})`), after.next_cuts.length - 1);
+    }
+    assert.match(await page.getByTestId("estimate").innerText(), /Current: β/);
+    await shot(page, "13-session-batch");
+  });
+});
+
 // A session that identifies the tissue: the page reads its steps from the paged /steps
 // (forced to two a page here, so that it must follow the service's `next` links) and shows
 // each step's estimate and credible box.
