@@ -16,18 +16,25 @@
 //! - Nonlinear: one variable per candidate cut, the QP's matrix holding every beam-point
 //!   pair (bounded by the planner's own `max_pairs` check): memory and time grow with the
 //!   pairs (n^2 on a 2-D grid of fixed extent).
+//!   Each start runs in parallel with its own QP workspace, so memory and time grow with
+//!   `starts` (the hybrid's debulk runs one, the planner alone two).
 //! - Hybrid (a graph search that debulks): the nonlinear round, then the search, which
 //!   gives up after about a tenth of k_F (most children of a debulked state violate); the
 //!   peak is the larger of the two, the time their sum.
-//! - Feedback plans one round per cut; rounds run one after another, so the peak is one
-//!   round's, whatever the number of rounds or cuts.
+//! - Feedback plans one round per decision; rounds run one after another, so the peak is
+//!   one round's, whatever the number of rounds or cuts. Which round depends on
+//!   `observe_every`: a one-cut decision plans as feedback (the search alone by default,
+//!   only its first cut runs), a batch decision as feed-forward (the hybrid by default,
+//!   every cut runs), both with the lead box widened to the identification's prior box.
+//!   The 3-D default runs both kinds (single cuts until the estimate settles, then
+//!   batches): the larger peak.
 
 use serde::Serialize;
 
-use super::{Mode, ValidJob};
+use super::{Mode, Observe, ValidJob};
 use crate::model::Problem;
 use crate::planner::graph::{Debulk, DEFAULT_K_F};
-use crate::planner::nonlinear::params::estimated_pairs;
+use crate::planner::nonlinear::params::{estimated_pairs, DEFAULT_STARTS};
 use crate::planner::policy::{self, Execution};
 use crate::planner::{hybrid, PlannerSpec};
 
@@ -38,19 +45,21 @@ const NODE_BYTES_2D_PER_POINT: f64 = 2.0;
 /// levels: 2-D trees are deep), up to the tree's budget of 6M entries.
 const CHECKPOINT_BYTES_PER_NODE_POINT: f64 = 5.0;
 const CHECKPOINT_BUDGET_BYTES: f64 = 6.0e6 * 40.0;
-/// 3-D graph search, bytes per node and footprint point: the first 1e4 nodes, then every
-/// node after them (deeper trees keep checkpoints too). Fitted to tumor-3d (footprint 21
-/// points): 37 MiB at k_F = 1e4, 0.7 GiB at 1e5.
+/// 3-D graph search, bytes per node and footprint point. Fitted to one tumor-3d round
+/// (footprint 21 points; peak RSS 36.6 MiB at k_F = 1e4, 91.9 MiB at 3e4, 266 MiB at 1e5
+/// with the identifying lead box): since the overlay stopped copying, deeper trees cost
+/// no more per node (before, 0.7 GiB at 1e5).
 const NODE_BYTES_3D_PER_POINT: f64 = 140.0;
-const NODE_BYTES_3D_PER_POINT_DEEP: f64 = 380.0;
-const SHALLOW_NODES_3D: f64 = 1.0e4;
 /// Seconds per node of a graph-search round (22-47 us measured, 2-D and 3-D).
 const NODE_S: f64 = 45.0e-6;
-/// Bytes per beam-point pair the nonlinear planner holds (its QP's matrix and factor):
-/// 2-D grids give each candidate cut more pairs to couple with than 3-D ones.
+/// Bytes per beam-point pair the nonlinear planner holds (its QP's matrix and factor) with
+/// its default starts ([`DEFAULT_STARTS`], in parallel, a workspace each; fewer starts
+/// hold proportionally less): 2-D grids give each candidate cut more pairs to couple with
+/// than 3-D ones.
 const PAIR_BYTES_2D: f64 = 1400.0;
 const PAIR_BYTES_3D: f64 = 450.0;
-/// Seconds per beam-point pair of a nonlinear round (27-66 us measured).
+/// Seconds per beam-point pair of a nonlinear round with the default starts (27-66 us
+/// measured).
 const PAIR_S: f64 = 60.0e-6;
 /// Share of k_F a search grows after a debulk before it gives up (most children of the
 /// debulked state violate): measured, the hybrid's peak is the nonlinear round's (tumor-3d
@@ -85,8 +94,7 @@ fn graph_round(problem: &Problem, k_f: usize, lead: f64) -> (f64, f64) {
     let k = footprint(problem, lead);
     let nodes = k_f as f64;
     let bytes = if problem.is_3d() {
-        let shallow = nodes.min(SHALLOW_NODES_3D);
-        k * (shallow * NODE_BYTES_3D_PER_POINT + (nodes - shallow) * NODE_BYTES_3D_PER_POINT_DEEP)
+        k * nodes * NODE_BYTES_3D_PER_POINT
     } else {
         let checkpoints =
             (nodes * n * CHECKPOINT_BYTES_PER_NODE_POINT).min(CHECKPOINT_BUDGET_BYTES);
@@ -95,26 +103,22 @@ fn graph_round(problem: &Problem, k_f: usize, lead: f64) -> (f64, f64) {
     (bytes, nodes * NODE_S)
 }
 
-/// One nonlinear round: (bytes, seconds).
-fn nonlinear_round(problem: &Problem, u: f64) -> (f64, f64) {
+/// One nonlinear round of `starts` starts: (bytes, seconds).
+fn nonlinear_round(problem: &Problem, u: f64, starts: usize) -> (f64, f64) {
     let pairs = estimated_pairs(problem, u);
     let per_pair = if problem.is_3d() {
         PAIR_BYTES_3D
     } else {
         PAIR_BYTES_2D
     };
-    (pairs * per_pair, pairs * PAIR_S)
+    let share = starts.max(1) as f64 / DEFAULT_STARTS as f64;
+    (pairs * per_pair * share, pairs * PAIR_S * share)
 }
 
-/// The estimate of a validated job.
-pub fn estimate(job: &ValidJob) -> Estimate {
-    let p = &job.problem;
-    let exec = match job.mode {
-        Mode::Feedforward => Execution::AllCuts,
-        Mode::Feedback => Execution::FirstCutOnly,
-    };
-    let lambda = job.planner.horizon().lambda;
-    let (bytes, seconds, driver) = match &job.planner {
+/// One round of `spec` planned for execution `exec`: (bytes, seconds, the field to lower).
+fn round(p: &Problem, spec: &PlannerSpec, exec: Execution) -> (f64, f64, &'static str) {
+    let lambda = spec.horizon().lambda;
+    match spec {
         PlannerSpec::GraphSearch(g) => {
             let lead = policy::lead_robust(g.lead_robust, exec);
             let k_f = g.k_f.unwrap_or(DEFAULT_K_F);
@@ -128,7 +132,7 @@ pub fn estimate(job: &ValidJob) -> Estimate {
                     let (gb, gs) = graph_round(p, share, lead);
                     let nlp = hybrid::debulk_params(g, lambda, Some(lead));
                     let u = nlp.robust.unwrap_or(0.0).max(lead);
-                    let (nb, ns) = nonlinear_round(p, u);
+                    let (nb, ns) = nonlinear_round(p, u, hybrid::DEBULK_STARTS);
                     if nb > gb {
                         (nb, gs + ns, "problem.grid")
                     } else {
@@ -140,9 +144,49 @@ pub fn estimate(job: &ValidJob) -> Estimate {
         PlannerSpec::NonlinearOpt(n) => {
             let lead = policy::lead_robust(n.lead_robust, exec);
             let u = n.robust.unwrap_or(0.0).max(lead);
-            let (nb, ns) = nonlinear_round(p, u);
+            let starts = n.starts.unwrap_or(DEFAULT_STARTS);
+            let (nb, ns) = nonlinear_round(p, u, starts);
             (nb, ns, "problem.grid")
         }
+    }
+}
+
+/// The decisions a feedback job runs, as (spec, execution) pairs: one-cut decisions plan
+/// for their first cut only, batch decisions (`observe_every` above 1, or the 3-D default
+/// once settled) plan a feed-forward round. With identification the lead box is widened
+/// to the prior box, the widest the credible box gets ([`super::feedback`]).
+fn feedback_rounds(job: &ValidJob) -> Vec<(PlannerSpec, Execution)> {
+    let spec = match &job.identify {
+        Some(id) => job.planner.with_lead_robust_at_least(id.uncertainty),
+        None => job.planner.clone(),
+    };
+    let (one, batch) = match job.observe {
+        Observe::Every(1) => (true, false),
+        Observe::Every(_) => (false, true),
+        Observe::Settled => (true, true),
+    };
+    let mut out = Vec::new();
+    if one {
+        out.push((spec.clone(), Execution::FirstCutOnly));
+    }
+    if batch {
+        out.push((spec, Execution::AllCuts));
+    }
+    out
+}
+
+/// The estimate of a validated job.
+pub fn estimate(job: &ValidJob) -> Estimate {
+    let p = &job.problem;
+    let (bytes, seconds, driver) = match job.mode {
+        Mode::Feedforward => round(p, &job.planner, Execution::AllCuts),
+        Mode::Feedback => feedback_rounds(job)
+            .iter()
+            .map(|(spec, exec)| round(p, spec, *exec))
+            .fold(
+                (0.0, 0.0, "planner.k_f"),
+                |a, b| if b.0 > a.0 { b } else { a },
+            ),
     };
     let total = BASE_BYTES + p.len() as f64 * POINT_BYTES + bytes;
     Estimate {
@@ -173,6 +217,55 @@ mod tests {
         assert!(big.memory_bytes > 10 * (small.memory_bytes - BASE_BYTES as u64));
         assert!(big.seconds > 100.0 * small.seconds);
         assert_eq!(big.driver, "planner.k_f");
+    }
+
+    /// A feedback job is sized by the decisions it runs: batches plan as feed-forward (the
+    /// hybrid), single cuts as the search alone; the 3-D default runs both, so the larger.
+    #[test]
+    fn feedback_is_sized_by_the_decisions_observe_every_runs() {
+        let fb = |observe: serde_json::Value| {
+            est(
+                json!({"scenario": "tumor-3d", "planner": {"kind": "graph-search"},
+                "control": {"mode": "feedback", "observe_every": observe}}),
+            )
+        };
+        let single = fb(json!(1));
+        let batches = fb(json!(50));
+        let default = fb(serde_json::Value::Null);
+        let ff = est(json!({"scenario": "tumor-3d"}));
+        assert!(
+            batches.memory_bytes < single.memory_bytes / 2,
+            "{batches:?} {single:?}"
+        );
+        assert_eq!(
+            default.memory_bytes,
+            single.memory_bytes.max(batches.memory_bytes)
+        );
+        // A batch is a feed-forward round, its lead box widened to the prior box: at least
+        // the feed-forward hybrid's.
+        assert!(
+            batches.memory_bytes >= ff.memory_bytes,
+            "{batches:?} {ff:?}"
+        );
+        assert_eq!(batches.driver, "problem.grid");
+        assert_eq!(single.driver, "planner.k_f");
+    }
+
+    /// The hybrid's debulk runs one start, the nonlinear planner alone two: about half the
+    /// QP memory.
+    #[test]
+    fn the_nonlinear_memory_follows_its_starts() {
+        let base = est(json!({"scenario": "tumor-3d", "planner": {"kind": "nonlinear-opt"}}));
+        let one = est(json!({"scenario": "tumor-3d",
+            "planner": {"kind": "nonlinear-opt", "starts": 1}}));
+        let hybrid = est(json!({"scenario": "tumor-3d"}));
+        let fixed = BASE_BYTES as u64 + 10_000 * POINT_BYTES as u64;
+        let (two, one_start) = (
+            (base.memory_bytes - fixed) as f64,
+            (one.memory_bytes - fixed) as f64,
+        );
+        assert!((two / one_start - 2.0).abs() < 1e-6, "{base:?} {one:?}");
+        assert_eq!(hybrid.memory_bytes, one.memory_bytes);
     }
 
     #[test]
