@@ -534,10 +534,19 @@ async fn a_feedback_job_in_batches_counts_observations_and_cuts_apart() {
     let (stats, p) = (&result["stats"], &done["progress"]);
     let cuts = result["cuts"].as_array().unwrap().len();
     let observations = stats["observations"].as_u64().unwrap() as usize;
-    assert!(observations < cuts, "batches of more than one cut: {stats}, {cuts} cuts");
-    assert!(cuts <= 3 * observations, "at most 3 cuts an observation: {stats}");
+    assert!(
+        observations < cuts,
+        "batches of more than one cut: {stats}, {cuts} cuts"
+    );
+    assert!(
+        cuts <= 3 * observations,
+        "at most 3 cuts an observation: {stats}"
+    );
     assert_eq!(p["cuts"], cuts, "{p}");
-    assert_eq!(p["round"], stats["rounds"], "rounds are decisions: {p} {stats}");
+    assert_eq!(
+        p["round"], stats["rounds"],
+        "rounds are decisions: {p} {stats}"
+    );
 
     // The same request as a plant session: as many observations, the same cuts.
     let req = json!({"scenario": "square-well", "planner": planner, "seed": 3, "plant": plant,
@@ -545,7 +554,9 @@ async fn a_feedback_job_in_batches_counts_observations_and_cuts_apart() {
     let sid = create(&s, &req).await["id"].as_str().unwrap().to_string();
     let mut last = Value::Null;
     while last["done"] != true {
-        let r = s.post(&format!("/v1/sessions/{sid}/advance"), &json!({})).await;
+        let r = s
+            .post(&format!("/v1/sessions/{sid}/advance"), &json!({}))
+            .await;
         assert_eq!(r.status(), 200);
         last = r.json().await.unwrap();
     }

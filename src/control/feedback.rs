@@ -564,14 +564,7 @@ fn plan_batch(
     if steer.cancelled() {
         return (Vec::new(), out);
     }
-    let r = planner.plan_round(
-        problem,
-        now,
-        job.seed,
-        state.cuts_done + 1,
-        steer,
-        progress,
-    );
+    let r = planner.plan_round(problem, now, job.seed, state.cuts_done + 1, steer, progress);
     out.work = r.work;
     out.cuts = safe_batch(problem, now, &r.cuts, worst, n);
     out.state

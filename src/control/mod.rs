@@ -320,7 +320,15 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
             let r = feedback::run(job, steer);
             let (rounds, work) = (r.state.rounds, r.state.work);
             let seen = Some(r.observations);
-            (r.cuts, r.truth, rounds, work, r.stop, r.identification, seen)
+            (
+                r.cuts,
+                r.truth,
+                rounds,
+                work,
+                r.stop,
+                r.identification,
+                seen,
+            )
         }
     };
     let lambda = job.planner.horizon().lambda;
