@@ -159,6 +159,57 @@ impl BucketGrid {
         (ix0, ix1, iy0, iy1)
     }
 
+    /// How many buckets the grid has (bucket numbers run `0..buckets()`).
+    pub fn buckets(&self) -> usize {
+        self.nx * self.ny
+    }
+
+    /// The bucket a point of the set lies in, for every point of the set (`pts` as given
+    /// to [`BucketGrid::new`]).
+    pub fn bucket_of(&self) -> Vec<u32> {
+        let mut of = vec![0u32; self.items.len()];
+        for b in 0..self.buckets() {
+            for &i in &self.items[self.start[b] as usize..self.start[b + 1] as usize] {
+                of[i as usize] = b as u32;
+            }
+        }
+        of
+    }
+
+    /// [`BucketGrid::around_while`] that skips every bucket `visit` refuses (called with
+    /// the bucket's number): the points of the buckets it admits come in the same order.
+    #[inline]
+    pub fn around_buckets_while(
+        &self,
+        (xa, xb): (f64, f64),
+        (ya, yb): (f64, f64),
+        d: f64,
+        mut visit: impl FnMut(usize) -> bool,
+        mut f: impl FnMut(u32) -> bool,
+    ) -> bool {
+        let (ix0, ix1, iy0, iy1) = self.cells(
+            xa.min(xb) - d,
+            xa.max(xb) + d,
+            ya.min(yb) - d,
+            ya.max(yb) + d,
+        );
+        for iy in iy0..=iy1 {
+            let row = iy * self.nx;
+            for b in row + ix0..=row + ix1 {
+                let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
+                if a == e || !visit(b) {
+                    continue;
+                }
+                for &i in &self.items[a..e] {
+                    if !f(i) {
+                        return false;
+                    }
+                }
+            }
+        }
+        true
+    }
+
     /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
     #[inline]
     pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {

@@ -142,6 +142,8 @@ struct Swath {
     xs: (f64, f64),
     ys: (f64, f64),
     stretch: f64,
+    /// The tilts' tangents.
+    tans: (f64, f64),
 }
 
 impl Swath {
@@ -151,6 +153,7 @@ impl Swath {
             xs: (cut.x + za * tx, cut.x + zb * tx),
             ys: (cut.y + za * ty, cut.y + zb * ty),
             stretch: (1.0 + tx * tx + ty * ty).sqrt(),
+            tans: (tx, ty),
         }
     }
 }
@@ -220,7 +223,7 @@ fn simulate(
     let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
     // The walk stops at the first violating point: most cuts violate (the round keeps one
     // child in about eight), and the rest of their points would change nothing.
-    let kept = root.index.around_while(swath.xs, swath.ys, reach, |i| {
+    let mut visit = |i: u32| {
         let iu = i as usize;
         let (q, e_old) = match view.get(iu) {
             Some(en) => (en.pos, en.e),
@@ -251,7 +254,21 @@ fn simulate(
             });
         }
         true
-    });
+    };
+    let kept = if root.bucket.is_empty() {
+        root.index
+            .around_while(swath.xs, swath.ys, reach, &mut visit)
+    } else {
+        // 3-D: a bucket whose points cannot come within R stretch of the axis at their own
+        // height (horizontally) holds no point the cut moves (its distance to the axis is
+        // at least that offset / stretch): skipped before its points are looked up. The
+        // swath box spans every height of the tree, a bucket's points only their own.
+        let lim = k.radius * swath.stretch + EDGE_MARGIN;
+        let (c, t) = ((k.origin.x, k.origin.y), swath.tans);
+        let may = |b: usize| tree.may_reach(root, b, c, t, lim);
+        root.index
+            .around_buckets_while(swath.xs, swath.ys, reach, may, &mut visit)
+    };
     (kept && !sc.moved.is_empty()).then_some(delta)
 }
 

@@ -42,6 +42,8 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         index: BucketGrid::new(pts, false),
         z_max: 0.0,
         shared_grid: false,
+        bucket: Vec::new(),
+        bucket_box: Vec::new(),
     };
     let moved = [(2usize, -0.9), (3usize, -0.2)];
     let entries: Vec<Entry> = moved
@@ -94,6 +96,8 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         best: 1,
         drift: 0.0,
         z_min: -0.9,
+        bucket_low: Vec::new(),
+        bucket_drift: Vec::new(),
     };
     (child_e, tree, root)
 }

@@ -56,6 +56,12 @@ pub(super) struct Root<'a> {
     pub z_max: f64,
     /// The constraint lies on the objective's grid: one cell lookup gives both heights.
     pub shared_grid: bool,
+    /// 3-D: per point, its bucket in `index`; per bucket, the box of its points' root
+    /// positions (x0, x1, y0, y1) and their highest z (points only move down). With the
+    /// tree's [`Tree::bucket_low`] and [`Tree::bucket_drift`] they bound where a bucket's
+    /// points can be in any node ([`Tree::may_reach`]).
+    pub bucket: Vec<u32>,
+    pub bucket_box: Vec<[f64; 5]>,
 }
 
 impl<'a> Root<'a> {
@@ -67,12 +73,39 @@ impl<'a> Root<'a> {
         for i in 0..n {
             cum[i + 1] = cum[i] + w[i];
         }
+        let index = BucketGrid::new(pts, problem.is_3d());
+        let (bucket, bucket_box) = if problem.is_3d() {
+            let bucket = index.bucket_of();
+            let mut bx = vec![
+                [
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::NEG_INFINITY
+                ];
+                index.buckets()
+            ];
+            for (p, &b) in pts.iter().zip(&bucket) {
+                let x = &mut bx[b as usize];
+                x[0] = x[0].min(p.x);
+                x[1] = x[1].max(p.x);
+                x[2] = x[2].min(p.y);
+                x[3] = x[3].max(p.y);
+                x[4] = x[4].max(p.z);
+            }
+            (bucket, bx)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         Root {
             problem,
             pts,
+            bucket,
+            bucket_box,
             cum,
             w,
-            index: BucketGrid::new(pts, problem.is_3d()),
+            index,
             z_max: pts.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max),
             shared_grid: problem
                 .constraint
@@ -119,6 +152,10 @@ pub(super) struct Tree {
     pub drift: f64,
     /// Lowest z of any point in the tree.
     pub z_min: f64,
+    /// 3-D, per bucket of the root's grid: the lowest z any of its points has in the tree,
+    /// and the largest horizontal distance any of them has moved from its root position.
+    pub bucket_low: Vec<f64>,
+    pub bucket_drift: Vec<f64>,
 }
 
 /// A new tree's [`Tree::id`].
@@ -160,7 +197,40 @@ impl Tree {
             best: 0,
             drift: 0.0,
             z_min: root.pts.iter().map(|p| p.z).fold(f64::INFINITY, f64::min),
+            bucket_low: {
+                let mut low = vec![f64::INFINITY; root.bucket_box.len()];
+                for (p, &b) in root.pts.iter().zip(&root.bucket) {
+                    low[b as usize] = low[b as usize].min(p.z);
+                }
+                low
+            },
+            bucket_drift: vec![0.0; root.bucket_box.len()],
         }
+    }
+
+    /// Whether a point of bucket `b` may lie, in some node, within horizontal distance `r`
+    /// of the axis through (cx, cy, 0) with tangents (tx, ty), measured at the point's own
+    /// height: the axis crosses the bucket's heights [low, high] within a box, the points
+    /// lie within their root box widened by the bucket's drift. False rules out every
+    /// point of the bucket (3-D rounds only).
+    #[inline]
+    pub fn may_reach(
+        &self,
+        root: &Root,
+        b: usize,
+        (cx, cy): (f64, f64),
+        (tx, ty): (f64, f64),
+        r: f64,
+    ) -> bool {
+        let bx = &root.bucket_box[b];
+        let (lo, hi) = (self.bucket_low[b], bx[4]);
+        let dr = self.bucket_drift[b];
+        // The axis at height z is at (cx - z tx, cy - z ty).
+        let (ax0, ax1) = minmax(cx - hi * tx, cx - lo * tx);
+        let (ay0, ay1) = minmax(cy - hi * ty, cy - lo * ty);
+        let dx = (ax0 - (bx[1] + dr)).max((bx[0] - dr) - ax1).max(0.0);
+        let dy = (ay0 - (bx[3] + dr)).max((bx[2] - dr) - ay1).max(0.0);
+        dx * dx + dy * dy <= r * r
     }
 
     pub fn best_node(&self) -> &Node {
@@ -202,8 +272,14 @@ impl Tree {
             let r = &root.pts[en.idx as usize];
             let dx = en.pos.x - r.x;
             let dy = en.pos.y - r.y;
-            self.drift = self.drift.max((dx * dx + dy * dy).sqrt());
+            let d = (dx * dx + dy * dy).sqrt();
+            self.drift = self.drift.max(d);
             self.z_min = self.z_min.min(en.pos.z);
+            if let Some(&b) = root.bucket.get(en.idx as usize) {
+                let b = b as usize;
+                self.bucket_drift[b] = self.bucket_drift[b].max(d);
+                self.bucket_low[b] = self.bucket_low[b].min(en.pos.z);
+            }
         }
         self.entries.extend_from_slice(&c.entries);
         let id = self.nodes.len() as u32;
@@ -231,7 +307,6 @@ impl Tree {
             self.best = id;
         }
     }
-
 
     /// Cuts on the path from the root to `node`, in execution order.
     pub fn path(&self, node: u32) -> Vec<Cut> {
@@ -301,5 +376,15 @@ impl Checkpoint {
         }
         let r = self.rank[i / 64] + (w & (bit - 1)).count_ones();
         Some(&self.entries[self.at[r as usize] as usize])
+    }
+}
+
+/// (min, max) of two values.
+#[inline]
+fn minmax(a: f64, b: f64) -> (f64, f64) {
+    if a <= b {
+        (a, b)
+    } else {
+        (b, a)
     }
 }
