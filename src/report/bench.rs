@@ -60,6 +60,14 @@ pub struct BenchArgs {
     /// Run only the nonlinear comparison against SLSQP and print it.
     #[arg(long)]
     pub nlp_only: bool,
+    /// Runs of each side of the graph-search comparison, interleaved (peer, ours, peer,
+    /// ...); with more than one, the best and the median of each side's expansions/s and
+    /// their ratios are printed too.
+    #[arg(long, default_value_t = 1)]
+    pub graph_reps: usize,
+    /// Run only the graph-search comparison against peer_graph.py and print it.
+    #[arg(long)]
+    pub graph_only: bool,
     /// Internal: plan tumor-3d with PLANNER in this process and print time and peak memory.
     #[arg(long, hide = true)]
     pub tumor_child: Option<String>,
@@ -119,6 +127,10 @@ pub fn bench(args: BenchArgs) -> ExitCode {
         nlp_vs_slsqp(args.nlp_reps.max(1));
         return ExitCode::SUCCESS;
     }
+    if args.graph_only {
+        graph_vs_numpy(&args);
+        return ExitCode::SUCCESS;
+    }
     if args.feedback_3d {
         feedback_3d(args.observe_every);
         return ExitCode::SUCCESS;
@@ -145,34 +157,7 @@ pub fn bench(args: BenchArgs) -> ExitCode {
     );
     if !args.no_peers {
         nlp_vs_slsqp(args.nlp_reps.max(1));
-        println!(
-            "\n== graph search vs numpy Algorithm 1 (peer_graph.py), {} k_f={} rounds={} ==",
-            args.scenario, args.k_f, args.rounds
-        );
-        let kf = args.k_f.to_string();
-        let rounds = args.rounds.to_string();
-        match report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"]) {
-            Err(e) => println!("peer_graph.py: {e}"),
-            Ok(peers) => {
-                let p = &peers[0];
-                // Like for like: the peer is the paper's Algorithm 1 (no debulking, the
-                // beam aimed through the point's (x, y) at z = 0, the floor itself).
-                let job: crate::control::PlanJob = crate::model::problem::from_value(
-                    serde_json::json!({"scenario": args.scenario, "seed": 1,
-                        "planner": {"kind": "graph-search", "debulk": "none", "aim": "plane",
-                            "pseudo_constraint": 0, "k_f": args.k_f, "max_rounds": args.rounds}}),
-                )
-                .expect("bench job");
-                let (r, secs) = report::timed(|| report::run(&job));
-                let ours = r.stats.nodes_expanded as f64 / secs;
-                let peer = p["expansions_per_s"].as_f64().unwrap_or(f64::NAN);
-                println!(
-                    "peer: {:.0} expansions/s, mse {:.4e}, {:.2}s | ours: {:.0} expansions/s, mse {:.4e}, {:.3}s | expansions/s ratio {:.0}x",
-                    peer, p["mse"].as_f64().unwrap_or(f64::NAN), p["seconds"].as_f64().unwrap_or(f64::NAN),
-                    ours, r.metrics.mse, secs, ours / peer
-                );
-            }
-        }
+        graph_vs_numpy(&args);
     }
     println!("\n== default 2-D graph-search plans (k_f = 1e5 per round): hybrid, then alone ==");
     for (name, planner) in ["square-well", "sawtooth", "two-cut"]
@@ -205,6 +190,63 @@ pub fn bench(args: BenchArgs) -> ExitCode {
         }
     }
     ExitCode::SUCCESS
+}
+
+/// The search alone against the numpy Algorithm 1 (peer_graph.py), like for like (no
+/// debulking, the beam aimed through the point's (x, y) at z = 0, the floor itself):
+/// `graph_reps` runs of each side, interleaved so that both see the same load.
+fn graph_vs_numpy(args: &BenchArgs) {
+    println!(
+        "\n== graph search vs numpy Algorithm 1 (peer_graph.py), {} k_f={} rounds={} ==",
+        args.scenario, args.k_f, args.rounds
+    );
+    let kf = args.k_f.to_string();
+    let rounds = args.rounds.to_string();
+    let job: crate::control::PlanJob = match crate::model::problem::from_value(
+        serde_json::json!({"scenario": args.scenario, "seed": 1,
+            "planner": {"kind": "graph-search", "debulk": "none", "aim": "plane",
+                "pseudo_constraint": 0, "k_f": args.k_f, "max_rounds": args.rounds}}),
+    ) {
+        Ok(job) => job,
+        Err(e) => {
+            println!("graph comparison: {e}");
+            return;
+        }
+    };
+    let reps = args.graph_reps.max(1);
+    let (mut peer_rate, mut our_rate) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        let p = match report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"]) {
+            Err(e) => {
+                println!("peer_graph.py: {e}");
+                return;
+            }
+            Ok(mut peers) if !peers.is_empty() => peers.swap_remove(0),
+            Ok(_) => {
+                println!("peer_graph.py printed nothing");
+                return;
+            }
+        };
+        let (r, secs) = report::timed(|| report::run(&job));
+        let ours = r.stats.nodes_expanded as f64 / secs;
+        let peer = p["expansions_per_s"].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "peer: {:.0} expansions/s, mse {:.4e}, {:.2}s | ours: {:.0} expansions/s, mse {:.4e}, {:.3}s | expansions/s ratio {:.0}x",
+            peer, p["mse"].as_f64().unwrap_or(f64::NAN), p["seconds"].as_f64().unwrap_or(f64::NAN),
+            ours, r.metrics.mse, secs, ours / peer
+        );
+        peer_rate.push(peer);
+        our_rate.push(ours);
+    }
+    if reps > 1 {
+        // Rates: the best is the largest.
+        let (pb, pm) = best_median(&mut peer_rate.iter().map(|x| -x).collect::<Vec<_>>());
+        let (ob, om) = best_median(&mut our_rate.iter().map(|x| -x).collect::<Vec<_>>());
+        println!(
+            "best: peer {:.0}, ours {:.0} expansions/s, ratio {:.0}x | median: peer {:.0}, ours {:.0}, ratio {:.0}x",
+            -pb, -ob, ob / pb, -pm, -om, om / pm
+        );
+    }
 }
 
 /// BLAS thread variables the nonlinear peer runs with unless the caller set them: one

@@ -142,6 +142,8 @@ struct Swath {
     xs: (f64, f64),
     ys: (f64, f64),
     stretch: f64,
+    /// The tilts' tangents.
+    tans: (f64, f64),
 }
 
 impl Swath {
@@ -151,6 +153,7 @@ impl Swath {
             xs: (cut.x + za * tx, cut.x + zb * tx),
             ys: (cut.y + za * ty, cut.y + zb * ty),
             stretch: (1.0 + tx * tx + ty * ty).sqrt(),
+            tans: (tx, ty),
         }
     }
 }
@@ -213,6 +216,13 @@ fn simulate(
     reach: f64,
 ) -> Option<f64> {
     sc.clear_moved();
+    // A point whose horizontal offset h from the axis, at its own height, exceeds R
+    // stretch is farther than R from the axis (distance >= |h| / stretch): it is skipped
+    // before the exact distance, which would leave it in place too.
+    let lim = k.radius * swath.stretch + EDGE_MARGIN;
+    let lim2 = lim * lim;
+    let (cx, cy) = (k.origin.x, k.origin.y);
+    let (tx, ty) = swath.tans;
     let mut delta = 0.0;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
@@ -229,6 +239,10 @@ fn simulate(
         } else {
             (root.pts[iu], root.e[iu])
         };
+        let (hx, hy) = (q.x - (cx - q.z * tx), q.y - (cy - q.z * ty));
+        if hx * hx + hy * hy > lim2 {
+            return true;
+        }
         if let Some(np) = k.displaced(&q) {
             // As Problem::violates: below z_c by more than the tolerance (never without one).
             let (zc, zd) = root.heights(np.x, np.y);

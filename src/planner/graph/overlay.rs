@@ -286,10 +286,9 @@ impl Scratch {
         }
         // Outside the overlay: the root's draw, rejecting overlay points (a few tries unless
         // the overlay holds most of the root's weight).
-        let n = root.pts.len();
         for _ in 0..MAX_REJECTIONS {
             let v = rng.random::<f64>() * total_root;
-            let i = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
+            let i = root.draw(v);
             if self.mark[i].gen != self.gen {
                 return (root.pts[i], root.e[i]);
             }

@@ -56,6 +56,9 @@ pub struct PowerSampler {
     r: Vec<f64>,
     rpre: Vec<f64>,
     direct: bool,
+    /// (levels - 1) / (E_max - E_0) for evenly spaced levels: where E_p falls among
+    /// them is then a guess and a step rather than a binary search.
+    inv_step: Option<f64>,
 }
 
 impl PowerSampler {
@@ -73,7 +76,17 @@ impl PowerSampler {
         for k in 0..l {
             rpre[k + 1] = rpre[k] + r[k];
         }
+        let inv_step = (l >= 2 && emax > e0)
+            .then(|| {
+                let h = (emax - e0) / (l - 1) as f64;
+                levels
+                    .windows(2)
+                    .all(|p| ((p[1] - p[0]) - h).abs() <= 1e-9 * h)
+                    .then_some(1.0 / h)
+            })
+            .flatten();
         PowerSampler {
+            inv_step,
             levels,
             b,
             q,
@@ -104,6 +117,26 @@ impl PowerSampler {
         &self.levels
     }
 
+    /// How many levels lie below `ep`, as `levels.partition_point(|&e| e < ep)`.
+    #[inline]
+    fn count_below(&self, ep: f64) -> usize {
+        let v = &self.levels[..];
+        let Some(inv) = self.inv_step else {
+            return v.partition_point(|&e| e < ep);
+        };
+        let l = v.len();
+        let g = ((ep - v[0]) * inv).ceil();
+        let mut a = if g > 0.0 { (g as usize).min(l) } else { 0 };
+        // The guess is off by rounding at most; the monotone search's answer from any start.
+        while a > 0 && v[a - 1] >= ep {
+            a -= 1;
+        }
+        while a < l && v[a] < ep {
+            a += 1;
+        }
+        a
+    }
+
     /// Index of the level [`PowerSampler::sample`] draws for the same `ep` and `u`.
     pub fn sample_index(&self, ep: f64, u: f64) -> usize {
         let l = self.levels.len();
@@ -118,7 +151,7 @@ impl PowerSampler {
                 .collect();
             return pick(&w, u);
         }
-        let a = self.levels.partition_point(|&e| e < ep);
+        let a = self.count_below(ep);
         let (sa, fa) = if a < l {
             let f = (-self.b * (self.levels[a] - ep)).exp();
             (f * self.qsuf[a] / self.q[a], f)
@@ -278,6 +311,32 @@ mod tests {
                 assert!(
                     (got - p).abs() < 5.0 * sd + 1e-4,
                     "ep {ep} level {k}: {got} vs {p}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_level_guess_equals_the_binary_search() {
+        let even = crate::model::Laser::default_levels(1.939, 1.0, 11.07, 100);
+        for levels in [
+            even.clone(),
+            vec![1.0, 2.0, 4.0, 8.0],
+            vec![3.0],
+            even[..2].to_vec(),
+        ] {
+            let s = PowerSampler::new(levels.clone(), 0.5);
+            let mut eps: Vec<f64> = levels
+                .iter()
+                .flat_map(|&e| [e, e.next_up(), e.next_down()])
+                .collect();
+            eps.extend((0..2000).map(|k| -1.0 + k as f64 * 0.0071));
+            eps.extend([f64::NAN, f64::INFINITY, f64::NEG_INFINITY]);
+            for ep in eps {
+                assert_eq!(
+                    s.count_below(ep),
+                    levels.partition_point(|&e| e < ep),
+                    "{ep}"
                 );
             }
         }

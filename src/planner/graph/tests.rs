@@ -9,7 +9,8 @@ use rand_chacha::ChaCha8Rng;
 use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
-use super::tree::{next_tree_id, Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
+use super::stream::{Key, Stream};
+use super::tree::{next_tree_id, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
@@ -37,6 +38,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         problem: p,
         pts,
         e: e.clone(),
+        guide: Guide::new(&cum),
         cum,
         w,
         index: BucketGrid::new(pts, false),
@@ -107,7 +109,7 @@ fn positions_are_drawn_with_the_nodes_own_weights() {
     let total: f64 = want.iter().sum();
     let mut sc = Scratch::new();
     sc.build(&tree, &root, 1, 1e-8);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut rng = Stream::new(&Key::of(&ChaCha8Rng::seed_from_u64(3)), 0);
     let m = 100_000;
     let mut counts = [0usize; 6];
     for _ in 0..m {
@@ -163,5 +165,24 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
             (counts[k] as f64 / m as f64 - w[k] / total).abs() < 1e-3,
             "{k}: {counts:?}"
         );
+    }
+}
+
+#[test]
+fn a_guided_root_draw_equals_the_binary_search() {
+    let p = small_problem();
+    let s = p.initial_surface();
+    let (_, _, root) = small_tree(&p, &s, 7.5);
+    let total = root.cum[root.cum.len() - 1];
+    let n = root.pts.len();
+    let mut vs: Vec<f64> = root
+        .cum
+        .iter()
+        .flat_map(|&c| [c, c.next_up(), c.next_down()])
+        .collect();
+    vs.extend((0..5000).map(|k| total * k as f64 / 5000.0));
+    for v in vs.into_iter().filter(|v| *v >= 0.0) {
+        let want = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
+        assert_eq!(root.draw(v), want, "{v}");
     }
 }

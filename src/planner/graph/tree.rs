@@ -53,6 +53,8 @@ pub(super) struct Root<'a> {
     pub e: Vec<f64>,
     /// Cumulative position weights, len n + 1.
     pub cum: Vec<f64>,
+    /// Where to start looking in `cum` for a root draw.
+    pub guide: Guide,
     /// Position weight of every point.
     pub w: Vec<f64>,
     pub index: BucketGrid,
@@ -73,6 +75,7 @@ impl<'a> Root<'a> {
         Root {
             problem,
             pts,
+            guide: Guide::new(&cum),
             cum,
             w,
             index: BucketGrid::new(pts, problem.is_3d()),
@@ -86,7 +89,7 @@ impl<'a> Root<'a> {
     }
 
     /// (z_c, z_d) at (x, y), as [`Problem::zc`] and [`Problem::zd`] give them.
-    #[inline]
+    #[inline(always)]
     pub fn heights(&self, x: f64, y: f64) -> (f64, f64) {
         let p = self.problem;
         match &p.constraint {
@@ -98,6 +101,63 @@ impl<'a> Root<'a> {
     /// C* of the root state.
     pub fn cost(&self, lambda: f64) -> f64 {
         self.e.iter().map(|&x| point_cost(x, lambda)).sum()
+    }
+
+    /// The point a root draw `v` in [0, total weight) lands on: the first i with
+    /// cum[i + 1] > v (the last point if rounding leaves none), as a binary search of
+    /// `cum` gives it.
+    #[inline]
+    pub fn draw(&self, v: f64) -> usize {
+        let cum = &self.cum[..];
+        let n = cum.len() - 1;
+        let mut i = self.guide.start(v);
+        // From any start the answer of the monotone search is the same: step down while
+        // the point before also exceeds v, up while this one does not.
+        while i > 0 && cum[i] > v {
+            i -= 1;
+        }
+        while i < n && cum[i + 1] <= v {
+            i += 1;
+        }
+        i.min(n.saturating_sub(1))
+    }
+}
+
+/// A guide table for draws from cumulative weights (Chen and Asau): bucket j of n equal
+/// slices of the total holds the answer for the slice's low end, so a draw starts a step
+/// or two from its point instead of binary-searching all of them.
+#[derive(Debug, Clone)]
+pub(super) struct Guide {
+    start: Vec<u32>,
+    scale: f64,
+}
+
+impl Guide {
+    /// The guide of `cum` (len n + 1, cum[0] = 0, non-decreasing).
+    pub fn new(cum: &[f64]) -> Self {
+        let n = cum.len().saturating_sub(1).max(1);
+        let total = cum.last().copied().unwrap_or(0.0);
+        let scale = if total > 0.0 && total.is_finite() {
+            n as f64 / total
+        } else {
+            0.0
+        };
+        let start = (0..n)
+            .map(|j| {
+                let lo = j as f64 / scale;
+                cum.get(1..).map_or(0, |c| c.partition_point(|&c| c <= lo)) as u32
+            })
+            .collect();
+        Guide { start, scale }
+    }
+
+    /// A start for the draw `v` (any start gives the same answer; a good one is close).
+    #[inline]
+    fn start(&self, v: f64) -> usize {
+        let j = (v * self.scale) as usize;
+        self.start
+            .get(j.min(self.start.len() - 1))
+            .map_or(0, |&s| s as usize)
     }
 }
 
