@@ -216,6 +216,13 @@ fn simulate(
     reach: f64,
 ) -> Option<f64> {
     sc.clear_moved();
+    // A point whose horizontal offset h from the axis, at its own height, exceeds R
+    // stretch is farther than R from the axis (distance >= |h| / stretch): it is skipped
+    // before the exact distance, which would leave it in place too.
+    let lim = k.radius * swath.stretch + EDGE_MARGIN;
+    let lim2 = lim * lim;
+    let (cx, cy) = (k.origin.x, k.origin.y);
+    let (tx, ty) = swath.tans;
     let mut delta = 0.0;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
@@ -229,6 +236,10 @@ fn simulate(
             Some(en) => (en.pos, en.e),
             None => (root.pts[iu], root.e[iu]),
         };
+        let (hx, hy) = (q.x - (cx - q.z * tx), q.y - (cy - q.z * ty));
+        if hx * hx + hy * hy > lim2 {
+            return true;
+        }
         if let Some(np) = k.displaced(&q) {
             // As Problem::violates: below z_c by more than the tolerance (never without one).
             let (zc, zd) = root.heights(np.x, np.y);
