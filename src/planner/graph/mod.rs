@@ -19,7 +19,13 @@
 //! - expansions run in batches on rayon (`search`), one parallel pass per batch: each
 //!   expansion draws its node in its own task, from the tree as it stood before the
 //!   batch, and expansion k of a round draws from its own ChaCha stream (seed, round, k),
-//!   so the same job and seed give the same plan for any thread count.
+//!   so the same job and seed give the same plan for any thread count. The stream is
+//!   computed one 16-word block at a time (`stream`), the same words as rand_chacha's
+//!   ChaCha8Rng, which would compute four blocks for the ~8 words an expansion reads;
+//! - the hot lookups take no binary search: a guide table for the root's position draw,
+//!   a guess from the even spacing of the power levels, the objective and floor inlined
+//!   on a shared 2-D grid; a cut's walk skips points whose horizontal offset already puts
+//!   them outside the crater, and stops at its first violating point.
 //!
 //! Two small departures from the paper, both documented in the API: a cut that moves no
 //! point (power at or below threshold) adds no node, and a round gives up after
