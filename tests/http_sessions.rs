@@ -22,6 +22,15 @@ async fn create(s: &TestServer, req: &Value) -> Value {
     v
 }
 
+/// Executes a plant session's pending cuts (`/advance`): the step's answer (200).
+async fn advance(s: &TestServer, id: &str) -> Value {
+    let r = s
+        .post(&format!("/v1/sessions/{id}/advance"), &json!({}))
+        .await;
+    assert_eq!(r.status(), 200);
+    r.json().await.unwrap()
+}
+
 /// What the robot measures after `cuts`: the forward model through `/v1/simulate`.
 async fn measure(s: &TestServer, cuts: &[Value]) -> Vec<Value> {
     let r = s
@@ -173,14 +182,7 @@ async fn a_plant_session_advances_to_done_on_the_simulated_plant() {
     assert_eq!(sess["plant"], true);
     let mut steps = Vec::new();
     loop {
-        let r = s
-            .client
-            .post(s.url(&format!("/v1/sessions/{id}/advance")))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 200);
-        let v: Value = r.json().await.unwrap();
+        let v = advance(&s, &id).await;
         steps.push(v.clone());
         if v["done"] == true {
             break;
@@ -492,14 +494,7 @@ async fn a_session_and_a_feedback_job_make_the_same_cuts() {
         let mut cuts = vec![sess["next_cut"].clone()];
         let mut last = sess.clone();
         while last["next_cut"].is_object() {
-            let r = s
-                .client
-                .post(s.url(&format!("/v1/sessions/{sid}/advance")))
-                .send()
-                .await
-                .unwrap();
-            assert_eq!(r.status(), 200);
-            last = r.json().await.unwrap();
+            last = advance(&s, &sid).await;
             if last["next_cut"].is_object() {
                 cuts.push(last["next_cut"].clone());
             }
@@ -554,11 +549,7 @@ async fn a_feedback_job_in_batches_counts_observations_and_cuts_apart() {
     let sid = create(&s, &req).await["id"].as_str().unwrap().to_string();
     let mut last = Value::Null;
     while last["done"] != true {
-        let r = s
-            .post(&format!("/v1/sessions/{sid}/advance"), &json!({}))
-            .await;
-        assert_eq!(r.status(), 200);
-        last = r.json().await.unwrap();
+        last = advance(&s, &sid).await;
     }
     let full = s.get_json(&format!("/v1/sessions/{sid}")).await;
     assert_eq!(full["observations"], observations, "{full}");
@@ -583,15 +574,6 @@ async fn identifying_session_steps_report_the_estimate_across_a_restart() {
     let req = json!({"scenario": "two-cut", "seed": 2, "identify": true,
                      "planner": {"kind": "nonlinear-opt", "max_cuts": 6},
                      "plant": {"beta": beta, "phi": phi, "noise_std": 0.01}});
-    let advance = |s: &TestServer, id: &str| {
-        let url = s.url(&format!("/v1/sessions/{id}/advance"));
-        let c = s.client.clone();
-        async move {
-            let r = c.post(url).send().await.unwrap();
-            assert_eq!(r.status(), 200);
-            r.json::<Value>().await.unwrap()
-        }
-    };
     let s = TestServer::start_in(dir.path(), |_| {}).await;
     let sess = create(&s, &req).await;
     let id = sess["id"].as_str().unwrap().to_string();
@@ -678,10 +660,7 @@ async fn steps_page_with_limit_and_after_and_refuse_bad_ones() {
     let empty = s.get_json(&format!("/v1/sessions/{id}/steps")).await;
     assert_eq!(empty, json!({"items": [], "next": null}));
     for _ in 0..5 {
-        let r = s
-            .post(&format!("/v1/sessions/{id}/advance"), &json!({}))
-            .await;
-        assert_eq!(r.status(), 200);
+        advance(&s, &id).await;
     }
     let page = s
         .get_json(&format!("/v1/sessions/{id}/steps?limit=2&after=1"))
@@ -788,12 +767,7 @@ async fn a_session_observing_every_n_cuts_answers_batches() {
     let p = create(&s, &preq).await;
     let pid = p["id"].as_str().unwrap();
     let n = p["next_cuts"].as_array().unwrap().len();
-    let a: Value = s
-        .post(&format!("/v1/sessions/{pid}/advance"), &json!({}))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let a = advance(&s, pid).await;
     assert_eq!(a["step"], n, "{a}");
     assert_eq!(a["cuts"], p["next_cuts"]);
     assert!(a["estimate"]["beta"].is_number(), "{a}");
