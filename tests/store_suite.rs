@@ -589,13 +589,15 @@ pub mod suite {
         assert!(first[0].seq < first[1].seq && second[1].seq < last[0].seq);
     }
 
-    /// Steps page in order after a step number; the last step is the latest one.
+    /// Steps page in order after a step number; the last step is the latest one; the
+    /// count is the steps recorded.
     pub fn steps_page_after_a_step(make: Make) {
         let f = make();
         let s = &*f.store;
         let rec = new_session();
         s.insert_session(&rec).unwrap();
         assert!(s.last_session_step(rec.id).unwrap().is_none());
+        assert_eq!(s.session_step_count(rec.id).unwrap(), 0);
         assert!(s.session_steps_page(rec.id, 0, 10).unwrap().is_empty());
         let steps: Vec<_> = (1..=5)
             .map(|k| new_step(k, Some(cut(k as f64)), None))
@@ -615,6 +617,8 @@ pub mod suite {
             Some(steps[4].step.clone())
         );
         assert!(s.last_session_step(Uuid::new_v4()).unwrap().is_none());
+        assert_eq!(s.session_step_count(rec.id).unwrap(), 5);
+        assert_eq!(s.session_step_count(Uuid::new_v4()).unwrap(), 0);
     }
 
     /// Retention deletes jobs finished before the cutoff and sessions idle since before it,
