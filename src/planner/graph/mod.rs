@@ -9,13 +9,15 @@
 //!   the points its cut moved (a *diff*, `tree`); a node's state is the root plus the
 //!   diffs on its path, marked in a per-thread overlay (stamp array, `overlay`) when the
 //!   node is expanded. The overlay copies no entry: each point's slot refers to the
-//!   tree's entry with its latest position. A node's total position weight (and the
+//!   tree's entry with its latest position; the checkpoint a build reaches (every 8
+//!   levels) is not stamped but looked up through its own index of the points it holds. A node's total position weight (and the
 //!   root's over the same points) is kept in the tree after its first expansion, so a
 //!   draw walks the overlay only up to the point it lands on;
 //! - a child's cost is its parent's plus the change over the moved points (`expansion`);
 //! - the candidate points of a cut come from a bucket grid of the root's points
 //!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
-//!   in this tree;
+//!   in this tree; in 3-D each bucket also knows the heights and drift its points have in
+//!   the tree, so a bucket the tilted axis cannot come near at those heights is skipped;
 //! - expansions run in batches on rayon (`search`), one parallel pass per batch: each
 //!   expansion draws its node in its own task, from the tree as it stood before the
 //!   batch, and expansion k of a round draws from its own ChaCha stream (seed, round, k),

@@ -9,7 +9,8 @@ use rand_chacha::ChaCha8Rng;
 use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
-use super::tree::{next_tree_id, Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
+use super::stream::{Key, Stream};
+use super::tree::{next_tree_id, Checkpoint, Child, Entry, Node, Root, Tree, NO_CHECKPOINT};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
@@ -111,7 +112,7 @@ fn positions_are_drawn_with_the_nodes_own_weights() {
     let total: f64 = want.iter().sum();
     let mut sc = Scratch::new();
     sc.build(&tree, &root, 1, 1e-8);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut rng = Stream::new(&Key::of(&ChaCha8Rng::seed_from_u64(3)), 0);
     let m = 100_000;
     let mut counts = [0usize; 6];
     for _ in 0..m {
@@ -168,4 +169,100 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
             "{k}: {counts:?}"
         );
     }
+}
+
+#[test]
+fn a_checkpoint_index_finds_exactly_its_points() {
+    for n in [1usize, 63, 64, 65, 300] {
+        let entries: Vec<Entry> = (0..n)
+            .rev()
+            .filter(|i| i % 3 != 1)
+            .map(|i| Entry {
+                pos: Point3::new(i as f64, 0.0, -(i as f64)),
+                e: i as f64,
+                idx: i as u32,
+            })
+            .collect();
+        let cp = Checkpoint::new(entries, n);
+        for i in 0..n + 70 {
+            match cp.find(i) {
+                Some(en) => {
+                    assert!(i < n && i % 3 != 1 && en.idx as usize == i && en.e == i as f64)
+                }
+                None => assert!(i >= n || i % 3 == 1, "n {n}: point {i} missed"),
+            }
+        }
+    }
+}
+
+#[test]
+fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
+    let p: Problem = crate::scenario::problem("tumor-3d")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let s = p.initial_surface();
+    let pts: &'static [Point3<f64>] = Box::leak(s.points.clone().into_boxed_slice());
+    let p: &'static Problem = Box::leak(Box::new(p));
+    let root = Root::new(p, pts, 1e-8);
+    let prm = GraphParams::default().settings(p, 2.0, 0.0);
+    let mut tree = Tree::new(&root, root.cost(2.0), &prm);
+    // A child that moved a patch of points down and sideways: the bounds must follow it.
+    let entries: Vec<Entry> = (0..pts.len())
+        .filter(|&i| (pts[i].x - 1.0).abs() < 2.0 && (pts[i].y + 2.0).abs() < 2.0)
+        .map(|i| {
+            let q = pts[i];
+            let pos = Point3::new(q.x + 0.4, q.y - 0.3, q.z - 3.0);
+            Entry {
+                pos,
+                e: pos.z - p.zd(pos.x, pos.y),
+                idx: i as u32,
+            }
+        })
+        .collect();
+    let moved = entries.clone();
+    tree.insert(
+        &root,
+        &prm,
+        vec![(
+            0,
+            Child {
+                parent: 0,
+                cut: Cut::vertical(1.0, -2.0, 9.0),
+                cost: 1.0,
+                entries,
+                checkpoint: None,
+            },
+        )],
+    );
+    let mut state: Vec<Point3<f64>> = pts.to_vec();
+    for en in &moved {
+        state[en.idx as usize] = en.pos;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    use rand::Rng;
+    let mut hits = 0;
+    for _ in 0..400 {
+        let cut = Cut {
+            x: rng.random_range(-3.0..5.0),
+            y: rng.random_range(-6.0..2.0),
+            theta_x: rng.random_range(-0.35..0.35),
+            theta_y: rng.random_range(-0.35..0.35),
+            power: rng.random_range(2.0..11.07),
+        };
+        let k = crate::model::beam::CutKernel::new(&cut, &p.tissue, &p.laser);
+        let (tx, ty) = (cut.theta_x.tan(), cut.theta_y.tan());
+        let lim = k.radius * (1.0 + tx * tx + ty * ty).sqrt() + 1e-9;
+        for (i, q) in state.iter().enumerate() {
+            if k.displaced(q).is_some() {
+                hits += 1;
+                let b = root.bucket[i] as usize;
+                assert!(
+                    tree.may_reach(&root, b, (cut.x, cut.y), (tx, ty), lim),
+                    "{cut:?} point {i}"
+                );
+            }
+        }
+    }
+    assert!(hits > 1000, "{hits}");
 }
