@@ -10,7 +10,9 @@ use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
-use super::tree::{next_tree_id, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT};
+use super::tree::{
+    next_tree_id, Checkpoint, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT,
+};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
@@ -189,4 +191,100 @@ fn a_guided_root_draw_equals_the_binary_search() {
         let want = root.cum[1..].partition_point(|&c| c <= v).min(n - 1);
         assert_eq!(root.draw(v), want, "{v}");
     }
+}
+
+#[test]
+fn a_checkpoint_index_finds_exactly_its_points() {
+    for n in [1usize, 63, 64, 65, 300] {
+        let entries: Vec<Entry> = (0..n)
+            .rev()
+            .filter(|i| i % 3 != 1)
+            .map(|i| Entry {
+                pos: Point3::new(i as f64, 0.0, -(i as f64)),
+                e: i as f64,
+                idx: i as u32,
+            })
+            .collect();
+        let cp = Checkpoint::new(entries, n);
+        for i in 0..n + 70 {
+            match cp.find(i) {
+                Some(en) => {
+                    assert!(i < n && i % 3 != 1 && en.idx as usize == i && en.e == i as f64)
+                }
+                None => assert!(i >= n || i % 3 == 1, "n {n}: point {i} missed"),
+            }
+        }
+    }
+}
+
+#[test]
+fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
+    let p: Problem = crate::scenario::problem("tumor-3d")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let s = p.initial_surface();
+    let pts: &'static [Point3<f64>] = Box::leak(s.points.clone().into_boxed_slice());
+    let p: &'static Problem = Box::leak(Box::new(p));
+    let root = Root::new(p, pts, 1e-8);
+    let prm = GraphParams::default().settings(p, 2.0, 0.0);
+    let mut tree = Tree::new(&root, root.cost(2.0), &prm);
+    // A child that moved a patch of points down and sideways: the bounds must follow it.
+    let entries: Vec<Entry> = (0..pts.len())
+        .filter(|&i| (pts[i].x - 1.0).abs() < 2.0 && (pts[i].y + 2.0).abs() < 2.0)
+        .map(|i| {
+            let q = pts[i];
+            let pos = Point3::new(q.x + 0.4, q.y - 0.3, q.z - 3.0);
+            Entry {
+                pos,
+                e: pos.z - p.zd(pos.x, pos.y),
+                idx: i as u32,
+            }
+        })
+        .collect();
+    let moved = entries.clone();
+    tree.insert(
+        &root,
+        &prm,
+        vec![(
+            0,
+            Child {
+                parent: 0,
+                cut: Cut::vertical(1.0, -2.0, 9.0),
+                cost: 1.0,
+                entries,
+                checkpoint: None,
+            },
+        )],
+    );
+    let mut state: Vec<Point3<f64>> = pts.to_vec();
+    for en in &moved {
+        state[en.idx as usize] = en.pos;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    use rand::Rng;
+    let mut hits = 0;
+    for _ in 0..400 {
+        let cut = Cut {
+            x: rng.random_range(-3.0..5.0),
+            y: rng.random_range(-6.0..2.0),
+            theta_x: rng.random_range(-0.35..0.35),
+            theta_y: rng.random_range(-0.35..0.35),
+            power: rng.random_range(2.0..11.07),
+        };
+        let k = crate::model::beam::CutKernel::new(&cut, &p.tissue, &p.laser);
+        let (tx, ty) = (cut.theta_x.tan(), cut.theta_y.tan());
+        let lim = k.radius * (1.0 + tx * tx + ty * ty).sqrt() + 1e-9;
+        for (i, q) in state.iter().enumerate() {
+            if k.displaced(q).is_some() {
+                hits += 1;
+                let b = root.bucket[i] as usize;
+                assert!(
+                    tree.may_reach(&root, b, (cut.x, cut.y), (tx, ty), lim),
+                    "{cut:?} point {i}"
+                );
+            }
+        }
+    }
+    assert!(hits > 1000, "{hits}");
 }
