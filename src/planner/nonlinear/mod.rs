@@ -86,6 +86,7 @@
 
 #[doc(hidden)]
 pub mod bench;
+mod ipm;
 mod lead;
 pub mod params;
 mod setup;

@@ -11,6 +11,7 @@ use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 
+use super::ipm::{self, Qp};
 use super::setup::Setup;
 
 /// Levenberg-Marquardt damping of the sub-problem (keeps it strictly convex in d).
@@ -23,7 +24,16 @@ const ACTIVE_TOL: f64 = 1e-9;
 const CAP_REACH_TOL: f64 = 1e-12;
 /// A row's target sits this far, relative, inside its cap (the solver's tolerance).
 const CAP_MARGIN: f64 = 1e-9;
-/// Interior-point iterations per sub-problem.
+/// Whether the sub-problems go to the structured dense interior point of [`ipm`] (Clarabel
+/// stays the fallback). Off: its steps are as good (the tests compare them with Clarabel's)
+/// and a round takes ~3x fewer instructions, but the plans it leads to differ, and on the
+/// golden plans their MSE moved both ways (nonlinear sawtooth 2.18e-2 -> 2.34e-2, two-cut
+/// 1.31e-2 -> 1.29e-2, feedback two-cut 8.93e-3 -> 2.37e-3), so it is not yet the default.
+pub(super) const DENSE_QP: bool = false;
+/// Largest sub-problem (moving steps) solved by the dense interior point of [`ipm`]; its
+/// reduced matrix is dense md x md, so larger ones (3-D) go to Clarabel's sparse LDL^T.
+const MAX_DENSE_STEPS: usize = 256;
+/// Interior-point iterations per sub-problem (Clarabel).
 const QP_MAX_ITER: u32 = 100;
 
 /// A sub-problem's step over all variables and the model slope of every pair (by column
@@ -287,12 +297,88 @@ impl Constraints {
                 self.entry(row, md + q, 1.0);
                 q += 1;
             }
-            // Aim a hair inside the cap (solver tolerance), never below the current depth,
-            // so that d = 0 stays feasible.
-            let target = (s.cap[j] - CAP_MARGIN * s.cap[j].max(1.0)).max(cdep[j]);
-            self.b.push(target - constant);
+            self.b.push(cap_target(s, cdep, j) - constant);
         }
     }
+}
+
+/// The sub-problem in the structured form of [`ipm`]: the residuals folded into the
+/// steps' Hessian `2 (J^T J + mu I)` and gradient `2 J^T r`; the box, the lifted pairs and
+/// the capped rows as Clarabel's nonnegative cone has them.
+fn dense_qp(s: &Setup, e: &[f64], dep: &[f64], cdep: &[f64], l: &Layout) -> Qp {
+    let md = l.vars.len();
+    let mut qp = Qp::new(md);
+    // J by residual rows: (column, slope).
+    let nr = l.rows.len();
+    let mut ptr = vec![0usize; nr + 1];
+    for &k in &l.vars {
+        for p in s.col_ptr[k]..s.col_ptr[k + 1] {
+            if l.slope[p] > 0.0 {
+                ptr[l.obj_row[s.col_pt[p] as usize] + 1] += 1;
+            }
+        }
+    }
+    for r in 0..nr {
+        ptr[r + 1] += ptr[r];
+    }
+    let mut fill = ptr.clone();
+    let mut jrow = vec![(0usize, 0.0f64); ptr[nr]];
+    for &k in &l.vars {
+        for p in s.col_ptr[k]..s.col_ptr[k + 1] {
+            if l.slope[p] > 0.0 {
+                let r = l.obj_row[s.col_pt[p] as usize];
+                jrow[fill[r]] = (l.col_of[k], l.slope[p]);
+                fill[r] += 1;
+            }
+        }
+    }
+    for (r, &j) in l.rows.iter().enumerate() {
+        let res = dep[j] - s.dd[j];
+        qp.c0 += res * res;
+        let row = &jrow[ptr[r]..ptr[r + 1]];
+        for (a, &(ca, va)) in row.iter().enumerate() {
+            qp.q[ca] += 2.0 * res * va;
+            for &(cb, vb) in &row[..a] {
+                qp.p[ca * md + cb] += 2.0 * va * vb;
+                qp.p[cb * md + ca] += 2.0 * va * vb;
+            }
+            qp.p[ca * md + ca] += 2.0 * va * va;
+        }
+    }
+    for (col, &k) in l.vars.iter().enumerate() {
+        qp.p[col * md + col] += 2.0 * MU;
+        qp.up[col] = l.up[k];
+        qp.dn[col] = l.dn[k];
+    }
+    let mut q = 0usize;
+    for &j in &l.cons_rows {
+        let mut constant = 0.0;
+        for p in s.row_ptr[j]..s.row_ptr[j + 1] {
+            let k = s.row_var[p] as usize;
+            let g = s.row_g[p];
+            if s.term_c(e[k] - l.dn[k], g) > 0.0 {
+                constant += s.term_c(e[k], g);
+                qp.cap_entry(l.col_of[k], s.constraint.slope(s.dt, g));
+            }
+        }
+        while q < l.lifted.len() && l.lifted[q].0 == j {
+            let (_, k, g) = l.lifted[q];
+            qp.lift(
+                l.col_of[k],
+                s.constraint.slope(s.dt, g),
+                s.constraint.linear_depth(e[k] * s.dt, g),
+            );
+            q += 1;
+        }
+        qp.close_cap(cap_target(s, cdep, j) - constant);
+    }
+    qp
+}
+
+/// A capped row's target: a hair inside the cap (solver tolerance), never below the
+/// current depth, so that d = 0 stays feasible.
+fn cap_target(s: &Setup, cdep: &[f64], j: usize) -> f64 {
+    (s.cap[j] - CAP_MARGIN * s.cap[j].max(1.0)).max(cdep[j])
 }
 
 /// The trust-region sub-problem at `e` (nominal depths `dep`, constraint-model depths
@@ -305,8 +391,17 @@ pub(super) fn qp_step(
     delta: f64,
 ) -> Result<Step, Stall> {
     let layout = Layout::new(s, e, delta)?;
-    let cons = Constraints::assemble(s, e, dep, cdep, &layout);
-    let x = solve(&layout, cons)?;
+    let dense = DENSE_QP && layout.vars.len() <= MAX_DENSE_STEPS;
+    let x = match dense
+        .then(|| ipm::solve(&dense_qp(s, e, dep, cdep, &layout)))
+        .flatten()
+    {
+        Some(x) => x,
+        None => {
+            let cons = Constraints::assemble(s, e, dep, cdep, &layout);
+            solve(&layout, cons)?
+        }
+    };
     let mut d = vec![0.0; s.nvar()];
     for (c, &k) in layout.vars.iter().enumerate() {
         d[k] = x[c].clamp(-layout.dn[k], layout.up[k]);
@@ -368,4 +463,55 @@ fn solve(l: &Layout, c: Constraints) -> Result<Vec<f64>, Stall> {
         return Err(Stall::Solver);
     }
     Ok(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::params::{NlpParams, Settings};
+    use super::super::setup::setup;
+    use super::*;
+
+    /// The sub-problem's objective (residuals and damping) at step `x` of the QP's columns.
+    fn model(qp: &Qp, x: &[f64]) -> f64 {
+        let md = qp.md;
+        let mut f = qp.c0;
+        for i in 0..md {
+            f += qp.q[i] * x[i];
+            for j in 0..md {
+                f += 0.5 * x[i] * qp.p[i * md + j] * x[j];
+            }
+        }
+        f
+    }
+
+    /// On two-cut's first round, at spread-out iterates and radii, the dense interior point
+    /// reaches Clarabel's optimum of the same sub-problem.
+    #[test]
+    fn the_dense_interior_point_matches_clarabel_on_real_sub_problems() {
+        let p = crate::scenario::problem("two-cut")
+            .unwrap()
+            .validate()
+            .unwrap();
+        let state = p.initial_surface();
+        let s = setup(&p, &state, &Settings::new(&NlpParams::default(), 2.0, 0.0));
+        for (i, delta) in [0.02, 0.1, 0.25, 1.0].into_iter().enumerate() {
+            let e0: Vec<f64> = (0..s.nvar())
+                .map(|k| ((k + 3 * i) as f64 * 0.37).sin().abs() * s.emax)
+                .collect();
+            let (e, cdep) = s.feasible_start(e0);
+            let dep = s.depth(&e);
+            let Ok(layout) = Layout::new(&s, &e, delta * s.emax) else {
+                continue;
+            };
+            let qp = dense_qp(&s, &e, &dep, &cdep, &layout);
+            let x = ipm::solve(&qp).expect("the interior point converges");
+            let cons = Constraints::assemble(&s, &e, &dep, &cdep, &layout);
+            let y = solve(&layout, cons).ok().expect("Clarabel solves it");
+            let (fx, fy) = (model(&qp, &x), model(&qp, &y[..qp.md]));
+            assert!(
+                (fx - fy).abs() <= 1e-6 * fy.abs().max(1.0),
+                "radius {delta}: ipm {fx} clarabel {fy}"
+            );
+        }
+    }
 }
