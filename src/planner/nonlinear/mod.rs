@@ -41,13 +41,11 @@
 //!   threshold phi / dt (where it removes nothing, so neither the objective nor
 //!   feasibility changes), so that the model sees the slope of switching it on.
 //!
-//! The sub-problems of up to 256 moving cuts (every 2-D one) go to a structured dense
-//! interior point (`ipm`): the lifted terms eliminated in closed form, one small Cholesky
-//! per Newton step, ~3.5x fewer instructions per round than Clarabel, which stays the
-//! fallback (non-convergence, a bad pivot) and solves the larger 3-D ones. Its steps match
-//! Clarabel's to tolerance, but a round then ends in a slightly different local minimum:
-//! on the canonical plans MSE moved both ways (sawtooth 2.18e-2 -> 2.34e-2, two-cut
-//! 1.31e-2 -> 1.29e-2, identifying feedback two-cut 8.93e-3 -> 2.37e-3).
+//! A structured dense interior point (`ipm`) solves the same sub-problems with ~3.5x
+//! fewer instructions per 2-D round (the lifted terms eliminated in closed form, one small
+//! Cholesky per Newton step; Clarabel the fallback). It is off (`subproblem::DENSE_QP`):
+//! its steps match Clarabel's to tolerance, but the rounds then end in slightly different
+//! local minima, and the golden plans' MSE moved both ways.
 //!
 //! Every iterate is feasible, so a cancelled run returns the best iterate it has.
 //! Deterministic starting guesses run in parallel (`starts`, default 2 of 5, module
