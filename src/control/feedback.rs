@@ -160,7 +160,7 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let e = est.estimate();
     let mut p = job.problem.clone();
     p.tissue = e.tissue();
-    extend_levels(&mut p, &job.problem, e.bounds.phi.lo, e.phi);
+    extend_levels(&mut p, &job.problem, e.bounds.phi.lo);
     let margin = BOX_SDS * belief.max_sd();
     if margin > 0.0 {
         if let Some(c) = &mut p.constraint {
@@ -190,12 +190,9 @@ pub const LEAD_OBJECTIVE_U: f64 = SETTLED_REL;
 /// where the job's levels are the default ones (the count spread from the nominal threshold
 /// to E_max, docs/model.md 5.2), the same levels extended below the nominal threshold, at
 /// the same spacing, down to `phi_lo`: the search keeps every nominal power and can still
-/// fire shallow cuts on a tissue that ablates at a lower threshold than nominal. An
-/// extended level less than half a spacing above the estimated threshold `phi_hat` is left
-/// out: it cuts a few um on the estimate, and a search that can fire it finishes by
-/// hundreds of such cuts, each re-plan still promising more than the noise bound (Table
-/// II's plant ran to the 500-round budget). Levels the request lists are kept as they are.
-fn extend_levels(p: &mut Problem, nominal: &Problem, phi_lo: f64, phi_hat: f64) {
+/// fire shallow cuts on a tissue that ablates at a lower threshold than nominal. Levels
+/// the request lists are kept as they are.
+fn extend_levels(p: &mut Problem, nominal: &Problem, phi_lo: f64) {
     let l = &nominal.laser;
     let n = l.power_levels.len();
     let lo = nominal.tissue.phi / l.dt;
@@ -204,8 +201,7 @@ fn extend_levels(p: &mut Problem, nominal: &Problem, phi_lo: f64, phi_hat: f64) 
         return;
     }
     let step = (l.max_power - lo) / (n - 1) as f64;
-    let floor = (phi_lo / l.dt).max(phi_hat / l.dt + 0.5 * step);
-    let below = ((lo - floor) / step).floor();
+    let below = ((lo - phi_lo / l.dt) / step).floor();
     if below < 1.0 {
         return;
     }
