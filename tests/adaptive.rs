@@ -60,8 +60,6 @@ proptest! {
         while let Next::Cut(cut) = d.next {
             let e = state.estimate().expect("identifying");
             let believed = state.belief.surface();
-            let u = (1.0 - e.bounds.beta[0] / e.beta).max(1.0 - e.bounds.phi[0] / e.phi);
-            let wide = u > feedback::LEAD_OBJECTIVE_U;
             for beta in e.bounds.beta {
                 for phi in e.bounds.phi {
                     let mut s = believed.clone();
@@ -69,8 +67,8 @@ proptest! {
                     prop_assert_eq!(new_violations(p, &believed, &s), 0,
                         "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
                     // The graph search (pseudo-constraint 1) keeps the objective too, for
-                    // every tissue of the box while the box is wide: no corner overcuts it.
-                    if !nonlinear && wide {
+                    // every tissue of the box: no corner overcuts it.
+                    if !nonlinear {
                         prop_assert_eq!(new_below_objective(p, &believed, &s), 0,
                             "cut {} {:?} overcuts on corner ({}, {})", k, cut, beta, phi);
                     }

@@ -147,12 +147,9 @@ fn fired_on(est: &Estimator, before: &Belief) -> (Surface, f64) {
 }
 
 /// The problem and planner a decision plans with. Without identification, the job's. With
-/// it: the estimated tissue for the cost, the search's power levels extended down to the
-/// box's lowest threshold ([`extend_levels`]), the floor raised by three sds of the belief's
+/// it: the estimated tissue for the cost, the floor raised by three sds of the belief's
 /// heights (the noise), and a lead box wide enough to hold the estimate's credible box (the
 /// lead box is (1 - u) of the estimate, so u covers the deeper of the box's two low edges).
-/// While that box is wider than [`LEAD_OBJECTIVE_U`], the search's first cut must also
-/// keep the objective (its planning floor) on the box's low corner.
 fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let Some(est) = &belief.estimator else {
         return (job.problem.clone(), job.planner.clone());
@@ -160,7 +157,7 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let e = est.estimate();
     let mut p = job.problem.clone();
     p.tissue = e.tissue();
-    extend_levels(&mut p, &job.problem, e.bounds.phi.lo);
+    relevel(&mut p, &job.problem, e.bounds.phi.lo);
     let margin = BOX_SDS * belief.max_sd();
     if margin > 0.0 {
         if let Some(c) = &mut p.constraint {
@@ -172,43 +169,24 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
         .clamp(0.0, MAX_LEAD_U);
     let mut spec = job.planner.with_lead_robust_at_least(u);
     if let PlannerSpec::GraphSearch(g) = &mut spec {
-        g.lead_on_planning_floor = u > LEAD_OBJECTIVE_U;
+        g.lead_on_planning_floor = true;
     }
     (p, spec)
 }
 
-/// While the credible box is wider than this (its u, [`box_u`]), an identifying search's
-/// first cut keeps the objective on the box's low corner, not only the floor: a wide box's
-/// low corner cuts far deeper than the estimate, and a point it took below the objective
-/// could never be cut again (the pseudo-constraint). Once the box is this narrow the
-/// corner's extra depth is a few % of a cut's, and the guard only held the finishing cuts
-/// back: on Table II's plant (docs/model.md 5.5) it left the steep wall of the angled
-/// crater unfinished (MSE 8.0e-3 and 4.3e-3 on seeds 1 and 4, 1.9e-4 to 4.6e-4 on others).
-pub const LEAD_OBJECTIVE_U: f64 = SETTLED_REL;
-
 /// The graph search's power levels for a tissue whose threshold may be as low as `phi_lo`:
-/// where the job's levels are the default ones (the count spread from the nominal threshold
-/// to E_max, docs/model.md 5.2), the same levels extended below the nominal threshold, at
-/// the same spacing, down to `phi_lo`: the search keeps every nominal power and can still
-/// fire shallow cuts on a tissue that ablates at a lower threshold than nominal. Levels
-/// the request lists are kept as they are.
-fn extend_levels(p: &mut Problem, nominal: &Problem, phi_lo: f64) {
+/// where the job's levels are the default count spread from the nominal threshold to
+/// E_max (docs/model.md 5.2), they are spread from `phi_lo` instead, so that the search can
+/// still fire shallow cuts on a tissue that ablates at a lower threshold than nominal
+/// (levels from the nominal phi cut at least (phi - phi_lo) / beta deep). Levels the
+/// request lists are kept as they are.
+fn relevel(p: &mut Problem, nominal: &Problem, phi_lo: f64) {
     let l = &nominal.laser;
     let n = l.power_levels.len();
-    let lo = nominal.tissue.phi / l.dt;
     let default = crate::model::Laser::default_levels(nominal.tissue.phi, l.dt, l.max_power, n);
-    if n < 2 || l.power_levels != default || phi_lo.is_nan() || phi_lo <= 0.0 || lo >= l.max_power {
-        return;
+    if n > 1 && l.power_levels == default && phi_lo > 0.0 && phi_lo / l.dt < l.max_power {
+        p.laser.power_levels = crate::model::Laser::default_levels(phi_lo, l.dt, l.max_power, n);
     }
-    let step = (l.max_power - lo) / (n - 1) as f64;
-    let below = ((lo - phi_lo / l.dt) / step).floor();
-    if below < 1.0 {
-        return;
-    }
-    let below = below as usize;
-    let mut v: Vec<f64> = (1..=below).rev().map(|k| lo - step * k as f64).collect();
-    v.extend_from_slice(&l.power_levels);
-    p.laser.power_levels = v;
 }
 
 /// The pending `next_cut` was executed and `observed` measured: update the belief, re-plan
