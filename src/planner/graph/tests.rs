@@ -10,9 +10,7 @@ use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
-use super::tree::{
-    next_tree_id, Checkpoint, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT,
-};
+use super::tree::{next_tree_id, Checkpoint, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
