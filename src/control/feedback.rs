@@ -220,6 +220,36 @@ pub fn step(
     (next, d)
 }
 
+/// Why a decision stops before it plans, if it does: cancelled, or a budget spent. `rounds`
+/// is what the round budget counts (one-cut decisions: the cuts done; batches: the rounds).
+fn budget_stop(
+    job: &ValidJob,
+    state: &FeedbackState,
+    steer: &Steering,
+    rounds: usize,
+) -> Option<StopReason> {
+    let h = job.planner.horizon();
+    if steer.cancelled() {
+        Some(StopReason::stopped(steer))
+    } else if state.cuts_done >= h.max_cuts {
+        Some(StopReason::MaxCuts)
+    } else if rounds >= h.max_rounds {
+        Some(StopReason::MaxRounds)
+    } else {
+        None
+    }
+}
+
+/// The progress a decision starts from (its round is the next one).
+fn progress_at(state: &FeedbackState, cost_now: f64) -> Progress {
+    Progress {
+        round: state.rounds + 1,
+        nodes_expanded: state.work,
+        best_cost: cost_now,
+        cuts: state.cuts_done,
+    }
+}
+
 /// Plans from `now` (the belief's surface) and returns the plan's first cut, or done when a
 /// budget is spent, the plan is cancelled, or the best plan's gain is too small to act on
 /// ([`worth_cutting`]). Round `cuts_done + 1` fixes the random draws. The flag says whether
@@ -237,21 +267,11 @@ fn decide(
         work,
         predicted_cost: cost_now,
     };
-    if steer.cancelled() {
-        return (done(StopReason::stopped(steer), 0), false);
+    // One round per executed cut: the round budget counts the cuts.
+    if let Some(r) = budget_stop(job, state, steer, state.cuts_done) {
+        return (done(r, 0), false);
     }
-    if state.cuts_done >= h.max_cuts {
-        return (done(StopReason::MaxCuts, 0), false);
-    }
-    if state.cuts_done >= h.max_rounds {
-        return (done(StopReason::MaxRounds, 0), false);
-    }
-    let progress = Progress {
-        round: state.rounds + 1,
-        nodes_expanded: state.work,
-        best_cost: cost_now,
-        cuts: state.cuts_done,
-    };
+    let progress = progress_at(state, cost_now);
     let (problem, spec) = planning(job, &state.belief);
     let planner = policy::resolve(&spec, &problem, Execution::FirstCutOnly);
     let r = planner.plan_round(
@@ -491,22 +511,11 @@ fn decide_batch(
         work,
         predicted_cost: cost_now,
     };
-    if steer.cancelled() {
-        return (done(StopReason::stopped(steer), 0), false, Vec::new());
-    }
-    if state.cuts_done >= h.max_cuts {
-        return (done(StopReason::MaxCuts, 0), false, Vec::new());
-    }
-    if state.rounds >= h.max_rounds {
-        return (done(StopReason::MaxRounds, 0), false, Vec::new());
+    if let Some(r) = budget_stop(job, state, steer, state.rounds) {
+        return (done(r, 0), false, Vec::new());
     }
     let n = want.min(h.max_cuts - state.cuts_done);
-    let progress = Progress {
-        round: state.rounds + 1,
-        nodes_expanded: state.work,
-        best_cost: cost_now,
-        cuts: state.cuts_done,
-    };
+    let progress = progress_at(state, cost_now);
     let (problem, spec, worst) = batch_planning(job, &state.belief);
     let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
     let (batch, r) = plan_batch(
