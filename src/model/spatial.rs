@@ -115,12 +115,7 @@ impl BucketGrid {
         d: f64,
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
-        let (ix0, ix1, iy0, iy1) = self.cells(
-            xa.min(xb) - d,
-            xa.max(xb) + d,
-            ya.min(yb) - d,
-            ya.max(yb) + d,
-        );
+        let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
         for iy in iy0..=iy1 {
             let row = iy * self.nx;
             let (a, b) = (
@@ -134,6 +129,23 @@ impl BucketGrid {
             }
         }
         true
+    }
+
+    /// [`BucketGrid::cells`] of the box spanned by the two x and the two y values, widened by
+    /// `d` on every side (the box [`BucketGrid::around`] queries).
+    #[inline]
+    fn cells_around(
+        &self,
+        (xa, xb): (f64, f64),
+        (ya, yb): (f64, f64),
+        d: f64,
+    ) -> (usize, usize, usize, usize) {
+        self.cells(
+            xa.min(xb) - d,
+            xa.max(xb) + d,
+            ya.min(yb) - d,
+            ya.max(yb) + d,
+        )
     }
 
     /// The bucket ranges (ix0, ix1, iy0, iy1), inclusive, that meet the box.
@@ -187,12 +199,7 @@ impl BucketGrid {
         mut visit: impl FnMut(usize) -> bool,
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
-        let (ix0, ix1, iy0, iy1) = self.cells(
-            xa.min(xb) - d,
-            xa.max(xb) + d,
-            ya.min(yb) - d,
-            ya.max(yb) + d,
-        );
+        let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
         for iy in iy0..=iy1 {
             let row = iy * self.nx;
             for b in row + ix0..=row + ix1 {
