@@ -225,6 +225,7 @@ fn the_noise_threshold_is_rarely_exceeded_by_pure_noise() {
         surface: vec![[0.0; 3]; n],
         var: vec![sigma * sigma; n],
         estimator: None,
+        bias: Vec::new(),
     };
     let tau = feedback::noise_gain(&belief);
     let expect = sigma * sigma * (n as f64 / 2.0 + 3.0 * (1.25 * n as f64).sqrt());
@@ -286,4 +287,48 @@ fn the_loops_credible_box_holds_the_truth_in_95_percent_of_noisy_runs() {
         );
     }
     assert!(held >= 38, "held {held} of 40");
+}
+
+/// The belief's height sd is honest: over noisy identifying runs, the believed height of
+/// a point lies more than 3 of its sds above the plant's true one (the direction that lets
+/// a cut go below the floor) in well under 1 % of the point-steps, and the squared error in
+/// sds averages about 1. The tissue estimate's error is the same for every cut a point
+/// sees, so it must add up over them (docs/model.md 5.5, "Noise"); counted as independent
+/// from cut to cut, sawtooth seed 3 had 3.3 % of its point-steps beyond 3 sd, a mean
+/// squared error of 2.1 sd^2, and 2 violating points after 200 cuts.
+#[test]
+fn the_belief_height_sd_covers_its_error() {
+    let (mut n, mut over, mut ss) = (0usize, 0usize, 0.0f64);
+    for (scenario, seed) in [("sawtooth", 3), ("square-well", 1)] {
+        let v = job(json!({"scenario": scenario, "seed": seed,
+            "planner": {"kind": "nonlinear-opt", "max_cuts": 200},
+            "control": {"mode": "feedback", "identify": true,
+                        "plant": {"beta": 2.995 * 0.8, "phi": 1.939 * 0.8, "noise_std": 0.01}}}))
+        .validate()
+        .unwrap();
+        let plant = v.plant.clone().unwrap();
+        let mut truth = v.problem.initial_surface();
+        let (mut state, mut d) = unsteered(|st| feedback::begin(&v, st));
+        let mut k = 0;
+        while let Next::Cut(cut) = d.next {
+            let believed = state.belief.surface();
+            for (i, q) in truth.points.iter().enumerate() {
+                let sd = state.belief.var_at(i).sqrt();
+                if sd > 0.0 {
+                    let z = (believed.points[i].z - q.z) / sd;
+                    n += 1;
+                    ss += z * z;
+                    over += usize::from(z > 3.0);
+                }
+            }
+            let (t, observed) = plant.step(&truth, &cut, k);
+            truth = t;
+            k += 1;
+            (state, d) = unsteered(|st| feedback::step(&v, &state, observed, st));
+        }
+        assert_eq!(metrics::violating_points(&v.problem, &truth), 0, "{scenario}");
+    }
+    let (frac, mean) = (over as f64 / n as f64, ss / n as f64);
+    assert!(n > 10_000, "{n} point-steps");
+    assert!(frac < 0.01 && mean < 1.3, "beyond 3 sd {frac}, mean squared {mean}");
 }

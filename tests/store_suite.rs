@@ -115,6 +115,8 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
                     Some(0.01),
                 )
             }),
+            // So does the share of each sd that comes from the tissue estimate.
+            bias: vec![0.0, 1e-3 * cuts_done as f64],
         },
         next_cut: next,
         // Odd states hold a batch (observe_every above 1): it survives the store too.
@@ -1168,6 +1170,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
                 surface: observed.clone(),
                 var: Vec::new(),
                 estimator: None,
+                bias: Vec::new(),
             }),
             "the belief is the latest observation, to the bit"
         );
@@ -1188,6 +1191,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
             surface: vec![[9.0, 9.0, 9.0]],
             var: Vec::new(),
             estimator: None,
+            bias: Vec::new(),
         };
         assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
         // The migrated session takes its next step.

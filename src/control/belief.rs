@@ -27,6 +27,12 @@ pub struct Belief {
     /// The tissue estimator, when the controller identifies the tissue online.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimator: Option<Estimator>,
+    /// The part of each point's height sd that comes from the tissue estimate's error, mm
+    /// (0 where absent). That error is one and the same for every cut the point has
+    /// seen, so it adds up linearly over the cuts (the sd, not the variance), and a
+    /// fusion shrinks it by the weight it leaves the prediction. `var` includes its square.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub bias: Vec<f64>,
 }
 
 impl Belief {
@@ -36,6 +42,7 @@ impl Belief {
             surface: surface.to_triples(),
             var: Vec::new(),
             estimator: None,
+            bias: Vec::new(),
         }
     }
 
@@ -46,6 +53,32 @@ impl Belief {
     /// Variance of point `i`'s height.
     pub fn var_at(&self, i: usize) -> f64 {
         self.var.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// The sd of point `i`'s height that comes from the tissue estimate, mm.
+    pub fn bias_at(&self, i: usize) -> f64 {
+        self.bias.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// Point `i`'s height after a prediction whose depth has sd `s` from the tissue
+    /// estimate: the estimate's error is the one the point's earlier cuts had too, so the
+    /// sd from it grows by `s` (perfectly correlated), and the variance by
+    /// `2 b s + s^2` rather than `s^2`.
+    fn add_estimate_sd(&mut self, i: usize, s: f64) {
+        let b = self.bias_at(i);
+        self.var[i] += (2.0 * b + s) * s;
+        self.bias[i] = b + s;
+    }
+
+    /// Sizes `var` and `bias` to the surface (a belief known exactly has them empty).
+    fn sized(&mut self) {
+        let n = self.surface.len();
+        if self.var.len() != n {
+            self.var = vec![0.0; n];
+        }
+        if self.bias.len() != n {
+            self.bias = vec![0.0; n];
+        }
     }
 
     /// The largest height sd over the surface, mm.
@@ -72,9 +105,7 @@ impl Belief {
         let (_, cov) = est.theta();
         let ez2 = k.dir.z * k.dir.z;
         let mut out = self.clone();
-        if out.var.len() != out.surface.len() {
-            out.var = vec![0.0; out.surface.len()];
-        }
+        out.sized();
         let pts = self.surface();
         for (i, p) in pts.points.iter().enumerate() {
             let Some(q) = k.displaced(p) else { continue };
@@ -82,7 +113,7 @@ impl Belief {
             let a = k.delivered_at_distance(k.distance(p));
             // depth = theta1 a - theta2: variance h C h^T with h = (a, -1).
             let dv = a * (cov[0] * a - cov[1]) - (cov[2] * a - cov[3]);
-            out.var[i] += ez2 * dv.max(0.0);
+            out.add_estimate_sd(i, (ez2 * dv.max(0.0)).sqrt());
         }
         out
     }
@@ -99,9 +130,7 @@ impl Belief {
             .filter(|k| k.radius > 0.0)
             .collect();
         let mut out = self.clone();
-        if out.var.len() != out.surface.len() {
-            out.var = vec![0.0; out.surface.len()];
-        }
+        out.sized();
         let pts = self.surface();
         for (i, p0) in pts.points.iter().enumerate() {
             let (mut p, mut h, mut moved) = (*p0, [0.0, 0.0], false);
@@ -117,7 +146,7 @@ impl Belief {
                 out.surface[i] = [p.x, p.y, p.z];
                 let dv =
                     h[0] * (cov[0] * h[0] + cov[1] * h[1]) + h[1] * (cov[2] * h[0] + cov[3] * h[1]);
-                out.var[i] += dv.max(0.0);
+                out.add_estimate_sd(i, dv.max(0.0).sqrt());
             }
         }
         out
@@ -138,6 +167,7 @@ impl Belief {
             surface: observed.to_triples(),
             var: vec![r; observed.len()],
             estimator: self.estimator.clone(),
+            bias: vec![0.0; observed.len()],
         };
         for (i, o) in out.surface.iter_mut().enumerate() {
             let Some(pred) = self.surface.get(i) else {
@@ -148,6 +178,9 @@ impl Belief {
             let z = (pred[2] * r + o[2] * v) / (v + r);
             o[2] = z;
             out.var[i] = v * r / (v + r);
+            // The prediction keeps the weight r / (v + r), and with it that share of the
+            // estimate's error.
+            out.bias[i] = self.bias_at(i) * r / (v + r);
         }
         out
     }
