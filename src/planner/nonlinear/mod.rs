@@ -41,11 +41,11 @@
 //!   threshold phi / dt (where it removes nothing, so neither the objective nor
 //!   feasibility changes), so that the model sees the slope of switching it on.
 //!
-//! A structured dense interior point (`ipm`) solves the same sub-problems with ~3.5x
-//! fewer instructions per 2-D round (the lifted terms eliminated in closed form, one small
-//! Cholesky per Newton step; Clarabel the fallback). It is off (`subproblem::DENSE_QP`):
-//! its steps match Clarabel's to tolerance, but the rounds then end in slightly different
-//! local minima, and the golden plans' MSE moved both ways.
+//! A structured dense interior point (`ipm`) solves the 2-D sub-problems with ~3.5x
+//! fewer instructions per round (the lifted terms eliminated in closed form, one small
+//! Cholesky per Newton step); Clarabel takes the large (3-D) ones and any the dense one
+//! fails on (`subproblem::DENSE_QP`). Its steps match Clarabel's to tolerance, but the
+//! rounds end in slightly different local minima (golden plans' MSE moved both ways).
 //!
 //! Every iterate is feasible, so a cancelled run returns the best iterate it has.
 //! Deterministic starting guesses run in parallel (`starts`, default 2 of 5, module

@@ -24,12 +24,13 @@ const ACTIVE_TOL: f64 = 1e-9;
 const CAP_REACH_TOL: f64 = 1e-12;
 /// A row's target sits this far, relative, inside its cap (the solver's tolerance).
 const CAP_MARGIN: f64 = 1e-9;
-/// Whether the sub-problems go to the structured dense interior point of [`ipm`] (Clarabel
-/// stays the fallback). Off: its steps are as good (the tests compare them with Clarabel's)
-/// and a round takes ~3x fewer instructions, but the plans it leads to differ, and on the
-/// golden plans their MSE moved both ways (nonlinear sawtooth 2.18e-2 -> 2.34e-2, two-cut
-/// 1.31e-2 -> 1.29e-2, feedback two-cut 8.93e-3 -> 2.37e-3), so it is not yet the default.
-pub(super) const DENSE_QP: bool = false;
+/// Whether the 2-D sub-problems go to the structured dense interior point of [`ipm`]
+/// (Clarabel stays the fallback and takes the large ones): its steps are as good (the tests
+/// compare them with Clarabel's) and a round takes ~3x fewer instructions. Its plans differ
+/// from Clarabel's (the rounds are chaotic); on the golden plans the MSE moved both ways
+/// (nonlinear sawtooth 2.18e-2 -> 2.34e-2, two-cut 1.31e-2 -> 1.29e-2, feedback two-cut
+/// 8.93e-3 -> 5.60e-3).
+pub(super) const DENSE_QP: bool = true;
 /// Largest sub-problem (moving steps) solved by the dense interior point of [`ipm`]; its
 /// reduced matrix is dense md x md, so larger ones (3-D) go to Clarabel's sparse LDL^T.
 const MAX_DENSE_STEPS: usize = 256;
