@@ -66,8 +66,6 @@ pub struct Decision {
     pub work: u64,
     /// C* the nominal model predicts if the whole re-plan were executed.
     pub predicted_cost: f64,
-    /// The re-plan's cuts after `next` (one-cut decisions that planned; else empty).
-    pub rest: Vec<Cut>,
 }
 
 impl FeedbackState {
@@ -97,9 +95,6 @@ impl FeedbackState {
         self.work += d.work;
         self.rounds += usize::from(planned);
         self.predicted_cost = d.predicted_cost;
-        if let Some(est) = &mut self.belief.estimator {
-            est.carried = d.rest.clone();
-        }
         match d.next {
             Next::Cut(c) => {
                 self.next_cut = Some(c);
@@ -209,7 +204,6 @@ pub fn step(
             next: Next::Done(state.reason.unwrap_or(StopReason::Converged)),
             work: 0,
             predicted_cost: state.predicted_cost,
-            rest: Vec::new(),
         };
         return (state.clone(), d);
     }
@@ -274,7 +268,6 @@ fn decide(
         next: Next::Done(r),
         work,
         predicted_cost: cost_now,
-        rest: Vec::new(),
     };
     // One round per executed cut: the round budget counts the cuts.
     if let Some(r) = budget_stop(job, state, steer, state.cuts_done) {
@@ -294,10 +287,6 @@ fn decide(
     if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true);
     }
-    let r = match carried(&problem, &spec, now, &state.belief, h.lambda) {
-        Some(c) if c.cost < r.cost => RoundPlan { work: r.work, ..c },
-        _ => r,
-    };
     if r.cuts.is_empty() || !worth_cutting(job, state, now, &r) {
         // A re-plan cut short by the deadline that found nothing worth a cut has not
         // converged: it ran out of time.
@@ -314,72 +303,8 @@ fn decide(
         next: Next::Cut(r.cuts[0]),
         work: r.work,
         predicted_cost: r.cost,
-        rest: r.cuts[1..].to_vec(),
     };
     (d, true)
-}
-
-/// The rest of the last re-plan ([`Estimator::carried`]), re-simulated from `now` with the
-/// current estimate, as a plan the decision may execute instead of its own re-plan: its
-/// cuts up to the first that the search would not have kept there (a point taken below
-/// the raised floor, or below the planning floor from above it), its first cut also safe
-/// for the lead box's low corner as the search's first cuts are. Graph search only, and
-/// only while identifying: the search draws a new tree every decision, and without this a
-/// plan that reaches the objective in a few cuts is dropped for the next draw's first cut,
-/// which on Table II (seed 1) left a wall 0.4 mm high after 55 cuts. None when nothing is
-/// carried or its first cut fails.
-fn carried(
-    problem: &Problem,
-    spec: &PlannerSpec,
-    now: &Surface,
-    belief: &Belief,
-    lambda: f64,
-) -> Option<RoundPlan> {
-    let PlannerSpec::GraphSearch(g) = spec else {
-        return None;
-    };
-    let rest = &belief.estimator.as_ref()?.carried;
-    if rest.is_empty() {
-        return None;
-    }
-    let pseudo = g
-        .pseudo_constraint
-        .unwrap_or(crate::planner::graph::DEFAULT_PSEUDO_CONSTRAINT);
-    let u = policy::lead_robust(g.lead_robust, Execution::FirstCutOnly);
-    let low = problem.tissue.low_corner(u);
-    let kept_by = |before: &Surface, after: &Surface, slack: f64| {
-        before.points.iter().zip(&after.points).all(|(b, a)| {
-            let floor = problem.planning_floor(a.x, a.y, pseudo) - slack;
-            let was_below = b.z < problem.planning_floor(b.x, b.y, pseudo) - slack;
-            !problem.violates(a.x, a.y, a.z) && (a.z >= floor || was_below || a.z == b.z)
-        })
-    };
-    let mut first = now.clone();
-    first.apply(&rest[0], &low, &problem.laser);
-    if !kept_by(now, &first, g.lead_floor_slack) {
-        return None;
-    }
-    let mut state = now.clone();
-    let mut cuts = Vec::new();
-    for c in rest {
-        let mut next = state.clone();
-        next.apply(c, &problem.tissue, &problem.laser);
-        if next == state || !kept_by(&state, &next, g.lead_floor_slack) {
-            break;
-        }
-        state = next;
-        cuts.push(*c);
-    }
-    if cuts.is_empty() {
-        return None;
-    }
-    let cost = metrics::cost(problem, &state, lambda);
-    Some(RoundPlan {
-        cuts,
-        state,
-        cost,
-        work: 0,
-    })
 }
 
 /// Whether the re-plan `r` from `now` (the belief's surface) is worth executing its first
@@ -587,7 +512,6 @@ fn decide_batch(
         next: Next::Done(r),
         work,
         predicted_cost: cost_now,
-        rest: Vec::new(),
     };
     if let Some(r) = budget_stop(job, state, steer, state.rounds) {
         return (done(r, 0), false, Vec::new());
@@ -620,7 +544,6 @@ fn decide_batch(
         next: Next::Cut(batch[0]),
         work: r.work,
         predicted_cost: r.cost,
-        rest: Vec::new(),
     };
     (d, true, batch)
 }

@@ -198,12 +198,6 @@ pub struct Estimator {
     /// rows made from it make the posterior overconfident.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     last_z: Vec<f64>,
-    /// The rest of the last re-plan after the cut it executed (graph search, one cut per
-    /// decision): the next decision weighs it against its own re-plan (docs/model.md 5.5,
-    /// "Carrying the plan"). Kept here, beside the last measurement, so that a stored
-    /// session resumes with it.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub carried: Vec<Cut>,
 }
 
 impl Estimator {
@@ -228,7 +222,6 @@ impl Estimator {
             yy: 0.0,
             rows: 0,
             last_z: Vec::new(),
-            carried: Vec::new(),
         }
     }
 
