@@ -170,8 +170,6 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let mut spec = job.planner.with_lead_robust_at_least(u);
     if let PlannerSpec::GraphSearch(g) = &mut spec {
         g.lead_on_planning_floor = true;
-        g.floor_spares_overcut = true;
-        g.lead_floor_slack = margin;
     }
     (p, spec)
 }

@@ -58,7 +58,7 @@ pub(super) fn expand(
     }
     let swath = Swath::new(&cut, tans, root.z_max, tree.z_min);
     if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
-        if !safe_alone(root, &cut, tans, lo, &swath, prm) {
+        if !safe_alone(root, &cut, tans, lo, &swath, prm.lead_pseudo) {
             return None;
         }
     }
@@ -160,33 +160,26 @@ impl Swath {
 
 /// Whether a first cut, fired alone on the root, respects the floor for the lead box's
 /// low corner `lo` (a wider, deeper crater than nominal), and, when `pseudo` > 0, the
-/// planning floor of that pseudo-constraint too (for the points above it, where
-/// `spare_overcut`).
+/// planning floor of that pseudo-constraint too.
 fn safe_alone(
     root: &Root,
     cut: &Cut,
     tans: (f64, f64),
     lo: &Tissue,
     swath: &Swath,
-    prm: &Settings,
+    pseudo: f64,
 ) -> bool {
     let p = root.problem;
-    let pseudo = prm.lead_pseudo;
     let kl = CutKernel::with_tans(cut, tans, lo, &p.laser);
     let reach = kl.radius * swath.stretch + EDGE_MARGIN;
     let mut unsafe_ = false;
     root.index.around(swath.xs, swath.ys, reach, |i| {
         if !unsafe_ {
             if let Some(np) = kl.displaced(&root.pts[i as usize]) {
-                let q = &root.pts[i as usize];
                 let (zc, zd) = root.heights(np.x, np.y);
                 unsafe_ = np.z < zc - VIOLATION_TOL
                     || (pseudo > 0.0
-                        && np.z
-                            < Problem::floor_between(zc, zd, pseudo)
-                                - VIOLATION_TOL
-                                - prm.lead_slack
-                        && !(prm.spare_overcut && below_floor(root, q, pseudo)));
+                        && np.z < Problem::floor_between(zc, zd, pseudo) - VIOLATION_TOL);
             }
         }
     });
@@ -208,13 +201,6 @@ fn shadow_safe(
         Some(np) => !p.violates(np.x, np.y, np.z),
         None => true,
     })
-}
-
-/// Whether `q` already lies below the planning floor of the pseudo-constraint `pseudo`
-/// (then, with `spare_overcut`, only the true floor holds it).
-fn below_floor(root: &Root, q: &nalgebra::Point3<f64>, pseudo: f64) -> bool {
-    let (zc, zd) = root.heights(q.x, q.y);
-    q.z < Problem::floor_between(zc, zd, pseudo) - VIOLATION_TOL
 }
 
 /// Applies the cut to the node's points within `reach` of its swath, collecting the moved
@@ -240,7 +226,6 @@ fn simulate(
     let mut delta = 0.0;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
-    let spare = prm.spare_overcut;
     let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
     let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
     // The walk stops at the first violating point: most cuts violate (the round keeps one
@@ -263,7 +248,7 @@ fn simulate(
             }
             if pseudo > 0.0 {
                 let floor = Problem::floor_between(zc, zd, pseudo);
-                if np.z < floor - VIOLATION_TOL && !(spare && below_floor(root, &q, pseudo)) {
+                if np.z < floor - VIOLATION_TOL {
                     return false;
                 }
             }

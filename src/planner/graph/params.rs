@@ -107,22 +107,6 @@ pub struct GraphParams {
     /// floor, which no later cut may touch.
     #[serde(skip)]
     pub lead_on_planning_floor: bool,
-    /// Not a request field: a point that already lies below the planning floor (overcut by
-    /// an executed cut, or believed so through the noise) is held to the true floor only,
-    /// not locked where it is. Identifying feedback sets it (docs/model.md 5.5): there the
-    /// estimate and the noise leave points a hair below the objective, and with the
-    /// pseudo-constraint binding them no later cut could touch anything within a crater of
-    /// them (Table II, seed 1: a wall left 0.55 mm high beside a point 0.02 mm below).
-    #[serde(skip)]
-    pub floor_spares_overcut: bool,
-    /// Not a request field: how far, mm, the lead box's low corner may reach below the
-    /// planning floor (`lead_on_planning_floor`). Identifying feedback sets the noise
-    /// margin (3 sd): an overcut that small cannot be told from noise, while a low corner
-    /// held to the objective exactly forbids, as a first cut, the cut that a plan brings to
-    /// the objective on the estimate, however narrow the box (Table II, seed 1: the plan
-    /// kept a cut at the wall for later and its first cut elsewhere, 60 cuts long).
-    #[serde(skip)]
-    pub lead_floor_slack: f64,
 }
 
 /// Whether a graph-search round starts with a nonlinear-optimisation debulk.
@@ -168,10 +152,6 @@ pub struct Settings {
     pub lead_tissue: Option<Tissue>,
     /// The pseudo-constraint the lead box's low corner must keep too (0: the true floor only).
     pub lead_pseudo: f64,
-    /// Points already below the planning floor are held to the true floor only.
-    pub spare_overcut: bool,
-    /// How far below the planning floor the lead box's low corner may reach, mm.
-    pub lead_slack: f64,
     /// Every child must keep the plan safe for this tissue (the robust box's low corner).
     pub robust_tissue: Option<Tissue>,
 }
@@ -198,8 +178,6 @@ impl GraphParams {
             } else {
                 0.0
             },
-            spare_overcut: self.floor_spares_overcut,
-            lead_slack: self.lead_floor_slack,
             robust_tissue: self.robust().map(|u| problem.tissue.low_corner(u)),
         }
     }
