@@ -1,6 +1,7 @@
 //! One expansion of Algorithm 1: draw a cut for a node (position, tilt, power), simulate it
 //! on the points it can reach, and return the child unless it violates the floor.
 
+use nalgebra::Point3;
 use rand::Rng;
 
 use super::overlay::{Mark, Scratch, View};
@@ -49,12 +50,21 @@ pub(super) fn expand(
     rng: &mut Stream,
 ) -> Option<Child> {
     let p = root.problem;
-    let (cut, level) = draw_cut(tree, root, prm, &lv.power, sc, rng);
+    let (cut, level, aimed) = draw_cut(tree, root, prm, &lv.power, sc, rng);
     // The tilts' tangents, once: the kernel's direction and the swath both use them.
     let tans = (tan(cut.theta_x), tan(cut.theta_y));
     let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
+    }
+    // The point the beam was aimed at is the one the cut moves deepest (on the axis with
+    // `aim: surface`), and in late rounds most cuts overcut it: tested first, the same
+    // test the walk makes, so the outcome is the walk's and the walk is skipped.
+    if let Some(np) = k.displaced(&aimed) {
+        let (zc, zd) = root.heights(np.x, np.y);
+        if below_floor(np.z, zc, zd, prm.pseudo) {
+            return None;
+        }
     }
     let swath = Swath::new(&cut, tans, root.z_max, tree.z_min);
     if let (0, Some(lo)) = (parent, &prm.lead_tissue) {
@@ -99,7 +109,7 @@ fn draw_cut(
     power: &PowerSampler,
     sc: &mut Scratch,
     rng: &mut Stream,
-) -> (Cut, usize) {
+) -> (Cut, usize, Point3<f64>) {
     let p = root.problem;
     let three_d = p.is_3d();
     let (pos, e) = sc.sample_position(tree, root, prm.eps_l, rng);
@@ -132,7 +142,16 @@ fn draw_cut(
         theta_y,
         power: power.levels()[level],
     };
-    (cut, level)
+    (cut, level, pos)
+}
+
+/// Whether a moved point at height `z` over (z_c, z_d) lies below the floor or the
+/// planning floor of pseudo-constraint `pseudo`: as [`Problem::violates`], below by more
+/// than the tolerance (never without a floor or a raised one).
+#[inline(always)]
+fn below_floor(z: f64, zc: f64, zd: f64, pseudo: f64) -> bool {
+    z < zc - VIOLATION_TOL
+        || (pseudo > 0.0 && z < Problem::floor_between(zc, zd, pseudo) - VIOLATION_TOL)
 }
 
 /// Where a cut's axis crosses the heights the tree's points span: the axis passes
@@ -241,16 +260,9 @@ fn simulate(
             return true;
         }
         if let Some(np) = k.displaced(&q) {
-            // As Problem::violates: below z_c by more than the tolerance (never without one).
             let (zc, zd) = root.heights(np.x, np.y);
-            if np.z < zc - VIOLATION_TOL {
+            if below_floor(np.z, zc, zd, pseudo) {
                 return false;
-            }
-            if pseudo > 0.0 {
-                let floor = Problem::floor_between(zc, zd, pseudo);
-                if np.z < floor - VIOLATION_TOL {
-                    return false;
-                }
             }
             let e_new = np.z - zd;
             delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
