@@ -50,7 +50,9 @@ pub(super) fn expand(
     rng: &mut Stream,
 ) -> Option<Child> {
     let p = root.problem;
-    let (cut, level, aimed, tans) = draw_cut(tree, root, prm, lv, sc, rng);
+    let (cut, level, aimed) = draw_cut(tree, root, prm, &lv.power, sc, rng);
+    // The tilts' tangents, once: the kernel's direction and the swath both use them.
+    let tans = (tan(cut.theta_x), tan(cut.theta_y));
     let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
@@ -99,18 +101,15 @@ fn tan(t: f64) -> f64 {
 
 /// The cut: a position among the node's points, a tilt uniform in [-theta_max,
 /// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
-/// as `aim` says; with the index of its power level, the point drawn and the tilts'
-/// tangents. With `admissible_power` (3-D) the level is drawn among those that keep the
-/// point drawn above the planning floor ([`highest_admissible`]).
+/// as `aim` says; with the index of its power level.
 fn draw_cut(
     tree: &Tree,
     root: &Root,
     prm: &Settings,
-    lv: &Levels,
+    power: &PowerSampler,
     sc: &mut Scratch,
     rng: &mut Stream,
-) -> (Cut, usize, Point3<f64>, (f64, f64)) {
-    let power = &lv.power;
+) -> (Cut, usize, Point3<f64>) {
     let p = root.problem;
     let three_d = p.is_3d();
     let (pos, e) = sc.sample_position(tree, root, prm.eps_l, rng);
@@ -124,6 +123,8 @@ fn draw_cut(
     };
     let theta_x = draw_angle();
     let theta_y = if three_d { draw_angle() } else { 0.0 };
+    let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
+    let level = power.sample_index(ep, rng.random::<f64>());
     // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
     // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
     let (ax, ay) = if prm.aim_surface {
@@ -134,69 +135,14 @@ fn draw_cut(
     } else {
         (0.0, 0.0)
     };
-    let mut cut = Cut {
+    let cut = Cut {
         x: pos.x + ax,
         y: if three_d { pos.y + ay } else { 0.0 },
         theta_x,
         theta_y,
-        power: 0.0,
+        power: power.levels()[level],
     };
-    // The tilts' tangents, once: the kernel's direction and the swath both use them.
-    let tans = (tan(cut.theta_x), tan(cut.theta_y));
-    let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
-    let u = rng.random::<f64>();
-    let level = if prm.admissible_power {
-        let top = highest_admissible(root, prm, lv, &cut, tans, &pos);
-        power.sample_index_upto(ep, u, top)
-    } else {
-        power.sample_index(ep, u)
-    };
-    cut.power = power.levels()[level];
-    (cut, level, pos, tans)
-}
-
-/// The highest power level at which `cut` (its power not read) keeps the point `pos` it
-/// was aimed at above the floor and the planning floor, by bisection: the depth grows
-/// with the power, so the levels that keep it form a prefix (the lowest, at threshold,
-/// cuts nothing). Only the point aimed at is tested; the cut's walk tests the others.
-fn highest_admissible(
-    root: &Root,
-    prm: &Settings,
-    lv: &Levels,
-    cut: &Cut,
-    tans: (f64, f64),
-    pos: &Point3<f64>,
-) -> usize {
-    let p = root.problem;
-    let keeps = |l: usize| {
-        let c = Cut {
-            power: lv.power.levels()[l],
-            ..*cut
-        };
-        let k = CutKernel::with_radius(&c, tans, lv.radius[l], &p.tissue, &p.laser);
-        match k.displaced(pos) {
-            Some(np) => {
-                let (zc, zd) = root.heights(np.x, np.y);
-                !below_floor(np.z, zc, zd, prm.pseudo)
-            }
-            None => true,
-        }
-    };
-    let top = lv.radius.len() - 1;
-    if keeps(top) {
-        return top;
-    }
-    // keeps(lo), !keeps(hi).
-    let (mut lo, mut hi) = (0, top);
-    while hi - lo > 1 {
-        let mid = (lo + hi) / 2;
-        if keeps(mid) {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    lo
+    (cut, level, pos)
 }
 
 /// Whether a moved point at height `z` over (z_c, z_d) lies below the floor or the
@@ -373,62 +319,4 @@ fn checkpoint(tree: &Tree, sc: &Scratch, depth: u32) -> Option<Vec<Entry>> {
         }
     }
     Some(all)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::planner::graph::params::GraphParams;
-
-    /// The levels that keep the point aimed at are a prefix: every level up to the highest
-    /// admissible one keeps it above the planning floor, the next one overcuts it.
-    #[test]
-    fn the_admissible_levels_are_the_prefix_bisection_finds() {
-        let p: Problem = crate::scenario::problem("tumor-3d")
-            .unwrap()
-            .validate()
-            .unwrap();
-        let pts = p.initial_surface().points;
-        let root = Root::new(&p, &pts, 1e-8);
-        let prm = GraphParams::default().settings(&p, 2.0, 0.0);
-        assert!(prm.admissible_power);
-        let lv = Levels::new(&p, PowerSampler::new(prm.levels.clone(), prm.b));
-        let keeps = |cut: &Cut, tans, pos: &Point3<f64>, l: usize| {
-            let c = Cut {
-                power: lv.power.levels()[l],
-                ..*cut
-            };
-            let k = CutKernel::with_radius(&c, tans, lv.radius[l], &p.tissue, &p.laser);
-            k.displaced(pos).is_none_or(|np| {
-                let (zc, zd) = root.heights(np.x, np.y);
-                !below_floor(np.z, zc, zd, prm.pseudo)
-            })
-        };
-        let (mut tested, mut cut_short) = (0, 0);
-        for (i, pos) in pts.iter().enumerate().step_by(37) {
-            for (tx, ty) in [(0.0, 0.0), (0.3, -0.1), (-0.35, 0.35), (0.05, 0.2)] {
-                let cut = Cut {
-                    x: pos.x + pos.z * f64::tan(tx),
-                    y: pos.y + pos.z * f64::tan(ty),
-                    theta_x: tx,
-                    theta_y: ty,
-                    power: 0.0,
-                };
-                let tans = (tan(tx), tan(ty));
-                let top = highest_admissible(&root, &prm, &lv, &cut, tans, pos);
-                for l in 0..=top {
-                    assert!(
-                        keeps(&cut, tans, pos, l),
-                        "point {i} tilt {tx},{ty} level {l}"
-                    );
-                }
-                if top + 1 < lv.radius.len() {
-                    assert!(!keeps(&cut, tans, pos, top + 1));
-                    cut_short += 1;
-                }
-                tested += 1;
-            }
-        }
-        assert!(tested > 1000 && cut_short > 100, "{tested} {cut_short}");
-    }
 }

@@ -29,12 +29,9 @@
 //!   on a shared 2-D grid; a cut's walk skips points whose horizontal offset already puts
 //!   them outside the crater, and stops at its first violating point.
 //!
-//! Departures from the paper, documented in docs/model.md 5.2: a cut that moves no point
-//! (power at or below threshold) adds no node; a round gives up after `20 k_F` expansions
-//! if nearly every child violates the constraint; and in 3-D the power is drawn among the
-//! levels that keep the point aimed at above the planning floor (the same weights,
-//! conditioned), since there most of the paper's draws overcut that point and were
-//! rejected. The point aimed at is also tested before the rest of the crater's walk.
+//! Two small departures from the paper, both documented in the API: a cut that moves no
+//! point (power at or below threshold) adds no node, and a round gives up after
+//! `20 k_F` expansions if nearly every child violates the constraint.
 
 #[doc(hidden)]
 pub mod bench;

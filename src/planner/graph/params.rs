@@ -154,9 +154,6 @@ pub struct Settings {
     pub lead_pseudo: f64,
     /// Every child must keep the plan safe for this tissue (the robust box's low corner).
     pub robust_tissue: Option<Tissue>,
-    /// Draw the power among the levels that keep the point aimed at above the planning
-    /// floor (3-D, docs/model.md 5.2).
-    pub admissible_power: bool,
 }
 
 impl GraphParams {
@@ -182,7 +179,6 @@ impl GraphParams {
                 0.0
             },
             robust_tissue: self.robust().map(|u| problem.tissue.low_corner(u)),
-            admissible_power: problem.is_3d(),
         }
     }
 

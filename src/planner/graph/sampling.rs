@@ -182,56 +182,6 @@ impl PowerSampler {
     }
 }
 
-impl PowerSampler {
-    /// Index of a level drawn for E_p = `ep` among the levels `0..=top` only, with the
-    /// same weights (the distribution of [`PowerSampler::sample_index`] conditioned on
-    /// the index being at most `top`), `u` uniform in [0, 1).
-    pub fn sample_index_upto(&self, ep: f64, u: f64, top: usize) -> usize {
-        let l = self.levels.len();
-        let m = (top + 1).min(l);
-        if m <= 1 {
-            return 0;
-        }
-        if self.direct {
-            let w: Vec<f64> = self.levels[..m]
-                .iter()
-                .map(|e| (-self.b * (e - ep).abs()).exp())
-                .collect();
-            return pick(&w, u);
-        }
-        let a = self.count_below(ep);
-        // Below E_p: levels 0..low; at or above it: a..m.
-        let low = a.min(m);
-        let (sa, fa) = if a < m {
-            let f = (-self.b * (self.levels[a] - ep)).exp();
-            (f * (self.qsuf[a] - self.qsuf[m]) / self.q[a], f)
-        } else {
-            (0.0, 0.0)
-        };
-        let (sb, fb) = if low > 0 {
-            let f = (-self.b * (ep - self.levels[a - 1])).exp();
-            (f * self.rpre[low] / self.r[a - 1], f)
-        } else {
-            (0.0, 0.0)
-        };
-        let total = sa + sb;
-        if !(total > 0.0 && total.is_finite()) {
-            return a.min(m - 1);
-        }
-        let u = u * total;
-        if u < sb {
-            let target = u / fb * self.r[a - 1];
-            let k = self.rpre[1..=low].partition_point(|&c| c <= target);
-            k.min(low - 1)
-        } else {
-            let target = (u - sb) / fa * self.q[a];
-            let thr = self.qsuf[a] - target;
-            let k = a + self.qsuf[a + 1..=m].partition_point(|&c| c >= thr);
-            k.min(m - 1)
-        }
-    }
-}
-
 /// Index drawn from non-negative weights `w` with `u` uniform in [0, 1).
 fn pick(w: &[f64], u: f64) -> usize {
     let total: f64 = w.iter().sum();
@@ -364,40 +314,6 @@ mod tests {
                 );
             }
         }
-    }
-
-    /// The draw among the levels up to `top` follows the weights of those levels.
-    #[test]
-    fn the_truncated_draw_matches_the_weights() {
-        let levels = crate::model::Laser::default_levels(1.939, 1.0, 11.07, 100);
-        let s = PowerSampler::new(levels.clone(), 0.5);
-        for (ep, top) in [
-            (4.3, 99),
-            (4.3, 40),
-            (4.3, 10),
-            (1.939, 5),
-            (7.77, 3),
-            (15.0, 60),
-        ] {
-            let w: Vec<f64> = s.weights(ep)[..=top].to_vec();
-            let total: f64 = w.iter().sum();
-            let m = 100_000;
-            let mut counts = vec![0usize; top + 1];
-            let mut rng = ChaCha8Rng::seed_from_u64(11);
-            for _ in 0..m {
-                counts[s.sample_index_upto(ep, rng.random::<f64>(), top)] += 1;
-            }
-            for k in 0..=top {
-                let p = w[k] / total;
-                let sd = (p * (1.0 - p) / m as f64).sqrt();
-                let got = counts[k] as f64 / m as f64;
-                assert!(
-                    (got - p).abs() < 5.0 * sd + 1e-4,
-                    "ep {ep} top {top} level {k}: {got} vs {p}"
-                );
-            }
-        }
-        assert_eq!(s.sample_index_upto(4.3, 0.5, 0), 0);
     }
 
     #[test]
