@@ -27,7 +27,9 @@
 //! - the hot lookups take no binary search: a guide table for the root's position draw,
 //!   a guess from the even spacing of the power levels, the objective and floor inlined
 //!   on a shared 2-D grid; a cut's walk skips points whose horizontal offset already puts
-//!   them outside the crater, and stops at its first violating point.
+//!   them outside the crater, and stops at its first violating point. Before the walk the
+//!   point the beam was aimed at, the one it moves deepest, gets the walk's floor test:
+//!   most late cuts overcut it and are dropped without a walk, with the same outcome.
 //!
 //! Two small departures from the paper, both documented in the API: a cut that moves no
 //! point (power at or below threshold) adds no node, and a round gives up after
