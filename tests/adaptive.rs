@@ -326,9 +326,16 @@ fn the_belief_height_sd_covers_its_error() {
             k += 1;
             (state, d) = unsteered(|st| feedback::step(&v, &state, observed, st));
         }
-        assert_eq!(metrics::violating_points(&v.problem, &truth), 0, "{scenario}");
+        assert_eq!(
+            metrics::violating_points(&v.problem, &truth),
+            0,
+            "{scenario}"
+        );
     }
     let (frac, mean) = (over as f64 / n as f64, ss / n as f64);
     assert!(n > 10_000, "{n} point-steps");
-    assert!(frac < 0.01 && mean < 1.3, "beyond 3 sd {frac}, mean squared {mean}");
+    assert!(
+        frac < 0.01 && mean < 1.3,
+        "beyond 3 sd {frac}, mean squared {mean}"
+    );
 }
