@@ -94,14 +94,9 @@ impl BucketGrid {
     /// [`BucketGrid::query`] on the box spanned by the two x and the two y values, widened
     /// by `d` on every side.
     #[inline]
-    pub fn around(&self, (xa, xb): (f64, f64), (ya, yb): (f64, f64), d: f64, f: impl FnMut(u32)) {
-        self.query(
-            xa.min(xb) - d,
-            xa.max(xb) + d,
-            ya.min(yb) - d,
-            ya.max(yb) + d,
-            f,
-        )
+    pub fn around(&self, xs: (f64, f64), ys: (f64, f64), d: f64, f: impl FnMut(u32)) {
+        let (xmin, xmax, ymin, ymax) = widened(xs, ys, d);
+        self.query(xmin, xmax, ymin, ymax, f)
     }
 
     /// [`BucketGrid::around`] that stops at the first point for which `f` returns false
@@ -134,18 +129,9 @@ impl BucketGrid {
     /// [`BucketGrid::cells`] of the box spanned by the two x and the two y values, widened by
     /// `d` on every side (the box [`BucketGrid::around`] queries).
     #[inline]
-    fn cells_around(
-        &self,
-        (xa, xb): (f64, f64),
-        (ya, yb): (f64, f64),
-        d: f64,
-    ) -> (usize, usize, usize, usize) {
-        self.cells(
-            xa.min(xb) - d,
-            xa.max(xb) + d,
-            ya.min(yb) - d,
-            ya.max(yb) + d,
-        )
+    fn cells_around(&self, xs: (f64, f64), ys: (f64, f64), d: f64) -> (usize, usize, usize, usize) {
+        let (xmin, xmax, ymin, ymax) = widened(xs, ys, d);
+        self.cells(xmin, xmax, ymin, ymax)
     }
 
     /// The bucket ranges (ix0, ix1, iy0, iy1), inclusive, that meet the box.
@@ -232,6 +218,18 @@ impl BucketGrid {
             }
         }
     }
+}
+
+/// The box (xmin, xmax, ymin, ymax) spanned by the two x and the two y values, widened by
+/// `d` on every side.
+#[inline]
+fn widened((xa, xb): (f64, f64), (ya, yb): (f64, f64), d: f64) -> (f64, f64, f64, f64) {
+    (
+        xa.min(xb) - d,
+        xa.max(xb) + d,
+        ya.min(yb) - d,
+        ya.max(yb) + d,
+    )
 }
 
 #[cfg(test)]

@@ -164,6 +164,20 @@ mod sse2 {
         };
     }
 
+    /// The four rows' quarter round, all four columns at once.
+    macro_rules! quarter {
+        ($a:ident, $b:ident, $c:ident, $d:ident) => {
+            $a = _mm_add_epi32($a, $b);
+            $d = rotl!(_mm_xor_si128($d, $a), 16);
+            $c = _mm_add_epi32($c, $d);
+            $b = rotl!(_mm_xor_si128($b, $c), 12);
+            $a = _mm_add_epi32($a, $b);
+            $d = rotl!(_mm_xor_si128($d, $a), 8);
+            $c = _mm_add_epi32($c, $d);
+            $b = rotl!(_mm_xor_si128($b, $c), 7);
+        };
+    }
+
     pub(super) fn block(input: &[u32; BLOCK]) -> [u32; BLOCK] {
         let mut out = [0u32; BLOCK];
         // SAFETY: SSE2 is always available on x86_64; the loads and stores are unaligned
@@ -179,26 +193,12 @@ mod sse2 {
             let (mut a, mut b, mut c, mut d) = (sa, sb, sc, sd);
             for _ in 0..DOUBLE_ROUNDS {
                 // Column round.
-                a = _mm_add_epi32(a, b);
-                d = rotl!(_mm_xor_si128(d, a), 16);
-                c = _mm_add_epi32(c, d);
-                b = rotl!(_mm_xor_si128(b, c), 12);
-                a = _mm_add_epi32(a, b);
-                d = rotl!(_mm_xor_si128(d, a), 8);
-                c = _mm_add_epi32(c, d);
-                b = rotl!(_mm_xor_si128(b, c), 7);
+                quarter!(a, b, c, d);
                 // Diagonals into columns: row b by one word, c by two, d by three.
                 b = _mm_shuffle_epi32::<0x39>(b);
                 c = _mm_shuffle_epi32::<0x4E>(c);
                 d = _mm_shuffle_epi32::<0x93>(d);
-                a = _mm_add_epi32(a, b);
-                d = rotl!(_mm_xor_si128(d, a), 16);
-                c = _mm_add_epi32(c, d);
-                b = rotl!(_mm_xor_si128(b, c), 12);
-                a = _mm_add_epi32(a, b);
-                d = rotl!(_mm_xor_si128(d, a), 8);
-                c = _mm_add_epi32(c, d);
-                b = rotl!(_mm_xor_si128(b, c), 7);
+                quarter!(a, b, c, d);
                 b = _mm_shuffle_epi32::<0x93>(b);
                 c = _mm_shuffle_epi32::<0x4E>(c);
                 d = _mm_shuffle_epi32::<0x39>(d);
