@@ -5,7 +5,7 @@
 use ablation_planner::control::feedback::{self, Next};
 use ablation_planner::control::{self, StopReason};
 use ablation_planner::metrics;
-use ablation_planner::model::{Problem, Surface, Tissue};
+use ablation_planner::model::{Cut, Problem, Surface, Tissue};
 use ablation_planner::planner::unsteered;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -15,6 +15,28 @@ use serde_json::json;
 #[path = "common/feedback.rs"]
 mod fbtest;
 use fbtest::{job, new_violations};
+
+/// Runs identifying feedback on the job's plant one cut at a time, the way a session
+/// does: `each` sees every decision before its cut is executed (the state that decided
+/// it, the cut, the plant's true surface, the cut's number) and may stop the run with an
+/// error. Returns the plant's true surface at the end.
+fn walk<E>(
+    v: &control::ValidJob,
+    mut each: impl FnMut(&feedback::FeedbackState, &Cut, &Surface, usize) -> Result<(), E>,
+) -> Result<Surface, E> {
+    let plant = v.plant.clone().expect("a plant");
+    let mut truth = v.problem.initial_surface();
+    let (mut state, mut d) = unsteered(|st| feedback::begin(v, st));
+    let mut k = 0;
+    while let Next::Cut(cut) = d.next {
+        each(&state, &cut, &truth, k)?;
+        let (t, observed) = plant.step(&truth, &cut, k);
+        truth = t;
+        k += 1;
+        (state, d) = unsteered(|st| feedback::step(v, &state, observed, st));
+    }
+    Ok(truth)
+}
 
 /// Points of `after` below the planning floor of the default pseudo-constraint (the
 /// objective, or the floor where it rises above it) that were not below it in `before`.
@@ -53,17 +75,13 @@ proptest! {
             .validate()
             .unwrap();
         let p = &v.problem;
-        let plant = v.plant.clone().unwrap();
-        let mut true_surface = p.initial_surface();
-        let (mut state, mut d) = unsteered(|st| feedback::begin(&v, st));
-        let mut k = 0;
-        while let Next::Cut(cut) = d.next {
+        let true_surface = walk(&v, |state, cut, _truth, k| {
             let e = state.estimate().expect("identifying");
             let believed = state.belief.surface();
             for beta in e.bounds.beta {
                 for phi in e.bounds.phi {
                     let mut s = believed.clone();
-                    s.apply(&cut, &Tissue { beta, phi }, &p.laser);
+                    s.apply(cut, &Tissue { beta, phi }, &p.laser);
                     prop_assert_eq!(new_violations(p, &believed, &s), 0,
                         "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
                     // The graph search (pseudo-constraint 1) keeps the objective too, for
@@ -74,11 +92,8 @@ proptest! {
                     }
                 }
             }
-            let (t, observed) = plant.step(&true_surface, &cut, k);
-            true_surface = t;
-            k += 1;
-            (state, d) = unsteered(|st| feedback::step(&v, &state, observed, st));
-        }
+            Ok(())
+        })?;
         prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
     }
 }
@@ -306,11 +321,7 @@ fn the_belief_height_sd_covers_its_error() {
                         "plant": {"beta": 2.995 * 0.8, "phi": 1.939 * 0.8, "noise_std": 0.01}}}))
         .validate()
         .unwrap();
-        let plant = v.plant.clone().unwrap();
-        let mut truth = v.problem.initial_surface();
-        let (mut state, mut d) = unsteered(|st| feedback::begin(&v, st));
-        let mut k = 0;
-        while let Next::Cut(cut) = d.next {
+        let truth = walk(&v, |state, _cut, truth, _k| {
             let believed = state.belief.surface();
             for (i, q) in truth.points.iter().enumerate() {
                 let sd = state.belief.var_at(i).sqrt();
@@ -321,11 +332,9 @@ fn the_belief_height_sd_covers_its_error() {
                     over += usize::from(z > 3.0);
                 }
             }
-            let (t, observed) = plant.step(&truth, &cut, k);
-            truth = t;
-            k += 1;
-            (state, d) = unsteered(|st| feedback::step(&v, &state, observed, st));
-        }
+            Ok::<(), ()>(())
+        })
+        .unwrap();
         assert_eq!(
             metrics::violating_points(&v.problem, &truth),
             0,
