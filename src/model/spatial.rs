@@ -108,9 +108,20 @@ impl BucketGrid {
         (xa, xb): (f64, f64),
         (ya, yb): (f64, f64),
         d: f64,
+        f: impl FnMut(u32) -> bool,
+    ) -> bool {
+        self.rows_while(self.cells_around((xa, xb), (ya, yb), d), f)
+    }
+
+    /// Calls `f` for every point of the bucket ranges `cells` (as [`BucketGrid::cells`]
+    /// gives them), a row of buckets as one slice, until `f` returns false; whether it ran
+    /// to the end.
+    #[inline]
+    fn rows_while(
+        &self,
+        (ix0, ix1, iy0, iy1): (usize, usize, usize, usize),
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
-        let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
         for iy in iy0..=iy1 {
             let row = iy * self.nx;
             let (a, b) = (
@@ -206,17 +217,10 @@ impl BucketGrid {
     /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
     #[inline]
     pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
-        let (ix0, ix1, iy0, iy1) = self.cells(xmin, xmax, ymin, ymax);
-        for iy in iy0..=iy1 {
-            let row = iy * self.nx;
-            let (a, b) = (
-                self.start[row + ix0] as usize,
-                self.start[row + ix1 + 1] as usize,
-            );
-            for &i in &self.items[a..b] {
-                f(i);
-            }
-        }
+        self.rows_while(self.cells(xmin, xmax, ymin, ymax), |i| {
+            f(i);
+            true
+        });
     }
 }
 
