@@ -112,7 +112,7 @@ impl Belief {
             out.surface[i] = [q.x, q.y, q.z];
             let a = k.delivered_at_distance(k.distance(p));
             // depth = theta1 a - theta2: variance h C h^T with h = (a, -1).
-            let dv = a * (cov[0] * a - cov[1]) - (cov[2] * a - cov[3]);
+            let dv = hch([a, -1.0], &cov);
             out.add_estimate_sd(i, (ez2 * dv.max(0.0)).sqrt());
         }
         out
@@ -144,9 +144,7 @@ impl Belief {
             }
             if moved {
                 out.surface[i] = [p.x, p.y, p.z];
-                let dv =
-                    h[0] * (cov[0] * h[0] + cov[1] * h[1]) + h[1] * (cov[2] * h[0] + cov[3] * h[1]);
-                out.add_estimate_sd(i, dv.max(0.0).sqrt());
+                out.add_estimate_sd(i, hch(h, &cov).max(0.0).sqrt());
             }
         }
         out
@@ -184,6 +182,12 @@ impl Belief {
         }
         out
     }
+}
+
+/// h C h^T for the row `h` and the 2 x 2 covariance `cov` (row-major): the variance of a
+/// depth h theta.
+fn hch(h: [f64; 2], cov: &[f64; 4]) -> f64 {
+    h[0] * (cov[0] * h[0] + cov[1] * h[1]) + h[1] * (cov[2] * h[0] + cov[3] * h[1])
 }
 
 #[cfg(test)]
