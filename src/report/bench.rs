@@ -53,6 +53,26 @@ pub struct BenchArgs {
     /// the sweep's k_f; at 60 the comparison measured the budget, not the controller).
     #[arg(long, default_value_t = 200)]
     pub sweep_max_cuts: usize,
+    /// Sweep: seeds of every row. With more than one, a row prints the mean MSE over the
+    /// seeds against the nominal plans' mean over the same seeds (a single seed's ratio
+    /// compares two draws of the search), the violating points summed and the worst
+    /// estimate error.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub sweep_seeds: Vec<u64>,
+    /// Sweep: scenarios (square-well, sawtooth, two-cut, unseen).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "square-well,sawtooth,two-cut,unseen"
+    )]
+    pub sweep_scenarios: Vec<String>,
+    /// Sweep: planners (graph-search, nonlinear-opt).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "graph-search,nonlinear-opt"
+    )]
+    pub sweep_planners: Vec<String>,
     /// Runs of each side of the nonlinear comparison, interleaved (peer, ours, peer, ...);
     /// the best and the median of each side are printed, and their ratios.
     #[arg(long, default_value_t = 3)]
@@ -114,14 +134,21 @@ fn feedback_3d(observe_every: Option<usize>) {
 /// Runs the benchmark and prints its figures.
 pub fn bench(args: BenchArgs) -> ExitCode {
     if args.feedback_sweep {
-        super::sweep::run(&super::sweep::Sweep {
+        match super::sweep::run(&super::sweep::Sweep {
             offsets: args.sweep_offsets.iter().map(|p| p / 100.0).collect(),
             noises: args.sweep_noise.clone(),
             k_f: args.sweep_k_f,
             max_cuts: args.sweep_max_cuts,
-            seed: 1,
-        });
-        return ExitCode::SUCCESS;
+            seeds: args.sweep_seeds.clone(),
+            scenarios: args.sweep_scenarios.clone(),
+            planners: args.sweep_planners.clone(),
+        }) {
+            Ok(()) => return ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bench: {e}");
+                return ExitCode::from(2);
+            }
+        }
     }
     if args.nlp_only {
         nlp_vs_slsqp(args.nlp_reps.max(1));

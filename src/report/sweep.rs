@@ -21,8 +21,18 @@ pub struct Sweep {
     pub k_f: usize,
     /// Cut budget of every run.
     pub max_cuts: usize,
-    pub seed: u64,
+    /// Seeds of every row: a row's figures are over all of them.
+    pub seeds: Vec<u64>,
+    /// Scenario names ([`SCENARIOS`]).
+    pub scenarios: Vec<String>,
+    /// Planner kinds ([`PLANNERS`]).
+    pub planners: Vec<String>,
 }
+
+/// The scenarios the sweep knows: the canonical 2-D ones and [`unseen_problem`].
+pub const SCENARIOS: [&str; 4] = ["square-well", "sawtooth", "two-cut", "unseen"];
+/// The planners the sweep runs.
+pub const PLANNERS: [&str; 2] = ["graph-search", "nonlinear-opt"];
 
 /// The 2-D problem no fixture holds: 80 points on [-4.5, 4.5], a deep lobe at x = 0.7 and a
 /// shallow narrow one at x = -2.2, the floor 0.3 mm below the objective.
@@ -70,15 +80,71 @@ fn run_json(job: Value) -> PlanResult {
     report::run(&from_value(job).expect("a well-formed sweep job"))
 }
 
-/// Runs the sweep and prints its table.
-pub fn run(s: &Sweep) {
-    let scenarios = ["square-well", "sawtooth", "two-cut", "unseen"];
-    let planners = ["graph-search", "nonlinear-opt"];
+/// One row's figures over the sweep's seeds.
+struct Row {
+    violating: usize,
+    cuts: f64,
+    mse: f64,
+    /// The worst estimate error once 5 cuts ran (None without identification history).
+    err5: Option<f64>,
+    seconds: f64,
+}
+
+/// Runs `job` once per seed and sums the figures (MSE and cuts as means).
+fn run_row(job: &Value, seeds: &[u64], truth: Option<(f64, f64)>) -> Row {
+    let mut row = Row {
+        violating: 0,
+        cuts: 0.0,
+        mse: 0.0,
+        err5: None,
+        seconds: 0.0,
+    };
+    for &seed in seeds {
+        let mut j = job.clone();
+        j["seed"] = json!(seed);
+        let r = run_json(j);
+        row.violating += r.metrics.violating_points;
+        row.cuts += r.cuts.len() as f64 / seeds.len() as f64;
+        row.mse += r.metrics.mse / seeds.len() as f64;
+        row.seconds += r.stats.runtime_s;
+        if let (Some((beta, phi)), Some(id)) = (truth, r.identification.as_ref()) {
+            if let Some(h) = id.history.iter().find(|h| h.cuts == 5) {
+                let e = (h.beta / beta - 1.0).abs().max((h.phi / phi - 1.0).abs());
+                row.err5 = Some(row.err5.map_or(e, |w: f64| w.max(e)));
+            }
+        }
+    }
+    row
+}
+
+/// Runs the sweep and prints its table; refuses scenario or planner names it does not know.
+pub fn run(s: &Sweep) -> Result<(), String> {
+    for sc in &s.scenarios {
+        if !SCENARIOS.contains(&sc.as_str()) {
+            return Err(format!(
+                "unknown sweep scenario {sc:?}; known: {SCENARIOS:?}"
+            ));
+        }
+    }
+    for pl in &s.planners {
+        if !PLANNERS.contains(&pl.as_str()) {
+            return Err(format!("unknown sweep planner {pl:?}; known: {PLANNERS:?}"));
+        }
+    }
+    if s.seeds.is_empty() {
+        return Err("the sweep needs at least one seed".into());
+    }
     let (b0, p0) = (2.995, 1.939);
     println!(
-        "feedback sweep: identify on, graph k_f {}, max_cuts {}, seed {}; offsets {:?}, noise {:?}",
-        s.k_f, s.max_cuts, s.seed, s.offsets, s.noises
+        "feedback sweep: identify on, graph k_f {}, max_cuts {}, seeds {:?}; offsets {:?}, noise {:?}",
+        s.k_f, s.max_cuts, s.seeds, s.offsets, s.noises
     );
+    if s.seeds.len() > 1 {
+        println!(
+            "(each row over {} seeds: mean MSE, MSE/nom = mean over mean of the nominal plans on the same seeds, viol summed, err@5 the worst, s summed)",
+            s.seeds.len()
+        );
+    }
     println!(
         "{:<12} {:<13} {:>6} {:>6} {:>6} | {:>4} {:>5} {:>10} {:>8} {:>9} {:>7}",
         "scenario",
@@ -94,62 +160,60 @@ pub fn run(s: &Sweep) {
         "s"
     );
     let mut worst = (0usize, 0.0f64, 0.0f64);
-    for sc in scenarios {
-        for pl in planners {
+    for sc in &s.scenarios {
+        for pl in &s.planners {
             let pj = planner(pl, s.k_f, s.max_cuts);
-            let nominal = run_json(with_problem(
-                json!({"planner": pj, "seed": s.seed,
-                       "control": {"mode": "feedback", "identify": false}}),
-                sc,
-            ));
-            let nom = nominal.metrics.mse;
+            let nominal = run_row(
+                &with_problem(
+                    json!({"planner": pj, "control": {"mode": "feedback", "identify": false}}),
+                    sc,
+                ),
+                &s.seeds,
+                None,
+            );
+            let nom = nominal.mse;
             println!(
-                "{:<12} {:<13} {:>6} {:>6} {:>6} | {:>4} {:>5} {:>10.3e} {:>8} {:>9} {:>7.1}",
+                "{:<12} {:<13} {:>6} {:>6} {:>6} | {:>4} {:>5.0} {:>10.3e} {:>8} {:>9} {:>7.1}",
                 sc,
                 pl,
                 "nom",
                 "nom",
                 "0",
-                nominal.metrics.violating_points,
-                nominal.cuts.len(),
+                nominal.violating,
+                nominal.cuts,
                 nom,
                 "1.00",
                 "-",
-                nominal.stats.runtime_s
+                nominal.seconds
             );
             for &db in &s.offsets {
                 for &dp in &s.offsets {
                     for &noise in &s.noises {
                         let (beta, phi) = (b0 * (1.0 + db), p0 * (1.0 + dp));
                         let job = with_problem(
-                            json!({"planner": pj, "seed": s.seed,
+                            json!({"planner": pj,
                                    "control": {"mode": "feedback", "identify": true,
                                        "plant": {"beta": beta, "phi": phi, "noise_std": noise}}}),
                             sc,
                         );
-                        let r = run_json(job);
-                        let err5 = r.identification.as_ref().and_then(|id| {
-                            let h = id.history.iter().find(|h| h.cuts == 5)?;
-                            Some((h.beta / beta - 1.0).abs().max((h.phi / phi - 1.0).abs()))
-                        });
-                        let m = &r.metrics;
-                        let ratio = m.mse / nom.max(f64::MIN_POSITIVE);
-                        worst.0 = worst.0.max(m.violating_points);
+                        let r = run_row(&job, &s.seeds, Some((beta, phi)));
+                        let ratio = r.mse / nom.max(f64::MIN_POSITIVE);
+                        worst.0 = worst.0.max(r.violating);
                         worst.1 = worst.1.max(ratio);
-                        worst.2 = worst.2.max(err5.unwrap_or(0.0));
+                        worst.2 = worst.2.max(r.err5.unwrap_or(0.0));
                         println!(
-                            "{:<12} {:<13} {:>+6.0} {:>+6.0} {:>6} | {:>4} {:>5} {:>10.3e} {:>8.2} {:>9} {:>7.1}",
+                            "{:<12} {:<13} {:>+6.0} {:>+6.0} {:>6} | {:>4} {:>5.0} {:>10.3e} {:>8.2} {:>9} {:>7.1}",
                             sc,
                             pl,
                             100.0 * db,
                             100.0 * dp,
                             noise,
-                            m.violating_points,
-                            r.cuts.len(),
-                            m.mse,
+                            r.violating,
+                            r.cuts,
+                            r.mse,
                             ratio,
-                            err5.map_or("-".to_string(), |e| format!("{:.2}%", 100.0 * e)),
-                            r.stats.runtime_s
+                            r.err5.map_or("-".to_string(), |e| format!("{:.2}%", 100.0 * e)),
+                            r.seconds
                         );
                     }
                 }
@@ -162,4 +226,5 @@ pub fn run(s: &Sweep) {
         worst.1,
         100.0 * worst.2
     );
+    Ok(())
 }
