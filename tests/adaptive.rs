@@ -348,3 +348,107 @@ fn the_belief_height_sd_covers_its_error() {
         "beyond 3 sd {frac}, mean squared {mean}"
     );
 }
+
+/// The estimate's relative error (the worse of beta and phi) and relative sd once `cuts`
+/// cuts ran identifying feedback on `v`'s plant.
+fn estimate_after(v: &control::ValidJob, cuts: usize) -> (f64, f64) {
+    let plant = v.plant.clone().expect("a plant");
+    let mut last = None;
+    let stop: Result<Surface, ()> = walk(v, |state, _cut, _truth, k| {
+        last = state.estimate();
+        if k >= cuts {
+            Err(())
+        } else {
+            Ok(())
+        }
+    });
+    assert!(stop.is_err(), "the run stopped before {cuts} cuts");
+    let e = last.expect("identifying");
+    let t = plant.tissue;
+    let err = (e.beta / t.beta - 1.0)
+        .abs()
+        .max((e.phi / t.phi - 1.0).abs());
+    let sd = (e.beta_sd / e.beta).max(e.phi_sd / e.phi);
+    (err, sd)
+}
+
+/// `control.excite` (docs/model.md 5.5, "Excitation"): the unseen problem's nonlinear
+/// plans lead with near-threshold cuts (about 3 W against phi 1.94), whose rows span too
+/// little delivered energy to separate 1/beta from phi/beta. With excitation (the
+/// default) the first cuts are fired stronger where no tissue of the box can overcut, and
+/// after 5 cuts the estimate is within 3 % of the plant with a much smaller sd; without it
+/// beta is 3.4 % off (the sweep's one miss, `bench --feedback-sweep`).
+#[test]
+fn excitation_identifies_a_plan_of_near_threshold_cuts() {
+    let run = |excite: Option<f64>| {
+        let mut control = json!({"mode": "feedback", "identify": true,
+            "plant": {"beta": 2.995 * 0.9, "phi": 1.939, "noise_std": 0.01}});
+        if let Some(x) = excite {
+            control["excite"] = json!(x);
+        }
+        let v = job(
+            json!({"problem": ablation_planner::report::sweep::unseen_problem(),
+            "planner": {"kind": "nonlinear-opt", "max_cuts": 200}, "seed": 1,
+            "control": control}),
+        )
+        .validate()
+        .unwrap();
+        estimate_after(&v, 5)
+    };
+    let (err_off, sd_off) = run(Some(0.0));
+    let (err_on, sd_on) = run(None);
+    assert!(err_on <= 0.03, "excited: error {err_on} after 5 cuts");
+    assert!(
+        sd_on < 0.5 * sd_off,
+        "excited relative sd {sd_on} against {sd_off} without"
+    );
+    assert!(err_off > err_on, "{err_off} without, {err_on} with");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 6, ..ProptestConfig::default() })]
+
+    /// On the unseen problem, where excitation strengthens the first cuts, every executed
+    /// cut violates nothing for any corner of the credible box it planned against, and
+    /// no corner takes a point it moved below the objective (the excited part of a cut
+    /// stops at the objective; the graph search keeps it with every cut). The plant's true
+    /// surface never goes below the floor.
+    #[test]
+    fn excited_cuts_are_safe_for_every_corner_of_the_credible_box(
+        db in -0.2f64..0.2, dp in -0.2f64..0.2, noisy in any::<bool>(), seed in 0u64..1000,
+        nonlinear in any::<bool>(),
+    ) {
+        let noise = if noisy { 0.01 } else { 0.0 };
+        let truth = Tissue { beta: 2.995 * (1.0 + db), phi: 1.939 * (1.0 + dp) };
+        let planner = if nonlinear {
+            json!({"kind": "nonlinear-opt", "max_cuts": 4})
+        } else {
+            json!({"kind": "graph-search", "k_f": 600, "max_cuts": 4})
+        };
+        let v = job(json!({"problem": ablation_planner::report::sweep::unseen_problem(),
+            "planner": planner, "seed": seed,
+            "control": {"mode": "feedback", "identify": true, "excite": 0.01,
+                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
+            .validate()
+            .unwrap();
+        let p = &v.problem;
+        let true_surface = walk(&v, |state, cut, _truth, k| {
+            let e = state.estimate().expect("identifying");
+            let believed = state.belief.surface();
+            for beta in e.bounds.beta {
+                for phi in e.bounds.phi {
+                    let mut s = believed.clone();
+                    s.apply(cut, &Tissue { beta, phi }, &p.laser);
+                    prop_assert_eq!(new_violations(p, &believed, &s), 0,
+                        "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
+                    if !nonlinear {
+                        prop_assert_eq!(new_below_objective(p, &believed, &s), 0,
+                            "cut {} {:?} overcuts on corner ({}, {})", k, cut, beta, phi);
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
+    }
+}

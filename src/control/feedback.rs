@@ -298,11 +298,71 @@ fn decide(
     // Past the deadline too, the first cut of the best plan found so far is worth executing:
     // a session step answers with it, and a job stops at its next decision.
     let d = Decision {
-        next: Next::Cut(r.cuts[0]),
+        next: Next::Cut(excite(job, &state.belief, &problem, now, r.cuts[0])),
         work: r.work,
         predicted_cost: r.cost,
     };
     (d, true)
+}
+
+/// Halvings of the power range when [`excite`] strengthens a cut.
+pub const EXCITE_POWER_STEPS: usize = 10;
+
+/// The cut to execute in place of the plan's first cut `cut` while the estimate is
+/// uncertain (docs/model.md 5.5, "Excitation"): the same cut at the highest power up to
+/// E_max with which, fired on `now` with the deepest tissue of the planning box (the
+/// lead box's low corner, deeper than every tissue of the credible box), every point the
+/// stronger cut moves deeper than the planned one ends at or above the objective raised
+/// by the noise margin, and above the planning problem's floor (raised by it already). Points it moves no deeper than the
+/// plan does keep the plan's safety. No tissue of the box can therefore overcut with it,
+/// and a stronger cut's rows span a wider range of delivered energy E g(d), which is what
+/// separates 1/beta from phi/beta when the plan's cuts are all near threshold. `cut` as
+/// it is without identification, with `excite` 0, or once beta's and phi's relative sds
+/// are at most `excite`. A pure function of its inputs, as the decision must be.
+fn excite(job: &ValidJob, belief: &Belief, problem: &Problem, now: &Surface, cut: Cut) -> Cut {
+    let (Some(id), Some(est)) = (&job.identify, &belief.estimator) else {
+        return cut;
+    };
+    let e = est.estimate();
+    let rel =
+        (e.beta_sd / e.beta.max(f64::MIN_POSITIVE)).max(e.phi_sd / e.phi.max(f64::MIN_POSITIVE));
+    let top = problem.laser.max_power;
+    if id.excite <= 0.0 || rel <= id.excite || cut.power >= top {
+        return cut;
+    }
+    let worst = problem.tissue.low_corner(box_u(&e));
+    let margin = BOX_SDS * belief.max_sd();
+    let fire = |power: f64| {
+        let mut s = now.clone();
+        s.apply(&Cut { power, ..cut }, &worst, &problem.laser);
+        s
+    };
+    let planned = fire(cut.power);
+    let ok = |power: f64| {
+        let s = fire(power);
+        s.points.iter().zip(&planned.points).all(|(a, b)| {
+            a.z >= b.z
+                || a.z
+                    >= Problem::floor_between(
+                        problem.zc(a.x, a.y),
+                        problem.zd(a.x, a.y) + margin,
+                        1.0,
+                    )
+        })
+    };
+    if ok(top) {
+        return Cut { power: top, ..cut };
+    }
+    let (mut lo, mut hi) = (cut.power, top);
+    for _ in 0..EXCITE_POWER_STEPS {
+        let mid = 0.5 * (lo + hi);
+        if ok(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Cut { power: lo, ..cut }
 }
 
 /// Whether the re-plan `r` from `now` (the belief's surface) is worth executing its first

@@ -61,7 +61,16 @@ pub struct ControlSpec {
     /// time until the tissue estimate has settled, then every cut of each re-plan.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub observe_every: Option<usize>,
+    /// Feedback with identification only: while the estimate's larger relative sd (of beta
+    /// or phi) exceeds this, the executed cut is strengthened where no tissue of the
+    /// credible box can cut below the objective with it, to spread the regressor
+    /// (docs/model.md 5.5, "Excitation"). 0 turns it off; default [`DEFAULT_EXCITE`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub excite: Option<f64>,
 }
+
+/// Default `control.excite`: excite while beta's or phi's relative sd exceeds 1 %.
+pub const DEFAULT_EXCITE: f64 = 0.01;
 
 /// The largest `observe_every` accepted (the default cut budget: a batch never needs more).
 pub const MAX_OBSERVE_EVERY: usize = crate::planner::DEFAULT_MAX_CUTS;
@@ -97,6 +106,8 @@ pub struct IdentifySpec {
     pub uncertainty: f64,
     /// The sensor's noise sd when known, mm.
     pub noise_sd: Option<f64>,
+    /// Excite while the estimate's larger relative sd exceeds this (0: never).
+    pub excite: f64,
 }
 
 /// The job of `ablation-planner plan` and `POST /v1/jobs`.
@@ -233,6 +244,13 @@ impl ControlSpec {
                 });
             }
         }
+        let excite = self.excite.unwrap_or(DEFAULT_EXCITE);
+        if !excite.is_finite() || !(0.0..=1.0).contains(&excite) {
+            errors.push(FieldError {
+                field: "control.excite".into(),
+                message: format!("must lie in [0, 1] (0: no excitation), got {excite}"),
+            });
+        }
         let on = self.identify.unwrap_or(self.mode == Mode::Feedback);
         if self.identify == Some(true) && self.mode != Mode::Feedback {
             errors.push(FieldError {
@@ -242,11 +260,19 @@ impl ControlSpec {
                         .into(),
             });
         }
+        if self.excite.is_some() && !(on && self.mode == Mode::Feedback) {
+            errors.push(FieldError {
+                field: "control.excite".into(),
+                message: "excitation needs identifying feedback (mode: feedback, identify: true)"
+                    .into(),
+            });
+        }
         (on && self.mode == Mode::Feedback).then(|| IdentifySpec {
             uncertainty: u,
             noise_sd: self
                 .noise_std
                 .or_else(|| plant.as_ref().map(|p| p.noise_std)),
+            excite: excite.clamp(0.0, 1.0),
         })
     }
 }

@@ -66,6 +66,9 @@ pub struct SessionRequest {
     /// each step then answers the batch `next_cuts` to execute before the next observation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub observe_every: Option<usize>,
+    /// Excitation threshold (as a feedback job's `control.excite`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub excite: Option<f64>,
 }
 
 impl SessionRequest {
@@ -81,6 +84,7 @@ impl SessionRequest {
                 uncertainty: self.uncertainty,
                 noise_std: self.noise_std,
                 observe_every: self.observe_every,
+                excite: self.excite,
             }),
             seed: self.seed,
             deadline_s: None,
