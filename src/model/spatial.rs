@@ -168,6 +168,28 @@ impl BucketGrid {
         (ix0, ix1, iy0, iy1)
     }
 
+    /// In a one-row grid (2-D): the points [`BucketGrid::around_while`] visits, as one
+    /// slice in its order, and the position in it of the first point of the bucket that
+    /// holds `x` (clamped to the box's buckets). None for a grid of several rows.
+    #[inline]
+    pub fn row_around(
+        &self,
+        xs: (f64, f64),
+        ys: (f64, f64),
+        d: f64,
+        x: f64,
+    ) -> Option<(&[u32], usize)> {
+        if self.ny != 1 {
+            return None;
+        }
+        let (ix0, ix1, _, _) = self.cells_around(xs, ys, d);
+        let (ixm, _, _, _) = self.cells(x, x, 0.0, 0.0);
+        let a = self.start[ix0] as usize;
+        let m = self.start[ixm.clamp(ix0, ix1)] as usize;
+        let b = self.start[ix1 + 1] as usize;
+        Some((&self.items[a..b], m - a))
+    }
+
     /// How many buckets the grid has (bucket numbers run `0..buckets()`).
     pub fn buckets(&self) -> usize {
         self.nx * self.ny

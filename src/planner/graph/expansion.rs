@@ -73,7 +73,7 @@ pub(super) fn expand(
         }
     }
     let reach = k.radius * swath.stretch + tree.drift + EDGE_MARGIN;
-    let delta = simulate(tree, root, prm, sc, &k, &swath, reach)?;
+    let delta = simulate(tree, root, prm, sc, &k, &swath, reach, aimed.z)?;
     if let Some(lo) = &prm.robust_tissue {
         if !shadow_safe(p, &sc.shadow, &cut, tans, lo) {
             return None;
@@ -222,9 +222,19 @@ fn shadow_safe(
     })
 }
 
+/// What a cut does to one point: nothing, a move (new position and error, and the old
+/// error), or a move below the floor or the planning floor.
+enum Probe {
+    Stays,
+    Moves(Entry, f64),
+    Violates,
+}
+
 /// Applies the cut to the node's points within `reach` of its swath, collecting the moved
 /// ones in `sc.moved` (in the bucket grid's order) and returning the change of C*; None if
-/// a moved point violates the floor or the planning floor, or nothing moves.
+/// a moved point violates the floor or the planning floor, or nothing moves. `z_aim`, the
+/// height of the point the cut was drawn for, says where the crater's deepest points lie.
+#[allow(clippy::too_many_arguments)]
 fn simulate(
     tree: &Tree,
     root: &Root,
@@ -233,6 +243,7 @@ fn simulate(
     k: &CutKernel,
     swath: &Swath,
     reach: f64,
+    z_aim: f64,
 ) -> Option<f64> {
     sc.clear_moved();
     // A point whose horizontal offset h from the axis, at its own height, exceeds R
@@ -245,11 +256,8 @@ fn simulate(
     let mut delta = 0.0;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
-    let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
     let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
-    // The walk stops at the first violating point: most cuts violate (the round keeps one
-    // child in about eight), and the rest of their points would change nothing.
-    let mut visit = |i: u32| {
+    let probe = |i: u32| -> Probe {
         let iu = i as usize;
         let (q, e_old) = match view.get(iu) {
             Some(en) => (en.pos, en.e),
@@ -257,26 +265,76 @@ fn simulate(
         };
         let (hx, hy) = (q.x - (cx - q.z * tx), q.y - (cy - q.z * ty));
         if hx * hx + hy * hy > lim2 {
-            return true;
+            return Probe::Stays;
         }
-        if let Some(np) = k.displaced(&q) {
-            let (zc, zd) = root.heights(np.x, np.y);
-            if below_floor(np.z, zc, zd, pseudo) {
-                return false;
+        match k.displaced(&q) {
+            Some(np) => {
+                let (zc, zd) = root.heights(np.x, np.y);
+                if below_floor(np.z, zc, zd, pseudo) {
+                    Probe::Violates
+                } else {
+                    let en = Entry {
+                        pos: np,
+                        e: np.z - zd,
+                        idx: i,
+                    };
+                    Probe::Moves(en, e_old)
+                }
             }
-            let e_new = np.z - zd;
-            delta += point_cost(e_new, lambda) - point_cost(e_old, lambda);
-            mmark[iu] = Mark {
+            None => Probe::Stays,
+        }
+    };
+    // 2-D: the points are tried from the axis outwards, where the deepest moves (and so
+    // most violations) are, and kept in `sc.probed`; a cut that violates is then dropped
+    // after a point or two rather than half its crater. A cut that does not is summed in
+    // the grid's order from what was kept, the same sums as the walk below.
+    if root.bucket.is_empty() {
+        let x_mid = cx - z_aim * tx;
+        if let Some((cand, mid)) = root.index.row_around(swath.xs, swath.ys, reach, x_mid) {
+            let probed = &mut sc.probed;
+            probed.clear();
+            probed.resize(cand.len(), None);
+            let n = cand.len() as isize;
+            let (mut lo, mut hi) = (mid as isize - 1, mid as isize);
+            while lo >= 0 || hi < n {
+                for j in [hi, lo] {
+                    if (0..n).contains(&j) {
+                        match probe(cand[j as usize]) {
+                            Probe::Violates => return None,
+                            Probe::Moves(en, e_old) => probed[j as usize] = Some((en, e_old)),
+                            Probe::Stays => {}
+                        }
+                    }
+                }
+                hi += 1;
+                lo -= 1;
+            }
+            for &(en, e_old) in probed.iter().flatten() {
+                delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
+                sc.mmark[en.idx as usize] = Mark {
+                    gen: sc.mgen,
+                    slot: sc.moved.len() as u32,
+                };
+                sc.moved.push(en);
+            }
+            return (!sc.moved.is_empty()).then_some(delta);
+        }
+    }
+    let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
+    // The walk stops at the first violating point: most cuts violate (the round keeps one
+    // child in about eight), and the rest of their points would change nothing.
+    let mut visit = |i: u32| match probe(i) {
+        Probe::Violates => false,
+        Probe::Moves(en, e_old) => {
+            delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
+            mmark[en.idx as usize] = Mark {
                 gen: mgen,
                 slot: moved.len() as u32,
             };
-            moved.push(Entry {
-                pos: np,
-                e: e_new,
-                idx: i,
-            });
+            moved.push(en);
+            true
         }
-        true
+        Probe::Stays => true,
     };
     let kept = if root.bucket.is_empty() {
         root.index

@@ -55,6 +55,8 @@ pub(super) struct Scratch {
     pub moved: Vec<Entry>,
     pub mmark: Vec<Mark>,
     pub mgen: u32,
+    /// 2-D walks: per candidate point of the cut, in the grid's order, its move if any.
+    pub probed: Vec<Option<(Entry, f64)>>,
     /// Robust rounds: every point of the node's state on the robust box's low corner.
     pub shadow: Vec<Point3<f64>>,
     /// (tree id, node) of the overlay held, and of the shadow held: a node's state never
@@ -77,6 +79,7 @@ impl Scratch {
             moved: Vec::new(),
             mmark: Vec::new(),
             mgen: 0,
+            probed: Vec::new(),
             shadow: Vec::new(),
             built: None,
             shadow_of: None,
