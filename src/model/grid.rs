@@ -152,7 +152,7 @@ impl Field {
 
     /// `(self.at(x, y), other.at(x, y))` for a field on the same grid
     /// ([`Field::same_grid`]), locating the cell once.
-    #[inline]
+    #[inline(always)]
     pub fn at_pair(&self, other: &Field, x: f64, y: f64) -> (f64, f64) {
         if self.ay.is_none() {
             return self.at_pair_line(other, x);

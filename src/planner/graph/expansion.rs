@@ -230,6 +230,47 @@ enum Probe {
     Violates,
 }
 
+/// What the cut of kernel `k` (its axis through (cx, cy, 0) with tangents (tx, ty), and
+/// R stretch squared `lim2`) does to point `i` of the node whose overlay is `view`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn probe_point(
+    view: &View,
+    root: &Root,
+    k: &CutKernel,
+    (cx, cy): (f64, f64),
+    (tx, ty): (f64, f64),
+    lim2: f64,
+    pseudo: f64,
+    i: u32,
+) -> Probe {
+    let iu = i as usize;
+    let (q, e_old) = match view.get(iu) {
+        Some(en) => (en.pos, en.e),
+        None => (root.pts[iu], root.e[iu]),
+    };
+    let (hx, hy) = (q.x - (cx - q.z * tx), q.y - (cy - q.z * ty));
+    if hx * hx + hy * hy > lim2 {
+        return Probe::Stays;
+    }
+    match k.displaced(&q) {
+        Some(np) => {
+            let (zc, zd) = root.heights(np.x, np.y);
+            if below_floor(np.z, zc, zd, pseudo) {
+                Probe::Violates
+            } else {
+                let en = Entry {
+                    pos: np,
+                    e: np.z - zd,
+                    idx: i,
+                };
+                Probe::Moves(en, e_old)
+            }
+        }
+        None => Probe::Stays,
+    }
+}
+
 /// Applies the cut to the node's points within `reach` of its swath, collecting the moved
 /// ones in `sc.moved` (in the bucket grid's order) and returning the change of C*; None if
 /// a moved point violates the floor or the planning floor, or nothing moves. `z_aim`, the
@@ -257,33 +298,7 @@ fn simulate(
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
     let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
-    let probe = |i: u32| -> Probe {
-        let iu = i as usize;
-        let (q, e_old) = match view.get(iu) {
-            Some(en) => (en.pos, en.e),
-            None => (root.pts[iu], root.e[iu]),
-        };
-        let (hx, hy) = (q.x - (cx - q.z * tx), q.y - (cy - q.z * ty));
-        if hx * hx + hy * hy > lim2 {
-            return Probe::Stays;
-        }
-        match k.displaced(&q) {
-            Some(np) => {
-                let (zc, zd) = root.heights(np.x, np.y);
-                if below_floor(np.z, zc, zd, pseudo) {
-                    Probe::Violates
-                } else {
-                    let en = Entry {
-                        pos: np,
-                        e: np.z - zd,
-                        idx: i,
-                    };
-                    Probe::Moves(en, e_old)
-                }
-            }
-            None => Probe::Stays,
-        }
-    };
+    let (c, t) = ((cx, cy), (tx, ty));
     // 2-D: the points are tried from the axis outwards, where the deepest moves (and so
     // most violations) are, and kept in `sc.probed`; a cut that violates is then dropped
     // after a point or two rather than half its crater. A cut that does not is summed in
@@ -291,25 +306,28 @@ fn simulate(
     if root.bucket.is_empty() {
         let x_mid = cx - z_aim * tx;
         if let Some((cand, mid)) = root.index.row_around(swath.xs, swath.ys, reach, x_mid) {
+            // Every slot is written before it is read: a cut that does not violate visits
+            // them all.
             let probed = &mut sc.probed;
-            probed.clear();
-            probed.resize(cand.len(), None);
+            if probed.len() < cand.len() {
+                probed.resize(cand.len(), None);
+            }
             let n = cand.len() as isize;
             let (mut lo, mut hi) = (mid as isize - 1, mid as isize);
             while lo >= 0 || hi < n {
                 for j in [hi, lo] {
                     if (0..n).contains(&j) {
-                        match probe(cand[j as usize]) {
+                        match probe_point(&view, root, k, c, t, lim2, pseudo, cand[j as usize]) {
                             Probe::Violates => return None,
                             Probe::Moves(en, e_old) => probed[j as usize] = Some((en, e_old)),
-                            Probe::Stays => {}
+                            Probe::Stays => probed[j as usize] = None,
                         }
                     }
                 }
                 hi += 1;
                 lo -= 1;
             }
-            for &(en, e_old) in probed.iter().flatten() {
+            for &(en, e_old) in probed[..cand.len()].iter().flatten() {
                 delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
                 sc.mmark[en.idx as usize] = Mark {
                     gen: sc.mgen,
@@ -323,7 +341,7 @@ fn simulate(
     let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
     // The walk stops at the first violating point: most cuts violate (the round keeps one
     // child in about eight), and the rest of their points would change nothing.
-    let mut visit = |i: u32| match probe(i) {
+    let mut visit = |i: u32| match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
         Probe::Violates => false,
         Probe::Moves(en, e_old) => {
             delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);

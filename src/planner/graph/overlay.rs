@@ -281,7 +281,7 @@ impl Scratch {
         for _ in 0..MAX_REJECTIONS {
             let v = rng.random::<f64>() * total_root;
             let i = root.draw(v);
-            if self.view(tree).get(i).is_none() {
+            if !self.view(tree).contains(i) {
                 return (root.pts[i], root.e[i]);
             }
         }
@@ -344,6 +344,12 @@ impl<'a> View<'a> {
             entries: &tree.entries,
             cp: (cp != NO_CHECKPOINT).then(|| &tree.checkpoints[cp as usize]),
         }
+    }
+
+    /// Whether the path moved point `i` (as `get(i).is_some()`, without the entry).
+    #[inline]
+    pub fn contains(&self, i: usize) -> bool {
+        self.mark[i].gen == self.gen || self.cp.is_some_and(|c| c.holds(i))
     }
 
     /// Point `i`'s entry in the overlay, if the path moved it.

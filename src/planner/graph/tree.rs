@@ -426,6 +426,14 @@ impl Checkpoint {
         }
     }
 
+    /// Whether the checkpoint holds point `i`.
+    #[inline]
+    pub fn holds(&self, i: usize) -> bool {
+        self.bits
+            .get(i / 64)
+            .is_some_and(|w| w & (1u64 << (i % 64)) != 0)
+    }
+
     /// Point `i`'s entry in the checkpoint, if it holds the point.
     #[inline]
     pub fn find(&self, i: usize) -> Option<&Entry> {
