@@ -452,3 +452,79 @@ proptest! {
         prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
     }
 }
+
+/// Table II's plant without noise (the paper's condition), identifying nonlinear feedback:
+/// the estimate is exact after one cut, and the run stops `converged` once the only lead
+/// cut that is safe for the lead box removes nothing, instead of firing that cut at the
+/// threshold to the 500-round budget. Every executed cut removes material from the
+/// plant's surface.
+#[test]
+fn identifying_nonlinear_feedback_stops_when_its_lead_cut_removes_nothing() {
+    let v = job(
+        json!({"scenario": "two-cut", "seed": 1, "planner": {"kind": "nonlinear-opt"},
+        "control": {"mode": "feedback", "identify": true,
+                    "plant": {"beta": 2.995 * 0.95, "phi": 1.939 * 0.95}}}),
+    )
+    .validate()
+    .unwrap();
+    let plant = v.plant.clone().expect("a plant");
+    let mut useless = Vec::new();
+    let truth: Result<Surface, ()> = walk(&v, |_state, cut, truth, k| {
+        let mut after = truth.clone();
+        after.apply(cut, &plant.tissue, &v.problem.laser);
+        let moved = after
+            .points
+            .iter()
+            .zip(&truth.points)
+            .any(|(a, b)| (a - b).norm() > feedback::MIN_REMOVED_DEPTH);
+        if !moved {
+            useless.push(k);
+        }
+        Ok(())
+    });
+    let r = feedback_run(&v);
+    assert_eq!(r.stop, StopReason::Converged, "{} cuts", r.cuts.len());
+    assert!(r.cuts.len() < 200, "{} cuts", r.cuts.len());
+    assert!(useless.is_empty(), "cuts that removed nothing: {useless:?}");
+    assert_eq!(metrics::violating_points(&v.problem, &truth.unwrap()), 0);
+}
+
+/// Excitation spreads the regressor against noise; with a noiseless sensor two rows pin
+/// theta exactly, so the default `excite` changes nothing there: the same cuts as
+/// `excite: 0`.
+#[test]
+fn excitation_is_off_without_noise() {
+    let run = |excite: f64| {
+        let v = job(
+            json!({"problem": ablation_planner::report::sweep::unseen_problem(),
+            "planner": {"kind": "graph-search", "k_f": 600, "max_cuts": 6}, "seed": 3,
+            "control": {"mode": "feedback", "identify": true, "excite": excite,
+                        "plant": {"beta": 2.995 * 0.9, "phi": 1.939, "noise_std": 0.0}}}),
+        )
+        .validate()
+        .unwrap();
+        feedback_run(&v).cuts
+    };
+    assert_eq!(run(0.01), run(0.0));
+}
+
+/// `control.excite` outside [0, 1], or without identifying feedback, is refused with the
+/// field named.
+#[test]
+fn bad_excite_is_refused_naming_the_field() {
+    for control in [
+        json!({"mode": "feedback", "excite": -0.1}),
+        json!({"mode": "feedback", "excite": 1.5}),
+        json!({"mode": "feedback", "identify": false, "excite": 0.01}),
+        json!({"mode": "feedforward", "excite": 0.01}),
+    ] {
+        let errs = job(json!({"scenario": "two-cut", "control": control.clone()}))
+            .validate()
+            .expect_err("refused")
+            .errors;
+        assert!(
+            errs.iter().any(|f| f.field == "control.excite"),
+            "{control}: {errs:?}"
+        );
+    }
+}

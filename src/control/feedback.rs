@@ -297,12 +297,42 @@ fn decide(
     }
     // Past the deadline too, the first cut of the best plan found so far is worth executing:
     // a session step answers with it, and a job stops at its next decision.
+    let cut = excite(job, &state.belief, &problem, now, r.cuts[0]);
+    // Identifying, a nonlinear plan whose lead cut removes nothing from the believed
+    // surface with the estimated tissue gains nothing expected, whatever the rest of the
+    // plan promises: the lead cut, lowered until it is safe for the lead box, can sit at
+    // the estimate's threshold, and the re-plan from the unchanged state (deterministic)
+    // would fire it again and again to the budget. (The graph search's re-plan draws
+    // afresh each round, and its lowest levels, spread from the box's low threshold, can
+    // remove nothing on the estimate while the next round finds work: it goes on.)
+    if state.belief.estimator.is_some()
+        && matches!(spec, PlannerSpec::NonlinearOpt(_))
+        && !removes_material(now, &cut, &problem)
+    {
+        return (done(StopReason::Converged, r.work), true);
+    }
     let d = Decision {
-        next: Next::Cut(excite(job, &state.belief, &problem, now, r.cuts[0])),
+        next: Next::Cut(cut),
         work: r.work,
         predicted_cost: r.cost,
     };
     (d, true)
+}
+
+/// A cut that moves no point farther than this (mm) removes nothing: a nanometre, far
+/// below any sensor's resolution (a lead cut lowered to just above the threshold moves
+/// points by about 1e-9 of its depth scale).
+pub const MIN_REMOVED_DEPTH: f64 = 1e-6;
+
+/// Whether `cut`, fired on `now` with the planning problem's tissue, moves any point by
+/// more than [`MIN_REMOVED_DEPTH`].
+fn removes_material(now: &Surface, cut: &Cut, problem: &Problem) -> bool {
+    let mut s = now.clone();
+    s.apply(cut, &problem.tissue, &problem.laser);
+    s.points
+        .iter()
+        .zip(&now.points)
+        .any(|(a, b)| (a - b).norm() > MIN_REMOVED_DEPTH)
 }
 
 /// Halvings of the power range when [`excite`] strengthens a cut.
@@ -327,7 +357,10 @@ fn excite(job: &ValidJob, belief: &Belief, problem: &Problem, now: &Surface, cut
     let rel =
         (e.beta_sd / e.beta.max(f64::MIN_POSITIVE)).max(e.phi_sd / e.phi.max(f64::MIN_POSITIVE));
     let top = problem.laser.max_power;
-    if id.excite <= 0.0 || rel <= id.excite || cut.power >= top {
+    // Without noise (a noiseless sensor is held at the estimator's floor sd) any two rows
+    // at different energies pin theta exactly: nothing to spread the regressor for.
+    let noiseless = e.noise_sd <= super::identify::MIN_NOISE_SD;
+    if id.excite <= 0.0 || noiseless || rel <= id.excite || cut.power >= top {
         return cut;
     }
     let worst = problem.tissue.low_corner(box_u(&e));
