@@ -50,6 +50,48 @@ fn new_below_objective(p: &Problem, before: &Surface, after: &Surface) -> usize 
         .count()
 }
 
+/// Walks identifying feedback on `v` and checks that every executed cut, fired on the
+/// surface the controller believes, violates nothing for any corner of the credible box it
+/// planned against, and for the graph search (`!nonlinear`; pseudo-constraint 1) that no
+/// corner overcuts the objective with it either; and that the plant's true surface never
+/// goes below the floor.
+fn check_corner_safety(v: &control::ValidJob, nonlinear: bool) -> Result<(), TestCaseError> {
+    let p = &v.problem;
+    let true_surface = walk(v, |state, cut, _truth, k| {
+        let e = state.estimate().expect("identifying");
+        let believed = state.belief.surface();
+        for beta in e.bounds.beta {
+            for phi in e.bounds.phi {
+                let mut s = believed.clone();
+                s.apply(cut, &Tissue { beta, phi }, &p.laser);
+                prop_assert_eq!(
+                    new_violations(p, &believed, &s),
+                    0,
+                    "cut {} {:?} on corner ({}, {})",
+                    k,
+                    cut,
+                    beta,
+                    phi
+                );
+                if !nonlinear {
+                    prop_assert_eq!(
+                        new_below_objective(p, &believed, &s),
+                        0,
+                        "cut {} {:?} overcuts on corner ({}, {})",
+                        k,
+                        cut,
+                        beta,
+                        phi
+                    );
+                }
+            }
+        }
+        Ok(())
+    })?;
+    prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
 
@@ -74,27 +116,7 @@ proptest! {
                         "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
             .validate()
             .unwrap();
-        let p = &v.problem;
-        let true_surface = walk(&v, |state, cut, _truth, k| {
-            let e = state.estimate().expect("identifying");
-            let believed = state.belief.surface();
-            for beta in e.bounds.beta {
-                for phi in e.bounds.phi {
-                    let mut s = believed.clone();
-                    s.apply(cut, &Tissue { beta, phi }, &p.laser);
-                    prop_assert_eq!(new_violations(p, &believed, &s), 0,
-                        "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
-                    // The graph search (pseudo-constraint 1) keeps the objective too, for
-                    // every tissue of the box: no corner overcuts it.
-                    if !nonlinear {
-                        prop_assert_eq!(new_below_objective(p, &believed, &s), 0,
-                            "cut {} {:?} overcuts on corner ({}, {})", k, cut, beta, phi);
-                    }
-                }
-            }
-            Ok(())
-        })?;
-        prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
+        check_corner_safety(&v, nonlinear)?;
     }
 }
 
@@ -431,25 +453,7 @@ proptest! {
                         "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
             .validate()
             .unwrap();
-        let p = &v.problem;
-        let true_surface = walk(&v, |state, cut, _truth, k| {
-            let e = state.estimate().expect("identifying");
-            let believed = state.belief.surface();
-            for beta in e.bounds.beta {
-                for phi in e.bounds.phi {
-                    let mut s = believed.clone();
-                    s.apply(cut, &Tissue { beta, phi }, &p.laser);
-                    prop_assert_eq!(new_violations(p, &believed, &s), 0,
-                        "cut {} {:?} on corner ({}, {})", k, cut, beta, phi);
-                    if !nonlinear {
-                        prop_assert_eq!(new_below_objective(p, &believed, &s), 0,
-                            "cut {} {:?} overcuts on corner ({}, {})", k, cut, beta, phi);
-                    }
-                }
-            }
-            Ok(())
-        })?;
-        prop_assert_eq!(metrics::violating_points(p, &true_surface), 0);
+        check_corner_safety(&v, nonlinear)?;
     }
 }
 
