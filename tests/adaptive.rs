@@ -93,16 +93,18 @@ fn check_corner_safety(v: &control::ValidJob, nonlinear: bool) -> Result<(), Tes
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 14, ..ProptestConfig::default() })]
 
     /// Whatever the plant within +-20 % and the sensor noise, every cut the identifying
     /// controller decides, fired on the surface it believes, violates nothing for any
     /// corner of the credible box it planned against; and the plant's true surface never
-    /// goes below the floor.
+    /// goes below the floor. On two-cut, and on the unseen problem, whose near-threshold
+    /// nonlinear plans make excitation (the default) strengthen the first cuts: the
+    /// excited part of a cut stops at the objective raised by the noise margin.
     #[test]
     fn the_executed_cut_is_safe_for_every_corner_of_the_credible_box(
         db in -0.2f64..0.2, dp in -0.2f64..0.2, noisy in any::<bool>(), seed in 0u64..1000,
-        nonlinear in any::<bool>(),
+        nonlinear in any::<bool>(), unseen in any::<bool>(),
     ) {
         let noise = if noisy { 0.01 } else { 0.0 };
         let truth = Tissue { beta: 2.995 * (1.0 + db), phi: 1.939 * (1.0 + dp) };
@@ -111,11 +113,14 @@ proptest! {
         } else {
             json!({"kind": "graph-search", "k_f": 600, "max_cuts": 4})
         };
-        let v = job(json!({"scenario": "two-cut", "planner": planner, "seed": seed,
+        let mut j = json!({"scenario": "two-cut", "planner": planner, "seed": seed,
             "control": {"mode": "feedback", "identify": true,
-                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
-            .validate()
-            .unwrap();
+                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}});
+        if unseen {
+            j = json!({"problem": ablation_planner::report::sweep::unseen_problem(),
+                "planner": j["planner"], "seed": seed, "control": j["control"]});
+        }
+        let v = job(j).validate().unwrap();
         check_corner_safety(&v, nonlinear)?;
     }
 }
@@ -425,36 +430,6 @@ fn excitation_identifies_a_plan_of_near_threshold_cuts() {
         "excited relative sd {sd_on} against {sd_off} without"
     );
     assert!(err_off > err_on, "{err_off} without, {err_on} with");
-}
-
-proptest! {
-    #![proptest_config(ProptestConfig { cases: 6, ..ProptestConfig::default() })]
-
-    /// On the unseen problem, where excitation strengthens the first cuts, every executed
-    /// cut violates nothing for any corner of the credible box it planned against, and
-    /// no corner takes a point it moved below the objective (the excited part of a cut
-    /// stops at the objective; the graph search keeps it with every cut). The plant's true
-    /// surface never goes below the floor.
-    #[test]
-    fn excited_cuts_are_safe_for_every_corner_of_the_credible_box(
-        db in -0.2f64..0.2, dp in -0.2f64..0.2, noisy in any::<bool>(), seed in 0u64..1000,
-        nonlinear in any::<bool>(),
-    ) {
-        let noise = if noisy { 0.01 } else { 0.0 };
-        let truth = Tissue { beta: 2.995 * (1.0 + db), phi: 1.939 * (1.0 + dp) };
-        let planner = if nonlinear {
-            json!({"kind": "nonlinear-opt", "max_cuts": 4})
-        } else {
-            json!({"kind": "graph-search", "k_f": 600, "max_cuts": 4})
-        };
-        let v = job(json!({"problem": ablation_planner::report::sweep::unseen_problem(),
-            "planner": planner, "seed": seed,
-            "control": {"mode": "feedback", "identify": true, "excite": 0.01,
-                        "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}}))
-            .validate()
-            .unwrap();
-        check_corner_safety(&v, nonlinear)?;
-    }
 }
 
 /// Table II's plant without noise (the paper's condition), identifying nonlinear feedback:
