@@ -335,8 +335,10 @@ test("with an API key: the page asks for it and sends it on every request, the s
       });
       await page.getByRole("button", { name: "Use key" }).click();
       await pickScenario(page, "square-well");
-      await page.getByLabel("k_f: tree size per round").fill("1000");
-      await page.getByLabel("Max rounds").fill("2");
+      // Big enough to be running when the page first asks (a job already finished by then
+      // opens no stream: the page shows its result at once), small enough to end in seconds.
+      await page.getByLabel("k_f: tree size per round").fill("100000");
+      await page.getByLabel("Max rounds").fill("3");
       const events = page.waitForRequest((r) => r.url().endsWith("/events"));
       await page.getByTestId("submit-plan").click();
       const ev = await events;
