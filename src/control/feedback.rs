@@ -154,9 +154,10 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     let Some(est) = &belief.estimator else {
         return (job.problem.clone(), job.planner.clone());
     };
-    let e = est.estimate();
+    let e = est.estimate().in_box();
     let mut p = job.problem.clone();
     p.tissue = e.tissue();
+    p.lead_corner = Some(e.bounds.deepest());
     relevel(&mut p, &job.problem, e.bounds.phi.lo);
     let margin = BOX_SDS * belief.max_sd();
     if margin > 0.0 {
@@ -164,10 +165,7 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
             c.values.iter_mut().for_each(|z| *z += margin);
         }
     }
-    let u = (1.0 - e.bounds.beta.lo / e.beta)
-        .max(1.0 - e.bounds.phi.lo / e.phi.max(f64::MIN_POSITIVE))
-        .clamp(0.0, MAX_LEAD_U);
-    let mut spec = job.planner.with_lead_robust_at_least(u);
+    let mut spec = job.planner.with_lead_robust_at_least(box_u(&e));
     if let PlannerSpec::GraphSearch(g) = &mut spec {
         g.lead_on_planning_floor = true;
     }
@@ -353,7 +351,7 @@ fn excite(job: &ValidJob, belief: &Belief, problem: &Problem, now: &Surface, cut
     let (Some(id), Some(est)) = (&job.identify, &belief.estimator) else {
         return cut;
     };
-    let e = est.estimate();
+    let e = est.estimate().in_box();
     let rel =
         (e.beta_sd / e.beta.max(f64::MIN_POSITIVE)).max(e.phi_sd / e.phi.max(f64::MIN_POSITIVE));
     let top = problem.laser.max_power;
@@ -363,7 +361,7 @@ fn excite(job: &ValidJob, belief: &Belief, problem: &Problem, now: &Surface, cut
     if id.excite <= 0.0 || noiseless || rel <= id.excite || cut.power >= top {
         return cut;
     }
-    let worst = problem.tissue.low_corner(box_u(&e));
+    let worst = problem.lead_tissue(box_u(&e));
     let margin = BOX_SDS * belief.max_sd();
     let fire = |power: f64| {
         let mut s = now.clone();
@@ -511,7 +509,7 @@ fn box_u(e: &Estimate) -> f64 {
 fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
     let (problem, spec) = planning(job, belief);
     let u = match &belief.estimator {
-        Some(est) => box_u(&est.estimate()),
+        Some(est) => box_u(&est.estimate().in_box()),
         None => {
             let set = match &job.planner {
                 PlannerSpec::GraphSearch(g) => g.lead_robust,
@@ -520,9 +518,17 @@ fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tis
             policy::lead_robust(set, Execution::FirstCutOnly)
         }
     };
-    let worst = problem
-        .tissue
-        .low_corner(spec.robust().map_or(u, |r| r.max(u)));
+    let worst = match (&problem.lead_corner, spec.robust()) {
+        (Some(corner), None) => *corner,
+        (Some(corner), Some(r)) => {
+            let ff = problem.tissue.low_corner(r);
+            Tissue {
+                beta: corner.beta.min(ff.beta),
+                phi: corner.phi.min(ff.phi),
+            }
+        }
+        (None, r) => problem.tissue.low_corner(r.map_or(u, |r| r.max(u))),
+    };
     (problem, spec, worst)
 }
 

@@ -5,8 +5,11 @@
 //! a = E dt g(d) the energy the beam delivers at the point's distance d from its axis. The
 //! sensor measures heights, so a row is the measured height change against
 //! e_z (a, -1), with e_z the beam direction's z component (negative: cuts go down). Only points
-//! that every tissue in the current box would cut are used: near the crater's rim the depth
-//! is clipped at 0 and the relation is no longer linear.
+//! that every tissue in the current box would cut give rows: near the crater's rim the depth
+//! is clipped at 0 and the relation is no longer linear. A point that some tissues of the
+//! box cut and others do not is censored: it updates the posterior by assumed density
+//! filtering instead ([`Estimator::observe_censored`]), so that a cut that removes less than
+//! planned, or nothing, still teaches the estimator where phi lies.
 //!
 //! The estimator keeps sufficient statistics (sums of h h^T, h y, y^2), not a running
 //! covariance, so that the noise level can be re-estimated from the residuals at any time and
@@ -105,6 +108,20 @@ impl Estimate {
             phi: self.phi,
         }
     }
+
+    /// The estimate a decision plans with: the mean moved into the credible box. The mean
+    /// leaves the box when a censored observation moved it past the prior box (a cut fired
+    /// near threshold that removed nothing says only "phi is higher", and the Gaussian's
+    /// mean then lies far past the cut's energy); planning with it would ask for cuts the
+    /// box's deepest tissue cannot take safely, while the box's edge fires a cut just
+    /// stronger than the one that removed nothing.
+    pub fn in_box(&self) -> Estimate {
+        Estimate {
+            beta: self.beta.clamp(self.bounds.beta.lo, self.bounds.beta.hi),
+            phi: self.phi.clamp(self.bounds.phi.lo, self.bounds.phi.hi),
+            ..*self
+        }
+    }
 }
 
 /// The tissue estimate after one executed cut.
@@ -198,6 +215,25 @@ pub struct Estimator {
     /// rows made from it make the posterior overconfident.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     last_z: Vec<f64>,
+    /// What the censored observations taught ([`Estimator::observe_censored`]), as the
+    /// information (row-major 2 x 2) and information-weighted mean they add to the
+    /// posterior. Unlike the rows, they are not rescaled when the noise sd is re-estimated:
+    /// each was matched to the posterior of its time.
+    #[serde(default)]
+    site_info: [f64; 4],
+    #[serde(default)]
+    site_eta: [f64; 2],
+    /// Censored observations absorbed.
+    #[serde(default)]
+    sites: usize,
+    /// Hard lower bounds on phi from censored points, `[a, delta]`: a point that received
+    /// energy `a` moved less than `delta` deeper than it could have by noise (3 sd), so
+    /// every tissue with (a - phi) / beta > delta is ruled out: phi >= a - delta beta. The
+    /// Gaussian posterior cannot hold such an edge, and without it the box's deepest
+    /// tissue stays deep after cuts that removed nothing. Only bounds no other one
+    /// dominates over the prior box's beta are kept.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    phi_floors: Vec<[f64; 2]>,
 }
 
 impl Estimator {
@@ -222,6 +258,10 @@ impl Estimator {
             yy: 0.0,
             rows: 0,
             last_z: Vec::new(),
+            site_info: [0.0; 4],
+            site_eta: [0.0; 2],
+            sites: 0,
+            phi_floors: Vec::new(),
         }
     }
 
@@ -262,17 +302,100 @@ impl Estimator {
         let k = CutKernel::new(cut, &Tissue::default(), laser);
         let ez = k.dir.z;
         let mut added = 0;
+        let mut censored = Vec::new();
         for (p, q) in before.points.iter().zip(&observed.points) {
             let a = k.delivered_at_distance(k.distance(p));
             // Shallowest tissue of the box: theta1 = 1/beta_hi, theta2 = phi_hi/beta_hi.
             let least = (a - bounds.phi.hi) / bounds.beta.hi;
             if least <= MIN_DEPTH {
+                if cuts_for_some(a, &bounds) {
+                    censored.push((a, scale * ez, scale * (q.z - p.z)));
+                }
                 continue;
             }
             self.add_row([scale * ez * a, -scale * ez], scale * (q.z - p.z));
             added += 1;
         }
+        self.absorb_censored(&censored, bounds.beta.hi);
         added
+    }
+
+    /// After a cut's rows: each censored point `(a, c, y)` is matched to the posterior that
+    /// already holds them, and the one that bounds phi from below the most (at the box's
+    /// `beta_hi`) is kept as a hard bound.
+    fn absorb_censored(&mut self, censored: &[(f64, f64, f64)], beta_hi: f64) {
+        let sd = self.noise_sd();
+        let mut best: Option<[f64; 2]> = None;
+        for &(a, c, y) in censored {
+            self.observe_censored(a, c, y);
+            if c >= 0.0 {
+                continue;
+            }
+            // The depth measured (y / c) plus 3 sd of its noise.
+            let delta = (y / c).max(0.0) + BOX_SDS * sd / -c;
+            if best.is_none_or(|[b, d]| a - delta * beta_hi > b - d * beta_hi) {
+                best = Some([a, delta]);
+            }
+        }
+        if let Some(f) = best {
+            self.add_phi_floor(f);
+        }
+    }
+
+    /// Keeps `f` unless a kept bound dominates it over the prior box's beta; drops the kept
+    /// bounds it dominates.
+    fn add_phi_floor(&mut self, f: [f64; 2]) {
+        let ends = [self.prior_box.beta.lo, self.prior_box.beta.hi];
+        let at = |g: [f64; 2], beta: f64| g[0] - g[1] * beta;
+        let dominates = |g: [f64; 2], h: [f64; 2]| ends.iter().all(|&b| at(g, b) >= at(h, b));
+        if self.phi_floors.iter().any(|&g| dominates(g, f)) {
+            return;
+        }
+        self.phi_floors.retain(|&g| !dominates(f, g));
+        self.phi_floors.push(f);
+    }
+
+    /// The highest hard lower bound on phi for tissues with beta up to `beta_hi`.
+    fn phi_floor(&self, beta_hi: f64) -> f64 {
+        self.phi_floors
+            .iter()
+            .map(|g| g[0] - g[1] * beta_hi)
+            .fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    /// Learns from a point where some tissues of the box would have cut and others not
+    /// (its delivered energy `a` lies near phi): its height change `y` (scaled, as a row's)
+    /// is `c max(0, theta1 a - theta2)` plus noise, with `c` the scaled beam direction's z
+    /// component. Not linear, so the posterior is updated by assumed density filtering: the
+    /// Gaussian along `s = theta1 a - theta2` is replaced by the mean and variance of the
+    /// exact posterior along it (a Gaussian cut by the clip at 0, in closed form), and the
+    /// difference kept as a site. This is what teaches the estimator that phi is higher than
+    /// planned when a cut fired near threshold removes nothing: no point then moves clearly
+    /// and no row exists. Updates that would not shrink the variance are skipped.
+    pub fn observe_censored(&mut self, a: f64, c: f64, y: f64) {
+        let sd = self.noise_sd();
+        let (m, cov) = self.posterior(sd);
+        let h = [a, -1.0];
+        let mu = h[0] * m[0] + h[1] * m[1];
+        let v = h[0] * (cov[0] * h[0] + cov[1] * h[1]) + h[1] * (cov[2] * h[0] + cov[3] * h[1]);
+        let Some((mu2, v2)) = clipped_posterior(mu, v, c, y, sd) else {
+            return;
+        };
+        if !(v2 > 0.0 && v2 < v) {
+            return;
+        }
+        let tau = 1.0 / v2 - 1.0 / v;
+        let eta = mu2 / v2 - mu / v;
+        if !(tau.is_finite() && eta.is_finite()) {
+            return;
+        }
+        self.site_info[0] += tau * h[0] * h[0];
+        self.site_info[1] += tau * h[0] * h[1];
+        self.site_info[2] += tau * h[1] * h[0];
+        self.site_info[3] += tau * h[1] * h[1];
+        self.site_eta[0] += eta * h[0];
+        self.site_eta[1] += eta * h[1];
+        self.sites += 1;
     }
 
     /// [`Estimator::observe_cut`] for a batch of cuts observed once, after the last:
@@ -281,7 +404,9 @@ impl Estimator {
     /// cuts it for every tissue of the box or for none, and the cuts that do are vertical
     /// (a vertical beam's reach does not depend on how deep earlier cuts took the point) or
     /// are a single cut (fired on the point where `before` has it). Such a point gives one
-    /// row: the sum of the single-cut rows. Other points are left out. The point's path
+    /// row: the sum of the single-cut rows. A point that one cut alone reached, and whose
+    /// depth under it is censored (some tissue of the box cuts it, some does not), is learnt
+    /// from as by [`Estimator::observe_censored`]. Other points are left out. The point's path
     /// through the batch is followed with the current estimate, to tell which later cuts
     /// reach it. Returns the rows added.
     pub fn observe_batch(
@@ -306,9 +431,12 @@ impl Estimator {
             .filter(|(k, _)| k.radius > 0.0)
             .collect();
         let mut added = 0;
-        'points: for (p0, q) in before.points.iter().zip(&observed.points) {
+        let mut censored = Vec::new();
+        for (p0, q) in before.points.iter().zip(&observed.points) {
             let mut p = *p0;
             let (mut h, mut clear, mut angled) = ([0.0, 0.0], 0usize, false);
+            // Cuts that may have reached the point, and the last whose depth is censored.
+            let (mut reach, mut unclear) = (0usize, None);
             for (k, vertical) in &kernels {
                 let d = k.distance(&p);
                 if d >= k.radius {
@@ -318,9 +446,11 @@ impl Estimator {
                 if a <= bounds.phi.lo {
                     continue;
                 }
+                reach += 1;
                 let least = (a - bounds.phi.hi) / bounds.beta.hi;
                 if least <= MIN_DEPTH {
-                    continue 'points;
+                    unclear = Some((a, scale * k.dir.z));
+                    continue;
                 }
                 h[0] += k.dir.z * a;
                 h[1] -= k.dir.z;
@@ -329,12 +459,20 @@ impl Estimator {
                 let depth = ((a - e.phi) / e.beta).max(0.0);
                 p += depth * k.dir;
             }
+            if let Some((a, c)) = unclear {
+                // Only a point that one cut alone reached is censored in a known way.
+                if reach == 1 {
+                    censored.push((a, c, scale * (q.z - p0.z)));
+                }
+                continue;
+            }
             if clear == 0 || (clear > 1 && angled) {
                 continue;
             }
             self.add_row([scale * h[0], scale * h[1]], scale * (q.z - p0.z));
             added += 1;
         }
+        self.absorb_censored(&censored, bounds.beta.hi);
         added
     }
 
@@ -356,15 +494,16 @@ impl Estimator {
             1.0 / (self.prior_sd[0] * self.prior_sd[0]),
             1.0 / (self.prior_sd[1] * self.prior_sd[1]),
         ];
+        let si = &self.site_info;
         let info = [
-            p0[0] + r * self.hh[0],
-            r * self.hh[1],
-            r * self.hh[2],
-            p0[1] + r * self.hh[3],
+            p0[0] + r * self.hh[0] + si[0],
+            r * self.hh[1] + si[1],
+            r * self.hh[2] + si[2],
+            p0[1] + r * self.hh[3] + si[3],
         ];
         let eta = [
-            p0[0] * self.prior_mean[0] + r * self.hy[0],
-            p0[1] * self.prior_mean[1] + r * self.hy[1],
+            p0[0] * self.prior_mean[0] + r * self.hy[0] + self.site_eta[0],
+            p0[1] * self.prior_mean[1] + r * self.hy[1] + self.site_eta[1],
         ];
         let det = info[0] * info[3] - info[1] * info[2];
         let cov = [info[3] / det, -info[1] / det, -info[2] / det, info[0] / det];
@@ -420,19 +559,103 @@ impl Estimator {
                 hi: hi.max(lo),
             }
         };
+        let beta_box = clip(beta, beta_sd, self.prior_box.beta);
+        let mut phi_box = clip(phi, phi_sd, self.prior_box.phi);
+        // The hard bounds from censored points: the mean and the box no lower (the box is
+        // then never below them, even where the prior box is).
+        let floor = self.phi_floor(beta_box.hi);
+        phi_box.lo = phi_box.lo.max(floor);
+        phi_box.hi = phi_box.hi.max(floor);
         Estimate {
             beta,
-            phi,
+            phi: phi.max(floor),
             beta_sd,
             phi_sd,
             bounds: TissueBox {
-                beta: clip(beta, beta_sd, self.prior_box.beta),
-                phi: clip(phi, phi_sd, self.prior_box.phi),
+                beta: beta_box,
+                phi: phi_box,
             },
             noise_sd: sd,
             rows: self.rows,
         }
     }
+}
+
+/// Whether the box's deepest tissue cuts a point that receives energy `a` (its shallowest
+/// tissue may not: then the point is censored).
+fn cuts_for_some(a: f64, b: &TissueBox) -> bool {
+    (a - b.phi.lo) / b.beta.lo > MIN_DEPTH
+}
+
+/// Mean and variance of s given `y = c max(0, s) + N(0, sd^2)` and the prior s ~ N(mu, v):
+/// a mixture of the prior cut to s <= 0 (where y is pure noise) and the linear posterior
+/// cut to s > 0, weighted by their evidence. None when the numbers degenerate.
+fn clipped_posterior(mu: f64, v: f64, c: f64, y: f64, sd: f64) -> Option<(f64, f64)> {
+    if !(v > 0.0 && sd > 0.0) {
+        return None;
+    }
+    let r = sd * sd;
+    // s <= 0: evidence N(y; 0, r) Phi(-mu / sqrt v).
+    let sv = v.sqrt();
+    let lw_lo = log_normal_pdf(y, 0.0, r) + log_ndtr(-mu / sv);
+    let (m_lo, v_lo) = truncated(mu, v, false);
+    // s > 0: N(s; mu, v) N(y; c s, r) = N(y; c mu, r + c^2 v) N(s; m2, v2).
+    let v2 = 1.0 / (1.0 / v + c * c / r);
+    let m2 = v2 * (mu / v + c * y / r);
+    let lw_hi = log_normal_pdf(y, c * mu, r + c * c * v) + log_ndtr(m2 / v2.sqrt());
+    let (m_hi, v_hi) = truncated(m2, v2, true);
+    let top = lw_lo.max(lw_hi);
+    if !top.is_finite() {
+        return None;
+    }
+    let (w_lo, w_hi) = ((lw_lo - top).exp(), (lw_hi - top).exp());
+    let (p_lo, p_hi) = (w_lo / (w_lo + w_hi), w_hi / (w_lo + w_hi));
+    let mean = p_lo * m_lo + p_hi * m_hi;
+    let second = p_lo * (v_lo + m_lo * m_lo) + p_hi * (v_hi + m_hi * m_hi);
+    let var = second - mean * mean;
+    (mean.is_finite() && var.is_finite()).then_some((mean, var.max(0.0)))
+}
+
+/// Mean and variance of N(m, v) cut to s > 0 (`above`) or s <= 0.
+fn truncated(m: f64, v: f64, above: bool) -> (f64, f64) {
+    let sv = v.sqrt();
+    // x: the standardised distance of the mean inside the kept half-line.
+    let x = if above { m / sv } else { -m / sv };
+    // Inverse Mills ratio phi(x) / Phi(x), from logs so that deep tails stay finite.
+    let lam = (log_normal_pdf(x, 0.0, 1.0) - log_ndtr(x)).exp();
+    let shift = sv * lam;
+    let var = (v * (1.0 - x * lam - lam * lam)).max(0.0);
+    (if above { m + shift } else { m - shift }, var)
+}
+
+fn log_normal_pdf(x: f64, m: f64, var: f64) -> f64 {
+    -0.5 * ((x - m) * (x - m) / var + (2.0 * std::f64::consts::PI * var).ln())
+}
+
+/// ln Phi(x), the standard normal cdf, accurate in the lower tail: Phi(x) = erfc(-x/sqrt 2)/2
+/// with erfc in Chebyshev form t exp(-z^2 + P(t)) (fractional error under 1.2e-7).
+fn log_ndtr(x: f64) -> f64 {
+    let z = -x / std::f64::consts::SQRT_2;
+    if z > 0.0 {
+        log_erfc_pos(z) - std::f64::consts::LN_2
+    } else {
+        // Phi(x) = 1 - erfc(-z)/2 for x >= 0.
+        (-0.5 * log_erfc_pos(-z).exp()).ln_1p()
+    }
+}
+
+/// ln erfc(z) for z >= 0.
+fn log_erfc_pos(z: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    t.ln() - z * z + poly
 }
 
 #[cfg(test)]

@@ -193,6 +193,20 @@ pub struct Problem {
     pub cells: Vec<f64>,
     /// Where the problem sits in the patient, when it came from images.
     pub frame: Option<Frame>,
+    /// The lead box's deepest tissue when the caller knows the box itself (feedback that
+    /// identifies: the credible box's low corner, beta and phi each at their own low edge);
+    /// else the lead box is (1 - lead_robust) of `tissue`, which for a box narrow in phi
+    /// but wide in beta is far deeper in phi than the box.
+    pub lead_corner: Option<Tissue>,
+}
+
+impl Problem {
+    /// The deepest tissue the planner's lead cut must keep the floor for, with the lead box
+    /// `u` (> 0) of the request.
+    pub fn lead_tissue(&self, u: f64) -> Tissue {
+        self.lead_corner
+            .unwrap_or_else(|| self.tissue.low_corner(u))
+    }
 }
 
 impl Problem {
@@ -316,6 +330,7 @@ impl ProblemSpec {
             cells,
             grid,
             frame: self.frame,
+            lead_corner: None,
         })
     }
 

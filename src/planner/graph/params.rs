@@ -172,7 +172,7 @@ impl GraphParams {
             target_cost: self.target_cost.unwrap_or(f64::NEG_INFINITY),
             pseudo: self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT),
             aim_surface: self.aim.unwrap_or_default() == Aim::Surface,
-            lead_tissue: (lead_robust > 0.0).then_some(problem.tissue.low_corner(lead_robust)),
+            lead_tissue: (lead_robust > 0.0).then(|| problem.lead_tissue(lead_robust)),
             lead_pseudo: if self.lead_on_planning_floor {
                 self.pseudo_constraint.unwrap_or(DEFAULT_PSEUDO_CONSTRAINT)
             } else {

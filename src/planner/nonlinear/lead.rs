@@ -45,7 +45,7 @@ pub(super) struct Lead<'a> {
 
 impl<'a> Lead<'a> {
     pub fn new(problem: &'a Problem, state: &'a Surface, s: &'a Setup, u: f64) -> Self {
-        let tissue = problem.tissue.low_corner(u);
+        let tissue = problem.lead_tissue(u);
         // Every pair's worst-case depth within the room its point has above the true floor
         // (closed form; the forward model confirms the choice).
         let room: Vec<f64> = state
@@ -161,7 +161,7 @@ pub(super) fn safe_cuts(
             .filter(|c| s.is_cut(c.power))
             .collect()
     };
-    let worst = problem.tissue.low_corner(u);
+    let worst = problem.lead_tissue(u);
     let passes = |cuts: &[Cut]| {
         safe(
             problem,
