@@ -507,3 +507,52 @@ fn bad_excite_is_refused_naming_the_field() {
         );
     }
 }
+
+/// A narrow box-shaped well (9 points, 0.63 mm wide, 0.7 mm deep) in tissue whose plant
+/// has beta 5 % and phi 12 % above nominal. The nominal plan fires near-threshold cuts
+/// (about 1.8 W against the plant's phi 1.97) that remove nothing from the plant, so no
+/// point moves clearly and the estimator has no row: before censored points were learnt
+/// from, the run repeated such cuts to its 200-cut budget with the estimate at the prior
+/// and the well untouched (remaining 100 %, with and without noise). Now the points those
+/// cuts reached without moving raise phi's estimate and its box's low edge, the lead cut
+/// is kept safe for the box's own corner, and the run cuts the well.
+#[test]
+fn cuts_that_remove_nothing_teach_the_threshold() {
+    let n = 96;
+    let xs: Vec<f64> = (0..n)
+        .map(|i| -2.85 + 6.6 * i as f64 / (n - 1) as f64)
+        .collect();
+    let zd: Vec<f64> = (0..n)
+        .map(|i| if (52..=60).contains(&i) { -0.7 } else { 0.0 })
+        .collect();
+    let zc: Vec<f64> = zd.iter().map(|z| z - 0.45).collect();
+    let truth = Tissue {
+        beta: 3.1 * 1.05,
+        phi: 1.76 * 1.12,
+    };
+    for noise in [0.0, 0.01] {
+        for seed in [1, 2] {
+            let j = job(json!({
+                "problem": {"grid": {"x": xs}, "objective": zd, "constraint": zc,
+                            "tissue": {"beta": 3.1, "phi": 1.76}},
+                "planner": {"kind": "graph-search", "k_f": 2000, "max_cuts": 200},
+                "seed": seed,
+                "control": {"mode": "feedback", "identify": true,
+                            "plant": {"beta": truth.beta, "phi": truth.phi, "noise_std": noise}}
+            }));
+            let r = control::plan(&j).unwrap();
+            let m = &r.metrics;
+            let what = format!("noise {noise}, seed {seed}: {m:?}");
+            assert_eq!(m.violating_points, 0, "{what}");
+            assert!(m.remaining_pct < 25.0, "{what}");
+            let id = r.identification.as_ref().expect("identifying");
+            assert!(id.bounds.contains(truth), "{what}: {id:?}");
+            if noise == 0.0 {
+                let err = (id.beta / truth.beta - 1.0)
+                    .abs()
+                    .max((id.phi / truth.phi - 1.0).abs());
+                assert!(err < 1e-3, "{what}: estimate {id:?}");
+            }
+        }
+    }
+}
