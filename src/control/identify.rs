@@ -7,9 +7,10 @@
 //! e_z (a, -1), with e_z the beam direction's z component (negative: cuts go down). Only points
 //! that every tissue in the current box would cut give rows: near the crater's rim the depth
 //! is clipped at 0 and the relation is no longer linear. A point that some tissues of the
-//! box cut and others do not is censored: it updates the posterior by assumed density
-//! filtering instead ([`Estimator::observe_censored`]), so that a cut that removes less than
-//! planned, or nothing, still teaches the estimator where phi lies.
+//! box cut and others do not is censored: where a cut gave no row, its censored points update
+//! the posterior by assumed density filtering instead ([`Estimator::observe_censored`]) and
+//! bound phi from below, so that a cut that removes nothing still teaches the estimator
+//! where phi lies.
 //!
 //! The estimator keeps sufficient statistics (sums of h h^T, h y, y^2), not a running
 //! covariance, so that the noise level can be re-estimated from the residuals at any time and
@@ -316,7 +317,14 @@ impl Estimator {
             self.add_row([scale * ez * a, -scale * ez], scale * (q.z - p.z));
             added += 1;
         }
-        self.absorb_censored(&censored, bounds.beta.hi);
+        // Censored points only where the cut gave no row: then they are all the cut
+        // tells. Beside rows they add little, and their shallow depths carry the model's
+        // own error at the crater's rim: learnt from after every cut, they made identifying
+        // nonlinear feedback under noise violate the floor (1-3 points in 3 of 32 noisy
+        // sweep rows; 0 this way).
+        if added == 0 {
+            self.absorb_censored(&censored, bounds.beta.hi);
+        }
         added
     }
 
@@ -472,7 +480,14 @@ impl Estimator {
             self.add_row([scale * h[0], scale * h[1]], scale * (q.z - p0.z));
             added += 1;
         }
-        self.absorb_censored(&censored, bounds.beta.hi);
+        // Censored points only where the cut gave no row: then they are all the cut
+        // tells. Beside rows they add little, and their shallow depths carry the model's
+        // own error at the crater's rim: learnt from after every cut, they made identifying
+        // nonlinear feedback under noise violate the floor (1-3 points in 3 of 32 noisy
+        // sweep rows; 0 this way).
+        if added == 0 {
+            self.absorb_censored(&censored, bounds.beta.hi);
+        }
         added
     }
 
