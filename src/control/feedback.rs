@@ -508,18 +508,9 @@ fn box_u(e: &Estimate) -> f64 {
 /// afterwards costs one pass per cut.
 fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
     let (problem, spec) = planning(job, belief);
-    let u = match &belief.estimator {
-        Some(est) => box_u(&est.estimate().in_box()),
-        None => {
-            let set = match &job.planner {
-                PlannerSpec::GraphSearch(g) => g.lead_robust,
-                PlannerSpec::NonlinearOpt(n) => n.lead_robust,
-            };
-            policy::lead_robust(set, Execution::FirstCutOnly)
-        }
-    };
-    let worst = match (&problem.lead_corner, spec.robust()) {
-        (Some(corner), None) => *corner,
+    // With identification, `planning` set the credible box's own corner.
+    let worst = match (problem.lead_corner, spec.robust()) {
+        (Some(corner), None) => corner,
         (Some(corner), Some(r)) => {
             let ff = problem.tissue.low_corner(r);
             Tissue {
@@ -527,7 +518,14 @@ fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tis
                 phi: corner.phi.min(ff.phi),
             }
         }
-        (None, r) => problem.tissue.low_corner(r.map_or(u, |r| r.max(u))),
+        (None, r) => {
+            let set = match &job.planner {
+                PlannerSpec::GraphSearch(g) => g.lead_robust,
+                PlannerSpec::NonlinearOpt(n) => n.lead_robust,
+            };
+            let u = policy::lead_robust(set, Execution::FirstCutOnly);
+            problem.tissue.low_corner(r.map_or(u, |r| r.max(u)))
+        }
     };
     (problem, spec, worst)
 }

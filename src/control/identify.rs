@@ -224,9 +224,6 @@ pub struct Estimator {
     site_info: [f64; 4],
     #[serde(default)]
     site_eta: [f64; 2],
-    /// Censored observations absorbed.
-    #[serde(default)]
-    sites: usize,
     /// Hard lower bounds on phi from censored points, `[a, delta]`: a point that received
     /// energy `a` moved less than `delta` deeper than it could have by noise (3 sd), so
     /// every tissue with (a - phi) / beta > delta is ruled out: phi >= a - delta beta. The
@@ -261,7 +258,6 @@ impl Estimator {
             last_z: Vec::new(),
             site_info: [0.0; 4],
             site_eta: [0.0; 2],
-            sites: 0,
             phi_floors: Vec::new(),
         }
     }
@@ -317,21 +313,21 @@ impl Estimator {
             self.add_row([scale * ez * a, -scale * ez], scale * (q.z - p.z));
             added += 1;
         }
-        // Censored points only where the cut gave no row: then they are all the cut
-        // tells. Beside rows they add little, and their shallow depths carry the model's
-        // own error at the crater's rim: learnt from after every cut, they made identifying
-        // nonlinear feedback under noise violate the floor (1-3 points in 3 of 32 noisy
-        // sweep rows; 0 this way).
-        if added == 0 {
-            self.absorb_censored(&censored, bounds.beta.hi);
-        }
+        self.absorb_censored(added, &censored, bounds.beta.hi);
         added
     }
 
-    /// After a cut's rows: each censored point `(a, c, y)` is matched to the posterior that
-    /// already holds them, and the one that bounds phi from below the most (at the box's
-    /// `beta_hi`) is kept as a hard bound.
-    fn absorb_censored(&mut self, censored: &[(f64, f64, f64)], beta_hi: f64) {
+    /// After a cut's `rows`: where it gave none, each censored point `(a, c, y)` is matched
+    /// to the posterior, and the one that bounds phi from below the most (at the box's
+    /// `beta_hi`) is kept as a hard bound. Censored points only where the cut gave no row:
+    /// then they are all the cut tells. Beside rows they add little, and their shallow
+    /// depths carry the model's own error at the crater's rim: learnt from after every cut,
+    /// they made identifying nonlinear feedback under noise violate the floor (1-3 points in
+    /// 3 of 32 noisy sweep rows; 0 this way).
+    fn absorb_censored(&mut self, rows: usize, censored: &[(f64, f64, f64)], beta_hi: f64) {
+        if rows > 0 {
+            return;
+        }
         let sd = self.noise_sd();
         let mut best: Option<[f64; 2]> = None;
         for &(a, c, y) in censored {
@@ -403,7 +399,6 @@ impl Estimator {
         self.site_info[3] += tau * h[1] * h[1];
         self.site_eta[0] += eta * h[0];
         self.site_eta[1] += eta * h[1];
-        self.sites += 1;
     }
 
     /// [`Estimator::observe_cut`] for a batch of cuts observed once, after the last:
@@ -480,14 +475,7 @@ impl Estimator {
             self.add_row([scale * h[0], scale * h[1]], scale * (q.z - p0.z));
             added += 1;
         }
-        // Censored points only where the cut gave no row: then they are all the cut
-        // tells. Beside rows they add little, and their shallow depths carry the model's
-        // own error at the crater's rim: learnt from after every cut, they made identifying
-        // nonlinear feedback under noise violate the floor (1-3 points in 3 of 32 noisy
-        // sweep rows; 0 this way).
-        if added == 0 {
-            self.absorb_censored(&censored, bounds.beta.hi);
-        }
+        self.absorb_censored(added, &censored, bounds.beta.hi);
         added
     }
 

@@ -207,9 +207,7 @@ impl Problem {
         self.lead_corner
             .unwrap_or_else(|| self.tissue.low_corner(u))
     }
-}
 
-impl Problem {
     pub fn is_3d(&self) -> bool {
         self.grid.is_3d()
     }
