@@ -80,13 +80,14 @@ pub(super) fn expand(
         }
     }
     let pn = &tree.nodes[parent as usize];
-    Some(Child {
+    Some(Child::new(
+        root,
         parent,
         cut,
-        cost: pn.cost + delta,
-        entries: sc.moved.clone(),
-        checkpoint: checkpoint(tree, sc, pn.depth + 1),
-    })
+        pn.cost + delta,
+        sc.moved.clone(),
+        checkpoint(tree, sc, pn.depth + 1),
+    ))
 }
 
 /// `t.tan()`, without the call for the untilted axis (every 2-D cut's y): tan(+-0) = +-0.

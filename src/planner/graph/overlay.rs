@@ -175,7 +175,7 @@ impl Scratch {
         let mut len = 0usize;
         let mut cur = node;
         loop {
-            let nd = &tree.nodes[cur as usize];
+            let nd = &tree.links[cur as usize];
             if nd.cp != NO_CHECKPOINT {
                 // The checkpoint holds the whole overlay at `cur`: its points not stamped
                 // by the diffs below are looked up in its index, not stamped.
@@ -183,8 +183,8 @@ impl Scratch {
                 break;
             }
             let s = nd.start as usize;
-            for (j, en) in tree.entries[s..s + nd.len as usize].iter().enumerate() {
-                let m = &mut mark[en.idx as usize];
+            for (j, &idx) in tree.entry_idx[s..s + nd.len as usize].iter().enumerate() {
+                let m = &mut mark[idx as usize];
                 if m.gen != gen {
                     let r = (s + j) as u32;
                     *m = Mark { gen, slot: r };

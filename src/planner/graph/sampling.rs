@@ -266,15 +266,22 @@ impl Fenwick {
     }
 
     /// Index whose cumulative weight first exceeds `u * total`, u in [0, 1).
+    ///
+    /// Each level's choice is a coin flip to the branch predictor, so it is made without a
+    /// branch: the same comparisons and subtractions, masked rather than jumped over (a
+    /// mispredicted level cost more than its load).
     pub fn sample(&self, u: f64) -> usize {
         let mut t = u * self.total;
         let mut pos = 0;
-        let mut step = (self.tree.len() - 1).next_power_of_two();
+        let tree = &self.tree[..];
+        let mut step = (tree.len() - 1).next_power_of_two();
         while step > 0 {
             let nxt = pos + step;
-            if nxt < self.tree.len() && self.tree[nxt] <= t {
-                t -= self.tree[nxt];
-                pos = nxt;
+            if let Some(&v) = tree.get(nxt) {
+                // All ones when the level is taken: t - 0.0 is t, bit for bit (t >= 0).
+                let mask = 0u64.wrapping_sub(u64::from(v <= t));
+                t -= f64::from_bits(v.to_bits() & mask);
+                pos += step & mask as usize;
             }
             step >>= 1;
         }

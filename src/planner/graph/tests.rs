@@ -10,7 +10,9 @@ use super::overlay::Scratch;
 use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
-use super::tree::{next_tree_id, Checkpoint, Child, Entry, Guide, Node, Root, Tree, NO_CHECKPOINT};
+use super::tree::{
+    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Tree, NO_CHECKPOINT,
+};
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
 
@@ -68,24 +70,31 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         id: next_tree_id(),
         nodes: vec![
             Node {
-                parent: 0,
                 cut: Cut::vertical(0.0, 0.0, 0.0),
                 cost: c0,
-                start: 0,
-                len: 0,
                 depth: 0,
-                cp: NO_CHECKPOINT,
             },
             Node {
-                parent: 0,
                 cut: Cut::vertical(1.0, 0.0, 5.0),
                 cost: c_child,
+                depth: 1,
+            },
+        ],
+        links: vec![
+            Link {
+                parent: 0,
+                start: 0,
+                len: 0,
+                cp: NO_CHECKPOINT,
+            },
+            Link {
+                parent: 0,
                 start: 0,
                 len: 2,
-                depth: 1,
                 cp: NO_CHECKPOINT,
             },
         ],
+        entry_idx: entries.iter().map(|en| en.idx).collect(),
         entries,
         checkpoints: vec![],
         sums: vec![OnceLock::new(), OnceLock::new()],
@@ -136,20 +145,8 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
     let (_, mut tree, root) = small_tree(&p, &s, 7.5);
     let prm = GraphParams::default().settings(&p, 2.0, 0.05);
     // Add a child worse than the root: it becomes C_max and every weight is rebuilt.
-    let worse = Child {
-        parent: 1,
-        cut: Cut::vertical(2.0, 0.0, 9.0),
-        cost: 11.0,
-        entries: vec![],
-        checkpoint: None,
-    };
-    let better = Child {
-        parent: 1,
-        cut: Cut::vertical(2.0, 0.0, 3.0),
-        cost: 7.0,
-        entries: vec![],
-        checkpoint: None,
-    };
+    let worse = Child::new(&root, 1, Cut::vertical(2.0, 0.0, 9.0), 11.0, vec![], None);
+    let better = Child::new(&root, 1, Cut::vertical(2.0, 0.0, 3.0), 7.0, vec![], None);
     tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);
     assert_eq!(tree.best, 3);
@@ -246,13 +243,7 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
         &prm,
         vec![(
             0,
-            Child {
-                parent: 0,
-                cut: Cut::vertical(1.0, -2.0, 9.0),
-                cost: 1.0,
-                entries,
-                checkpoint: None,
-            },
+            Child::new(&root, 0, Cut::vertical(1.0, -2.0, 9.0), 1.0, entries, None),
         )],
     );
     let mut state: Vec<Point3<f64>> = pts.to_vec();

@@ -24,13 +24,20 @@ pub(super) struct Entry {
 
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Node {
-    pub parent: u32,
     pub cut: Cut,
     pub cost: f64,
+    pub depth: u32,
+}
+
+/// Where a node's state lies: what a build reads at every level of the path, kept apart
+/// from the node's cut and cost so that the walk up a path touches 16 bytes per level
+/// (a tree's links fit in L2; its nodes do not, and each level was a cache miss).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Link {
+    pub parent: u32,
     /// The node's diff is `Tree::entries[start..start + len]`.
     pub start: u32,
     pub len: u32,
-    pub depth: u32,
     /// Index into `Tree::checkpoints`, or NO_CHECKPOINT.
     pub cp: u32,
 }
@@ -128,6 +135,14 @@ impl<'a> Root<'a> {
         }
     }
 
+    /// How far entry `en`'s point has moved horizontally from its root position.
+    #[inline]
+    pub fn drift_of(&self, en: &Entry) -> f64 {
+        let r = &self.pts[en.idx as usize];
+        let (dx, dy) = (en.pos.x - r.x, en.pos.y - r.y);
+        (dx * dx + dy * dy).sqrt()
+    }
+
     /// C* of the root state.
     pub fn cost(&self, lambda: f64) -> f64 {
         self.e.iter().map(|&x| point_cost(x, lambda)).sum()
@@ -195,7 +210,12 @@ pub(super) struct Tree {
     /// Unique among the trees of this process: keys the overlays cached per thread.
     pub id: u64,
     pub nodes: Vec<Node>,
+    /// Per node, its parent, diff and checkpoint.
+    pub links: Vec<Link>,
     pub entries: Vec<Entry>,
+    /// `entries[r].idx`, alone: a build reads only the indices of a path's diffs, 16 to
+    /// a cache line rather than 1.6.
+    pub entry_idx: Vec<u32>,
     pub checkpoints: Vec<Checkpoint>,
     pub checkpoint_entries: usize,
     /// Per node, once it has been expanded: the sum of the position weights over its
@@ -224,14 +244,46 @@ pub(super) fn next_tree_id() -> u64 {
     NEXT.fetch_add(1, Ordering::Relaxed)
 }
 
-/// A child computed in parallel, inserted later in expansion order.
+/// A child computed in parallel, inserted later in expansion order. What insertion needs
+/// of it beyond a copy (its checkpoint's index, how far its points moved) is computed with
+/// it, on the pool: insertion is the round's serial part.
 pub(super) struct Child {
     pub parent: u32,
     pub cut: Cut,
     pub cost: f64,
     pub entries: Vec<Entry>,
     /// The child's whole overlay when its depth calls for a checkpoint.
-    pub checkpoint: Option<Vec<Entry>>,
+    pub checkpoint: Option<Checkpoint>,
+    /// The largest horizontal distance of its entries from their root positions, and
+    /// their lowest z.
+    drift: f64,
+    z_low: f64,
+}
+
+impl Child {
+    pub fn new(
+        root: &Root,
+        parent: u32,
+        cut: Cut,
+        cost: f64,
+        entries: Vec<Entry>,
+        checkpoint: Option<Vec<Entry>>,
+    ) -> Self {
+        let (mut drift, mut z_low) = (0.0f64, f64::INFINITY);
+        for en in &entries {
+            drift = drift.max(root.drift_of(en));
+            z_low = z_low.min(en.pos.z);
+        }
+        Child {
+            parent,
+            cut,
+            cost,
+            entries,
+            checkpoint: checkpoint.map(|all| Checkpoint::new(all, root.pts.len())),
+            drift,
+            z_low,
+        }
+    }
 }
 
 impl Tree {
@@ -240,16 +292,19 @@ impl Tree {
         Tree {
             id: next_tree_id(),
             nodes: vec![Node {
-                parent: 0,
                 cut: Cut::vertical(0.0, 0.0, 0.0),
                 cost: root_cost,
+                depth: 0,
+            }],
+            links: vec![Link {
+                parent: 0,
                 start: 0,
                 len: 0,
-                depth: 0,
                 cp: NO_CHECKPOINT,
             }],
             sums: vec![OnceLock::new()],
             entries: Vec::new(),
+            entry_idx: Vec::new(),
             checkpoints: Vec::new(),
             checkpoint_entries: 0,
             fen: Fenwick::from_weights(&[node_weight(root_cost, root_cost, prm.a, prm.eps_n)]),
@@ -328,39 +383,38 @@ impl Tree {
         // Entries are referred to by u32: far beyond any memory.
         assert!(self.entries.len() + c.entries.len() < u32::MAX as usize);
         let start = self.entries.len() as u32;
-        for en in &c.entries {
-            let r = &root.pts[en.idx as usize];
-            let dx = en.pos.x - r.x;
-            let dy = en.pos.y - r.y;
-            let d = (dx * dx + dy * dy).sqrt();
-            self.drift = self.drift.max(d);
-            self.z_min = self.z_min.min(en.pos.z);
-            if let Some(&b) = root.bucket.get(en.idx as usize) {
-                let b = b as usize;
-                self.bucket_drift[b] = self.bucket_drift[b].max(d);
+        self.drift = self.drift.max(c.drift);
+        self.z_min = self.z_min.min(c.z_low);
+        if !root.bucket.is_empty() {
+            for en in &c.entries {
+                let b = root.bucket[en.idx as usize] as usize;
+                self.bucket_drift[b] = self.bucket_drift[b].max(root.drift_of(en));
                 self.bucket_low[b] = self.bucket_low[b].min(en.pos.z);
             }
         }
         self.entries.extend_from_slice(&c.entries);
+        self.entry_idx.extend(c.entries.iter().map(|en| en.idx));
         let id = self.nodes.len() as u32;
         // Kept only while the budget allows: decided here, in expansion order, so the
         // tree is the same whatever the thread count (and plans never depend on it).
         let cp = match c.checkpoint {
-            Some(all) if self.checkpoint_entries + all.len() <= CHECKPOINT_BUDGET => {
-                self.checkpoint_entries += all.len();
-                self.checkpoints.push(Checkpoint::new(all, root.pts.len()));
+            Some(all) if self.checkpoint_entries + all.entries.len() <= CHECKPOINT_BUDGET => {
+                self.checkpoint_entries += all.entries.len();
+                self.checkpoints.push(all);
                 (self.checkpoints.len() - 1) as u32
             }
             _ => NO_CHECKPOINT,
         };
         self.sums.push(OnceLock::new());
         self.nodes.push(Node {
-            parent: c.parent,
             cut: c.cut,
             cost: c.cost,
+            depth: self.nodes[c.parent as usize].depth + 1,
+        });
+        self.links.push(Link {
+            parent: c.parent,
             start,
             len: c.entries.len() as u32,
-            depth: self.nodes[c.parent as usize].depth + 1,
             cp,
         });
         if c.cost < self.best_node().cost {
@@ -373,9 +427,8 @@ impl Tree {
         let mut cuts = Vec::new();
         let mut cur = node;
         while cur != 0 {
-            let nd = &self.nodes[cur as usize];
-            cuts.push(nd.cut);
-            cur = nd.parent;
+            cuts.push(self.nodes[cur as usize].cut);
+            cur = self.links[cur as usize].parent;
         }
         cuts.reverse();
         cuts
