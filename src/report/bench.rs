@@ -85,6 +85,11 @@ pub struct BenchArgs {
     /// their ratios are printed too.
     #[arg(long, default_value_t = 1)]
     pub graph_reps: usize,
+    /// Timed runs of our side per rep of the graph-search comparison; the rep reports their
+    /// median. Ours takes about 0.15 s against the peer's two minutes, so one run of ours
+    /// measures the host's noise in that instant as much as the search.
+    #[arg(long, default_value_t = 7)]
+    pub graph_ours_runs: usize,
     /// Run only the graph-search comparison against peer_graph.py and print it.
     #[arg(long)]
     pub graph_only: bool,
@@ -254,11 +259,20 @@ fn graph_vs_numpy(args: &BenchArgs) {
                 return;
             }
         };
-        let (r, secs) = report::timed(|| report::run(&job));
+        let runs = args.graph_ours_runs.max(1);
+        let mut times = Vec::with_capacity(runs);
+        let mut last = None;
+        for _ in 0..runs {
+            let (r, secs) = report::timed(|| report::run(&job));
+            times.push(secs);
+            last = Some(r);
+        }
+        let Some(r) = last else { return };
+        let (_, secs) = best_median(&mut times);
         let ours = r.stats.nodes_expanded as f64 / secs;
         let peer = p["expansions_per_s"].as_f64().unwrap_or(f64::NAN);
         println!(
-            "peer: {:.0} expansions/s, mse {:.4e}, {:.2}s | ours: {:.0} expansions/s, mse {:.4e}, {:.3}s | expansions/s ratio {:.0}x",
+            "peer: {:.0} expansions/s, mse {:.4e}, {:.2}s | ours (median of {runs}): {:.0} expansions/s, mse {:.4e}, {:.3}s | expansions/s ratio {:.0}x",
             peer, p["mse"].as_f64().unwrap_or(f64::NAN), p["seconds"].as_f64().unwrap_or(f64::NAN),
             ours, r.metrics.mse, secs, ours / peer
         );

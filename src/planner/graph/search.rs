@@ -121,24 +121,23 @@ fn expand_batch(
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
     let first = batch.first;
-    let children: Vec<Option<Child>> = (0..batch.len)
+    // Kept in expansion order: rayon's collect keeps the order of its input, filtered or not.
+    (0..batch.len)
         .into_par_iter()
         .with_min_len(MIN_TASK)
-        .map(|k| {
-            let mut rng = Stream::new(batch.base, first + k as u64);
+        .filter_map(|k| {
+            let k = first + k as u64;
+            let mut rng = Stream::new(batch.base, k);
             let node = tree.fen.sample(rng.random::<f64>()) as u32;
-            SCRATCH.with(|cell| {
-                let mut sc = cell.borrow_mut();
-                let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-                sc.prepare(tree, root, node, prm.eps_l, shadow);
-                expand(tree, root, prm, levels, &mut sc, node, &mut rng)
-            })
+            SCRATCH
+                .with(|cell| {
+                    let mut sc = cell.borrow_mut();
+                    let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+                    sc.prepare(tree, root, node, prm.eps_l, shadow);
+                    expand(tree, root, prm, levels, &mut sc, node, &mut rng)
+                })
+                .map(|c| (k, c))
         })
-        .collect();
-    children
-        .into_iter()
-        .zip(first..)
-        .filter_map(|(c, k)| Some((k, c?)))
         .collect()
 }
 

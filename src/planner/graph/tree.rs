@@ -253,7 +253,7 @@ pub(super) struct Child {
     pub cost: f64,
     pub entries: Vec<Entry>,
     /// The child's whole overlay when its depth calls for a checkpoint.
-    pub checkpoint: Option<Checkpoint>,
+    pub checkpoint: Option<Box<Checkpoint>>,
     /// The largest horizontal distance of its entries from their root positions, and
     /// their lowest z.
     drift: f64,
@@ -279,7 +279,7 @@ impl Child {
             cut,
             cost,
             entries,
-            checkpoint: checkpoint.map(|all| Checkpoint::new(all, root.pts.len())),
+            checkpoint: checkpoint.map(|all| Box::new(Checkpoint::new(all, root.pts.len()))),
             drift,
             z_low,
         }
@@ -400,7 +400,7 @@ impl Tree {
         let cp = match c.checkpoint {
             Some(all) if self.checkpoint_entries + all.entries.len() <= CHECKPOINT_BUDGET => {
                 self.checkpoint_entries += all.entries.len();
-                self.checkpoints.push(all);
+                self.checkpoints.push(*all);
                 (self.checkpoints.len() - 1) as u32
             }
             _ => NO_CHECKPOINT,
