@@ -261,6 +261,36 @@ impl Fenwick {
         self.prefix(i + 1) - self.prefix(i)
     }
 
+    /// [`Fenwick::sample`] of each of `us` into `out` (the same indices), the descents in
+    /// lockstep: one level of every draw before the next, so that their loads, independent,
+    /// are in flight together (in a 10^5-node tree the lower levels miss the caches).
+    pub fn sample_many(&self, us: &[f64], out: &mut [usize]) {
+        const MAX: usize = 16;
+        for (us, out) in us.chunks(MAX).zip(out.chunks_mut(MAX)) {
+            let n = us.len();
+            let mut t = [0.0f64; MAX];
+            let mut pos = [0usize; MAX];
+            for (t, &u) in t.iter_mut().zip(us) {
+                *t = u * self.total;
+            }
+            let tree = &self.tree[..];
+            let mut step = (tree.len() - 1).next_power_of_two();
+            while step > 0 {
+                for (t, pos) in t[..n].iter_mut().zip(&mut pos[..n]) {
+                    if let Some(&v) = tree.get(*pos + step) {
+                        let mask = 0u64.wrapping_sub(u64::from(v <= *t));
+                        *t -= f64::from_bits(v.to_bits() & mask);
+                        *pos += step & mask as usize;
+                    }
+                }
+                step >>= 1;
+            }
+            for (o, &p) in out.iter_mut().zip(&pos[..n]) {
+                *o = p.min(self.len.saturating_sub(1));
+            }
+        }
+    }
+
     pub fn total(&self) -> f64 {
         self.total
     }
@@ -345,6 +375,36 @@ mod tests {
                     levels.partition_point(|&e| e < ep),
                     "{ep}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn lockstep_draws_are_the_single_draws() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for n in [1usize, 2, 7, 64, 1000, 4097] {
+            let w: Vec<f64> = (0..n)
+                .map(|i| {
+                    if i % 5 == 0 {
+                        0.0
+                    } else {
+                        rng.random::<f64>().powi(6)
+                    }
+                })
+                .collect();
+            let mut f = Fenwick::from_weights(&w[..1]);
+            for &x in &w[1..] {
+                f.push(x);
+            }
+            // Boundaries exactly, then uniform draws, in runs of every length up to 40.
+            let mut us: Vec<f64> = vec![0.0, 0.5, 1.0 - f64::EPSILON];
+            us.extend((0..37).map(|_| rng.random::<f64>()));
+            for len in 1..=us.len() {
+                let mut out = vec![usize::MAX; len];
+                f.sample_many(&us[..len], &mut out);
+                for (u, o) in us[..len].iter().zip(&out) {
+                    assert_eq!(*o, f.sample(*u), "n {n} u {u}");
+                }
             }
         }
     }

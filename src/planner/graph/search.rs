@@ -26,9 +26,10 @@ use crate::planner::{Progress, RoundPlan, Steering};
 /// A round gives up after this many expansions per node of k_F: nearly every child then
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
-/// Fewest expansions a rayon task runs: one expansion is about a microsecond, and a
-/// smaller task costs more in hand-overs than it does in work.
-const MIN_TASK: usize = 4;
+/// Expansions a rayon task runs: one expansion is about a microsecond, and a smaller task
+/// costs more in hand-overs than it does in work. Execution only: the plan is the same for
+/// any value.
+const CHUNK: usize = 8;
 
 /// Where a round starts: the nominal state, and for a robust round the low corner's.
 #[derive(Clone, Copy)]
@@ -121,22 +122,40 @@ fn expand_batch(
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
     let first = batch.first;
-    // Kept in expansion order: rayon's collect keeps the order of its input, filtered or not.
-    (0..batch.len)
+    // Kept in expansion order: rayon's collect keeps the order of its input, and each chunk
+    // returns its children in order.
+    let chunks = batch.len.div_ceil(CHUNK);
+    (0..chunks)
         .into_par_iter()
-        .with_min_len(MIN_TASK)
-        .filter_map(|k| {
-            let k = first + k as u64;
-            let mut rng = Stream::new(batch.base, k);
-            let node = tree.fen.sample(rng.random::<f64>()) as u32;
-            SCRATCH
-                .with(|cell| {
-                    let mut sc = cell.borrow_mut();
-                    let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+        .flat_map_iter(|c| {
+            let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
+            // The chunk's node draws first, all at once: each is the first word of its
+            // expansion's stream, and the descents, independent, overlap their cache misses.
+            let mut rngs: Vec<Stream> = ks
+                .clone()
+                .map(|k| Stream::new(batch.base, first + k as u64))
+                .collect();
+            let mut nodes = [0usize; CHUNK];
+            let mut us = [0.0f64; CHUNK];
+            for (u, rng) in us.iter_mut().zip(&mut rngs) {
+                *u = rng.random::<f64>();
+            }
+            tree.fen
+                .sample_many(&us[..rngs.len()], &mut nodes[..rngs.len()]);
+            tree.warm(&nodes[..rngs.len()]);
+            let mut out = Vec::new();
+            SCRATCH.with(|cell| {
+                let mut sc = cell.borrow_mut();
+                let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+                for ((k, rng), &node) in ks.zip(&mut rngs).zip(&nodes) {
+                    let node = node as u32;
                     sc.prepare(tree, root, node, prm.eps_l, shadow);
-                    expand(tree, root, prm, levels, &mut sc, node, &mut rng)
-                })
-                .map(|c| (k, c))
+                    if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
+                        out.push((first + k as u64, child));
+                    }
+                }
+            });
+            out
         })
         .collect()
 }

@@ -422,6 +422,41 @@ impl Tree {
         }
     }
 
+    /// Touches what the builds of `nodes` will read first, every path in lockstep up to its
+    /// checkpoint: each path is a chain of dependent loads from random places, and walked
+    /// side by side their cache misses overlap instead of following one another. Changes
+    /// nothing.
+    pub fn warm(&self, nodes: &[usize]) {
+        const MAX: usize = 16;
+        let mut cur = [0u32; MAX];
+        let n = nodes.len().min(MAX);
+        let mut acc = 0u64;
+        for (c, &node) in cur.iter_mut().zip(nodes) {
+            *c = node as u32;
+            if let Some(s) = self.sums.get(node).and_then(|s| s.get()) {
+                acc ^= s.0.to_bits();
+            }
+        }
+        let mut live = n;
+        while live > 0 {
+            live = 0;
+            for c in &mut cur[..n] {
+                if *c == 0 {
+                    continue;
+                }
+                let l = &self.links[*c as usize];
+                acc ^= u64::from(self.entry_idx.get(l.start as usize).copied().unwrap_or(0));
+                if l.cp != NO_CHECKPOINT {
+                    *c = 0;
+                    continue;
+                }
+                *c = l.parent;
+                live += 1;
+            }
+        }
+        std::hint::black_box(acc);
+    }
+
     /// Cuts on the path from the root to `node`, in execution order.
     pub fn path(&self, node: u32) -> Vec<Cut> {
         let mut cuts = Vec::new();
