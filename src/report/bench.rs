@@ -17,7 +17,7 @@ pub struct BenchArgs {
     /// Rounds of the graph-search comparison (both sides).
     #[arg(long, default_value_t = 3)]
     pub rounds: usize,
-    /// Skip the python peers.
+    /// Skip the python peers (with `--graph-only`: time our side alone).
     #[arg(long)]
     pub no_peers: bool,
     /// Skip the 3-D tumour.
@@ -248,7 +248,13 @@ fn graph_vs_numpy(args: &BenchArgs) {
     let reps = args.graph_reps.max(1);
     let (mut peer_rate, mut our_rate) = (Vec::new(), Vec::new());
     for _ in 0..reps {
-        let p = match report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"]) {
+        // With --no-peers, our side alone (the peer's line is left out).
+        let peer_run = if args.no_peers {
+            Ok(vec![serde_json::Value::Null])
+        } else {
+            report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"])
+        };
+        let p = match peer_run {
             Err(e) => {
                 println!("peer_graph.py: {e}");
                 return;
@@ -270,6 +276,14 @@ fn graph_vs_numpy(args: &BenchArgs) {
         let Some(r) = last else { return };
         let (_, secs) = best_median(&mut times);
         let ours = r.stats.nodes_expanded as f64 / secs;
+        if args.no_peers {
+            println!(
+                "ours (median of {runs}): {ours:.0} expansions/s, mse {:.4e}, {secs:.3}s (best {:.3}s)",
+                r.metrics.mse, times[0]
+            );
+            our_rate.push(ours);
+            continue;
+        }
         let peer = p["expansions_per_s"].as_f64().unwrap_or(f64::NAN);
         println!(
             "peer: {:.0} expansions/s, mse {:.4e}, {:.2}s | ours (median of {runs}): {:.0} expansions/s, mse {:.4e}, {:.3}s | expansions/s ratio {:.0}x",
@@ -279,7 +293,7 @@ fn graph_vs_numpy(args: &BenchArgs) {
         peer_rate.push(peer);
         our_rate.push(ours);
     }
-    if reps > 1 {
+    if reps > 1 && !args.no_peers {
         // Rates: the best is the largest.
         let (pb, pm) = best_median(&mut peer_rate.iter().map(|x| -x).collect::<Vec<_>>());
         let (ob, om) = best_median(&mut our_rate.iter().map(|x| -x).collect::<Vec<_>>());
