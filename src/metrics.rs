@@ -175,7 +175,10 @@ fn mean_nearest(a: &[Point3<f64>], b: &[Point3<f64>]) -> f64 {
     let mut sorted: Vec<Point3<f64>> = b.to_vec();
     sorted.sort_by(|p, q| p.x.total_cmp(&q.x));
     let xs: Vec<f64> = sorted.iter().map(|p| p.x).collect();
-    let total: f64 = a
+    // The distances in parallel, their sum in order: rayon's own sum adds in an order that
+    // depends on which thread stole what, and the same plan then scored a different last
+    // bit from run to run (seen as a flaky multi-instance equality test).
+    let nearest: Vec<f64> = a
         .par_iter()
         .map(|p| {
             let start = xs.partition_point(|&x| x < p.x);
@@ -200,13 +203,40 @@ fn mean_nearest(a: &[Point3<f64>], b: &[Point3<f64>]) -> f64 {
             }
             best.sqrt()
         })
-        .sum();
-    total / a.len() as f64
+        .collect();
+    nearest.iter().sum::<f64>() / a.len() as f64
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn chamfer_is_the_same_on_any_number_of_threads() {
+        let a: Vec<Point3<f64>> = (0..5000)
+            .map(|i| {
+                let t = i as f64 * 0.013;
+                Point3::new(t.sin() * 7.0, t.cos() * 3.0, (t * 3.1).sin())
+            })
+            .collect();
+        let b: Vec<Point3<f64>> = a
+            .iter()
+            .map(|p| p + Vector3::new(0.01, -0.02, 0.3))
+            .collect();
+        let on = |n: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .expect("a pool")
+                .install(|| chamfer(&a, &b))
+                .to_bits()
+        };
+        let one = on(1);
+        for n in [2, 3, 4, 7] {
+            assert_eq!(on(n), one, "{n} threads");
+        }
+    }
 
     #[test]
     fn chamfer_matches_brute_force() {
