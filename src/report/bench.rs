@@ -249,39 +249,34 @@ fn graph_vs_numpy(args: &BenchArgs) {
     let (mut peer_rate, mut our_rate) = (Vec::new(), Vec::new());
     for _ in 0..reps {
         // With --no-peers, our side alone (the peer's line is left out).
-        let peer_run = if args.no_peers {
-            Ok(vec![serde_json::Value::Null])
+        let p = if args.no_peers {
+            serde_json::Value::Null
         } else {
-            report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"])
-        };
-        let p = match peer_run {
-            Err(e) => {
-                println!("peer_graph.py: {e}");
-                return;
-            }
-            Ok(mut peers) if !peers.is_empty() => peers.swap_remove(0),
-            Ok(_) => {
-                println!("peer_graph.py printed nothing");
-                return;
+            match report::run_peer("peer_graph.py", &[&args.scenario, &kf, &rounds, "1"]) {
+                Err(e) => {
+                    println!("peer_graph.py: {e}");
+                    return;
+                }
+                Ok(mut peers) if !peers.is_empty() => peers.swap_remove(0),
+                Ok(_) => {
+                    println!("peer_graph.py printed nothing");
+                    return;
+                }
             }
         };
         let runs = args.graph_ours_runs.max(1);
-        let mut times = Vec::with_capacity(runs);
-        let mut last = None;
-        for _ in 0..runs {
-            let (r, secs) = report::timed(|| report::run(&job));
-            times.push(secs);
-            last = Some(r);
+        let (r, first) = report::timed(|| report::run(&job));
+        let mut times = vec![first];
+        for _ in 1..runs {
+            times.push(report::timed(|| report::run(&job)).1);
         }
-        let Some(r) = last else { return };
-        let (_, secs) = best_median(&mut times);
+        let (best, secs) = best_median(&mut times);
         let ours = r.stats.nodes_expanded as f64 / secs;
         if args.no_peers {
             println!(
-                "ours (median of {runs}): {ours:.0} expansions/s, mse {:.4e}, {secs:.3}s (best {:.3}s)",
-                r.metrics.mse, times[0]
+                "ours (median of {runs}): {ours:.0} expansions/s, mse {:.4e}, {secs:.3}s (best {best:.3}s)",
+                r.metrics.mse
             );
-            our_rate.push(ours);
             continue;
         }
         let peer = p["expansions_per_s"].as_f64().unwrap_or(f64::NAN);

@@ -261,9 +261,12 @@ impl Fenwick {
         self.prefix(i + 1) - self.prefix(i)
     }
 
-    /// [`Fenwick::sample`] of each of `us` into `out` (the same indices), the descents in
-    /// lockstep: one level of every draw before the next, so that their loads, independent,
-    /// are in flight together (in a 10^5-node tree the lower levels miss the caches).
+    /// The index whose cumulative weight first exceeds `u * total` for each `u` of `us`
+    /// (u in [0, 1)), into `out`: the descents in lockstep, one level of every draw before
+    /// the next, so that their loads, independent, are in flight together (in a 10^5-node
+    /// tree the lower levels miss the caches). Each level's choice is a coin flip to the
+    /// branch predictor, so it is made without a branch: the same comparisons and
+    /// subtractions, masked rather than jumped over.
     pub fn sample_many(&self, us: &[f64], out: &mut [usize]) {
         const MAX: usize = 16;
         for (us, out) in us.chunks(MAX).zip(out.chunks_mut(MAX)) {
@@ -278,6 +281,8 @@ impl Fenwick {
             while step > 0 {
                 for (t, pos) in t[..n].iter_mut().zip(&mut pos[..n]) {
                     if let Some(&v) = tree.get(*pos + step) {
+                        // All ones when the level is taken: t - 0.0 is t, bit for bit
+                        // (t >= 0).
                         let mask = 0u64.wrapping_sub(u64::from(v <= *t));
                         *t -= f64::from_bits(v.to_bits() & mask);
                         *pos += step & mask as usize;
@@ -295,23 +300,19 @@ impl Fenwick {
         self.total
     }
 
-    /// Index whose cumulative weight first exceeds `u * total`, u in [0, 1).
-    ///
-    /// Each level's choice is a coin flip to the branch predictor, so it is made without a
-    /// branch: the same comparisons and subtractions, masked rather than jumped over (a
-    /// mispredicted level cost more than its load).
+    /// Index whose cumulative weight first exceeds `u * total`, u in [0, 1): one draw, the
+    /// plain descent that [`Fenwick::sample_many`] is tested against (the search draws
+    /// only through that).
+    #[cfg(test)]
     pub fn sample(&self, u: f64) -> usize {
         let mut t = u * self.total;
         let mut pos = 0;
-        let tree = &self.tree[..];
-        let mut step = (tree.len() - 1).next_power_of_two();
+        let mut step = (self.tree.len() - 1).next_power_of_two();
         while step > 0 {
             let nxt = pos + step;
-            if let Some(&v) = tree.get(nxt) {
-                // All ones when the level is taken: t - 0.0 is t, bit for bit (t >= 0).
-                let mask = 0u64.wrapping_sub(u64::from(v <= t));
-                t -= f64::from_bits(v.to_bits() & mask);
-                pos += step & mask as usize;
+            if nxt < self.tree.len() && self.tree[nxt] <= t {
+                t -= self.tree[nxt];
+                pos = nxt;
             }
             step >>= 1;
         }
