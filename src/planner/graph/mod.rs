@@ -18,7 +18,9 @@
 //!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
 //!   in this tree; in 3-D each bucket also knows the heights and drift its points have in
 //!   the tree, so a bucket the tilted axis cannot come near at those heights is skipped;
-//! - expansions run in batches on rayon (`search`), one parallel pass per batch: each
+//! - expansions run in batches (`search`) on the round's team (`team`): the round's thread
+//!   and helpers that stay with it for the round, spinning briefly between batches rather
+//!   than forking and joining on rayon per batch of a few dozen expansions; each
 //!   expansion draws its node in its own task, from the tree as it stood before the
 //!   batch, and expansion k of a round draws from its own ChaCha stream (seed, round, k),
 //!   so the same job and seed give the same plan for any thread count. The stream is
@@ -43,6 +45,7 @@ pub mod params;
 pub mod sampling;
 mod search;
 mod stream;
+mod team;
 mod tree;
 
 #[cfg(test)]

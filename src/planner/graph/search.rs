@@ -1,6 +1,6 @@
-//! One round of the search: batches of expansions on rayon until the tree holds k_F nodes,
-//! the target cost is reached, the round gives up, or the caller cancels; then the path to
-//! the lowest-cost node.
+//! One round of the search: batches of expansions on the round's team (`team`) until the
+//! tree holds k_F nodes, the target cost is reached, the round gives up, or the caller
+//! cancels; then the path to the lowest-cost node.
 //!
 //! Determinism: expansion k of a round draws everything, its node first, from ChaCha
 //! stream k of the round's seed; the nodes of a batch are drawn from the tree as it stood
@@ -11,13 +11,13 @@
 use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 
 use super::expansion::{expand, Levels};
 use super::overlay::SCRATCH;
 use super::params::Settings;
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
+use super::team::{with_team, Team};
 use super::tree::{Child, Root, Tree};
 use crate::metrics;
 use crate::model::{Problem, Surface};
@@ -26,7 +26,7 @@ use crate::planner::{Progress, RoundPlan, Steering};
 /// A round gives up after this many expansions per node of k_F: nearly every child then
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
-/// Expansions a rayon task runs: one expansion is about a microsecond, and a smaller task
+/// Expansions a team's task runs: one expansion is about a microsecond, and a smaller task
 /// costs more in hand-overs than it does in work. Execution only: the plan is the same for
 /// any value.
 const CHUNK: usize = 8;
@@ -50,12 +50,15 @@ pub(super) fn plan_round(
     steer: &Steering,
     done: Progress,
 ) -> RoundPlan {
-    // On a pool worker, a batch's fork and join go by work stealing; from outside the pool
-    // each of them would be injected and waited for on a latch.
-    rayon::scope(|_| run_round(problem, start, prm, seed, round, steer, done))
+    // On a pool worker: the round's thread runs as the pool's threads do (the service lowers
+    // their priority), and its team's helpers, spawned from it, inherit that.
+    rayon::scope(|_| {
+        with_team(|team| run_round(problem, start, prm, seed, round, steer, done, team))
+    })
 }
 
-/// [`plan_round`]'s body, run on a pool worker.
+/// [`plan_round`]'s body, run on a pool worker with its team.
+#[allow(clippy::too_many_arguments)]
 fn run_round(
     problem: &Problem,
     start: Start,
@@ -64,6 +67,7 @@ fn run_round(
     round: usize,
     steer: &Steering,
     done: Progress,
+    team: &Team,
 ) -> RoundPlan {
     let state = start.state;
     let n = state.points.len();
@@ -89,7 +93,7 @@ fn run_round(
             first: expansions,
             shadow: start.shadow,
         };
-        let children = expand_batch(&tree, &root, prm, &levels, &batch);
+        let children = expand_batch(team, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -111,10 +115,11 @@ struct Batch<'a> {
     shadow: Option<&'a [Point3<f64>]>,
 }
 
-/// Runs a batch's expansions in parallel and returns the children in expansion order
+/// Runs a batch's expansions on the team and returns the children in expansion order
 /// (numbered from `first`). Expansion k draws its node, then everything else, from its
 /// own stream; the nodes come from the tree as it stood before the batch.
 fn expand_batch(
+    team: &Team,
     tree: &Tree,
     root: &Root,
     prm: &Settings,
@@ -122,42 +127,42 @@ fn expand_batch(
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
     let first = batch.first;
-    // Kept in expansion order: rayon's collect keeps the order of its input, and each chunk
-    // returns its children in order.
+    // Kept in expansion order: the team returns the chunks in order, and each chunk returns
+    // its children in order.
     let chunks = batch.len.div_ceil(CHUNK);
-    (0..chunks)
-        .into_par_iter()
-        .flat_map_iter(|c| {
-            let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
-            // The chunk's node draws first, all at once: each is the first word of its
-            // expansion's stream, and the descents, independent, overlap their cache misses.
-            let mut rngs: Vec<Stream> = ks
-                .clone()
-                .map(|k| Stream::new(batch.base, first + k as u64))
-                .collect();
-            let mut nodes = [0usize; CHUNK];
-            let mut us = [0.0f64; CHUNK];
-            for (u, rng) in us.iter_mut().zip(&mut rngs) {
-                *u = rng.random::<f64>();
-            }
-            tree.fen
-                .sample_many(&us[..rngs.len()], &mut nodes[..rngs.len()]);
-            tree.warm(&nodes[..rngs.len()]);
-            let mut out = Vec::new();
-            SCRATCH.with(|cell| {
-                let mut sc = cell.borrow_mut();
-                let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-                for ((k, rng), &node) in ks.zip(&mut rngs).zip(&nodes) {
-                    let node = node as u32;
-                    sc.prepare(tree, root, node, prm.eps_l, shadow);
-                    if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
-                        out.push((first + k as u64, child));
-                    }
+    team.map(chunks, |c| {
+        let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
+        // The chunk's node draws first, all at once: each is the first word of its
+        // expansion's stream, and the descents, independent, overlap their cache misses.
+        let mut rngs: Vec<Stream> = ks
+            .clone()
+            .map(|k| Stream::new(batch.base, first + k as u64))
+            .collect();
+        let mut nodes = [0usize; CHUNK];
+        let mut us = [0.0f64; CHUNK];
+        for (u, rng) in us.iter_mut().zip(&mut rngs) {
+            *u = rng.random::<f64>();
+        }
+        tree.fen
+            .sample_many(&us[..rngs.len()], &mut nodes[..rngs.len()]);
+        tree.warm(&nodes[..rngs.len()]);
+        let mut out = Vec::new();
+        SCRATCH.with(|cell| {
+            let mut sc = cell.borrow_mut();
+            let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+            for ((k, rng), &node) in ks.zip(&mut rngs).zip(&nodes) {
+                let node = node as u32;
+                sc.prepare(tree, root, node, prm.eps_l, shadow);
+                if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
+                    out.push((first + k as u64, child));
                 }
-            });
-            out
-        })
-        .collect()
+            }
+        });
+        out
+    })
+    .into_iter()
+    .flatten()
+    .collect()
 }
 
 /// The round's result: the path to the best node and the state it reaches.
