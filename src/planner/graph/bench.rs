@@ -36,7 +36,7 @@ impl<'a> OneExpansion<'a> {
         let tree = Tree::new(&root, root.cost(prm.lambda), &prm);
         let levels = Levels::new(problem, PowerSampler::new(prm.levels.clone(), prm.b));
         let mut sc = Scratch::new();
-        sc.build(&tree, &root, 0, prm.eps_l);
+        sc.build(&tree, &root, 0);
         OneExpansion {
             root,
             tree,

@@ -87,6 +87,7 @@ pub(super) fn expand(
         pn.cost + delta,
         sc.moved.clone(),
         checkpoint(tree, sc, pn.depth + 1),
+        sc.child_sums(tree, root, prm.eps_l),
     ))
 }
 

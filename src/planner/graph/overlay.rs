@@ -93,12 +93,11 @@ impl Scratch {
         tree: &Tree,
         root: &Root,
         node: u32,
-        eps_l: f64,
         shadow: Option<(&[Point3<f64>], &Tissue)>,
     ) {
         let key = Some((tree.id, node));
         if self.built != key {
-            self.build(tree, root, node, eps_l);
+            self.build(tree, root, node);
             self.built = key;
         }
         if let Some((start, worst)) = shadow {
@@ -164,7 +163,7 @@ impl Scratch {
 
     /// Builds the overlay of `node`: each point its path moved, at its latest position.
     /// Walking up the path, the first entry met for a point is its latest position.
-    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32, eps_l: f64) {
+    pub fn build(&mut self, tree: &Tree, root: &Root, node: u32) {
         self.ensure(root.pts.len());
         self.next_gen();
         self.sorted = None;
@@ -198,17 +197,27 @@ impl Scratch {
             cur = nd.parent;
         }
         self.ndiff = len;
-        // The node's sums, computed by the first build of the node.
-        let (in_t, rw) = *tree.sums[node as usize].get_or_init(|| {
-            let (mut acc, mut rw) = (0.0, 0.0);
-            for en in self.overlay(tree) {
-                acc += position_weight(en.e, eps_l);
-                rw += root.w[en.idx as usize];
-            }
-            (acc, rw)
-        });
+        // The node's sums, computed when it was made ([`Child::sums`]).
+        let (in_t, rw) = tree.sums[node as usize];
         self.in_t = in_t;
         self.root_w_t = rw;
+    }
+
+    /// The sums a child of the node built here keeps ([`Tree::sums`]), its cut having
+    /// moved the points of `moved`: the node's own, less the weights the moved points had
+    /// in it, plus their new ones; a point new to the overlay brings its root weight.
+    /// O(moved) rather than a walk of the child's whole overlay when it is first drawn.
+    pub fn child_sums(&self, tree: &Tree, root: &Root, eps_l: f64) -> (f64, f64) {
+        let view = self.view(tree);
+        let (mut in_t, mut rw) = (self.in_t, self.root_w_t);
+        for en in &self.moved {
+            in_t += position_weight(en.e, eps_l);
+            match view.get(en.idx as usize) {
+                Some(old) => in_t -= position_weight(old.e, eps_l),
+                None => rw += root.w[en.idx as usize],
+            }
+        }
+        (in_t.max(0.0), rw)
     }
 
     /// The overlay's entries, in order.

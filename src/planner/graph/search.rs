@@ -152,7 +152,7 @@ fn expand_batch(
             let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
             for ((k, rng), &node) in ks.zip(&mut rngs).zip(&nodes) {
                 let node = node as u32;
-                sc.prepare(tree, root, node, prm.eps_l, shadow);
+                sc.prepare(tree, root, node, shadow);
                 if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
                     out.push((first + k as u64, child));
                 }
@@ -179,7 +179,7 @@ fn best_plan(
     if tree.best != 0 {
         SCRATCH.with(|cell| {
             let mut sc = cell.borrow_mut();
-            sc.build(tree, root, tree.best, prm.eps_l);
+            sc.build(tree, root, tree.best);
             for en in sc.overlay(tree) {
                 out.points[en.idx as usize] = en.pos;
             }

@@ -1,6 +1,4 @@
-//! The tree and the overlay on a hand-built two-node tree.
-
-use std::sync::OnceLock;
+//! The tree and the overlay: on a hand-built two-node tree, and over real expansions.
 
 use nalgebra::Point3;
 use rand::SeedableRng;
@@ -66,6 +64,11 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         child_e[en.idx as usize] = en.e;
     }
     let c0 = 10.0;
+    // The child's sums over its overlay, the two moved points.
+    let sums1 = (
+        entries.iter().map(|en| position_weight(en.e, 1e-8)).sum(),
+        entries.iter().map(|en| root.w[en.idx as usize]).sum(),
+    );
     let tree = Tree {
         id: next_tree_id(),
         nodes: vec![
@@ -97,7 +100,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
         entry_idx: entries.iter().map(|en| en.idx).collect(),
         entries,
         checkpoints: vec![],
-        sums: vec![OnceLock::new(), OnceLock::new()],
+        sums: vec![(0.0, 0.0), sums1],
         checkpoint_entries: 0,
         fen: Fenwick::from_weights(&[
             node_weight(c0, c0, 6.0, 1e-6),
@@ -121,7 +124,7 @@ fn positions_are_drawn_with_the_nodes_own_weights() {
     let want: Vec<f64> = child_e.iter().map(|&x| position_weight(x, 1e-8)).collect();
     let total: f64 = want.iter().sum();
     let mut sc = Scratch::new();
-    sc.build(&tree, &root, 1, 1e-8);
+    sc.build(&tree, &root, 1);
     let mut rng = Stream::new(&Key::of(&ChaCha8Rng::seed_from_u64(3)), 0);
     let m = 100_000;
     let mut counts = [0usize; 6];
@@ -145,8 +148,25 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
     let (_, mut tree, root) = small_tree(&p, &s, 7.5);
     let prm = GraphParams::default().settings(&p, 2.0, 0.05);
     // Add a child worse than the root: it becomes C_max and every weight is rebuilt.
-    let worse = Child::new(&root, 1, Cut::vertical(2.0, 0.0, 9.0), 11.0, vec![], None);
-    let better = Child::new(&root, 1, Cut::vertical(2.0, 0.0, 3.0), 7.0, vec![], None);
+    let sums = tree.sums[1];
+    let worse = Child::new(
+        &root,
+        1,
+        Cut::vertical(2.0, 0.0, 9.0),
+        11.0,
+        vec![],
+        None,
+        sums,
+    );
+    let better = Child::new(
+        &root,
+        1,
+        Cut::vertical(2.0, 0.0, 3.0),
+        7.0,
+        vec![],
+        None,
+        sums,
+    );
     tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);
     assert_eq!(tree.best, 3);
@@ -238,14 +258,16 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
         })
         .collect();
     let moved = entries.clone();
-    tree.insert(
-        &root,
-        &prm,
-        vec![(
-            0,
-            Child::new(&root, 0, Cut::vertical(1.0, -2.0, 9.0), 1.0, entries, None),
-        )],
+    let sums = (
+        entries
+            .iter()
+            .map(|en| position_weight(en.e, prm.eps_l))
+            .sum(),
+        entries.iter().map(|en| root.w[en.idx as usize]).sum(),
     );
+    let cut = Cut::vertical(1.0, -2.0, 9.0);
+    let child = Child::new(&root, 0, cut, 1.0, entries, None, sums);
+    tree.insert(&root, &prm, vec![(0, child)]);
     let mut state: Vec<Point3<f64>> = pts.to_vec();
     for en in &moved {
         state[en.idx as usize] = en.pos;
@@ -276,4 +298,54 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
         }
     }
     assert!(hits > 1000, "{hits}");
+}
+
+/// Every node's sums, carried from its parent's as the child is made, are the sums of a
+/// walk over its whole overlay (what the first build of a node used to compute): after a
+/// few thousand real expansions, checkpoints and all, in 2-D and 3-D.
+#[test]
+fn carried_sums_are_the_sums_over_each_overlay() {
+    use super::expansion::{expand, Levels};
+    use super::sampling::PowerSampler;
+    use rand::Rng;
+    for (name, expansions) in [("two-cut", 20_000u64), ("tumor-3d", 6_000)] {
+        let p: Problem = crate::scenario::problem(name).unwrap().validate().unwrap();
+        let s = p.initial_surface();
+        let prm = GraphParams::default().settings(&p, 2.0, 0.0);
+        let root = Root::new(&p, &s.points, prm.eps_l);
+        let levels = Levels::new(&p, PowerSampler::new(prm.levels.clone(), prm.b));
+        let mut tree = Tree::new(&root, root.cost(prm.lambda), &prm);
+        let key = Key::of(&ChaCha8Rng::seed_from_u64(11));
+        let mut sc = Scratch::new();
+        for k in 0..expansions {
+            let mut rng = Stream::new(&key, k);
+            let mut node = [0usize];
+            tree.fen.sample_many(&[rng.random::<f64>()], &mut node);
+            let node = node[0] as u32;
+            sc.prepare(&tree, &root, node, None);
+            if let Some(c) = expand(&tree, &root, &prm, &levels, &mut sc, node, &mut rng) {
+                tree.insert(&root, &prm, vec![(k, c)]);
+            }
+        }
+        assert!(tree.nodes.len() > 200, "{name}: {} nodes", tree.nodes.len());
+        assert!(
+            !tree.checkpoints.is_empty(),
+            "{name}: no checkpoint was made"
+        );
+        for node in 0..tree.nodes.len() {
+            sc.build(&tree, &root, node as u32);
+            let (mut in_t, mut rw) = (0.0, 0.0);
+            for en in sc.overlay(&tree) {
+                in_t += position_weight(en.e, prm.eps_l);
+                rw += root.w[en.idx as usize];
+            }
+            let (got_in, got_rw) = tree.sums[node];
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()));
+            assert!(
+                close(got_in, in_t),
+                "{name} node {node}: {got_in} vs {in_t}"
+            );
+            assert!(close(got_rw, rw), "{name} node {node}: {got_rw} vs {rw}");
+        }
+    }
 }

@@ -4,7 +4,6 @@
 //! state walks a bounded number of levels.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::OnceLock;
 
 use nalgebra::Point3;
 
@@ -218,10 +217,10 @@ pub(super) struct Tree {
     pub entry_idx: Vec<u32>,
     pub checkpoints: Vec<Checkpoint>,
     pub checkpoint_entries: usize,
-    /// Per node, once it has been expanded: the sum of the position weights over its
-    /// overlay and the sum of the root's weights over the same points, each in the
-    /// overlay's order (what the position draw needs before it walks the overlay).
-    pub sums: Vec<OnceLock<(f64, f64)>>,
+    /// Per node: the sum of the position weights over its overlay and the sum of the
+    /// root's weights over the same points (what the position draw needs before it walks
+    /// the overlay), carried from parent to child ([`Child::sums`]).
+    pub sums: Vec<(f64, f64)>,
     /// Node weights, for drawing the node to expand.
     pub fen: Fenwick,
     /// Largest C* of any node.
@@ -254,6 +253,8 @@ pub(super) struct Child {
     pub entries: Vec<Entry>,
     /// The child's whole overlay when its depth calls for a checkpoint.
     pub checkpoint: Option<Box<Checkpoint>>,
+    /// Its [`Tree::sums`], from its parent's ([`super::overlay::Scratch::child_sums`]).
+    pub sums: (f64, f64),
     /// The largest horizontal distance of its entries from their root positions, and
     /// their lowest z.
     drift: f64,
@@ -268,6 +269,7 @@ impl Child {
         cost: f64,
         entries: Vec<Entry>,
         checkpoint: Option<Vec<Entry>>,
+        sums: (f64, f64),
     ) -> Self {
         let (mut drift, mut z_low) = (0.0f64, f64::INFINITY);
         for en in &entries {
@@ -280,6 +282,7 @@ impl Child {
             cost,
             entries,
             checkpoint: checkpoint.map(|all| Box::new(Checkpoint::new(all, root.pts.len()))),
+            sums,
             drift,
             z_low,
         }
@@ -302,7 +305,7 @@ impl Tree {
                 len: 0,
                 cp: NO_CHECKPOINT,
             }],
-            sums: vec![OnceLock::new()],
+            sums: vec![(0.0, 0.0)],
             entries: Vec::new(),
             entry_idx: Vec::new(),
             checkpoints: Vec::new(),
@@ -405,7 +408,7 @@ impl Tree {
             }
             _ => NO_CHECKPOINT,
         };
-        self.sums.push(OnceLock::new());
+        self.sums.push(c.sums);
         self.nodes.push(Node {
             cut: c.cut,
             cost: c.cost,
@@ -433,7 +436,7 @@ impl Tree {
         let mut acc = 0u64;
         for (c, &node) in cur.iter_mut().zip(nodes) {
             *c = node as u32;
-            if let Some(s) = self.sums.get(node).and_then(|s| s.get()) {
+            if let Some(s) = self.sums.get(node) {
                 acc ^= s.0.to_bits();
             }
         }
