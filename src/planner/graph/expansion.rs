@@ -50,9 +50,8 @@ pub(super) fn expand(
     rng: &mut Stream,
 ) -> Option<Child> {
     let p = root.problem;
-    let (cut, level, aimed) = draw_cut(tree, root, prm, &lv.power, sc, rng);
-    // The tilts' tangents, once: the kernel's direction and the swath both use them.
-    let tans = (tan(cut.theta_x), tan(cut.theta_y));
+    // With the tilts' tangents, once: the aim, the kernel's direction and the swath use them.
+    let (cut, tans, level, aimed) = draw_cut(tree, root, prm, &lv.power, sc, rng);
     let k = CutKernel::with_radius(&cut, tans, lv.radius[level], &p.tissue, &p.laser);
     if k.radius <= 0.0 {
         return None;
@@ -103,7 +102,7 @@ fn tan(t: f64) -> f64 {
 
 /// The cut: a position among the node's points, a tilt uniform in [-theta_max,
 /// theta_max] (two in 3-D), a power level weighted around the ideal power there, aimed
-/// as `aim` says; with the index of its power level.
+/// as `aim` says; with its tilts' tangents, the index of its power level and the point.
 fn draw_cut(
     tree: &Tree,
     root: &Root,
@@ -111,7 +110,7 @@ fn draw_cut(
     power: &PowerSampler,
     sc: &mut Scratch,
     rng: &mut Stream,
-) -> (Cut, usize, Point3<f64>) {
+) -> (Cut, (f64, f64), usize, Point3<f64>) {
     let p = root.problem;
     let three_d = p.is_3d();
     let (pos, e) = sc.sample_position(tree, root, prm.eps_l, rng);
@@ -127,13 +126,11 @@ fn draw_cut(
     let theta_y = if three_d { draw_angle() } else { 0.0 };
     let ep = ideal_power(e, p.tissue.beta, p.tissue.phi, p.laser.dt);
     let level = power.sample_index(ep, rng.random::<f64>());
+    let tans = (tan(theta_x), tan(theta_y));
     // Aim: the beam passes through the chosen point itself (x_L = x + z tan theta), or,
     // with aim = plane, through the point's (x, y) on the z = 0 plane as the paper writes it.
     let (ax, ay) = if prm.aim_surface {
-        (
-            pos.z * theta_x.tan(),
-            if three_d { pos.z * theta_y.tan() } else { 0.0 },
-        )
+        (pos.z * tans.0, if three_d { pos.z * tans.1 } else { 0.0 })
     } else {
         (0.0, 0.0)
     };
@@ -144,7 +141,7 @@ fn draw_cut(
         theta_y,
         power: power.levels()[level],
     };
-    (cut, level, pos)
+    (cut, tans, level, pos)
 }
 
 /// Whether a moved point at height `z` over (z_c, z_d) lies below the floor or the
