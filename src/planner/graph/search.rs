@@ -134,13 +134,14 @@ fn expand_batch(
         let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
         // The chunk's node draws first, all at once: each is the first word of its
         // expansion's stream, and the descents, independent, overlap their cache misses.
-        let mut rngs: Vec<Stream> = ks
-            .clone()
-            .map(|k| Stream::new(batch.base, first + k as u64))
-            .collect();
+        // On the stack (a chunk's streams were a heap allocation per chunk); the slots
+        // past a short chunk's end are never drawn from.
+        let mut all: [Stream; CHUNK] =
+            std::array::from_fn(|j| Stream::new(batch.base, first + (ks.start + j) as u64));
+        let rngs = &mut all[..ks.len()];
         let mut nodes = [0usize; CHUNK];
         let mut us = [0.0f64; CHUNK];
-        for (u, rng) in us.iter_mut().zip(&mut rngs) {
+        for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
             *u = rng.random::<f64>();
         }
         tree.fen
@@ -150,7 +151,7 @@ fn expand_batch(
         SCRATCH.with(|cell| {
             let mut sc = cell.borrow_mut();
             let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-            for ((k, rng), &node) in ks.zip(&mut rngs).zip(&nodes) {
+            for ((k, rng), &node) in ks.zip(rngs.iter_mut()).zip(&nodes) {
                 let node = node as u32;
                 sc.prepare(tree, root, node, shadow);
                 if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
