@@ -105,6 +105,18 @@ fn graph_search_alone() {
     }
 }
 
+/// The 3-D search alone (buckets, checkpoints, tilts in both axes): three rounds of a
+/// smaller tree than the default, so that it stays quick.
+#[test]
+fn graph_search_alone_tumor_3d() {
+    check(
+        "graph-alone-tumor-3d",
+        json!({"scenario": "tumor-3d",
+               "planner": {"kind": "graph-search", "debulk": "none", "k_f": 20000, "max_rounds": 3},
+               "seed": 1}),
+    );
+}
+
 #[test]
 fn nonlinear_opt() {
     for s in SCENARIOS_2D {
