@@ -236,6 +236,60 @@ impl BucketGrid {
         true
     }
 
+    /// The points of [`BucketGrid::around_buckets_while`], the same buckets, but the rows
+    /// from the one that holds `y` outwards (that row, the next above, the next below, ...);
+    /// within a row, the same order. A caller that stops at the first point of some kind
+    /// meets it sooner when such points cluster around `y`; one that needs the grid's
+    /// order sorts what it kept by (bucket, point), the order within a bucket.
+    #[inline]
+    pub fn around_buckets_from_row_while(
+        &self,
+        (xa, xb): (f64, f64),
+        (ya, yb): (f64, f64),
+        d: f64,
+        y: f64,
+        mut visit: impl FnMut(usize) -> bool,
+        mut f: impl FnMut(u32) -> bool,
+    ) -> bool {
+        let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
+        let (_, _, iym, _) = self.cells(0.0, 0.0, y, y);
+        let mid = iym.clamp(iy0, iy1);
+        let mut row = |iy: usize| -> bool {
+            let base = iy * self.nx;
+            for b in base + ix0..=base + ix1 {
+                let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
+                if a == e || !visit(b) {
+                    continue;
+                }
+                for &i in &self.items[a..e] {
+                    if !f(i) {
+                        return false;
+                    }
+                }
+            }
+            true
+        };
+        if !row(mid) {
+            return false;
+        }
+        let (mut up, mut down) = (mid + 1, mid);
+        while up <= iy1 || down > iy0 {
+            if up <= iy1 {
+                if !row(up) {
+                    return false;
+                }
+                up += 1;
+            }
+            if down > iy0 {
+                down -= 1;
+                if !row(down) {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
     /// Calls `f` for every point whose bucket meets the box (a superset of the points in it).
     #[inline]
     pub fn query(&self, xmin: f64, xmax: f64, ymin: f64, ymax: f64, mut f: impl FnMut(u32)) {
@@ -283,6 +337,57 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn rows_from_the_middle_are_the_grid_walk_reordered() {
+        let pts: Vec<Point3<f64>> = (0..900)
+            .map(|i| {
+                let (a, b) = ((i % 30) as f64, (i / 30) as f64);
+                Point3::new(0.5 * a + 0.02 * b, 0.5 * b - 0.01 * a * a, 0.0)
+            })
+            .collect();
+        let grid = BucketGrid::new(&pts, true);
+        let of = grid.bucket_of();
+        for (xs, ys, d, y) in [
+            ((3.0, 4.0), (2.0, 6.5), 1.2, 4.0),
+            ((7.0, 7.0), (7.0, 7.0), 2.0, 5.0),
+            ((0.0, 1.0), (0.0, 1.0), 0.7, -50.0),
+            ((10.0, 12.0), (12.0, 9.0), 3.0, 50.0),
+        ] {
+            let may = |b: usize| b % 5 != 2;
+            let mut grid_order = Vec::new();
+            assert!(grid.around_buckets_while(xs, ys, d, may, |i| {
+                grid_order.push(i);
+                true
+            }));
+            let mut from_row = Vec::new();
+            assert!(grid.around_buckets_from_row_while(xs, ys, d, y, may, |i| {
+                from_row.push(i);
+                true
+            }));
+            assert!(grid_order.len() > 4, "{xs:?} {ys:?}: {}", grid_order.len());
+            let mut sorted = from_row.clone();
+            sorted.sort_by_key(|&i| (of[i as usize], i));
+            assert_eq!(sorted, grid_order, "{xs:?} {ys:?} {y}");
+            // The row holding y (clamped to the box) comes first, and a false stops the walk.
+            let first = from_row[0];
+            let stop_at = from_row.len() / 2;
+            let mut seen = 0;
+            assert!(!grid.around_buckets_from_row_while(xs, ys, d, y, may, |_| {
+                seen += 1;
+                seen <= stop_at
+            }));
+            assert_eq!(seen, stop_at + 1);
+            let row_of = |i: u32| (pts[i as usize].y - grid.y0) * grid.inv_h;
+            let rows: Vec<usize> = grid_order.iter().map(|&i| row_of(i) as usize).collect();
+            let (lo, hi) = (rows[0], rows[rows.len() - 1]);
+            let want = (((y - grid.y0) * grid.inv_h).max(0.0) as usize).clamp(lo, hi);
+            assert!(
+                (row_of(first) as usize).abs_diff(want) <= 1,
+                "{y}: row of first"
+            );
         }
     }
 }

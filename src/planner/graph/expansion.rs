@@ -337,36 +337,65 @@ fn simulate(
             return (!sc.moved.is_empty()).then_some(delta);
         }
     }
-    let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
-    // The walk stops at the first violating point: most cuts violate (the round keeps one
-    // child in about eight), and the rest of their points would change nothing.
-    let mut visit = |i: u32| match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
-        Probe::Violates => false,
-        Probe::Moves(en, e_old) => {
-            delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
-            mmark[en.idx as usize] = Mark {
-                gen: mgen,
-                slot: moved.len() as u32,
-            };
-            moved.push(en);
-            true
-        }
-        Probe::Stays => true,
-    };
-    let kept = if root.bucket.is_empty() {
+    if root.bucket.is_empty() {
+        let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
+        // The walk stops at the first violating point: most cuts violate (the round keeps
+        // one child in about eight), and the rest of their points would change nothing.
+        let kept = root.index.around_while(swath.xs, swath.ys, reach, |i| {
+            match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
+                Probe::Violates => false,
+                Probe::Moves(en, e_old) => {
+                    delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
+                    mmark[en.idx as usize] = Mark {
+                        gen: mgen,
+                        slot: moved.len() as u32,
+                    };
+                    moved.push(en);
+                    true
+                }
+                Probe::Stays => true,
+            }
+        });
+        return (kept && !sc.moved.is_empty()).then_some(delta);
+    }
+    // 3-D: a bucket whose points cannot come within R stretch of the axis at their own
+    // height (horizontally) holds no point the cut moves (its distance to the axis is at
+    // least that offset / stretch): skipped before its points are looked up. The swath box
+    // spans every height of the tree, a bucket's points only their own. The rows of buckets
+    // are walked from the one under the aimed point outwards: nine in ten cuts that reach
+    // the walk violate, at a point near the axis, which the grid's order (row by row from
+    // the box's edge) met after most of the candidates. The moves are then put back in the
+    // grid's order, (bucket, point), and summed in it: the same child, the same sums.
+    let lim = k.radius * swath.stretch + EDGE_MARGIN;
+    let (c, t) = ((k.origin.x, k.origin.y), swath.tans);
+    let may = |b: usize| tree.may_reach(root, b, c, t, lim);
+    let y_mid = cy - z_aim * ty;
+    let kept_moves = &mut sc.kept;
+    kept_moves.clear();
+    let kept =
         root.index
-            .around_while(swath.xs, swath.ys, reach, &mut visit)
-    } else {
-        // 3-D: a bucket whose points cannot come within R stretch of the axis at their own
-        // height (horizontally) holds no point the cut moves (its distance to the axis is
-        // at least that offset / stretch): skipped before its points are looked up. The
-        // swath box spans every height of the tree, a bucket's points only their own.
-        let lim = k.radius * swath.stretch + EDGE_MARGIN;
-        let (c, t) = ((k.origin.x, k.origin.y), swath.tans);
-        let may = |b: usize| tree.may_reach(root, b, c, t, lim);
-        root.index
-            .around_buckets_while(swath.xs, swath.ys, reach, may, &mut visit)
-    };
+            .around_buckets_from_row_while(swath.xs, swath.ys, reach, y_mid, may, |i| {
+                match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
+                    Probe::Violates => false,
+                    Probe::Moves(en, e_old) => {
+                        kept_moves.push((en, e_old));
+                        true
+                    }
+                    Probe::Stays => true,
+                }
+            });
+    if !kept {
+        return None;
+    }
+    kept_moves.sort_unstable_by_key(|(en, _)| (root.bucket[en.idx as usize], en.idx));
+    for &(en, e_old) in kept_moves.iter() {
+        delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
+        sc.mmark[en.idx as usize] = Mark {
+            gen: sc.mgen,
+            slot: sc.moved.len() as u32,
+        };
+        sc.moved.push(en);
+    }
     (kept && !sc.moved.is_empty()).then_some(delta)
 }
 

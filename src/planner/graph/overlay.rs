@@ -57,6 +57,8 @@ pub(super) struct Scratch {
     pub mgen: u32,
     /// 2-D walks: per candidate point of the cut, in the grid's order, its move if any.
     pub probed: Vec<Option<(Entry, f64)>>,
+    /// 3-D walks: the moves of the cut (new entry, old error), in the walk's order.
+    pub kept: Vec<(Entry, f64)>,
     /// Robust rounds: every point of the node's state on the robust box's low corner.
     pub shadow: Vec<Point3<f64>>,
     /// (tree id, node) of the overlay held, and of the shadow held: a node's state never
@@ -80,6 +82,7 @@ impl Scratch {
             mmark: Vec::new(),
             mgen: 0,
             probed: Vec::new(),
+            kept: Vec::new(),
             shadow: Vec::new(),
             built: None,
             shadow_of: None,
