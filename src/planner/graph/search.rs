@@ -8,15 +8,12 @@
 //! on k_F and the dimension only. So the same job and seed give the same plan for any
 //! thread count.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::OnceLock;
-
 use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::expansion::{expand, Levels};
-use super::overlay::{Scratch, SCRATCH};
+use super::overlay::SCRATCH;
 use super::params::Settings;
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
@@ -29,9 +26,9 @@ use crate::planner::{Progress, RoundPlan, Steering};
 /// A round gives up after this many expansions per node of k_F: nearly every child then
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
-/// Expansions whose nodes one thread draws at once ([`expand_batch`]): eight independent
-/// descents and path walks keep eight cache misses in flight. Execution only: the plan is
-/// the same for any value.
+/// Expansions a team's task runs: one expansion is about a microsecond, and a smaller task
+/// costs more in hand-overs than it does in work. Execution only: the plan is the same for
+/// any value.
 const CHUNK: usize = 8;
 
 /// Where a round starts: the nominal state, and for a robust round the low corner's.
@@ -83,7 +80,6 @@ fn run_round(
     let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
-    let mut shares = Shares::new(bsize.max(1));
     while tree.nodes.len() < prm.k_f
         && expansions < cap
         && tree.best_node().cost > prm.target_cost
@@ -97,7 +93,7 @@ fn run_round(
             first: expansions,
             shadow: start.shadow,
         };
-        let children = expand_batch(team, &mut shares, &tree, &root, prm, &levels, &batch);
+        let children = expand_batch(team, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -119,46 +115,11 @@ struct Batch<'a> {
     shadow: Option<&'a [Point3<f64>]>,
 }
 
-/// What the threads of a batch share, kept for the round (reset between batches, so that
-/// a batch allocates nothing): which chunk is claimed next; per chunk, its nodes once drawn
-/// and its next unclaimed expansion; per expansion, its outcome.
-struct Shares {
-    next_chunk: AtomicUsize,
-    nodes: Vec<OnceLock<[usize; CHUNK]>>,
-    next: Vec<AtomicUsize>,
-    out: Vec<OnceLock<Option<Child>>>,
-}
-
-impl Shares {
-    fn new(batch: usize) -> Self {
-        let chunks = batch.div_ceil(CHUNK);
-        Shares {
-            next_chunk: AtomicUsize::new(0),
-            nodes: (0..chunks).map(|_| OnceLock::new()).collect(),
-            next: (0..chunks).map(|_| AtomicUsize::new(0)).collect(),
-            out: (0..batch).map(|_| OnceLock::new()).collect(),
-        }
-    }
-
-    /// Claims the next expansion of chunk `c` (of `len`), if one is left.
-    fn claim(&self, c: usize, len: usize) -> Option<usize> {
-        let j = self.next[c].fetch_add(1, Ordering::Relaxed);
-        (j < len).then_some(j)
-    }
-}
-
 /// Runs a batch's expansions on the team and returns the children in expansion order
 /// (numbered from `first`). Expansion k draws its node, then everything else, from its
 /// own stream; the nodes come from the tree as it stood before the batch.
-///
-/// A thread claims a chunk of [`CHUNK`] expansions and draws its nodes at once (their
-/// cache misses overlap), then claims the chunk's expansions one by one; a thread that
-/// finds no chunk left takes the expansions still unclaimed in the others. So the batch
-/// ends about one expansion after its last chunk is drawn, not a whole chunk: an accepted
-/// cut can cost ten rejected ones, and the threads waited on each other 11-13 % of a round.
 fn expand_batch(
     team: &Team,
-    shares: &mut Shares,
     tree: &Tree,
     root: &Root,
     prm: &Settings,
@@ -166,75 +127,43 @@ fn expand_batch(
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
     let first = batch.first;
+    // Kept in expansion order: the team returns the chunks in order, and each chunk returns
+    // its children in order.
     let chunks = batch.len.div_ceil(CHUNK);
-    let span = |c: usize| c * CHUNK..((c + 1) * CHUNK).min(batch.len);
-    let sh = &*shares;
-    let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-    let one = |sc: &mut Scratch, k: usize, node: usize, rng: &mut Stream| {
-        let node = node as u32;
-        sc.prepare(tree, root, node, shadow);
-        let child = expand(tree, root, prm, levels, sc, node, rng);
-        // Each expansion is claimed once, so its slot is empty.
-        let _ = sh.out[k].set(child);
-    };
-    // As many workers as chunks: the team's threads take them, and a worker that starts
-    // after the chunks are gone finds nothing to do.
-    team.map(chunks, |_| {
+    team.map(chunks, |c| {
+        let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
+        // The chunk's node draws first, all at once: each is the first word of its
+        // expansion's stream, and the descents, independent, overlap their cache misses.
+        // On the stack (a chunk's streams were a heap allocation per chunk); the slots
+        // past a short chunk's end are never drawn from.
+        let mut all: [Stream; CHUNK] =
+            std::array::from_fn(|j| Stream::new(batch.base, first + (ks.start + j) as u64));
+        let rngs = &mut all[..ks.len()];
+        let mut nodes = [0usize; CHUNK];
+        let mut us = [0.0f64; CHUNK];
+        for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
+            *u = rng.random::<f64>();
+        }
+        tree.fen
+            .sample_many(&us[..rngs.len()], &mut nodes[..rngs.len()]);
+        tree.warm(&nodes[..rngs.len()]);
+        let mut out = Vec::new();
         SCRATCH.with(|cell| {
             let mut sc = cell.borrow_mut();
-            loop {
-                let c = sh.next_chunk.fetch_add(1, Ordering::Relaxed);
-                if c >= chunks {
-                    break;
-                }
-                let ks = span(c);
-                // The chunk's node draws first, all at once: each is the first word of its
-                // expansion's stream, and the descents, independent, overlap their misses.
-                let mut all: [Stream; CHUNK] =
-                    std::array::from_fn(|j| Stream::new(batch.base, first + (ks.start + j) as u64));
-                let rngs = &mut all[..ks.len()];
-                let mut nodes = [0usize; CHUNK];
-                let mut us = [0.0f64; CHUNK];
-                for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
-                    *u = rng.random::<f64>();
-                }
-                tree.fen
-                    .sample_many(&us[..ks.len()], &mut nodes[..ks.len()]);
-                tree.warm(&nodes[..ks.len()]);
-                let _ = sh.nodes[c].set(nodes);
-                while let Some(j) = sh.claim(c, ks.len()) {
-                    one(&mut sc, ks.start + j, nodes[j], &mut rngs[j]);
+            let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+            for ((k, rng), &node) in ks.zip(rngs.iter_mut()).zip(&nodes) {
+                let node = node as u32;
+                sc.prepare(tree, root, node, shadow);
+                if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
+                    out.push((first + k as u64, child));
                 }
             }
-            // The other chunks' expansions still unclaimed: their streams from the start,
-            // past the node's draw (the chunk's thread drew it).
-            for c in 0..chunks {
-                let Some(nodes) = sh.nodes[c].get() else {
-                    continue;
-                };
-                let ks = span(c);
-                while let Some(j) = sh.claim(c, ks.len()) {
-                    let k = ks.start + j;
-                    let mut rng = Stream::new(batch.base, first + k as u64);
-                    let _ = rng.random::<f64>();
-                    one(&mut sc, k, nodes[j], &mut rng);
-                }
-            }
-        })
-    });
-    let shares = &mut *shares;
-    *shares.next_chunk.get_mut() = 0;
-    for c in 0..chunks {
-        shares.nodes[c].take();
-        *shares.next[c].get_mut() = 0;
-    }
-    let mut children = Vec::new();
-    for (k, slot) in shares.out[..batch.len].iter_mut().enumerate() {
-        if let Some(Some(child)) = slot.take() {
-            children.push((first + k as u64, child));
-        }
-    }
-    children
+        });
+        out
+    })
+    .into_iter()
+    .flatten()
+    .collect()
 }
 
 /// The round's result: the path to the best node and the state it reaches.
