@@ -219,17 +219,28 @@ impl BucketGrid {
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
         let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
-        for iy in iy0..=iy1 {
-            let row = iy * self.nx;
-            for b in row + ix0..=row + ix1 {
-                let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
-                if a == e || !visit(b) {
-                    continue;
-                }
-                for &i in &self.items[a..e] {
-                    if !f(i) {
-                        return false;
-                    }
+        (iy0..=iy1).all(|iy| self.bucket_row_while(iy, (ix0, ix1), &mut visit, &mut f))
+    }
+
+    /// The points of row `iy`'s buckets `ix0..=ix1` that `visit` admits, bucket by bucket,
+    /// each bucket's in index order, until `f` returns false; whether it ran to the end.
+    #[inline]
+    fn bucket_row_while(
+        &self,
+        iy: usize,
+        (ix0, ix1): (usize, usize),
+        visit: &mut impl FnMut(usize) -> bool,
+        f: &mut impl FnMut(u32) -> bool,
+    ) -> bool {
+        let row = iy * self.nx;
+        for b in row + ix0..=row + ix1 {
+            let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
+            if a == e || !visit(b) {
+                continue;
+            }
+            for &i in &self.items[a..e] {
+                if !f(i) {
+                    return false;
                 }
             }
         }
@@ -254,21 +265,7 @@ impl BucketGrid {
         let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
         let (_, _, iym, _) = self.cells(0.0, 0.0, y, y);
         let mid = iym.clamp(iy0, iy1);
-        let mut row = |iy: usize| -> bool {
-            let base = iy * self.nx;
-            for b in base + ix0..=base + ix1 {
-                let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
-                if a == e || !visit(b) {
-                    continue;
-                }
-                for &i in &self.items[a..e] {
-                    if !f(i) {
-                        return false;
-                    }
-                }
-            }
-            true
-        };
+        let mut row = |iy: usize| self.bucket_row_while(iy, (ix0, ix1), &mut visit, &mut f);
         if !row(mid) {
             return false;
         }

@@ -149,24 +149,18 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
     let prm = GraphParams::default().settings(&p, 2.0, 0.05);
     // Add a child worse than the root: it becomes C_max and every weight is rebuilt.
     let sums = tree.sums[1];
-    let worse = Child::new(
-        &root,
-        1,
-        Cut::vertical(2.0, 0.0, 9.0),
-        11.0,
-        vec![],
-        None,
-        sums,
-    );
-    let better = Child::new(
-        &root,
-        1,
-        Cut::vertical(2.0, 0.0, 3.0),
-        7.0,
-        vec![],
-        None,
-        sums,
-    );
+    let leaf = |power: f64, cost: f64| {
+        Child::new(
+            &root,
+            1,
+            Cut::vertical(2.0, 0.0, power),
+            cost,
+            vec![],
+            None,
+            sums,
+        )
+    };
+    let (worse, better) = (leaf(9.0, 11.0), leaf(3.0, 7.0));
     tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);
     assert_eq!(tree.best, 3);
