@@ -99,20 +99,6 @@ impl BucketGrid {
         self.query(xmin, xmax, ymin, ymax, f)
     }
 
-    /// [`BucketGrid::around`] that stops at the first point for which `f` returns false
-    /// (the graph search gives up on a cut at its first violating point); whether it ran
-    /// to the end.
-    #[inline]
-    pub fn around_while(
-        &self,
-        (xa, xb): (f64, f64),
-        (ya, yb): (f64, f64),
-        d: f64,
-        f: impl FnMut(u32) -> bool,
-    ) -> bool {
-        self.rows_while(self.cells_around((xa, xb), (ya, yb), d), f)
-    }
-
     /// Calls `f` for every point of the bucket ranges `cells` (as [`BucketGrid::cells`]
     /// gives them), a row of buckets as one slice, until `f` returns false; whether it ran
     /// to the end.
@@ -168,7 +154,7 @@ impl BucketGrid {
         (ix0, ix1, iy0, iy1)
     }
 
-    /// In a one-row grid (2-D): the points [`BucketGrid::around_while`] visits, as one
+    /// In a one-row grid (2-D): the points [`BucketGrid::around`] visits, as one
     /// slice in its order, and the position in it of the first point of the bucket that
     /// holds `x` (clamped to the box's buckets). None for a grid of several rows.
     #[inline]
@@ -207,8 +193,10 @@ impl BucketGrid {
         of
     }
 
-    /// [`BucketGrid::around_while`] that skips every bucket `visit` refuses (called with
-    /// the bucket's number): the points of the buckets it admits come in the same order.
+    /// The points [`BucketGrid::around`] visits, in its order (row by row, bucket by
+    /// bucket, each bucket's in index order), less those of the buckets `visit` refuses
+    /// (called with the bucket's number), until `f` returns false; whether it ran to the
+    /// end.
     #[inline]
     pub fn around_buckets_while(
         &self,

@@ -293,81 +293,47 @@ fn simulate(
     let lim2 = lim * lim;
     let (cx, cy) = (k.origin.x, k.origin.y);
     let (tx, ty) = swath.tans;
-    let mut delta = 0.0;
     let lambda = prm.lambda;
     let pseudo = prm.pseudo;
     let view = View::new(&sc.mark, sc.gen, sc.cp, tree);
     let (c, t) = ((cx, cy), (tx, ty));
-    // 2-D: the points are tried from the axis outwards, where the deepest moves (and so
-    // most violations) are, and kept in `sc.probed`; a cut that violates is then dropped
-    // after a point or two rather than half its crater. A cut that does not is summed in
-    // the grid's order from what was kept, the same sums as the walk below.
-    if root.bucket.is_empty() {
-        let x_mid = cx - z_aim * tx;
-        if let Some((cand, mid)) = root.index.row_around(swath.xs, swath.ys, reach, x_mid) {
-            // Every slot is written before it is read: a cut that does not violate visits
-            // them all.
-            let probed = &mut sc.probed;
-            if probed.len() < cand.len() {
-                probed.resize(cand.len(), None);
-            }
-            let n = cand.len() as isize;
-            let (mut lo, mut hi) = (mid as isize - 1, mid as isize);
-            while lo >= 0 || hi < n {
-                for j in [hi, lo] {
-                    if (0..n).contains(&j) {
-                        match probe_point(&view, root, k, c, t, lim2, pseudo, cand[j as usize]) {
-                            Probe::Violates => return None,
-                            Probe::Moves(en, e_old) => probed[j as usize] = Some((en, e_old)),
-                            Probe::Stays => probed[j as usize] = None,
-                        }
+    // One row of buckets (every 2-D grid): the points are tried from the axis outwards,
+    // where the deepest moves (and so most violations) are, and kept in `sc.probed`; a cut
+    // that violates is then dropped after a point or two rather than half its crater.
+    let x_mid = cx - z_aim * tx;
+    if let Some((cand, mid)) = root.index.row_around(swath.xs, swath.ys, reach, x_mid) {
+        // Every slot is written before it is read: a cut that does not violate visits
+        // them all.
+        let probed = &mut sc.probed;
+        if probed.len() < cand.len() {
+            probed.resize(cand.len(), None);
+        }
+        let n = cand.len() as isize;
+        let (mut lo, mut hi) = (mid as isize - 1, mid as isize);
+        while lo >= 0 || hi < n {
+            for j in [hi, lo] {
+                if (0..n).contains(&j) {
+                    match probe_point(&view, root, k, c, t, lim2, pseudo, cand[j as usize]) {
+                        Probe::Violates => return None,
+                        Probe::Moves(en, e_old) => probed[j as usize] = Some((en, e_old)),
+                        Probe::Stays => probed[j as usize] = None,
                     }
                 }
-                hi += 1;
-                lo -= 1;
             }
-            for &(en, e_old) in probed[..cand.len()].iter().flatten() {
-                delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
-                sc.mmark[en.idx as usize] = Mark {
-                    gen: sc.mgen,
-                    slot: sc.moved.len() as u32,
-                };
-                sc.moved.push(en);
-            }
-            return (!sc.moved.is_empty()).then_some(delta);
+            hi += 1;
+            lo -= 1;
         }
+        let kept = sc.probed[..cand.len()].iter().flatten().copied();
+        return record(kept, &mut sc.moved, &mut sc.mmark, sc.mgen, lambda);
     }
-    if root.bucket.is_empty() {
-        let (moved, mmark, mgen) = (&mut sc.moved, &mut sc.mmark, sc.mgen);
-        // The walk stops at the first violating point: most cuts violate (the round keeps
-        // one child in about eight), and the rest of their points would change nothing.
-        let kept = root.index.around_while(swath.xs, swath.ys, reach, |i| {
-            match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
-                Probe::Violates => false,
-                Probe::Moves(en, e_old) => {
-                    delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
-                    mmark[en.idx as usize] = Mark {
-                        gen: mgen,
-                        slot: moved.len() as u32,
-                    };
-                    moved.push(en);
-                    true
-                }
-                Probe::Stays => true,
-            }
-        });
-        return (kept && !sc.moved.is_empty()).then_some(delta);
-    }
-    // 3-D: a bucket whose points cannot come within R stretch of the axis at their own
-    // height (horizontally) holds no point the cut moves (its distance to the axis is at
-    // least that offset / stretch): skipped before its points are looked up. The swath box
-    // spans every height of the tree, a bucket's points only their own. The rows of buckets
-    // are walked from the one under the aimed point outwards: nine in ten cuts that reach
-    // the walk violate, at a point near the axis, which the grid's order (row by row from
-    // the box's edge) met after most of the candidates. The moves are then put back in the
-    // grid's order, (bucket, point), and summed in it: the same child, the same sums.
-    let lim = k.radius * swath.stretch + EDGE_MARGIN;
-    let (c, t) = ((k.origin.x, k.origin.y), swath.tans);
+    // Several rows (3-D): a bucket whose points cannot come within R stretch of the axis at
+    // their own height (horizontally) holds no point the cut moves (its distance to the
+    // axis is at least that offset / stretch): skipped before its points are looked up. The
+    // swath box spans every height of the tree, a bucket's points only their own. The rows
+    // of buckets are walked from the one under the aimed point outwards: nine in ten cuts
+    // that reach the walk violate, at a point near the axis, which the grid's order (row by
+    // row from the box's edge) met after most of the candidates. The moves are then put
+    // back in the grid's order, (bucket, point).
     let may = |b: usize| tree.may_reach(root, b, c, t, lim);
     let y_mid = cy - z_aim * ty;
     let kept_moves = &mut sc.kept;
@@ -388,15 +354,30 @@ fn simulate(
         return None;
     }
     kept_moves.sort_unstable_by_key(|(en, _)| (root.bucket[en.idx as usize], en.idx));
-    for &(en, e_old) in kept_moves.iter() {
+    let kept = sc.kept.iter().copied();
+    record(kept, &mut sc.moved, &mut sc.mmark, sc.mgen, lambda)
+}
+
+/// Records a walk's moves (new entry, old error), given in the grid's order, as the cut's
+/// moved points (`moved`, marked in `mmark` with generation `mgen`) and returns the change
+/// of C* summed in that order; None if nothing moves.
+fn record(
+    kept: impl Iterator<Item = (Entry, f64)>,
+    moved: &mut Vec<Entry>,
+    mmark: &mut [Mark],
+    mgen: u32,
+    lambda: f64,
+) -> Option<f64> {
+    let mut delta = 0.0;
+    for (en, e_old) in kept {
         delta += point_cost(en.e, lambda) - point_cost(e_old, lambda);
-        sc.mmark[en.idx as usize] = Mark {
-            gen: sc.mgen,
-            slot: sc.moved.len() as u32,
+        mmark[en.idx as usize] = Mark {
+            gen: mgen,
+            slot: moved.len() as u32,
         };
-        sc.moved.push(en);
+        moved.push(en);
     }
-    (kept && !sc.moved.is_empty()).then_some(delta)
+    (!moved.is_empty()).then_some(delta)
 }
 
 /// The child's whole overlay, when its depth calls for a checkpoint and the round's budget
