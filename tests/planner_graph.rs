@@ -162,6 +162,22 @@ fn same_seed_same_plan_for_any_thread_count() {
     }
 }
 
+/// 3-D batches of several chunks, where a thread out of chunks takes the others'
+/// unclaimed expansions (k_F 20,000: batches of 19, three chunks; the test above has one).
+#[test]
+fn same_seed_same_plan_for_any_thread_count_when_3d_batches_are_shared_out() {
+    let j = job(json!({"problem": small_3d(), "seed": 5,
+        "planner": {"kind": "graph-search", "k_f": 20000, "max_rounds": 1, "debulk": "none"}}));
+    let one = plan_in_pool(1, &j);
+    assert!(one.stats.nodes_expanded >= 2 * 19, "{:?}", one.stats);
+    for threads in [2, 3] {
+        let other = plan_in_pool(threads, &j);
+        assert_eq!(one.cuts, other.cuts, "{threads} threads");
+        assert_eq!(one.points, other.points, "{threads} threads");
+        assert_eq!(one.stats.nodes_expanded, other.stats.nodes_expanded);
+    }
+}
+
 #[test]
 fn same_seed_same_plan_through_the_cli_with_rayon_num_threads() {
     use std::io::Write;

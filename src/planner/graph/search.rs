@@ -8,6 +8,9 @@
 //! on k_F and the dimension only. So the same job and seed give the same plan for any
 //! thread count.
 
+use std::ops::Range;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -26,9 +29,9 @@ use crate::planner::{Progress, RoundPlan, Steering};
 /// A round gives up after this many expansions per node of k_F: nearly every child then
 /// violates the floor, and more draws would not fill the tree.
 const GIVE_UP_FACTOR: u64 = 20;
-/// Expansions a team's task runs: one expansion is about a microsecond, and a smaller task
-/// costs more in hand-overs than it does in work. Execution only: the plan is the same for
-/// any value.
+/// Expansions whose nodes one thread draws at once ([`expand_batch`]): eight independent
+/// descents and path walks keep eight cache misses in flight. Execution only: the plan is
+/// the same for any value.
 const CHUNK: usize = 8;
 
 /// Where a round starts: the nominal state, and for a robust round the low corner's.
@@ -80,6 +83,7 @@ fn run_round(
     let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
+    let mut claims = Claims::new(bsize.max(1));
     while tree.nodes.len() < prm.k_f
         && expansions < cap
         && tree.best_node().cost > prm.target_cost
@@ -92,8 +96,9 @@ fn run_round(
             len: b,
             first: expansions,
             shadow: start.shadow,
+            steal: problem.is_3d(),
         };
-        let children = expand_batch(team, &tree, &root, prm, &levels, &batch);
+        let children = expand_batch(team, &mut claims, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
         tree.insert(&root, prm, children);
         (steer.progress)(&Progress {
@@ -113,13 +118,62 @@ struct Batch<'a> {
     len: usize,
     first: u64,
     shadow: Option<&'a [Point3<f64>]>,
+    /// Whether a thread out of chunks takes the others' unclaimed expansions.
+    steal: bool,
+}
+
+/// A claim counter on a cache line of its own: the threads of a batch bump the counters
+/// of different chunks, and counters side by side would bounce one line between cores.
+#[repr(align(128))]
+struct Counter(AtomicUsize);
+
+/// Who takes what in a batch, kept for the round (reset between batches): the next chunk
+/// to draw, and per chunk its next unclaimed expansion.
+struct Claims {
+    next_chunk: Counter,
+    next: Vec<Counter>,
+}
+
+impl Claims {
+    fn new(batch: usize) -> Self {
+        let counter = || Counter(AtomicUsize::new(0));
+        Claims {
+            next_chunk: counter(),
+            next: (0..batch.div_ceil(CHUNK)).map(|_| counter()).collect(),
+        }
+    }
+
+    /// Claims the next `step` expansions of chunk `c` (of `len`), if any are left.
+    fn claim(&self, c: usize, len: usize, step: usize) -> Option<Range<usize>> {
+        let j = self.next[c].0.fetch_add(step, Ordering::Relaxed);
+        (j < len).then(|| j..(j + step).min(len))
+    }
+
+    /// Every chunk and expansion unclaimed again, for the next batch.
+    fn reset(&mut self) {
+        *self.next_chunk.0.get_mut() = 0;
+        for c in &mut self.next {
+            *c.0.get_mut() = 0;
+        }
+    }
 }
 
 /// Runs a batch's expansions on the team and returns the children in expansion order
 /// (numbered from `first`). Expansion k draws its node, then everything else, from its
 /// own stream; the nodes come from the tree as it stood before the batch.
+///
+/// A thread claims a chunk of [`CHUNK`] expansions and draws their nodes at once (their
+/// cache misses overlap), then runs them. With `steal` (3-D) it claims the chunk's
+/// expansions one by one, and a thread that finds no chunk left takes those still
+/// unclaimed in the others, drawing each one's node itself (the same first word of the
+/// same stream, so the same node): a batch then ends about an expansion after its last
+/// chunk is drawn, not a chunk. A tumor-3d batch is 4 chunks of expansions that differ
+/// tenfold in cost (a rejected cut against an accepted one), and the threads waited on
+/// each other about 10 % of a round; a 2-D batch is 20 to 32 chunks of cheaper
+/// expansions, where an atomic claim each cost more than the wait it saved.
 fn expand_batch(
     team: &Team,
+    claims: &mut Claims,
     tree: &Tree,
     root: &Root,
     prm: &Settings,
@@ -127,43 +181,79 @@ fn expand_batch(
     batch: &Batch,
 ) -> Vec<(u64, Child)> {
     let first = batch.first;
-    // Kept in expansion order: the team returns the chunks in order, and each chunk returns
-    // its children in order.
     let chunks = batch.len.div_ceil(CHUNK);
-    team.map(chunks, |c| {
-        let ks = c * CHUNK..((c + 1) * CHUNK).min(batch.len);
-        // The chunk's node draws first, all at once: each is the first word of its
-        // expansion's stream, and the descents, independent, overlap their cache misses.
-        // On the stack (a chunk's streams were a heap allocation per chunk); the slots
-        // past a short chunk's end are never drawn from.
-        let mut all: [Stream; CHUNK] =
-            std::array::from_fn(|j| Stream::new(batch.base, first + (ks.start + j) as u64));
-        let rngs = &mut all[..ks.len()];
-        let mut nodes = [0usize; CHUNK];
-        let mut us = [0.0f64; CHUNK];
-        for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
-            *u = rng.random::<f64>();
-        }
-        tree.fen
-            .sample_many(&us[..rngs.len()], &mut nodes[..rngs.len()]);
-        tree.warm(&nodes[..rngs.len()]);
-        let mut out = Vec::new();
-        SCRATCH.with(|cell| {
-            let mut sc = cell.borrow_mut();
-            let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
-            for ((k, rng), &node) in ks.zip(rngs.iter_mut()).zip(&nodes) {
-                let node = node as u32;
-                sc.prepare(tree, root, node, shadow);
-                if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
-                    out.push((first + k as u64, child));
+    let span = |c: usize| c * CHUNK..((c + 1) * CHUNK).min(batch.len);
+    let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
+    let cl = &*claims;
+    // Without stealing, a chunk's owner claims it whole.
+    let step = if batch.steal { 1 } else { CHUNK };
+    // As many workers as chunks, and with stealing at least two, so that a batch of one
+    // chunk (3-D with k_F under 16,384) is still shared: the team's threads take them, and
+    // a worker that starts after every expansion is claimed finds nothing to do.
+    let workers = if batch.steal { chunks.max(2) } else { chunks };
+    let mut children: Vec<(u64, Child)> = team
+        .map(workers, |_| {
+            let mut out = Vec::new();
+            SCRATCH.with(|cell| {
+                let mut sc = cell.borrow_mut();
+                let mut one = |k: usize, node: usize, rng: &mut Stream| {
+                    let node = node as u32;
+                    sc.prepare(tree, root, node, shadow);
+                    if let Some(child) = expand(tree, root, prm, levels, &mut sc, node, rng) {
+                        out.push((first + k as u64, child));
+                    }
+                };
+                loop {
+                    let c = cl.next_chunk.0.fetch_add(1, Ordering::Relaxed);
+                    if c >= chunks {
+                        break;
+                    }
+                    let ks = span(c);
+                    // The chunk's node draws first, all at once: each is the first word of
+                    // its expansion's stream, and the descents, independent, overlap their
+                    // cache misses. On the stack; slots past a short chunk's end are unused.
+                    let mut all: [Stream; CHUNK] = std::array::from_fn(|j| {
+                        Stream::new(batch.base, first + (ks.start + j) as u64)
+                    });
+                    let rngs = &mut all[..ks.len()];
+                    let mut nodes = [0usize; CHUNK];
+                    let mut us = [0.0f64; CHUNK];
+                    for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
+                        *u = rng.random::<f64>();
+                    }
+                    tree.fen
+                        .sample_many(&us[..ks.len()], &mut nodes[..ks.len()]);
+                    tree.warm(&nodes[..ks.len()]);
+                    while let Some(js) = cl.claim(c, ks.len(), step) {
+                        for j in js {
+                            one(ks.start + j, nodes[j], &mut rngs[j]);
+                        }
+                    }
                 }
-            }
-        });
-        out
-    })
-    .into_iter()
-    .flatten()
-    .collect()
+                if !batch.steal {
+                    return;
+                }
+                // The other chunks' expansions still unclaimed.
+                for c in 0..chunks {
+                    let ks = span(c);
+                    while let Some(js) = cl.claim(c, ks.len(), 1) {
+                        let k = ks.start + js.start;
+                        let mut rng = Stream::new(batch.base, first + k as u64);
+                        let mut node = [0usize];
+                        tree.fen.sample_many(&[rng.random::<f64>()], &mut node);
+                        one(k, node[0], &mut rng);
+                    }
+                }
+            });
+            out
+        })
+        .into_iter()
+        .flatten()
+        .collect();
+    claims.reset();
+    // Each worker's children are in its order of claims; the keys are distinct.
+    children.sort_unstable_by_key(|c| c.0);
+    children
 }
 
 /// The round's result: the path to the best node and the state it reaches.
