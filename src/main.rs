@@ -141,12 +141,19 @@ fn export(out: &Path, dz: Option<f64>) -> ExitCode {
     }
 }
 
+/// Prints `v` as one line of JSON. A closed stdout (`plan | head`) is an error to report,
+/// not a panic (as `println!` would make it).
 fn print_json(v: &impl serde::Serialize) -> ExitCode {
-    match serde_json::to_string(v) {
-        Ok(s) => {
-            println!("{s}");
-            ExitCode::SUCCESS
-        }
+    use std::io::Write;
+    let line = serde_json::to_string(v).map_err(|e| e.to_string());
+    let written = line.and_then(|s| {
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "{s}")
+            .and_then(|()| out.flush())
+            .map_err(|e| format!("writing the result: {e}"))
+    });
+    match written {
+        Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE

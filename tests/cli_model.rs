@@ -296,3 +296,29 @@ fn a_floor_above_the_objective_is_accepted() {
     );
     assert_eq!(code, 0, "{err}");
 }
+
+/// A reader that goes away (`plan | head -c 10`) makes the CLI say so and fail, not panic.
+#[test]
+fn a_closed_stdout_is_an_error_not_a_panic() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ablation-planner"))
+        .arg("simulate")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    // The read end closes before the CLI has its input, so its one write meets a closed pipe.
+    drop(child.stdout.take());
+    let input = json!({"problem": problem(), "cuts": []}).to_string();
+    child
+        .stdin
+        .take()
+        .expect("stdin")
+        .write_all(input.as_bytes())
+        .expect("write stdin");
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains("error: writing the result"), "{err}");
+}
