@@ -392,13 +392,22 @@ fn chol_solve(l: &[f64], n: usize, first: &[usize], b: &mut [f64]) {
     }
 }
 
-/// Largest step in [0, 1] keeping `v + a dv >= 0`.
+/// Largest step in [0, 1] keeping `v + a dv >= 0`. Four running minima, without a
+/// branch: one minimum through a division and a branch per row was a chain the core could
+/// not overlap (a tenth of a 2-D round); a minimum is the same in any order.
 fn max_step(v: &[f64], dv: &[f64]) -> f64 {
-    let mut a = 1.0f64;
-    for (&vi, &di) in v.iter().zip(dv) {
-        if di < 0.0 {
-            a = a.min(-vi / di);
+    const LANES: usize = 4;
+    let ratio = |vi: f64, di: f64| if di < 0.0 { -vi / di } else { f64::INFINITY };
+    let mut acc = [1.0f64; LANES];
+    let (mut vc, mut dc) = (v.chunks_exact(LANES), dv.chunks_exact(LANES));
+    for (v4, d4) in (&mut vc).zip(&mut dc) {
+        for l in 0..LANES {
+            acc[l] = acc[l].min(ratio(v4[l], d4[l]));
         }
+    }
+    let mut a = acc[0].min(acc[1]).min(acc[2].min(acc[3]));
+    for (&vi, &di) in vc.remainder().iter().zip(dc.remainder()) {
+        a = a.min(ratio(vi, di));
     }
     a
 }
