@@ -8,7 +8,6 @@
 //! on k_F and the dimension only. So the same job and seed give the same plan for any
 //! thread count.
 
-use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::Point3;
@@ -143,10 +142,10 @@ impl Claims {
         }
     }
 
-    /// Claims the next `step` expansions of chunk `c` (of `len`), if any are left.
-    fn claim(&self, c: usize, len: usize, step: usize) -> Option<Range<usize>> {
-        let j = self.next[c].0.fetch_add(step, Ordering::Relaxed);
-        (j < len).then(|| j..(j + step).min(len))
+    /// Claims the next expansion of chunk `c` (of `len`), if one is left.
+    fn claim(&self, c: usize, len: usize) -> Option<usize> {
+        let j = self.next[c].0.fetch_add(1, Ordering::Relaxed);
+        (j < len).then_some(j)
     }
 
     /// Every chunk and expansion unclaimed again, for the next batch.
@@ -185,14 +184,13 @@ fn expand_batch(
     let span = |c: usize| c * CHUNK..((c + 1) * CHUNK).min(batch.len);
     let shadow = batch.shadow.zip(prm.robust_tissue.as_ref());
     let cl = &*claims;
-    // Without stealing, a chunk's owner claims it whole.
-    let step = if batch.steal { 1 } else { CHUNK };
-    // As many workers as chunks, and with stealing at least two, so that a batch of one
-    // chunk (3-D with k_F under 16,384) is still shared: the team's threads take them, and
-    // a worker that starts after every expansion is claimed finds nothing to do.
+    // Without stealing, task t runs chunk t whole and touches no counter. With it, as many
+    // workers as chunks and at least two, so that a batch of one chunk (3-D with k_F under
+    // 16,384) is still shared; a worker that starts after every expansion is claimed finds
+    // nothing to do.
     let workers = if batch.steal { chunks.max(2) } else { chunks };
     let mut children: Vec<(u64, Child)> = team
-        .map(workers, |_| {
+        .map(workers, |t| {
             let mut out = Vec::new();
             SCRATCH.with(|cell| {
                 let mut sc = cell.borrow_mut();
@@ -203,8 +201,13 @@ fn expand_batch(
                         out.push((first + k as u64, child));
                     }
                 };
+                let mut mine = Some(t);
                 loop {
-                    let c = cl.next_chunk.0.fetch_add(1, Ordering::Relaxed);
+                    let c = if batch.steal {
+                        cl.next_chunk.0.fetch_add(1, Ordering::Relaxed)
+                    } else {
+                        mine.take().unwrap_or(chunks)
+                    };
                     if c >= chunks {
                         break;
                     }
@@ -224,9 +227,13 @@ fn expand_batch(
                     tree.fen
                         .sample_many(&us[..ks.len()], &mut nodes[..ks.len()]);
                     tree.warm(&nodes[..ks.len()]);
-                    while let Some(js) = cl.claim(c, ks.len(), step) {
-                        for j in js {
+                    if batch.steal {
+                        while let Some(j) = cl.claim(c, ks.len()) {
                             one(ks.start + j, nodes[j], &mut rngs[j]);
+                        }
+                    } else {
+                        for (j, rng) in rngs.iter_mut().enumerate() {
+                            one(ks.start + j, nodes[j], rng);
                         }
                     }
                 }
@@ -236,8 +243,8 @@ fn expand_batch(
                 // The other chunks' expansions still unclaimed.
                 for c in 0..chunks {
                     let ks = span(c);
-                    while let Some(js) = cl.claim(c, ks.len(), 1) {
-                        let k = ks.start + js.start;
+                    while let Some(j) = cl.claim(c, ks.len()) {
+                        let k = ks.start + j;
                         let mut rng = Stream::new(batch.base, first + k as u64);
                         let mut node = [0usize];
                         tree.fen.sample_many(&[rng.random::<f64>()], &mut node);
@@ -250,7 +257,9 @@ fn expand_batch(
         .into_iter()
         .flatten()
         .collect();
-    claims.reset();
+    if batch.steal {
+        claims.reset();
+    }
     // Each worker's children are in its order of claims; the keys are distinct.
     children.sort_unstable_by_key(|c| c.0);
     children
