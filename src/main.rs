@@ -144,15 +144,21 @@ fn export(out: &Path, dz: Option<f64>) -> ExitCode {
 /// Prints `v` as one line of JSON. A closed stdout (`plan | head`) is an error to report,
 /// not a panic (as `println!` would make it).
 fn print_json(v: &impl serde::Serialize) -> ExitCode {
+    match serde_json::to_string(v) {
+        Ok(s) => print_text(&s),
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Prints `text` and a newline; a closed stdout is reported, not a panic.
+fn print_text(text: &str) -> ExitCode {
     use std::io::Write;
-    let line = serde_json::to_string(v).map_err(|e| e.to_string());
-    let written = line.and_then(|s| {
-        let mut out = std::io::stdout().lock();
-        writeln!(out, "{s}")
-            .and_then(|()| out.flush())
-            .map_err(|e| format!("writing the result: {e}"))
-    });
-    match written {
+    let mut out = std::io::stdout().lock();
+    let written = writeln!(out, "{text}").and_then(|()| out.flush());
+    match written.map_err(|e| format!("writing the result: {e}")) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -249,13 +255,16 @@ fn main() -> ExitCode {
         Some(Command::Bench(args)) => ablation_planner::report::bench::bench(args),
         Some(Command::Scenario { name, list }) => {
             if list || name.is_none() {
-                for s in &scenario::SCENARIOS {
-                    println!(
-                        "{:<12} {}-D {:>6} points  {}",
-                        s.name, s.dims, s.points, s.description
-                    );
-                }
-                return ExitCode::SUCCESS;
+                let lines: Vec<String> = scenario::SCENARIOS
+                    .iter()
+                    .map(|s| {
+                        format!(
+                            "{:<12} {}-D {:>6} points  {}",
+                            s.name, s.dims, s.points, s.description
+                        )
+                    })
+                    .collect();
+                return print_text(&lines.join("\n"));
             }
             let name = name.unwrap_or_default();
             match scenario::problem(&name) {

@@ -61,7 +61,7 @@ pub(super) fn plan_round(
 
 /// [`plan_round`]'s body, run on a pool worker with its team.
 #[allow(clippy::too_many_arguments)]
-fn run_round(
+pub(super) fn run_round(
     problem: &Problem,
     start: Start,
     prm: &Settings,
@@ -186,7 +186,7 @@ fn expand_batch(
     let cl = &*claims;
     // Without stealing, task t runs chunk t whole and touches no counter. With it, as many
     // workers as chunks and at least two, so that a batch of one chunk (3-D with k_F under
-    // 16,384) is still shared; a worker that starts after every expansion is claimed finds
+    // 9,216: batches of 8) is still shared; a worker that starts after every expansion is claimed finds
     // nothing to do.
     let workers = if batch.steal { chunks.max(2) } else { chunks };
     let mut children: Vec<(u64, Child)> = team
@@ -327,3 +327,50 @@ const BATCH_3D: BatchRule = BatchRule {
     min: 8,
     max: 32,
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planner::graph::params::GraphParams;
+    use crate::planner::graph::team::team_of;
+    use crate::planner::unsteered;
+
+    /// A 3-D round on teams of 1, 2 and 3 threads that share with no other round (so the
+    /// helpers take part whatever else the test binary runs): the same plan. k_F 20,000
+    /// makes batches of 19, three chunks, the last one short, so threads steal; k_F 6,000
+    /// makes batches of one chunk, shared by two workers.
+    #[test]
+    fn a_3d_round_is_the_same_on_teams_of_any_width() {
+        let p: Problem = crate::scenario::problem("tumor-3d")
+            .unwrap()
+            .validate()
+            .unwrap();
+        let s = p.initial_surface();
+        for k_f in [20_000, 6_000] {
+            let params = GraphParams {
+                k_f: Some(k_f),
+                ..GraphParams::default()
+            };
+            let prm = params.settings(&p, 2.0, 0.0);
+            let start = Start {
+                state: &s,
+                shadow: None,
+            };
+            let round = |threads: usize| {
+                unsteered(|steer| {
+                    team_of(threads, false, |team| {
+                        run_round(&p, start, &prm, 7, 1, steer, Progress::default(), team)
+                    })
+                })
+            };
+            let one = round(1);
+            assert!(one.work >= 3 * 19, "k_F {k_f}: {} expansions", one.work);
+            for threads in [2, 3] {
+                let other = round(threads);
+                assert_eq!(one.cuts, other.cuts, "k_F {k_f}, {threads} threads");
+                assert_eq!(one.work, other.work, "k_F {k_f}, {threads} threads");
+                assert_eq!(one.cost.to_bits(), other.cost.to_bits());
+            }
+        }
+    }
+}

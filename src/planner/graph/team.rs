@@ -126,7 +126,7 @@ pub(super) fn with_team<R>(f: impl FnOnce(&Team) -> R) -> R {
 
 /// Runs `f` with a team of `threads` threads (the caller's included), sharing them with
 /// the other rounds running if `share`.
-fn team_of<R>(threads: usize, share: bool, f: impl FnOnce(&Team) -> R) -> R {
+pub(super) fn team_of<R>(threads: usize, share: bool, f: impl FnOnce(&Team) -> R) -> R {
     let threads = threads.max(1);
     let shared = Shared {
         state: AtomicU64::new(0),

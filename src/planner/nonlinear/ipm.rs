@@ -394,8 +394,11 @@ fn chol_solve(l: &[f64], n: usize, first: &[usize], b: &mut [f64]) {
 
 /// Largest step in [0, 1] keeping `v + a dv >= 0`. Four running minima, without a
 /// branch: one minimum through a division and a branch per row was a chain the core could
-/// not overlap (a tenth of a 2-D round); a minimum is the same in any order.
+/// not overlap (a tenth of a 2-D round). A minimum is the same in any order (up to the
+/// sign of a zero, which needs a `-0.0` or negative `v`: the slacks and duals stay
+/// positive), so the steps are those of the single loop.
 fn max_step(v: &[f64], dv: &[f64]) -> f64 {
+    debug_assert_eq!(v.len(), dv.len());
     const LANES: usize = 4;
     let ratio = |vi: f64, di: f64| if di < 0.0 { -vi / di } else { f64::INFINITY };
     let mut acc = [1.0f64; LANES];
