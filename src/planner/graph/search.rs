@@ -8,6 +8,7 @@
 //! on k_F and the dimension only. So the same job and seed give the same plan for any
 //! thread count.
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::Point3;
@@ -82,7 +83,9 @@ pub(super) fn run_round(
     let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
-    let mut claims = Claims::new(bsize.max(1));
+    // Only 3-D batches share out their expansions (`expand_batch`); 2-D needs no counter.
+    let steal = problem.is_3d();
+    let mut claims = Claims::new(if steal { bsize.max(1) } else { 0 });
     while tree.nodes.len() < prm.k_f
         && expansions < cap
         && tree.best_node().cost > prm.target_cost
@@ -95,7 +98,7 @@ pub(super) fn run_round(
             len: b,
             first: expansions,
             shadow: start.shadow,
-            steal: problem.is_3d(),
+            steal,
         };
         let children = expand_batch(team, &mut claims, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
@@ -186,8 +189,8 @@ fn expand_batch(
     let cl = &*claims;
     // Without stealing, task t runs chunk t whole and touches no counter. With it, as many
     // workers as chunks and at least two, so that a batch of one chunk (3-D with k_F under
-    // 9,216: batches of 8) is still shared; a worker that starts after every expansion is claimed finds
-    // nothing to do.
+    // 9,216: batches of 8) is still shared; a worker that starts after every expansion is
+    // claimed finds nothing to do.
     let workers = if batch.steal { chunks.max(2) } else { chunks };
     let mut children: Vec<(u64, Child)> = team
         .map(workers, |t| {
@@ -212,21 +215,8 @@ fn expand_batch(
                         break;
                     }
                     let ks = span(c);
-                    // The chunk's node draws first, all at once: each is the first word of
-                    // its expansion's stream, and the descents, independent, overlap their
-                    // cache misses. On the stack; slots past a short chunk's end are unused.
-                    let mut all: [Stream; CHUNK] = std::array::from_fn(|j| {
-                        Stream::new(batch.base, first + (ks.start + j) as u64)
-                    });
+                    let (mut all, nodes) = draw_chunk(tree, batch, ks.clone());
                     let rngs = &mut all[..ks.len()];
-                    let mut nodes = [0usize; CHUNK];
-                    let mut us = [0.0f64; CHUNK];
-                    for (u, rng) in us.iter_mut().zip(rngs.iter_mut()) {
-                        *u = rng.random::<f64>();
-                    }
-                    tree.fen
-                        .sample_many(&us[..ks.len()], &mut nodes[..ks.len()]);
-                    tree.warm(&nodes[..ks.len()]);
                     if batch.steal {
                         while let Some(j) = cl.claim(c, ks.len()) {
                             one(ks.start + j, nodes[j], &mut rngs[j]);
@@ -245,10 +235,8 @@ fn expand_batch(
                     let ks = span(c);
                     while let Some(j) = cl.claim(c, ks.len()) {
                         let k = ks.start + j;
-                        let mut rng = Stream::new(batch.base, first + k as u64);
-                        let mut node = [0usize];
-                        tree.fen.sample_many(&[rng.random::<f64>()], &mut node);
-                        one(k, node[0], &mut rng);
+                        let (mut rng, node) = draw_chunk(tree, batch, k..k + 1);
+                        one(k, node[0], &mut rng[0]);
                     }
                 }
             });
@@ -263,6 +251,23 @@ fn expand_batch(
     // Each worker's children are in its order of claims; the keys are distinct.
     children.sort_unstable_by_key(|c| c.0);
     children
+}
+
+/// The streams of a batch's expansions `ks` (at most [`CHUNK`]) and their nodes, each the
+/// first word of its stream: drawn together, so that the independent descents and path
+/// walks overlap their cache misses. On the stack; the slots past `ks.len()` are unused.
+fn draw_chunk(tree: &Tree, batch: &Batch, ks: Range<usize>) -> ([Stream; CHUNK], [usize; CHUNK]) {
+    let n = ks.len();
+    let mut all: [Stream; CHUNK] =
+        std::array::from_fn(|j| Stream::new(batch.base, batch.first + (ks.start + j) as u64));
+    let mut nodes = [0usize; CHUNK];
+    let mut us = [0.0f64; CHUNK];
+    for (u, rng) in us.iter_mut().zip(&mut all[..n]) {
+        *u = rng.random::<f64>();
+    }
+    tree.fen.sample_many(&us[..n], &mut nodes[..n]);
+    tree.warm(&nodes[..n]);
+    (all, nodes)
 }
 
 /// The round's result: the path to the best node and the state it reaches.
