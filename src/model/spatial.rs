@@ -207,68 +207,80 @@ impl BucketGrid {
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
         let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
-        (iy0..=iy1).all(|iy| self.bucket_row_while(iy, (ix0, ix1), &mut visit, &mut f))
+        (iy0..=iy1).all(|iy| {
+            (ix0..=ix1).all(|ix| self.bucket_while(iy * self.nx + ix, &mut visit, &mut f))
+        })
     }
 
-    /// The points of row `iy`'s buckets `ix0..=ix1` that `visit` admits, bucket by bucket,
-    /// each bucket's in index order, until `f` returns false; whether it ran to the end.
-    #[inline]
-    fn bucket_row_while(
+    /// The points of bucket `b`, in index order, unless it is empty or `visit` refuses it,
+    /// until `f` returns false; whether it ran to the end.
+    #[inline(always)]
+    fn bucket_while(
         &self,
-        iy: usize,
-        (ix0, ix1): (usize, usize),
+        b: usize,
         visit: &mut impl FnMut(usize) -> bool,
         f: &mut impl FnMut(u32) -> bool,
     ) -> bool {
-        let row = iy * self.nx;
-        for b in row + ix0..=row + ix1 {
-            let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
-            if a == e || !visit(b) {
-                continue;
-            }
-            for &i in &self.items[a..e] {
-                if !f(i) {
-                    return false;
-                }
+        let (a, e) = (self.start[b] as usize, self.start[b + 1] as usize);
+        if a == e || !visit(b) {
+            return true;
+        }
+        for &i in &self.items[a..e] {
+            if !f(i) {
+                return false;
             }
         }
         true
     }
 
-    /// The points of [`BucketGrid::around_buckets_while`], the same buckets, but the rows
-    /// from the one that holds `y` outwards (that row, the next above, the next below, ...);
-    /// within a row, the same order. A caller that stops at the first point of some kind
-    /// meets it sooner when such points cluster around `y`; one that needs the grid's
-    /// order sorts what it kept by (bucket, point), the order within a bucket.
+    /// The points of [`BucketGrid::around_buckets_while`], the same buckets, but from the
+    /// bucket that holds (x, y) (clamped to the box) outwards, ring by ring: the buckets at
+    /// Chebyshev distance 1 from it, then 2, ...; within a bucket, index order. A caller that
+    /// stops at the first point of some kind meets it sooner when such points cluster
+    /// around (x, y); one that needs the grid's order sorts what it kept by (bucket,
+    /// point), the order within a bucket.
     #[inline]
-    pub fn around_buckets_from_row_while(
+    pub fn around_buckets_from_while(
         &self,
         (xa, xb): (f64, f64),
         (ya, yb): (f64, f64),
         d: f64,
-        y: f64,
+        (x, y): (f64, f64),
         mut visit: impl FnMut(usize) -> bool,
         mut f: impl FnMut(u32) -> bool,
     ) -> bool {
         let (ix0, ix1, iy0, iy1) = self.cells_around((xa, xb), (ya, yb), d);
-        let (_, _, iym, _) = self.cells(0.0, 0.0, y, y);
-        let mid = iym.clamp(iy0, iy1);
-        let mut row = |iy: usize| self.bucket_row_while(iy, (ix0, ix1), &mut visit, &mut f);
-        if !row(mid) {
-            return false;
-        }
-        let (mut up, mut down) = (mid + 1, mid);
-        while up <= iy1 || down > iy0 {
-            if up <= iy1 {
-                if !row(up) {
-                    return false;
-                }
-                up += 1;
-            }
-            if down > iy0 {
-                down -= 1;
-                if !row(down) {
-                    return false;
+        let (ixm, _, iym, _) = self.cells(x, x, y, y);
+        let (cx, cy) = (ixm.clamp(ix0, ix1), iym.clamp(iy0, iy1));
+        let rings = (cx - ix0).max(ix1 - cx).max(cy - iy0).max(iy1 - cy);
+        for r in 0..=rings {
+            // Ring r: its rows cy - r and cy + r, corners included, then its columns cx - r
+            // and cx + r between them, each clamped to the box (ring 0: the bucket alone).
+            // As (a row, or a column; the fixed coordinate; the range of the other), so
+            // that one loop visits them all.
+            let cols = (cx.saturating_sub(r).max(ix0), (cx + r).min(ix1) + 1);
+            let rows = ((cy + 1).saturating_sub(r).max(iy0), (cy + r).min(iy1 + 1));
+            let sides = [
+                (true, cy.checked_sub(r).filter(|&iy| iy >= iy0), cols),
+                (true, Some(cy + r).filter(|&iy| r > 0 && iy <= iy1), cols),
+                (
+                    false,
+                    cx.checked_sub(r).filter(|&ix| r > 0 && ix >= ix0),
+                    rows,
+                ),
+                (false, Some(cx + r).filter(|&ix| r > 0 && ix <= ix1), rows),
+            ];
+            for (is_row, at, (lo, hi)) in sides {
+                let Some(at) = at else { continue };
+                for k in lo..hi {
+                    let b = if is_row {
+                        at * self.nx + k
+                    } else {
+                        k * self.nx + at
+                    };
+                    if !self.bucket_while(b, &mut visit, &mut f) {
+                        return false;
+                    }
                 }
             }
         }
@@ -326,7 +338,7 @@ mod tests {
     }
 
     #[test]
-    fn rows_from_the_middle_are_the_grid_walk_reordered() {
+    fn rings_from_the_aimed_bucket_are_the_grid_walk_reordered() {
         let pts: Vec<Point3<f64>> = (0..900)
             .map(|i| {
                 let (a, b) = ((i % 30) as f64, (i / 30) as f64);
@@ -335,44 +347,52 @@ mod tests {
             .collect();
         let grid = BucketGrid::new(&pts, true);
         let of = grid.bucket_of();
-        for (xs, ys, d, y) in [
-            ((3.0, 4.0), (2.0, 6.5), 1.2, 4.0),
-            ((7.0, 7.0), (7.0, 7.0), 2.0, 5.0),
-            ((0.0, 1.0), (0.0, 1.0), 0.7, -50.0),
-            ((10.0, 12.0), (12.0, 9.0), 3.0, 50.0),
+        let at = |b: u32| ((b as usize % grid.nx) as i64, (b as usize / grid.nx) as i64);
+        for (xs, ys, d, aim) in [
+            ((3.0, 4.0), (2.0, 6.5), 1.2, (3.5, 4.0)),
+            ((7.0, 7.0), (7.0, 7.0), 2.0, (7.0, 5.0)),
+            ((0.0, 1.0), (0.0, 1.0), 0.7, (-50.0, -50.0)),
+            ((10.0, 12.0), (12.0, 9.0), 3.0, (60.0, 50.0)),
+            ((2.0, 13.0), (1.0, 13.0), 0.5, (12.9, 1.1)),
         ] {
-            let may = |b: usize| b % 5 != 2;
-            let mut grid_order = Vec::new();
-            assert!(grid.around_buckets_while(xs, ys, d, may, |i| {
-                grid_order.push(i);
-                true
-            }));
-            let mut from_row = Vec::new();
-            assert!(grid.around_buckets_from_row_while(xs, ys, d, y, may, |i| {
-                from_row.push(i);
-                true
-            }));
-            assert!(grid_order.len() > 4, "{xs:?} {ys:?}: {}", grid_order.len());
-            let mut sorted = from_row.clone();
-            sorted.sort_by_key(|&i| (of[i as usize], i));
-            assert_eq!(sorted, grid_order, "{xs:?} {ys:?} {y}");
-            // The row holding y (clamped to the box) comes first, and a false stops the walk.
-            let first = from_row[0];
-            let stop_at = from_row.len() / 2;
-            let mut seen = 0;
-            assert!(!grid.around_buckets_from_row_while(xs, ys, d, y, may, |_| {
-                seen += 1;
-                seen <= stop_at
-            }));
-            assert_eq!(seen, stop_at + 1);
-            let row_of = |i: u32| (pts[i as usize].y - grid.y0) * grid.inv_h;
-            let rows: Vec<usize> = grid_order.iter().map(|&i| row_of(i) as usize).collect();
-            let (lo, hi) = (rows[0], rows[rows.len() - 1]);
-            let want = (((y - grid.y0) * grid.inv_h).max(0.0) as usize).clamp(lo, hi);
-            assert!(
-                (row_of(first) as usize).abs_diff(want) <= 1,
-                "{y}: row of first"
-            );
+            for may in [|b: usize| b % 5 != 2, |_: usize| true] {
+                let mut grid_order = Vec::new();
+                assert!(grid.around_buckets_while(xs, ys, d, may, |i| {
+                    grid_order.push(i);
+                    true
+                }));
+                let mut rings = Vec::new();
+                assert!(grid.around_buckets_from_while(xs, ys, d, aim, may, |i| {
+                    rings.push(i);
+                    true
+                }));
+                assert!(grid_order.len() > 4, "{xs:?} {ys:?}: {}", grid_order.len());
+                let mut sorted = rings.clone();
+                sorted.sort_by_key(|&i| (of[i as usize], i));
+                assert_eq!(sorted, grid_order, "{xs:?} {ys:?} {aim:?}");
+                // Ring by ring from the bucket under the aim, clamped to the box.
+                let (ix0, ix1, iy0, iy1) = grid.cells_around(xs, ys, d);
+                let (ixm, _, iym, _) = grid.cells(aim.0, aim.0, aim.1, aim.1);
+                let c = (ixm.clamp(ix0, ix1) as i64, iym.clamp(iy0, iy1) as i64);
+                let ring = |i: u32| {
+                    let (bx, by) = at(of[i as usize]);
+                    (bx - c.0).abs().max((by - c.1).abs())
+                };
+                let rs: Vec<i64> = rings.iter().map(|&i| ring(i)).collect();
+                assert!(rs.windows(2).all(|w| w[0] <= w[1]), "{aim:?}: rings {rs:?}");
+                let cb = c.1 as usize * grid.nx + c.0 as usize;
+                if may(cb) && grid.start[cb] < grid.start[cb + 1] {
+                    assert_eq!(rs[0], 0, "{aim:?}: the aimed bucket first");
+                }
+                // A false stops the walk.
+                let stop_at = rings.len() / 2;
+                let mut seen = 0;
+                assert!(!grid.around_buckets_from_while(xs, ys, d, aim, may, |_| {
+                    seen += 1;
+                    seen <= stop_at
+                }));
+                assert_eq!(seen, stop_at + 1);
+            }
         }
     }
 }

@@ -329,27 +329,28 @@ fn simulate(
     // Several rows (3-D): a bucket whose points cannot come within R stretch of the axis at
     // their own height (horizontally) holds no point the cut moves (its distance to the
     // axis is at least that offset / stretch): skipped before its points are looked up. The
-    // swath box spans every height of the tree, a bucket's points only their own. The rows
-    // of buckets are walked from the one under the aimed point outwards: nine in ten cuts
-    // that reach the walk violate, at a point near the axis, which the grid's order (row by
-    // row from the box's edge) met after most of the candidates. The moves are then put
-    // back in the grid's order, (bucket, point).
+    // swath box spans every height of the tree, a bucket's points only their own. The
+    // buckets are walked from the one under the aimed point outwards, ring by ring: nine
+    // in ten cuts that reach the walk violate, at a point near the axis, which the grid's
+    // order (row by row from the box's edge) met after most of the candidates, and the
+    // order of rows from the aimed one, a row from its edge, after several. The moves are
+    // then put back in the grid's order, (bucket, point).
     let may = |b: usize| tree.may_reach(root, b, c, t, lim);
-    let y_mid = cy - z_aim * ty;
+    let mid = (cx - z_aim * tx, cy - z_aim * ty);
     let kept_moves = &mut sc.kept;
     kept_moves.clear();
-    let kept =
-        root.index
-            .around_buckets_from_row_while(swath.xs, swath.ys, reach, y_mid, may, |i| {
-                match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
-                    Probe::Violates => false,
-                    Probe::Moves(en, e_old) => {
-                        kept_moves.push((en, e_old));
-                        true
-                    }
-                    Probe::Stays => true,
+    let kept = root
+        .index
+        .around_buckets_from_while(swath.xs, swath.ys, reach, mid, may, |i| {
+            match probe_point(&view, root, k, c, t, lim2, pseudo, i) {
+                Probe::Violates => false,
+                Probe::Moves(en, e_old) => {
+                    kept_moves.push((en, e_old));
+                    true
                 }
-            });
+                Probe::Stays => true,
+            }
+        });
     if !kept {
         return None;
     }

@@ -268,9 +268,7 @@ impl Scratch {
         eps_l: f64,
         rng: &mut Stream,
     ) -> (Point3<f64>, f64) {
-        let total_root = root.cum[root.cum.len() - 1];
-        let in_t = self.in_t;
-        let outside = (total_root - self.root_w_t).max(0.0);
+        let (in_t, outside, total_root) = weights(root, (self.in_t, self.root_w_t));
         let u = rng.random::<f64>() * (in_t + outside);
         if u < in_t {
             // The first point of the overlay whose cumulative weight exceeds u (the last
@@ -334,6 +332,26 @@ impl Scratch {
         }
         lo
     }
+}
+
+/// A node's position weights, from its sums (position weight over its overlay, root
+/// weight over the same points): (over the overlay, over the points outside it, over the
+/// root's points), as [`Scratch::sample_position`] splits its draw.
+#[inline]
+fn weights(root: &Root, (in_t, root_w_t): (f64, f64)) -> (f64, f64, f64) {
+    let total_root = root.cum[root.cum.len() - 1];
+    (in_t, (total_root - root_w_t).max(0.0), total_root)
+}
+
+/// The point that [`Scratch::sample_position`]'s first root draw lands on, for a node of
+/// sums `sums` (its [`Tree::sums`]) and a stream in the state `rng` (read ahead on a copy,
+/// not consumed); None when the draw falls in the overlay. Only a hint, to touch what that
+/// draw will read: the point may still be refused as one of the overlay's.
+pub(super) fn first_root_draw(root: &Root, sums: (f64, f64), rng: &Stream) -> Option<usize> {
+    let mut rng = rng.clone();
+    let (in_t, outside, total_root) = weights(root, sums);
+    let u = rng.random::<f64>() * (in_t + outside);
+    (u >= in_t).then(|| root.draw(rng.random::<f64>() * total_root))
 }
 
 /// Where an overlay's points are: the diffs' entries it stamped, then its checkpoint's

@@ -16,7 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::expansion::{expand, Levels};
-use super::overlay::SCRATCH;
+use super::overlay::{first_root_draw, SCRATCH};
 use super::params::Settings;
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
@@ -215,7 +215,7 @@ fn expand_batch(
                         break;
                     }
                     let ks = span(c);
-                    let (mut all, nodes) = draw_chunk(tree, batch, ks.clone());
+                    let (mut all, nodes) = draw_chunk(tree, root, batch, ks.clone());
                     let rngs = &mut all[..ks.len()];
                     if batch.steal {
                         while let Some(j) = cl.claim(c, ks.len()) {
@@ -235,7 +235,7 @@ fn expand_batch(
                     let ks = span(c);
                     while let Some(j) = cl.claim(c, ks.len()) {
                         let k = ks.start + j;
-                        let (mut rng, node) = draw_chunk(tree, batch, k..k + 1);
+                        let (mut rng, node) = draw_chunk(tree, root, batch, k..k + 1);
                         one(k, node[0], &mut rng[0]);
                     }
                 }
@@ -255,8 +255,16 @@ fn expand_batch(
 
 /// The streams of a batch's expansions `ks` (at most [`CHUNK`]) and their nodes, each the
 /// first word of its stream: drawn together, so that the independent descents and path
-/// walks overlap their cache misses. On the stack; the slots past `ks.len()` are unused.
-fn draw_chunk(tree: &Tree, batch: &Batch, ks: Range<usize>) -> ([Stream; CHUNK], [usize; CHUNK]) {
+/// walks overlap their cache misses; and, as much a miss, the word of each node's
+/// checkpoint that says whether its first root position draw is refused (most positions
+/// are drawn from the root, and the checkpoints are too many to stay in cache). On the
+/// stack; the slots past `ks.len()` are unused.
+fn draw_chunk(
+    tree: &Tree,
+    root: &Root,
+    batch: &Batch,
+    ks: Range<usize>,
+) -> ([Stream; CHUNK], [usize; CHUNK]) {
     let n = ks.len();
     let mut all: [Stream; CHUNK] =
         std::array::from_fn(|j| Stream::new(batch.base, batch.first + (ks.start + j) as u64));
@@ -266,7 +274,16 @@ fn draw_chunk(tree: &Tree, batch: &Batch, ks: Range<usize>) -> ([Stream; CHUNK],
         *u = rng.random::<f64>();
     }
     tree.fen.sample_many(&us[..n], &mut nodes[..n]);
-    tree.warm(&nodes[..n]);
+    let mut cps = [0u32; CHUNK];
+    tree.warm(&nodes[..n], &mut cps[..n]);
+    let mut first = [None; CHUNK];
+    for ((f, rng), &node) in first.iter_mut().zip(&all[..n]).zip(&nodes[..n]) {
+        *f = tree
+            .sums
+            .get(node)
+            .and_then(|&sums| first_root_draw(root, sums, rng));
+    }
+    tree.warm_holds(&cps[..n], &first[..n]);
     (all, nodes)
 }
 

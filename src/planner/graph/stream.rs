@@ -32,7 +32,9 @@ impl Key {
 }
 
 /// Stream `stream` of a key from its first word: the same words as `ChaCha8Rng` seeded
-/// with the key, after `set_stream(stream)`, from word position 0.
+/// with the key, after `set_stream(stream)`, from word position 0. A clone goes on from
+/// the same position, the same words.
+#[derive(Clone)]
 pub(super) struct Stream {
     key: Key,
     nonce: u64,

@@ -427,12 +427,12 @@ impl Tree {
 
     /// Touches what the builds of `nodes` will read first, every path in lockstep up to its
     /// checkpoint: each path is a chain of dependent loads from random places, and walked
-    /// side by side their cache misses overlap instead of following one another. Changes
-    /// nothing.
-    pub fn warm(&self, nodes: &[usize]) {
+    /// side by side their cache misses overlap instead of following one another. Writes
+    /// each path's checkpoint (or NO_CHECKPOINT) to `cps`. Changes nothing.
+    pub fn warm(&self, nodes: &[usize], cps: &mut [u32]) {
         const MAX: usize = 16;
         let mut cur = [0u32; MAX];
-        let n = nodes.len().min(MAX);
+        let n = nodes.len().min(MAX).min(cps.len());
         let mut acc = 0u64;
         for (c, &node) in cur.iter_mut().zip(nodes) {
             *c = node as u32;
@@ -440,21 +440,36 @@ impl Tree {
                 acc ^= s.0.to_bits();
             }
         }
+        cps[..n].fill(NO_CHECKPOINT);
         let mut live = n;
         while live > 0 {
             live = 0;
-            for c in &mut cur[..n] {
+            for (c, cp) in cur[..n].iter_mut().zip(&mut cps[..n]) {
                 if *c == 0 {
                     continue;
                 }
                 let l = &self.links[*c as usize];
                 acc ^= u64::from(self.entry_idx.get(l.start as usize).copied().unwrap_or(0));
                 if l.cp != NO_CHECKPOINT {
+                    *cp = l.cp;
                     *c = 0;
                     continue;
                 }
                 *c = l.parent;
                 live += 1;
+            }
+        }
+        std::hint::black_box(acc);
+    }
+
+    /// Touches where the checkpoints `cps` (NO_CHECKPOINT: none) say whether they hold the
+    /// points `pts` (None: nothing to touch), side by side, as [`Tree::warm`] does for the
+    /// paths. Changes nothing.
+    pub fn warm_holds(&self, cps: &[u32], pts: &[Option<usize>]) {
+        let mut acc = false;
+        for (&cp, &i) in cps.iter().zip(pts) {
+            if let (Some(c), Some(i)) = (self.checkpoints.get(cp as usize), i) {
+                acc ^= c.holds(i);
             }
         }
         std::hint::black_box(acc);
