@@ -332,8 +332,8 @@ fn simulate(
     // swath box spans every height of the tree, a bucket's points only their own. The
     // buckets are walked from the one under the aimed point outwards, ring by ring: nine
     // in ten cuts that reach the walk violate, at a point near the axis, which the grid's
-    // order (row by row from the box's edge) met after most of the candidates, and the
-    // order of rows from the aimed one, a row from its edge, after several. The moves are
+    // order (row by row from the box's edge) met after most of the candidates, and rows
+    // from the aimed one outwards (each row from its edge) after several. The moves are
     // then put back in the grid's order, (bucket, point).
     let may = |b: usize| tree.may_reach(root, b, c, t, lim);
     let mid = (cx - z_aim * tx, cy - z_aim * ty);

@@ -57,9 +57,9 @@ impl Stream {
     }
 
     /// Streams `streams` of a key from their first words, the first blocks of the first
-    /// `used` computed together (four at a time in SIMD lanes on x86_64, the rest of a
-    /// group alone): what a chunk of expansions draws first. The same words as [`Stream::new`], the others' blocks
-    /// computed when first read.
+    /// `used` computed together, four at a time in SIMD lanes on x86_64 (a trailing group
+    /// of one or two, and the streams past `used`, compute theirs when first read): what a
+    /// chunk of expansions draws first. The same words as [`Stream::new`].
     pub fn first_of<const N: usize>(key: &Key, streams: [u64; N], used: usize) -> [Stream; N] {
         let mut out = streams.map(|nonce| Stream::new(key, nonce));
         // A group of one or two costs more in lanes than alone.
@@ -351,7 +351,7 @@ mod tests {
         let key = Key::of(&ChaCha8Rng::seed_from_u64(11));
         fn check<const N: usize>(key: &Key) {
             let ids: [u64; N] = std::array::from_fn(|j| 1000 + 37 * j as u64);
-            for used in [0, 1, N / 2, N, N + 3] {
+            for used in 0..=N + 1 {
                 let mut together = Stream::first_of(key, ids, used);
                 for (j, got) in together.iter_mut().enumerate() {
                     let mut want = Stream::new(key, ids[j]);
