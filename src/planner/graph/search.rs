@@ -266,11 +266,8 @@ fn draw_chunk(
     ks: Range<usize>,
 ) -> ([Stream; CHUNK], [usize; CHUNK]) {
     let n = ks.len();
-    let mut all: [Stream; CHUNK] = Stream::first_of(
-        batch.base,
-        std::array::from_fn(|j| batch.first + (ks.start + j) as u64),
-        n,
-    );
+    let mut all: [Stream; CHUNK] =
+        std::array::from_fn(|j| Stream::new(batch.base, batch.first + (ks.start + j) as u64));
     let mut nodes = [0usize; CHUNK];
     let mut us = [0.0f64; CHUNK];
     for (u, rng) in us.iter_mut().zip(&mut all[..n]) {

@@ -56,28 +56,6 @@ impl Stream {
         }
     }
 
-    /// Streams `streams` of a key from their first words, the first blocks of the first
-    /// `used` computed together, four at a time in SIMD lanes on x86_64 (a trailing group
-    /// of one or two, and the streams past `used`, compute theirs when first read): what a
-    /// chunk of expansions draws first. The same words as [`Stream::new`].
-    pub fn first_of<const N: usize>(key: &Key, streams: [u64; N], used: usize) -> [Stream; N] {
-        let mut out = streams.map(|nonce| Stream::new(key, nonce));
-        // A group of one or two costs more in lanes than alone.
-        for group in out[..used.min(N)].chunks_mut(LANES).filter(|g| g.len() > 2) {
-            let mut nonces = [0u64; LANES];
-            for (n, st) in nonces.iter_mut().zip(group.iter()) {
-                *n = st.nonce;
-            }
-            let four = blocks4(&key.0, 0, nonces);
-            for (st, buf) in group.iter_mut().zip(four) {
-                st.buf = buf;
-                st.block = 1;
-                st.idx = 0;
-            }
-        }
-        out
-    }
-
     #[inline(never)]
     fn refill(&mut self) {
         self.buf = block(&self.key.0, self.block, self.nonce);
@@ -138,23 +116,6 @@ fn block(key: &[u32; 8], ctr: u64, nonce: u64) -> [u32; BLOCK] {
     #[cfg(not(target_arch = "x86_64"))]
     {
         block_scalar(&state(key, ctr, nonce))
-    }
-}
-
-/// Streams whose blocks [`blocks4`] computes at once.
-const LANES: usize = 4;
-
-/// Block `ctr` of four streams (`nonces`) of one key.
-#[inline]
-fn blocks4(key: &[u32; 8], ctr: u64, nonces: [u64; LANES]) -> [[u32; BLOCK]; LANES] {
-    let states = nonces.map(|nonce| state(key, ctr, nonce));
-    #[cfg(target_arch = "x86_64")]
-    {
-        sse2::blocks4(&states)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        states.map(|s| block_scalar(&s))
     }
 }
 
@@ -252,56 +213,6 @@ mod sse2 {
         }
         out
     }
-
-    /// Quarter round on words a, b, c, d of `x`, each word a register of four lanes.
-    macro_rules! quarter4 {
-        ($x:ident, $a:literal, $b:literal, $c:literal, $d:literal) => {
-            $x[$a] = _mm_add_epi32($x[$a], $x[$b]);
-            $x[$d] = rotl!(_mm_xor_si128($x[$d], $x[$a]), 16);
-            $x[$c] = _mm_add_epi32($x[$c], $x[$d]);
-            $x[$b] = rotl!(_mm_xor_si128($x[$b], $x[$c]), 12);
-            $x[$a] = _mm_add_epi32($x[$a], $x[$b]);
-            $x[$d] = rotl!(_mm_xor_si128($x[$d], $x[$a]), 8);
-            $x[$c] = _mm_add_epi32($x[$c], $x[$d]);
-            $x[$b] = rotl!(_mm_xor_si128($x[$b], $x[$c]), 7);
-        };
-    }
-
-    /// Four blocks at once, word w of every block in register w (lane j: block j): no
-    /// shuffles between the column and the diagonal rounds, four blocks for about the
-    /// instructions of one.
-    pub(super) fn blocks4(input: &[[u32; BLOCK]; 4]) -> [[u32; BLOCK]; 4] {
-        // Word w of the four blocks, as one register's lanes.
-        let mut lanes = [[0u32; 4]; BLOCK];
-        for (w, l) in lanes.iter_mut().enumerate() {
-            *l = [input[0][w], input[1][w], input[2][w], input[3][w]];
-        }
-        let mut out = [[0u32; 4]; BLOCK];
-        // SAFETY: SSE2 is always available on x86_64; the loads and stores are unaligned
-        // ones of four-word arrays.
-        unsafe {
-            let s: [__m128i; BLOCK] =
-                std::array::from_fn(|w| _mm_loadu_si128(lanes[w].as_ptr() as *const __m128i));
-            let mut x = s;
-            for _ in 0..DOUBLE_ROUNDS {
-                quarter4!(x, 0, 4, 8, 12);
-                quarter4!(x, 1, 5, 9, 13);
-                quarter4!(x, 2, 6, 10, 14);
-                quarter4!(x, 3, 7, 11, 15);
-                quarter4!(x, 0, 5, 10, 15);
-                quarter4!(x, 1, 6, 11, 12);
-                quarter4!(x, 2, 7, 8, 13);
-                quarter4!(x, 3, 4, 9, 14);
-            }
-            for w in 0..BLOCK {
-                _mm_storeu_si128(
-                    out[w].as_mut_ptr() as *mut __m128i,
-                    _mm_add_epi32(x[w], s[w]),
-                );
-            }
-        }
-        std::array::from_fn(|j| std::array::from_fn(|w| out[w][j]))
-    }
 }
 
 #[cfg(test)]
@@ -342,31 +253,6 @@ mod tests {
                 assert_eq!(got.next_u32(), want.next_u32());
             }
         }
-    }
-
-    /// A chunk's streams made together are the streams made one by one, for chunks up to
-    /// past two groups of lanes and any number of them used.
-    #[test]
-    fn streams_made_together_equal_streams_made_alone() {
-        let key = Key::of(&ChaCha8Rng::seed_from_u64(11));
-        fn check<const N: usize>(key: &Key) {
-            let ids: [u64; N] = std::array::from_fn(|j| 1000 + 37 * j as u64);
-            for used in 0..=N + 1 {
-                let mut together = Stream::first_of(key, ids, used);
-                for (j, got) in together.iter_mut().enumerate() {
-                    let mut want = Stream::new(key, ids[j]);
-                    for _ in 0..40 {
-                        assert_eq!(got.next_u32(), want.next_u32(), "{N} streams, {j}, {used}");
-                    }
-                }
-            }
-        }
-        check::<1>(&key);
-        check::<3>(&key);
-        check::<4>(&key);
-        check::<5>(&key);
-        check::<8>(&key);
-        check::<9>(&key);
     }
 
     #[test]
