@@ -84,6 +84,8 @@ pub(super) fn run_round(
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
     // Only 3-D batches share out their expansions (`expand_batch`); 2-D needs no counter.
+    // Only 3-D reads ahead (`draw_chunk`): a 2-D checkpoint's bits are a word or two, in
+    // cache.
     let steal = problem.is_3d();
     let mut claims = Claims::new(if steal { bsize.max(1) } else { 0 });
     while tree.nodes.len() < prm.k_f
@@ -99,6 +101,7 @@ pub(super) fn run_round(
             first: expansions,
             shadow: start.shadow,
             steal,
+            read_ahead: steal,
         };
         let children = expand_batch(team, &mut claims, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
@@ -122,6 +125,8 @@ struct Batch<'a> {
     shadow: Option<&'a [Point3<f64>]>,
     /// Whether a thread out of chunks takes the others' unclaimed expansions.
     steal: bool,
+    /// Whether a chunk touches the checkpoint word of its first root position draws.
+    read_ahead: bool,
 }
 
 /// A claim counter on a cache line of its own: the threads of a batch bump the counters
@@ -255,10 +260,10 @@ fn expand_batch(
 
 /// The streams of a batch's expansions `ks` (at most [`CHUNK`]) and their nodes, each the
 /// first word of its stream: drawn together, so that the independent descents and path
-/// walks overlap their cache misses; and, as much a miss, the word of each node's
-/// checkpoint that says whether its first root position draw is refused (most positions
-/// are drawn from the root, and the checkpoints are too many to stay in cache). On the
-/// stack; the slots past `ks.len()` are unused.
+/// walks overlap their cache misses; and with `read_ahead` (3-D), as much a miss, the word
+/// of each node's checkpoint that says whether its first root position draw is refused
+/// (most positions are drawn from the root, and the checkpoints are too many to stay in
+/// cache). On the stack; the slots past `ks.len()` are unused.
 fn draw_chunk(
     tree: &Tree,
     root: &Root,
@@ -276,6 +281,9 @@ fn draw_chunk(
     tree.fen.sample_many(&us[..n], &mut nodes[..n]);
     let mut cps = [0u32; CHUNK];
     tree.warm(&nodes[..n], &mut cps[..n]);
+    if !batch.read_ahead {
+        return (all, nodes);
+    }
     let mut first = [None; CHUNK];
     for ((f, rng), &node) in first.iter_mut().zip(&all[..n]).zip(&nodes[..n]) {
         *f = tree
