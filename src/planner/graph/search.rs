@@ -83,11 +83,10 @@ pub(super) fn run_round(
     let bsize = batch_size(prm.k_f, problem.is_3d());
     let cap = (prm.k_f as u64).saturating_mul(GIVE_UP_FACTOR);
     let mut expansions: u64 = 0;
-    // Only 3-D batches share out their expansions (`expand_batch`); 2-D needs no counter.
-    // Only 3-D reads ahead (`draw_chunk`): a 2-D checkpoint's bits are a word or two, in
-    // cache.
-    let steal = problem.is_3d();
-    let mut claims = Claims::new(if steal { bsize.max(1) } else { 0 });
+    // Only 3-D batches share out their expansions (`expand_batch`; 2-D needs no counter)
+    // and read ahead (`draw_chunk`; a 2-D checkpoint's bits are a word or two, in cache).
+    let three_d = problem.is_3d();
+    let mut claims = Claims::new(if three_d { bsize.max(1) } else { 0 });
     while tree.nodes.len() < prm.k_f
         && expansions < cap
         && tree.best_node().cost > prm.target_cost
@@ -100,8 +99,7 @@ pub(super) fn run_round(
             len: b,
             first: expansions,
             shadow: start.shadow,
-            steal,
-            read_ahead: steal,
+            three_d,
         };
         let children = expand_batch(team, &mut claims, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
@@ -123,10 +121,9 @@ struct Batch<'a> {
     len: usize,
     first: u64,
     shadow: Option<&'a [Point3<f64>]>,
-    /// Whether a thread out of chunks takes the others' unclaimed expansions.
-    steal: bool,
-    /// Whether a chunk touches the checkpoint word of its first root position draws.
-    read_ahead: bool,
+    /// 3-D: a thread out of chunks takes the others' unclaimed expansions, and a chunk
+    /// touches the checkpoint word of its first root position draws.
+    three_d: bool,
 }
 
 /// A claim counter on a cache line of its own: the threads of a batch bump the counters
@@ -170,7 +167,7 @@ impl Claims {
 /// own stream; the nodes come from the tree as it stood before the batch.
 ///
 /// A thread claims a chunk of [`CHUNK`] expansions and draws their nodes at once (their
-/// cache misses overlap), then runs them. With `steal` (3-D) it claims the chunk's
+/// cache misses overlap), then runs them. In 3-D it claims the chunk's
 /// expansions one by one, and a thread that finds no chunk left takes those still
 /// unclaimed in the others, drawing each one's node itself (the same first word of the
 /// same stream, so the same node): a batch then ends about an expansion after its last
@@ -196,7 +193,7 @@ fn expand_batch(
     // workers as chunks and at least two, so that a batch of one chunk (3-D with k_F under
     // 9,216: batches of 8) is still shared; a worker that starts after every expansion is
     // claimed finds nothing to do.
-    let workers = if batch.steal { chunks.max(2) } else { chunks };
+    let workers = if batch.three_d { chunks.max(2) } else { chunks };
     let mut children: Vec<(u64, Child)> = team
         .map(workers, |t| {
             let mut out = Vec::new();
@@ -211,7 +208,7 @@ fn expand_batch(
                 };
                 let mut mine = Some(t);
                 loop {
-                    let c = if batch.steal {
+                    let c = if batch.three_d {
                         cl.next_chunk.0.fetch_add(1, Ordering::Relaxed)
                     } else {
                         mine.take().unwrap_or(chunks)
@@ -222,7 +219,7 @@ fn expand_batch(
                     let ks = span(c);
                     let (mut all, nodes) = draw_chunk(tree, root, batch, ks.clone());
                     let rngs = &mut all[..ks.len()];
-                    if batch.steal {
+                    if batch.three_d {
                         while let Some(j) = cl.claim(c, ks.len()) {
                             one(ks.start + j, nodes[j], &mut rngs[j]);
                         }
@@ -232,7 +229,7 @@ fn expand_batch(
                         }
                     }
                 }
-                if !batch.steal {
+                if !batch.three_d {
                     return;
                 }
                 // The other chunks' expansions still unclaimed.
@@ -250,7 +247,7 @@ fn expand_batch(
         .into_iter()
         .flatten()
         .collect();
-    if batch.steal {
+    if batch.three_d {
         claims.reset();
     }
     // Each worker's children are in its order of claims; the keys are distinct.
@@ -260,7 +257,7 @@ fn expand_batch(
 
 /// The streams of a batch's expansions `ks` (at most [`CHUNK`]) and their nodes, each the
 /// first word of its stream: drawn together, so that the independent descents and path
-/// walks overlap their cache misses; and with `read_ahead` (3-D), as much a miss, the word
+/// walks overlap their cache misses; and in 3-D, as much a miss, the word
 /// of each node's checkpoint that says whether its first root position draw is refused
 /// (most positions are drawn from the root, and the checkpoints are too many to stay in
 /// cache). On the stack; the slots past `ks.len()` are unused.
@@ -281,7 +278,7 @@ fn draw_chunk(
     tree.fen.sample_many(&us[..n], &mut nodes[..n]);
     let mut cps = [0u32; CHUNK];
     tree.warm(&nodes[..n], &mut cps[..n]);
-    if !batch.read_ahead {
+    if !batch.three_d {
         return (all, nodes);
     }
     let mut first = [None; CHUNK];
