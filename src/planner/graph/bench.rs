@@ -10,7 +10,7 @@ use super::overlay::Scratch;
 use super::params::{GraphParams, Settings};
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
-use super::tree::{Root, Tree};
+use super::tree::{Root, Spare, Tree};
 use crate::model::Problem;
 
 /// A round's root and its one-node tree, ready to expand.
@@ -33,7 +33,7 @@ impl<'a> OneExpansion<'a> {
     ) -> Self {
         let prm = params.settings(problem, lambda, 0.0);
         let root = Root::new(problem, pts, prm.eps_l);
-        let tree = Tree::new(&root, root.cost(prm.lambda), &prm);
+        let tree = Tree::new(&root, root.cost(prm.lambda), &prm, Spare::default());
         let levels = Levels::new(problem, PowerSampler::new(prm.levels.clone(), prm.b));
         let mut sc = Scratch::new();
         sc.build(&tree, &root, 0);

@@ -81,6 +81,7 @@ pub(super) fn expand(
     let pn = &tree.nodes[parent as usize];
     Some(Child::new(
         root,
+        tree,
         parent,
         cut,
         pn.cost + delta,

@@ -68,6 +68,8 @@ pub struct GraphSearch {
     params: GraphParams,
     lambda: f64,
     lead_robust: f64,
+    /// The last round's tree allocations, for the next round.
+    spare: tree::SpareCell,
 }
 
 impl GraphSearch {
@@ -76,6 +78,7 @@ impl GraphSearch {
             params,
             lambda,
             lead_robust,
+            spare: tree::SpareCell::default(),
         }
     }
 
@@ -128,6 +131,15 @@ impl Planner for GraphSearch {
         let settings = self.params.settings(problem, self.lambda, self.lead_robust);
         let shadow = settings.robust_tissue.map(|_| shadow.points.as_slice());
         let start = search::Start { state, shadow };
-        search::plan_round(problem, start, &settings, seed, round, steer, done_so_far)
+        search::plan_round(
+            problem,
+            start,
+            &settings,
+            seed,
+            round,
+            steer,
+            done_so_far,
+            &self.spare,
+        )
     }
 }

@@ -21,7 +21,7 @@ use super::params::Settings;
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
 use super::team::{with_team, Team};
-use super::tree::{Child, Root, Tree};
+use super::tree::{Child, Root, SpareCell, Tree};
 use crate::metrics;
 use crate::model::{Problem, Surface};
 use crate::planner::{Progress, RoundPlan, Steering};
@@ -43,7 +43,9 @@ pub(super) struct Start<'a> {
 }
 
 /// Plans one round from `start` (Algorithm 1 until the tree holds k_F nodes or the target
-/// cost is reached) and returns the path to the lowest-cost node.
+/// cost is reached) and returns the path to the lowest-cost node. The round's tree is
+/// built in the allocations `spare` holds, and leaves its own there.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn plan_round(
     problem: &Problem,
     start: Start,
@@ -52,11 +54,12 @@ pub(super) fn plan_round(
     round: usize,
     steer: &Steering,
     done: Progress,
+    spare: &SpareCell,
 ) -> RoundPlan {
     // On a pool worker: the round's thread runs as the pool's threads do (the service lowers
     // their priority), and its team's helpers, spawned from it, inherit that.
     rayon::scope(|_| {
-        with_team(|team| run_round(problem, start, prm, seed, round, steer, done, team))
+        with_team(|team| run_round(problem, start, prm, seed, round, steer, done, spare, team))
     })
 }
 
@@ -70,6 +73,7 @@ pub(super) fn run_round(
     round: usize,
     steer: &Steering,
     done: Progress,
+    spare: &SpareCell,
     team: &Team,
 ) -> RoundPlan {
     let state = start.state;
@@ -77,7 +81,7 @@ pub(super) fn run_round(
     let root = Root::new(problem, &state.points, prm.eps_l);
     let root_cost = root.cost(prm.lambda);
     let levels = Levels::new(problem, PowerSampler::new(prm.levels.clone(), prm.b));
-    let mut tree = Tree::new(&root, root_cost, prm);
+    let mut tree = Tree::new(&root, root_cost, prm, spare.take());
 
     let base = Key::of(&ChaCha8Rng::seed_from_u64(round_seed(seed, round)));
     let bsize = batch_size(prm.k_f, problem.is_3d());
@@ -103,7 +107,7 @@ pub(super) fn run_round(
         };
         let children = expand_batch(team, &mut claims, &tree, &root, prm, &levels, &batch);
         expansions += b as u64;
-        tree.insert(&root, prm, children);
+        tree.insert(prm, children);
         (steer.progress)(&Progress {
             round: done.round,
             nodes_expanded: done.nodes_expanded + expansions,
@@ -111,7 +115,9 @@ pub(super) fn run_round(
             cuts: done.cuts + tree.best_node().depth as usize,
         });
     }
-    best_plan(problem, state, &tree, &root, prm, expansions)
+    let plan = best_plan(problem, state, &tree, &root, prm, expansions);
+    spare.put(tree.into_spare());
+    plan
 }
 
 /// A batch of expansions: the round's key, how many, the number of the first, and
@@ -386,7 +392,17 @@ mod tests {
             let round = |threads: usize| {
                 unsteered(|steer| {
                     team_of(threads, false, |team| {
-                        run_round(&p, start, &prm, 7, 1, steer, Progress::default(), team)
+                        run_round(
+                            &p,
+                            start,
+                            &prm,
+                            7,
+                            1,
+                            steer,
+                            Progress::default(),
+                            &SpareCell::default(),
+                            team,
+                        )
                     })
                 })
             };
@@ -399,5 +415,53 @@ mod tests {
                 assert_eq!(one.cost.to_bits(), other.cost.to_bits());
             }
         }
+    }
+
+    /// A round built in the allocations an earlier round left (the next round of the same
+    /// search) plans exactly what a round in fresh ones does, and leaves them again.
+    #[test]
+    fn a_round_in_a_spare_plans_what_a_fresh_one_does() {
+        let p: Problem = crate::scenario::problem("tumor-3d")
+            .unwrap()
+            .validate()
+            .unwrap();
+        let s = p.initial_surface();
+        let params = GraphParams {
+            k_f: Some(6_000),
+            ..GraphParams::default()
+        };
+        let prm = params.settings(&p, 2.0, 0.0);
+        let start = Start {
+            state: &s,
+            shadow: None,
+        };
+        let round = |r: usize, spare: &SpareCell| {
+            unsteered(|steer| {
+                team_of(2, false, |team| {
+                    run_round(
+                        &p,
+                        start,
+                        &prm,
+                        7,
+                        r,
+                        steer,
+                        Progress::default(),
+                        spare,
+                        team,
+                    )
+                })
+            })
+        };
+        let kept = SpareCell::default();
+        round(1, &kept);
+        let held = kept.take();
+        assert!(held.held() > 0, "the first round left no allocations");
+        kept.put(held);
+        let reused = round(2, &kept);
+        let fresh = round(2, &SpareCell::default());
+        assert_eq!(reused.cuts, fresh.cuts);
+        assert_eq!(reused.work, fresh.work);
+        assert_eq!(reused.cost.to_bits(), fresh.cost.to_bits());
+        assert!(kept.take().held() > 0);
     }
 }

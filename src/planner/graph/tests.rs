@@ -9,7 +9,7 @@ use super::params::GraphParams;
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
 use super::tree::{
-    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Tree, NO_CHECKPOINT,
+    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Spare, Tree, NO_CHECKPOINT,
 };
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
@@ -152,6 +152,7 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
     let leaf = |power: f64, cost: f64| {
         Child::new(
             &root,
+            &tree,
             1,
             Cut::vertical(2.0, 0.0, power),
             cost,
@@ -161,7 +162,7 @@ fn nodes_are_drawn_with_weight_max_cost_gap_to_the_a() {
         )
     };
     let (worse, better) = (leaf(9.0, 11.0), leaf(3.0, 7.0));
-    tree.insert(&root, &prm, vec![(0, worse), (1, better)]);
+    tree.insert(&prm, vec![(0, worse), (1, better)]);
     assert_eq!(tree.c_max, 11.0);
     assert_eq!(tree.best, 3);
     let costs = [10.0, 7.5, 11.0, 7.0];
@@ -237,7 +238,7 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
     let p: &'static Problem = Box::leak(Box::new(p));
     let root = Root::new(p, pts, 1e-8);
     let prm = GraphParams::default().settings(p, 2.0, 0.0);
-    let mut tree = Tree::new(&root, root.cost(2.0), &prm);
+    let mut tree = Tree::new(&root, root.cost(2.0), &prm, Spare::default());
     // A child that moved a patch of points down and sideways: the bounds must follow it.
     let entries: Vec<Entry> = (0..pts.len())
         .filter(|&i| (pts[i].x - 1.0).abs() < 2.0 && (pts[i].y + 2.0).abs() < 2.0)
@@ -260,8 +261,8 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
         entries.iter().map(|en| root.w[en.idx as usize]).sum(),
     );
     let cut = Cut::vertical(1.0, -2.0, 9.0);
-    let child = Child::new(&root, 0, cut, 1.0, entries, None, sums);
-    tree.insert(&root, &prm, vec![(0, child)]);
+    let child = Child::new(&root, &tree, 0, cut, 1.0, entries, None, sums);
+    tree.insert(&prm, vec![(0, child)]);
     let mut state: Vec<Point3<f64>> = pts.to_vec();
     for en in &moved {
         state[en.idx as usize] = en.pos;
@@ -308,7 +309,7 @@ fn carried_sums_are_the_sums_over_each_overlay() {
         let prm = GraphParams::default().settings(&p, 2.0, 0.0);
         let root = Root::new(&p, &s.points, prm.eps_l);
         let levels = Levels::new(&p, PowerSampler::new(prm.levels.clone(), prm.b));
-        let mut tree = Tree::new(&root, root.cost(prm.lambda), &prm);
+        let mut tree = Tree::new(&root, root.cost(prm.lambda), &prm, Spare::default());
         let key = Key::of(&ChaCha8Rng::seed_from_u64(11));
         let mut sc = Scratch::new();
         for k in 0..expansions {
@@ -318,7 +319,7 @@ fn carried_sums_are_the_sums_over_each_overlay() {
             let node = node[0] as u32;
             sc.prepare(&tree, &root, node, None);
             if let Some(c) = expand(&tree, &root, &prm, &levels, &mut sc, node, &mut rng) {
-                tree.insert(&root, &prm, vec![(k, c)]);
+                tree.insert(&prm, vec![(k, c)]);
             }
         }
         assert!(tree.nodes.len() > 200, "{name}: {} nodes", tree.nodes.len());

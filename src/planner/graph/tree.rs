@@ -4,6 +4,7 @@
 //! state walks a bounded number of levels.
 
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
 
 use nalgebra::Point3;
 
@@ -205,6 +206,67 @@ impl Guide {
     }
 }
 
+/// The allocations of a round's tree that the next round of the same search takes over
+/// ([`Tree::new`], [`Tree::into_spare`]), emptied. A tumor-3d round's diffs fill a few
+/// hundred megabytes; allocated afresh, their pages fault in one by one during the
+/// insertions, the round's serial part, while the other threads wait.
+#[derive(Default)]
+pub(super) struct Spare {
+    nodes: Vec<Node>,
+    links: Vec<Link>,
+    sums: Vec<(f64, f64)>,
+    entries: Vec<Entry>,
+    entry_idx: Vec<u32>,
+}
+
+impl Spare {
+    /// Entries the spare can hold without allocating.
+    #[cfg(test)]
+    pub fn held(&self) -> usize {
+        self.entries.capacity()
+    }
+}
+
+/// A search's [`Spare`] between its rounds, held as long as the search (one job, or one
+/// feedback decision). Not part of the search's identity: a clone starts empty, and
+/// equality ignores it.
+#[derive(Default)]
+pub(super) struct SpareCell(Mutex<Option<Spare>>);
+
+impl SpareCell {
+    /// The spare left by the last round, if any (a round running beside another of the
+    /// same search finds none and allocates).
+    pub fn take(&self) -> Spare {
+        self.0
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .unwrap_or_default()
+    }
+
+    pub fn put(&self, spare: Spare) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(spare);
+    }
+}
+
+impl Clone for SpareCell {
+    fn clone(&self) -> Self {
+        SpareCell::default()
+    }
+}
+
+impl PartialEq for SpareCell {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for SpareCell {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SpareCell")
+    }
+}
+
 pub(super) struct Tree {
     /// Unique among the trees of this process: keys the overlays cached per thread.
     pub id: u64,
@@ -244,10 +306,14 @@ pub(super) fn next_tree_id() -> u64 {
 }
 
 /// A child computed in parallel, inserted later in expansion order. What insertion needs
-/// of it beyond a copy (its checkpoint's index, how far its points moved) is computed with
-/// it, on the pool: insertion is the round's serial part.
+/// of it beyond a copy (its checkpoint's index, how far its points moved, its depth, the
+/// bucket bounds it raises) is computed with it, on the pool: insertion is the round's
+/// serial part, and the other threads wait for it.
 pub(super) struct Child {
     pub parent: u32,
+    /// Its parent's depth plus one (the parent's node is in cache where the child is
+    /// made, a miss at insertion).
+    depth: u32,
     pub cut: Cut,
     pub cost: f64,
     pub entries: Vec<Entry>,
@@ -259,11 +325,20 @@ pub(super) struct Child {
     /// their lowest z.
     drift: f64,
     z_low: f64,
+    /// 3-D: (bucket, drift, z) of each entry that moves its bucket's
+    /// [`Tree::bucket_drift`] up or [`Tree::bucket_low`] down, as the tree stood before
+    /// the batch. An entry that does neither changes neither bound whenever it is
+    /// inserted (a max stays a max), and after a round's first batches nearly all do
+    /// neither: insertion then touches no bucket.
+    raises: Vec<(u32, f64, f64)>,
 }
 
 impl Child {
+    /// The child of `parent` in `tree` (as it stood before the batch).
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         root: &Root,
+        tree: &Tree,
         parent: u32,
         cut: Cut,
         cost: f64,
@@ -272,12 +347,22 @@ impl Child {
         sums: (f64, f64),
     ) -> Self {
         let (mut drift, mut z_low) = (0.0f64, f64::INFINITY);
+        let mut raises = Vec::new();
+        let buckets = !root.bucket.is_empty();
         for en in &entries {
-            drift = drift.max(root.drift_of(en));
+            let d = root.drift_of(en);
+            drift = drift.max(d);
             z_low = z_low.min(en.pos.z);
+            if buckets {
+                let b = root.bucket[en.idx as usize];
+                if d > tree.bucket_drift[b as usize] || en.pos.z < tree.bucket_low[b as usize] {
+                    raises.push((b, d, en.pos.z));
+                }
+            }
         }
         Child {
             parent,
+            depth: tree.nodes[parent as usize].depth + 1,
             cut,
             cost,
             entries,
@@ -285,29 +370,45 @@ impl Child {
             sums,
             drift,
             z_low,
+            raises,
         }
     }
 }
 
 impl Tree {
-    /// The tree holding only the root, of cost `root_cost`.
-    pub fn new(root: &Root, root_cost: f64, prm: &Settings) -> Self {
+    /// The tree holding only the root, of cost `root_cost`, in `spare`'s allocations.
+    pub fn new(root: &Root, root_cost: f64, prm: &Settings, spare: Spare) -> Self {
+        let Spare {
+            mut nodes,
+            mut links,
+            mut sums,
+            mut entries,
+            mut entry_idx,
+        } = spare;
+        nodes.clear();
+        links.clear();
+        sums.clear();
+        entries.clear();
+        entry_idx.clear();
+        nodes.push(Node {
+            cut: Cut::vertical(0.0, 0.0, 0.0),
+            cost: root_cost,
+            depth: 0,
+        });
+        links.push(Link {
+            parent: 0,
+            start: 0,
+            len: 0,
+            cp: NO_CHECKPOINT,
+        });
+        sums.push((0.0, 0.0));
         Tree {
             id: next_tree_id(),
-            nodes: vec![Node {
-                cut: Cut::vertical(0.0, 0.0, 0.0),
-                cost: root_cost,
-                depth: 0,
-            }],
-            links: vec![Link {
-                parent: 0,
-                start: 0,
-                len: 0,
-                cp: NO_CHECKPOINT,
-            }],
-            sums: vec![(0.0, 0.0)],
-            entries: Vec::new(),
-            entry_idx: Vec::new(),
+            nodes,
+            links,
+            sums,
+            entries,
+            entry_idx,
             checkpoints: Vec::new(),
             checkpoint_entries: 0,
             fen: Fenwick::from_weights(&[node_weight(root_cost, root_cost, prm.a, prm.eps_n)]),
@@ -323,6 +424,17 @@ impl Tree {
                 low
             },
             bucket_drift: vec![0.0; root.bucket_box.len()],
+        }
+    }
+
+    /// The tree's largest allocations, for the next round ([`Spare`]); the rest is freed.
+    pub fn into_spare(self) -> Spare {
+        Spare {
+            nodes: self.nodes,
+            links: self.links,
+            sums: self.sums,
+            entries: self.entries,
+            entry_idx: self.entry_idx,
         }
     }
 
@@ -357,14 +469,14 @@ impl Tree {
 
     /// Adds a batch's children in expansion order. A child above the old C_max changes
     /// every node's weight: the Fenwick tree is then rebuilt once, after the batch.
-    pub fn insert(&mut self, root: &Root, prm: &Settings, children: Vec<(u64, Child)>) {
+    pub fn insert(&mut self, prm: &Settings, children: Vec<(u64, Child)>) {
         let old_max = self.c_max;
         for (_, c) in &children {
             self.c_max = self.c_max.max(c.cost);
         }
         let rebuild = self.c_max > old_max;
         for (_, c) in children {
-            self.push(root, c);
+            self.push(c);
             if !rebuild {
                 let cost = self.nodes[self.nodes.len() - 1].cost;
                 self.fen
@@ -382,18 +494,16 @@ impl Tree {
     }
 
     /// Appends one child's node, diff and checkpoint; tracks drift, z_min and the best.
-    fn push(&mut self, root: &Root, c: Child) {
+    fn push(&mut self, c: Child) {
         // Entries are referred to by u32: far beyond any memory.
         assert!(self.entries.len() + c.entries.len() < u32::MAX as usize);
         let start = self.entries.len() as u32;
         self.drift = self.drift.max(c.drift);
         self.z_min = self.z_min.min(c.z_low);
-        if !root.bucket.is_empty() {
-            for en in &c.entries {
-                let b = root.bucket[en.idx as usize] as usize;
-                self.bucket_drift[b] = self.bucket_drift[b].max(root.drift_of(en));
-                self.bucket_low[b] = self.bucket_low[b].min(en.pos.z);
-            }
+        for &(b, d, z) in &c.raises {
+            let b = b as usize;
+            self.bucket_drift[b] = self.bucket_drift[b].max(d);
+            self.bucket_low[b] = self.bucket_low[b].min(z);
         }
         self.entries.extend_from_slice(&c.entries);
         self.entry_idx.extend(c.entries.iter().map(|en| en.idx));
@@ -412,7 +522,7 @@ impl Tree {
         self.nodes.push(Node {
             cut: c.cut,
             cost: c.cost,
-            depth: self.nodes[c.parent as usize].depth + 1,
+            depth: c.depth,
         });
         self.links.push(Link {
             parent: c.parent,
