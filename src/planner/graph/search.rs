@@ -368,44 +368,39 @@ mod tests {
     use crate::planner::graph::team::team_of;
     use crate::planner::unsteered;
 
-    /// A 3-D round on teams of 1, 2 and 3 threads that share with no other round (so the
-    /// helpers take part whatever else the test binary runs): the same plan. k_F 20,000
-    /// makes batches of 19, three chunks, the last one short, so threads steal; k_F 6,000
-    /// makes batches of one chunk, shared by two workers.
-    #[test]
-    fn a_3d_round_is_the_same_on_teams_of_any_width() {
+    /// Round `r` (seed 7) of tumor-3d from its initial state at `k_f`, on a team of
+    /// `threads` that shares with no other round (so the helpers take part whatever else
+    /// the test binary runs), built in `spare`.
+    fn tumor_round(k_f: usize, threads: usize, r: usize, spare: &SpareCell) -> RoundPlan {
         let p: Problem = crate::scenario::problem("tumor-3d")
             .unwrap()
             .validate()
             .unwrap();
         let s = p.initial_surface();
+        let params = GraphParams {
+            k_f: Some(k_f),
+            ..GraphParams::default()
+        };
+        let prm = params.settings(&p, 2.0, 0.0);
+        let start = Start {
+            state: &s,
+            shadow: None,
+        };
+        unsteered(|steer| {
+            team_of(threads, false, |team| {
+                let done = Progress::default();
+                run_round(&p, start, &prm, 7, r, steer, done, spare, team)
+            })
+        })
+    }
+
+    /// A 3-D round on teams of 1, 2 and 3 threads: the same plan. k_F 20,000 makes
+    /// batches of 19, three chunks, the last one short, so threads steal; k_F 6,000 makes
+    /// batches of one chunk, shared by two workers.
+    #[test]
+    fn a_3d_round_is_the_same_on_teams_of_any_width() {
         for k_f in [20_000, 6_000] {
-            let params = GraphParams {
-                k_f: Some(k_f),
-                ..GraphParams::default()
-            };
-            let prm = params.settings(&p, 2.0, 0.0);
-            let start = Start {
-                state: &s,
-                shadow: None,
-            };
-            let round = |threads: usize| {
-                unsteered(|steer| {
-                    team_of(threads, false, |team| {
-                        run_round(
-                            &p,
-                            start,
-                            &prm,
-                            7,
-                            1,
-                            steer,
-                            Progress::default(),
-                            &SpareCell::default(),
-                            team,
-                        )
-                    })
-                })
-            };
+            let round = |threads: usize| tumor_round(k_f, threads, 1, &SpareCell::default());
             let one = round(1);
             assert!(one.work >= 3 * 19, "k_F {k_f}: {} expansions", one.work);
             for threads in [2, 3] {
@@ -421,44 +416,13 @@ mod tests {
     /// search) plans exactly what a round in fresh ones does, and leaves them again.
     #[test]
     fn a_round_in_a_spare_plans_what_a_fresh_one_does() {
-        let p: Problem = crate::scenario::problem("tumor-3d")
-            .unwrap()
-            .validate()
-            .unwrap();
-        let s = p.initial_surface();
-        let params = GraphParams {
-            k_f: Some(6_000),
-            ..GraphParams::default()
-        };
-        let prm = params.settings(&p, 2.0, 0.0);
-        let start = Start {
-            state: &s,
-            shadow: None,
-        };
-        let round = |r: usize, spare: &SpareCell| {
-            unsteered(|steer| {
-                team_of(2, false, |team| {
-                    run_round(
-                        &p,
-                        start,
-                        &prm,
-                        7,
-                        r,
-                        steer,
-                        Progress::default(),
-                        spare,
-                        team,
-                    )
-                })
-            })
-        };
         let kept = SpareCell::default();
-        round(1, &kept);
+        tumor_round(6_000, 2, 1, &kept);
         let held = kept.take();
         assert!(held.held() > 0, "the first round left no allocations");
         kept.put(held);
-        let reused = round(2, &kept);
-        let fresh = round(2, &SpareCell::default());
+        let reused = tumor_round(6_000, 2, 2, &kept);
+        let fresh = tumor_round(6_000, 2, 2, &SpareCell::default());
         assert_eq!(reused.cuts, fresh.cuts);
         assert_eq!(reused.work, fresh.work);
         assert_eq!(reused.cost.to_bits(), fresh.cost.to_bits());
