@@ -111,6 +111,8 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             break StopReason::Converged;
         }
     };
+    // The planner holds its last round's allocations (a tumor-3d search, hundreds of MB).
+    drop(planner);
     let truth = match &job.plant {
         None => state,
         Some(plant) => cuts.iter().fold(start, |s, c| plant.execute(&s, c)),

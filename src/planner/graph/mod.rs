@@ -82,7 +82,8 @@ impl GraphSearch {
         }
     }
 
-    /// The same search with another lead box.
+    /// The same search with another lead box, sharing its spare allocations: the next
+    /// round of either builds in what the last round of either left.
     pub fn with_lead_robust(&self, lead_robust: f64) -> Self {
         GraphSearch {
             lead_robust,

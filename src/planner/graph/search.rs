@@ -426,6 +426,8 @@ mod tests {
         assert_eq!(reused.cuts, fresh.cuts);
         assert_eq!(reused.work, fresh.work);
         assert_eq!(reused.cost.to_bits(), fresh.cost.to_bits());
-        assert!(kept.take().held() > 0);
+        // Left again, and a clone of the search (the hybrid's) shares it.
+        assert!(kept.clone().take().held() > 0);
+        assert_eq!(kept.take().held(), 0);
     }
 }

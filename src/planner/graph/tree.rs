@@ -4,7 +4,7 @@
 //! state walks a bounded number of levels.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use nalgebra::Point3;
 
@@ -207,7 +207,7 @@ impl Guide {
 }
 
 /// The allocations of a round's tree that the next round of the same search takes over
-/// ([`Tree::new`], [`Tree::into_spare`]), emptied. A tumor-3d round's diffs fill a few
+/// ([`Tree::into_spare`]; [`Tree::new`] clears them). A tumor-3d round's diffs fill a few
 /// hundred megabytes; allocated afresh, their pages fault in one by one during the
 /// insertions, the round's serial part, while the other threads wait.
 #[derive(Default)]
@@ -227,11 +227,12 @@ impl Spare {
     }
 }
 
-/// A search's [`Spare`] between its rounds, held as long as the search (one job, or one
-/// feedback decision). Not part of the search's identity: a clone starts empty, and
-/// equality ignores it.
-#[derive(Default)]
-pub(super) struct SpareCell(Mutex<Option<Spare>>);
+/// A search's [`Spare`] between its rounds, held as long as the search: a feed-forward
+/// job's rounds reuse it; a feedback decision plans one round and drops it. Clones share
+/// it (the hybrid finishes with a copy of its search under another lead box). Not part of
+/// the search's identity: equality ignores it.
+#[derive(Default, Clone)]
+pub(super) struct SpareCell(Arc<Mutex<Option<Spare>>>);
 
 impl SpareCell {
     /// The spare left by the last round, if any (a round running beside another of the
@@ -244,14 +245,9 @@ impl SpareCell {
             .unwrap_or_default()
     }
 
+    /// Keeps `spare` for the next round, in place of any spare held.
     pub fn put(&self, spare: Spare) {
         *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(spare);
-    }
-}
-
-impl Clone for SpareCell {
-    fn clone(&self) -> Self {
-        SpareCell::default()
     }
 }
 
@@ -493,11 +489,13 @@ impl Tree {
         }
     }
 
-    /// Appends one child's node, diff and checkpoint; tracks drift, z_min and the best.
+    /// Appends one child's node, diff and checkpoint; tracks drift, z_min, the bucket
+    /// bounds the child raises and the best.
     fn push(&mut self, c: Child) {
         // Entries are referred to by u32: far beyond any memory.
         assert!(self.entries.len() + c.entries.len() < u32::MAX as usize);
         let start = self.entries.len() as u32;
+        debug_assert_eq!(c.depth, self.nodes[c.parent as usize].depth + 1);
         self.drift = self.drift.max(c.drift);
         self.z_min = self.z_min.min(c.z_low);
         for &(b, d, z) in &c.raises {
