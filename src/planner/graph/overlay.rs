@@ -175,17 +175,9 @@ impl Scratch {
         let gen = self.gen;
         let (mark, refs) = (&mut self.mark[..], &mut self.refs[..]);
         let mut len = 0usize;
-        let mut cur = node;
-        loop {
-            let nd = &tree.links[cur as usize];
-            if nd.cp != NO_CHECKPOINT {
-                // The checkpoint holds the whole overlay at `cur`: its points not stamped
-                // by the diffs below are looked up in its index, not stamped.
-                self.cp = nd.cp;
-                break;
-            }
-            let s = nd.start as usize;
-            for (j, &idx) in tree.entry_idx[s..s + nd.len as usize].iter().enumerate() {
+        let mut stamp = |s: u32, n: u32| {
+            let s = s as usize;
+            for (j, &idx) in tree.entry_idx[s..s + n as usize].iter().enumerate() {
                 let m = &mut mark[idx as usize];
                 if m.gen != gen {
                     let r = (s + j) as u32;
@@ -194,10 +186,29 @@ impl Scratch {
                     len += 1;
                 }
             }
-            if cur == 0 {
-                break;
+        };
+        // The checkpoint the walk ends at holds the whole overlay there: its points not
+        // stamped by the diffs below are looked up in its index, not stamped.
+        let trail = &tree.trails[node as usize];
+        if let Some(diffs) = trail.diffs() {
+            for &(s, n) in diffs {
+                stamp(s, n);
             }
-            cur = nd.parent;
+            self.cp = trail.cp;
+        } else {
+            let mut cur = node;
+            loop {
+                let nd = &tree.links[cur as usize];
+                if nd.cp != NO_CHECKPOINT {
+                    self.cp = nd.cp;
+                    break;
+                }
+                stamp(nd.start, nd.len);
+                if cur == 0 {
+                    break;
+                }
+                cur = nd.parent;
+            }
         }
         self.ndiff = len;
         // The node's sums, computed when it was made ([`Child::sums`]).

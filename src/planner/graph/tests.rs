@@ -5,11 +5,12 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::overlay::Scratch;
-use super::params::GraphParams;
+use super::params::{GraphParams, Settings};
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
 use super::tree::{
-    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Spare, Tree, NO_CHECKPOINT,
+    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Spare, Trail, Tree,
+    CHECKPOINT_EVERY, LONG_TRAIL, NO_CHECKPOINT,
 };
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
@@ -97,6 +98,7 @@ fn small_tree(p: &Problem, s: &Surface, c_child: f64) -> (Vec<f64>, Tree, Root<'
                 cp: NO_CHECKPOINT,
             },
         ],
+        trails: vec![Trail::ROOT, Trail::ROOT.child(0, 2, NO_CHECKPOINT)],
         entry_idx: entries.iter().map(|en| en.idx).collect(),
         entries,
         checkpoints: vec![],
@@ -295,11 +297,9 @@ fn the_3d_bucket_bounds_keep_every_point_a_cut_moves() {
     assert!(hits > 1000, "{hits}");
 }
 
-/// Every node's sums, carried from its parent's as the child is made, are the sums of a
-/// walk over its whole overlay (what the first build of a node used to compute): after a
-/// few thousand real expansions, checkpoints and all, in 2-D and 3-D.
-#[test]
-fn carried_sums_are_the_sums_over_each_overlay() {
+/// Grows a tree of a few thousand real expansions (checkpoints and all) for each of a 2-D
+/// and a 3-D scenario, and hands it to `check` with its root, settings and a scratch.
+fn with_grown_trees(check: impl Fn(&str, &mut Tree, &Root, &Settings, &mut Scratch)) {
     use super::expansion::{expand, Levels};
     use super::sampling::PowerSampler;
     use rand::Rng;
@@ -327,10 +327,20 @@ fn carried_sums_are_the_sums_over_each_overlay() {
             !tree.checkpoints.is_empty(),
             "{name}: no checkpoint was made"
         );
+        check(name, &mut tree, &root, &prm, &mut sc);
+    }
+}
+
+/// Every node's sums, carried from its parent's as the child is made, are the sums of a
+/// walk over its whole overlay (what the first build of a node used to compute).
+#[test]
+fn carried_sums_are_the_sums_over_each_overlay() {
+    with_grown_trees(|name, tree, root, prm, sc| {
+        let tree = &*tree;
         for node in 0..tree.nodes.len() {
-            sc.build(&tree, &root, node as u32);
+            sc.build(tree, root, node as u32);
             let (mut in_t, mut rw) = (0.0, 0.0);
-            for en in sc.overlay(&tree) {
+            for en in sc.overlay(tree) {
                 in_t += position_weight(en.e, prm.eps_l);
                 rw += root.w[en.idx as usize];
             }
@@ -342,5 +352,87 @@ fn carried_sums_are_the_sums_over_each_overlay() {
             );
             assert!(close(got_rw, rw), "{name} node {node}: {got_rw} vs {rw}");
         }
+    });
+}
+
+/// Each node's trail is what the walk up its links meets: its diffs and its ancestors'
+/// up to the nearest checkpoint, in that order, and that checkpoint (NO_CHECKPOINT when
+/// the walk reaches the root); a trail marked long is one that does not fit.
+#[test]
+fn a_trail_is_the_walk_up_the_links() {
+    with_grown_trees(|name, tree, _, _, _| {
+        let mut kept = 0;
+        for node in 0..tree.nodes.len() {
+            let (mut diffs, mut cp, mut cur) = (Vec::new(), NO_CHECKPOINT, node as u32);
+            loop {
+                let l = &tree.links[cur as usize];
+                if l.cp != NO_CHECKPOINT {
+                    cp = l.cp;
+                    break;
+                }
+                if cur == 0 {
+                    break;
+                }
+                diffs.push((l.start, l.len));
+                cur = l.parent;
+            }
+            let t = &tree.trails[node];
+            match t.diffs() {
+                Some(d) => {
+                    assert_eq!(d, &diffs[..], "{name} node {node}");
+                    assert_eq!(t.cp, cp, "{name} node {node}");
+                    kept += 1;
+                }
+                None => assert!(diffs.len() >= CHECKPOINT_EVERY as usize, "{name} {node}"),
+            }
+        }
+        assert!(kept > tree.nodes.len() / 2, "{name}: {kept} trails kept");
+    });
+}
+
+/// A build from each node's trail gives the overlay a build walking up the links gives
+/// (what a trail too long to keep falls back on): the same entries in the same order.
+#[test]
+fn a_build_from_a_trail_is_a_build_from_the_links() {
+    with_grown_trees(|name, tree, root, _, sc| {
+        let overlays = |tree: &Tree, sc: &mut Scratch| -> Vec<Vec<(u32, u64)>> {
+            (0..tree.nodes.len() as u32)
+                .map(|node| {
+                    sc.build(tree, root, node);
+                    let all = sc.overlay(tree).map(|en| (en.idx, en.e.to_bits()));
+                    all.collect()
+                })
+                .collect()
+        };
+        let by_trail = overlays(tree, sc);
+        for t in &mut tree.trails {
+            t.n = LONG_TRAIL;
+        }
+        let by_links = overlays(tree, sc);
+        assert!(by_trail.iter().any(|o| o.len() > 10), "{name}: no overlay");
+        assert!(by_trail == by_links, "{name}: the builds differ");
+    });
+}
+
+/// A trail grows by one diff a level, resets at a checkpoint, and past
+/// CHECKPOINT_EVERY - 1 diffs is marked long, as are its children's.
+#[test]
+fn a_trail_too_long_to_keep_is_marked_so() {
+    let mut t = Trail::ROOT;
+    for level in 1..CHECKPOINT_EVERY {
+        t = t.child(level * 10, level, NO_CHECKPOINT);
+        let d = t.diffs().expect("fits");
+        assert_eq!(d.len(), level as usize);
+        assert_eq!(d[0], (level * 10, level));
+        assert_eq!(d[d.len() - 1], (10, 1));
     }
+    let long = t.child(99, 1, NO_CHECKPOINT);
+    assert!(long.diffs().is_none());
+    assert!(long.child(5, 5, NO_CHECKPOINT).diffs().is_none());
+    let reset = long.child(7, 3, 4);
+    assert_eq!((reset.cp, reset.diffs()), (4, Some(&[][..])));
+    assert_eq!(
+        reset.child(8, 2, NO_CHECKPOINT).diffs(),
+        Some(&[(8, 2)][..])
+    );
 }

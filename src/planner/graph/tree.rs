@@ -43,6 +43,61 @@ pub(super) struct Link {
 }
 
 pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
+
+/// Diffs a [`Trail`] holds: a node's trail ends at the nearest checkpoint at or above it,
+/// and checkpoints lie [`CHECKPOINT_EVERY`] levels apart while the budget lasts.
+const TRAIL_DIFFS: usize = CHECKPOINT_EVERY as usize - 1;
+/// [`Trail::n`] of a trail that did not fit: a build walks the links instead.
+pub(super) const LONG_TRAIL: u32 = u32::MAX;
+
+/// What a build of a node reads, in one cache line: the diffs (start, len) of the node
+/// and its ancestors up to the nearest checkpoint, in the order the walk up the path
+/// meets them, and that checkpoint. Without it a build followed the parent links, one
+/// cache miss per level (a tumor-3d round's links do not stay in cache); with it, the
+/// path is one load, and the loads of its diffs are independent.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+pub(super) struct Trail {
+    /// The checkpoint the walk ends at, or NO_CHECKPOINT (the root).
+    pub cp: u32,
+    /// Diffs in `diffs`, or LONG_TRAIL.
+    pub n: u32,
+    pub diffs: [(u32, u32); TRAIL_DIFFS],
+}
+
+impl Trail {
+    /// The root's: nothing to stamp, no checkpoint.
+    pub(super) const ROOT: Trail = Trail {
+        cp: NO_CHECKPOINT,
+        n: 0,
+        diffs: [(0, 0); TRAIL_DIFFS],
+    };
+
+    /// The diffs to stamp, or None when the trail did not fit (walk the links).
+    #[inline]
+    pub fn diffs(&self) -> Option<&[(u32, u32)]> {
+        self.diffs.get(..self.n as usize)
+    }
+
+    /// The trail of a child of the node of this trail, with diff (start, len) and
+    /// checkpoint `cp` (or NO_CHECKPOINT).
+    pub(super) fn child(&self, start: u32, len: u32, cp: u32) -> Trail {
+        if cp != NO_CHECKPOINT {
+            return Trail { cp, ..Trail::ROOT };
+        }
+        let mut t = Trail {
+            cp: self.cp,
+            n: LONG_TRAIL,
+            diffs: [(0, 0); TRAIL_DIFFS],
+        };
+        if let Some(up) = self.diffs().filter(|d| d.len() < TRAIL_DIFFS) {
+            t.diffs[0] = (start, len);
+            t.diffs[1..=up.len()].copy_from_slice(up);
+            t.n = up.len() as u32 + 1;
+        }
+        t
+    }
+}
 /// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
 /// walks at most this many levels (a 2-D path touches the same points again and again).
 pub(super) const CHECKPOINT_EVERY: u32 = 8;
@@ -214,6 +269,7 @@ impl Guide {
 pub(super) struct Spare {
     nodes: Vec<Node>,
     links: Vec<Link>,
+    trails: Vec<Trail>,
     sums: Vec<(f64, f64)>,
     entries: Vec<Entry>,
     entry_idx: Vec<u32>,
@@ -269,6 +325,8 @@ pub(super) struct Tree {
     pub nodes: Vec<Node>,
     /// Per node, its parent, diff and checkpoint.
     pub links: Vec<Link>,
+    /// Per node, what a build of it stamps ([`Trail`]).
+    pub trails: Vec<Trail>,
     pub entries: Vec<Entry>,
     /// `entries[r].idx`, alone: a build reads only the indices of a path's diffs, 16 to
     /// a cache line rather than 1.6.
@@ -310,6 +368,8 @@ pub(super) struct Child {
     /// Its parent's depth plus one (the parent's node is in cache where the child is
     /// made, a miss at insertion).
     depth: u32,
+    /// Its parent's trail, read where the parent was just built (a miss at insertion).
+    up: Trail,
     pub cut: Cut,
     pub cost: f64,
     pub entries: Vec<Entry>,
@@ -359,6 +419,7 @@ impl Child {
         Child {
             parent,
             depth: tree.nodes[parent as usize].depth + 1,
+            up: tree.trails[parent as usize],
             cut,
             cost,
             entries,
@@ -377,12 +438,14 @@ impl Tree {
         let Spare {
             mut nodes,
             mut links,
+            mut trails,
             mut sums,
             mut entries,
             mut entry_idx,
         } = spare;
         nodes.clear();
         links.clear();
+        trails.clear();
         sums.clear();
         entries.clear();
         entry_idx.clear();
@@ -397,11 +460,13 @@ impl Tree {
             len: 0,
             cp: NO_CHECKPOINT,
         });
+        trails.push(Trail::ROOT);
         sums.push((0.0, 0.0));
         Tree {
             id: next_tree_id(),
             nodes,
             links,
+            trails,
             sums,
             entries,
             entry_idx,
@@ -428,6 +493,7 @@ impl Tree {
         Spare {
             nodes: self.nodes,
             links: self.links,
+            trails: self.trails,
             sums: self.sums,
             entries: self.entries,
             entry_idx: self.entry_idx,
@@ -522,49 +588,50 @@ impl Tree {
             cost: c.cost,
             depth: c.depth,
         });
+        let len = c.entries.len() as u32;
         self.links.push(Link {
             parent: c.parent,
             start,
-            len: c.entries.len() as u32,
+            len,
             cp,
         });
+        self.trails.push(c.up.child(start, len, cp));
         if c.cost < self.best_node().cost {
             self.best = id;
         }
     }
 
-    /// Touches what the builds of `nodes` will read first, every path in lockstep up to its
-    /// checkpoint: each path is a chain of dependent loads from random places, and walked
-    /// side by side their cache misses overlap instead of following one another. Writes
-    /// each path's checkpoint (or NO_CHECKPOINT) to `cps`. Changes nothing.
+    /// Touches what the builds of `nodes` will read first: each node's trail, then the
+    /// first index of each of its diffs, all independent loads whose cache misses overlap
+    /// (a trail too long to keep is walked up its links). Writes each build's checkpoint
+    /// (or NO_CHECKPOINT) to `cps`. Changes nothing.
     pub fn warm(&self, nodes: &[usize], cps: &mut [u32]) {
-        const MAX: usize = 16;
-        let mut cur = [0u32; MAX];
-        let n = nodes.len().min(MAX).min(cps.len());
+        let n = nodes.len().min(cps.len());
         let mut acc = 0u64;
-        for (c, &node) in cur.iter_mut().zip(nodes) {
-            *c = node as u32;
+        let touch = |s: u32| u64::from(self.entry_idx.get(s as usize).copied().unwrap_or(0));
+        for (&node, cp) in nodes[..n].iter().zip(&mut cps[..n]) {
             if let Some(s) = self.sums.get(node) {
                 acc ^= s.0.to_bits();
             }
-        }
-        cps[..n].fill(NO_CHECKPOINT);
-        let mut live = n;
-        while live > 0 {
-            live = 0;
-            for (c, cp) in cur[..n].iter_mut().zip(&mut cps[..n]) {
-                if *c == 0 {
-                    continue;
+            let Some(t) = self.trails.get(node) else {
+                *cp = NO_CHECKPOINT;
+                continue;
+            };
+            *cp = t.cp;
+            if let Some(d) = t.diffs() {
+                for &(s, _) in d {
+                    acc ^= touch(s);
                 }
-                let l = &self.links[*c as usize];
-                acc ^= u64::from(self.entry_idx.get(l.start as usize).copied().unwrap_or(0));
+                continue;
+            }
+            let mut cur = node as u32;
+            while cur != 0 {
+                let l = &self.links[cur as usize];
                 if l.cp != NO_CHECKPOINT {
-                    *cp = l.cp;
-                    *c = 0;
-                    continue;
+                    break;
                 }
-                *c = l.parent;
-                live += 1;
+                acc ^= touch(l.start);
+                cur = l.parent;
             }
         }
         std::hint::black_box(acc);
