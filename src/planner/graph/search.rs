@@ -274,8 +274,10 @@ fn draw_chunk(
     ks: Range<usize>,
 ) -> ([Stream; CHUNK], [usize; CHUNK]) {
     let n = ks.len();
+    let first = batch.first + ks.start as u64;
     let mut all: [Stream; CHUNK] =
-        std::array::from_fn(|j| Stream::new(batch.base, batch.first + (ks.start + j) as u64));
+        std::array::from_fn(|j| Stream::new(batch.base, first + j as u64));
+    Stream::many(batch.base, first, &mut all[..n]);
     let mut nodes = [0usize; CHUNK];
     let mut us = [0.0f64; CHUNK];
     for (u, rng) in us.iter_mut().zip(&mut all[..n]) {

@@ -56,6 +56,34 @@ impl Stream {
         }
     }
 
+    /// The streams `first`, `first + 1`, .. of a key (as many as `out` holds), each with
+    /// its first block computed: two at a time, interleaved, so that the two blocks' chains
+    /// of dependent operations overlap (a block alone is latency-bound).
+    pub fn many(key: &Key, first: u64, out: &mut [Stream]) {
+        let fresh = |k: usize| Stream::new(key, first + k as u64);
+        let mut k = 0;
+        while k + 1 < out.len() {
+            let (a, b) = (fresh(k), fresh(k + 1));
+            let (ba, bb) = block2(&key.0, (0, a.nonce), (0, b.nonce));
+            out[k] = Stream {
+                buf: ba,
+                block: 1,
+                idx: 0,
+                ..a
+            };
+            out[k + 1] = Stream {
+                buf: bb,
+                block: 1,
+                idx: 0,
+                ..b
+            };
+            k += 2;
+        }
+        if k < out.len() {
+            out[k] = fresh(k);
+        }
+    }
+
     #[inline(never)]
     fn refill(&mut self) {
         self.buf = block(&self.key.0, self.block, self.nonce);
@@ -116,6 +144,22 @@ fn block(key: &[u32; 8], ctr: u64, nonce: u64) -> [u32; BLOCK] {
     #[cfg(not(target_arch = "x86_64"))]
     {
         block_scalar(&state(key, ctr, nonce))
+    }
+}
+
+/// Blocks (counter, nonce) `a` and `b` of a key, as [`block`] gives each.
+#[inline]
+fn block2(key: &[u32; 8], a: (u64, u64), b: (u64, u64)) -> ([u32; BLOCK], [u32; BLOCK]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        sse2::block2(&state(key, a.0, a.1), &state(key, b.0, b.1))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        (
+            block_scalar(&state(key, a.0, a.1)),
+            block_scalar(&state(key, b.0, b.1)),
+        )
     }
 }
 
@@ -213,6 +257,55 @@ mod sse2 {
         }
         out
     }
+
+    /// Two blocks, their rounds interleaved step by step: [`block`]'s operations on each.
+    pub(super) fn block2(x: &[u32; BLOCK], y: &[u32; BLOCK]) -> ([u32; BLOCK], [u32; BLOCK]) {
+        let (mut ox, mut oy) = ([0u32; BLOCK], [0u32; BLOCK]);
+        // SAFETY: as in `block`, on four 16-word arrays.
+        unsafe {
+            let load = |s: &[u32; BLOCK]| {
+                let p = s.as_ptr() as *const __m128i;
+                (
+                    _mm_loadu_si128(p),
+                    _mm_loadu_si128(p.add(1)),
+                    _mm_loadu_si128(p.add(2)),
+                    _mm_loadu_si128(p.add(3)),
+                )
+            };
+            let (xa, xb, xc, xd) = load(x);
+            let (ya, yb, yc, yd) = load(y);
+            let (mut a, mut b, mut c, mut d) = (xa, xb, xc, xd);
+            let (mut e, mut f, mut g, mut h) = (ya, yb, yc, yd);
+            for _ in 0..DOUBLE_ROUNDS {
+                quarter!(a, b, c, d);
+                quarter!(e, f, g, h);
+                b = _mm_shuffle_epi32::<0x39>(b);
+                c = _mm_shuffle_epi32::<0x4E>(c);
+                d = _mm_shuffle_epi32::<0x93>(d);
+                f = _mm_shuffle_epi32::<0x39>(f);
+                g = _mm_shuffle_epi32::<0x4E>(g);
+                h = _mm_shuffle_epi32::<0x93>(h);
+                quarter!(a, b, c, d);
+                quarter!(e, f, g, h);
+                b = _mm_shuffle_epi32::<0x93>(b);
+                c = _mm_shuffle_epi32::<0x4E>(c);
+                d = _mm_shuffle_epi32::<0x39>(d);
+                f = _mm_shuffle_epi32::<0x93>(f);
+                g = _mm_shuffle_epi32::<0x4E>(g);
+                h = _mm_shuffle_epi32::<0x39>(h);
+            }
+            let store = |o: &mut [u32; BLOCK], r: [__m128i; 4]| {
+                let q = o.as_mut_ptr() as *mut __m128i;
+                for (j, v) in r.into_iter().enumerate() {
+                    _mm_storeu_si128(q.add(j), v);
+                }
+            };
+            let add = _mm_add_epi32;
+            store(&mut ox, [add(a, xa), add(b, xb), add(c, xc), add(d, xd)]);
+            store(&mut oy, [add(e, ya), add(f, yb), add(g, yc), add(h, yd)]);
+        }
+        (ox, oy)
+    }
 }
 
 #[cfg(test)]
@@ -251,6 +344,22 @@ mod tests {
                 want.fill_bytes(&mut b);
                 assert_eq!(a, b);
                 assert_eq!(got.next_u32(), want.next_u32());
+            }
+        }
+    }
+
+    /// Streams made two at a time hand out the words of streams made one by one.
+    #[test]
+    fn streams_made_together_are_the_streams_made_alone() {
+        let key = Key::of(&ChaCha8Rng::seed_from_u64(5));
+        for (first, n) in [(0u64, 8usize), (77, 7), (u64::MAX - 3, 3), (9, 1)] {
+            let mut all: Vec<Stream> = (0..n).map(|_| Stream::new(&key, 0)).collect();
+            Stream::many(&key, first, &mut all);
+            for (k, got) in all.iter_mut().enumerate() {
+                let mut want = Stream::new(&key, first.wrapping_add(k as u64));
+                for _ in 0..40 {
+                    assert_eq!(got.next_u32(), want.next_u32(), "stream {k} of {first}");
+                }
             }
         }
     }
