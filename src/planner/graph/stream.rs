@@ -224,6 +224,24 @@ mod sse2 {
         };
     }
 
+    /// Diagonals into columns: row b turned by one word, c by two, d by three.
+    macro_rules! diagonalize {
+        ($b:ident, $c:ident, $d:ident) => {
+            $b = _mm_shuffle_epi32::<0x39>($b);
+            $c = _mm_shuffle_epi32::<0x4E>($c);
+            $d = _mm_shuffle_epi32::<0x93>($d);
+        };
+    }
+
+    /// Columns back into diagonals.
+    macro_rules! undiagonalize {
+        ($b:ident, $c:ident, $d:ident) => {
+            $b = _mm_shuffle_epi32::<0x93>($b);
+            $c = _mm_shuffle_epi32::<0x4E>($c);
+            $d = _mm_shuffle_epi32::<0x39>($d);
+        };
+    }
+
     pub(super) fn block(input: &[u32; BLOCK]) -> [u32; BLOCK] {
         let mut out = [0u32; BLOCK];
         // SAFETY: SSE2 is always available on x86_64; the loads and stores are unaligned
@@ -238,16 +256,11 @@ mod sse2 {
             );
             let (mut a, mut b, mut c, mut d) = (sa, sb, sc, sd);
             for _ in 0..DOUBLE_ROUNDS {
-                // Column round.
+                // Column round, then the diagonal round.
                 quarter!(a, b, c, d);
-                // Diagonals into columns: row b by one word, c by two, d by three.
-                b = _mm_shuffle_epi32::<0x39>(b);
-                c = _mm_shuffle_epi32::<0x4E>(c);
-                d = _mm_shuffle_epi32::<0x93>(d);
+                diagonalize!(b, c, d);
                 quarter!(a, b, c, d);
-                b = _mm_shuffle_epi32::<0x93>(b);
-                c = _mm_shuffle_epi32::<0x4E>(c);
-                d = _mm_shuffle_epi32::<0x39>(d);
+                undiagonalize!(b, c, d);
             }
             let q = out.as_mut_ptr() as *mut __m128i;
             _mm_storeu_si128(q, _mm_add_epi32(a, sa));
@@ -279,20 +292,12 @@ mod sse2 {
             for _ in 0..DOUBLE_ROUNDS {
                 quarter!(a, b, c, d);
                 quarter!(e, f, g, h);
-                b = _mm_shuffle_epi32::<0x39>(b);
-                c = _mm_shuffle_epi32::<0x4E>(c);
-                d = _mm_shuffle_epi32::<0x93>(d);
-                f = _mm_shuffle_epi32::<0x39>(f);
-                g = _mm_shuffle_epi32::<0x4E>(g);
-                h = _mm_shuffle_epi32::<0x93>(h);
+                diagonalize!(b, c, d);
+                diagonalize!(f, g, h);
                 quarter!(a, b, c, d);
                 quarter!(e, f, g, h);
-                b = _mm_shuffle_epi32::<0x93>(b);
-                c = _mm_shuffle_epi32::<0x4E>(c);
-                d = _mm_shuffle_epi32::<0x39>(d);
-                f = _mm_shuffle_epi32::<0x93>(f);
-                g = _mm_shuffle_epi32::<0x4E>(g);
-                h = _mm_shuffle_epi32::<0x39>(h);
+                undiagonalize!(b, c, d);
+                undiagonalize!(f, g, h);
             }
             let store = |o: &mut [u32; BLOCK], r: [__m128i; 4]| {
                 let q = o.as_mut_ptr() as *mut __m128i;
