@@ -10,9 +10,11 @@
 //!   diffs on its path, marked in a per-thread overlay (stamp array, `overlay`) when the
 //!   node is expanded. The overlay copies no entry: each point's slot refers to the
 //!   tree's entry with its latest position; the checkpoint a build reaches (every 8
-//!   levels) is not stamped but looked up through its own index of the points it holds. A node's total position weight (and the
-//!   root's over the same points) is kept in the tree after its first expansion, so a
-//!   draw walks the overlay only up to the point it lands on;
+//!   levels) is not stamped but looked up through its own index of the points it holds, and
+//!   the diffs to stamp come from the node's trail (one cache line, not a walk of parent
+//!   links). A node's total position weight (and the root's over the same points) is
+//!   carried from its parent's into the tree, so a draw walks the overlay only up to the
+//!   point it lands on;
 //! - a child's cost is its parent's plus the change over the moved points (`expansion`);
 //! - the candidate points of a cut come from a bucket grid of the root's points
 //!   ([`crate::model::spatial`]), widened by the largest sideways drift any point has taken
@@ -24,8 +26,9 @@
 //!   expansion draws its node in its own task, from the tree as it stood before the
 //!   batch, and expansion k of a round draws from its own ChaCha stream (seed, round, k),
 //!   so the same job and seed give the same plan for any thread count. The stream is
-//!   computed one 16-word block at a time (`stream`), the same words as rand_chacha's
-//!   ChaCha8Rng, which would compute four blocks for the ~8 words an expansion reads;
+//!   computed one 16-word block at a time (`stream`; a chunk's first blocks two at a
+//!   time), the same words as rand_chacha's ChaCha8Rng, which would compute four blocks
+//!   for the ~8 words an expansion reads;
 //! - the hot lookups take no binary search: a guide table for the root's position draw,
 //!   a guess from the even spacing of the power levels, the objective and floor inlined
 //!   on a shared 2-D grid; a cut's walk skips points whose horizontal offset already puts

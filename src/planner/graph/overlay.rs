@@ -6,8 +6,9 @@
 //! latest position, and `refs` lists those entries in the order the walk up the path
 //! first meets them (the order the position draw and the checkpoints use). A node's
 //! total position weight over its overlay and the root's weight over the same points
-//! are kept in the tree (computed by the node's first build), so the draw walks the
-//! overlay only as far as the point it lands on.
+//! are kept in the tree (carried from its parent's as the child is made), so the draw
+//! walks the overlay only as far as the point it lands on. The diffs a build stamps come
+//! from the node's trail, one cache line ([`super::tree::Trail`]).
 
 use std::cell::RefCell;
 

@@ -3,7 +3,8 @@
 //! `ChaCha8Rng` keeps a 4-block (256-byte) buffer and refills all four blocks at once;
 //! an expansion reads about 8 words of its stream, so cloning that generator and
 //! computing four blocks per expansion cost more than the draws. [`Stream`] holds the key
-//! and computes one 16-word block at a time, on demand.
+//! and computes one 16-word block at a time, on demand; a chunk's streams get their first
+//! blocks two at a time ([`Stream::many`]), which nearly every expansion wholly lives in.
 
 use rand::RngCore;
 use rand_chacha::ChaCha8Rng;
@@ -194,7 +195,7 @@ fn block_scalar(input: &[u32; BLOCK]) -> [u32; BLOCK] {
     x
 }
 
-/// One block with one row per SSE2 register (SSE2 is part of x86_64).
+/// Blocks with one row per SSE2 register (SSE2 is part of x86_64): one, or two interleaved.
 #[cfg(target_arch = "x86_64")]
 mod sse2 {
     use std::arch::x86_64::{

@@ -391,7 +391,8 @@ fn a_trail_is_the_walk_up_the_links() {
 }
 
 /// A build from each node's trail gives the overlay a build walking up the links gives
-/// (what a trail too long to keep falls back on): the same entries in the same order.
+/// (what a trail too long to keep falls back on): the same entries in the same order; and
+/// the checkpoint `warm` reports for a node is the one its build took, either way.
 #[test]
 fn a_build_from_a_trail_is_a_build_from_the_links() {
     with_grown_trees(|name, tree, root, _, sc| {
@@ -399,6 +400,9 @@ fn a_build_from_a_trail_is_a_build_from_the_links() {
             (0..tree.nodes.len() as u32)
                 .map(|node| {
                     sc.build(tree, root, node);
+                    let mut cps = [0u32];
+                    tree.warm(&[node as usize], &mut cps);
+                    assert_eq!(cps[0], sc.cp, "{name} node {node}");
                     let all = sc.overlay(tree).map(|en| (en.idx, en.e.to_bits()));
                     all.collect()
                 })
@@ -418,7 +422,9 @@ fn a_build_from_a_trail_is_a_build_from_the_links() {
 /// CHECKPOINT_EVERY - 1 diffs is marked long, as are its children's.
 #[test]
 fn a_trail_too_long_to_keep_is_marked_so() {
-    let mut t = Trail::ROOT;
+    // Below checkpoint 5: every trail ends there, the long ones too (`warm` reads it).
+    let mut t = Trail::ROOT.child(0, 4, 5);
+    assert_eq!((t.cp, t.diffs()), (5, Some(&[][..])));
     for level in 1..CHECKPOINT_EVERY {
         t = t.child(level * 10, level, NO_CHECKPOINT);
         let d = t.diffs().expect("fits");
@@ -428,7 +434,9 @@ fn a_trail_too_long_to_keep_is_marked_so() {
     }
     let long = t.child(99, 1, NO_CHECKPOINT);
     assert!(long.diffs().is_none());
-    assert!(long.child(5, 5, NO_CHECKPOINT).diffs().is_none());
+    let below = long.child(5, 5, NO_CHECKPOINT);
+    assert!(below.diffs().is_none());
+    assert_eq!((t.cp, long.cp, below.cp), (5, 5, 5));
     let reset = long.child(7, 3, 4);
     assert_eq!((reset.cp, reset.diffs()), (4, Some(&[][..])));
     assert_eq!(

@@ -1,7 +1,8 @@
 //! The search tree of one round. A node stores only the points its cut moved (a *diff*,
 //! as entries in one shared array); its state is the root plus the diffs on its path.
-//! Every [`CHECKPOINT_EVERY`] levels a node also keeps its whole overlay, so rebuilding a
-//! state walks a bounded number of levels.
+//! Every [`CHECKPOINT_EVERY`] levels a node also keeps its whole overlay (while the round's
+//! budget lasts), and every node keeps its [`Trail`], the diffs from it up to that
+//! checkpoint, so rebuilding a state reads one line and a bounded number of diffs.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -29,9 +30,9 @@ pub(super) struct Node {
     pub depth: u32,
 }
 
-/// Where a node's state lies: what a build reads at every level of the path, kept apart
-/// from the node's cut and cost so that the walk up a path touches 16 bytes per level
-/// (a tree's links fit in L2; its nodes do not, and each level was a cache miss).
+/// Where a node's state lies: its parent, diff and checkpoint, kept apart from the node's
+/// cut and cost (16 bytes a level). A build reads its node's [`Trail`] instead, and walks
+/// the links only where the trail was too long to keep; the path's cuts come from here.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Link {
     pub parent: u32,
@@ -47,7 +48,8 @@ pub(super) const NO_CHECKPOINT: u32 = u32::MAX;
 /// Diffs a [`Trail`] holds: a node's trail ends at the nearest checkpoint at or above it,
 /// and checkpoints lie [`CHECKPOINT_EVERY`] levels apart while the budget lasts.
 const TRAIL_DIFFS: usize = CHECKPOINT_EVERY as usize - 1;
-/// [`Trail::n`] of a trail that did not fit: a build walks the links instead.
+/// [`Trail::n`] of a trail that did not fit (below a checkpoint refused for the budget): a
+/// build walks the links instead. Its [`Trail::cp`] is still where that walk ends.
 pub(super) const LONG_TRAIL: u32 = u32::MAX;
 
 /// What a build of a node reads, in one cache line: the diffs (start, len) of the node
@@ -58,7 +60,7 @@ pub(super) const LONG_TRAIL: u32 = u32::MAX;
 #[derive(Debug, Clone, Copy)]
 #[repr(C, align(64))]
 pub(super) struct Trail {
-    /// The checkpoint the walk ends at, or NO_CHECKPOINT (the root).
+    /// The checkpoint the walk ends at, or NO_CHECKPOINT (the root), long trails included.
     pub cp: u32,
     /// Diffs in `diffs`, or LONG_TRAIL.
     pub n: u32,
@@ -99,7 +101,8 @@ impl Trail {
     }
 }
 /// Every node this many levels deep keeps its whole overlay, so that rebuilding an overlay
-/// walks at most this many levels (a 2-D path touches the same points again and again).
+/// stamps at most this many levels' diffs while the checkpoint budget lasts (a 2-D path
+/// touches the same points again and again).
 pub(super) const CHECKPOINT_EVERY: u32 = 8;
 /// Memory the checkpoints of one round may take, in entries (40 bytes each).
 pub(super) const CHECKPOINT_BUDGET: usize = 6_000_000;
@@ -638,8 +641,8 @@ impl Tree {
     }
 
     /// Touches where the checkpoints `cps` (NO_CHECKPOINT: none) say whether they hold the
-    /// points `pts` (None: nothing to touch), side by side, as [`Tree::warm`] does for the
-    /// paths. Changes nothing.
+    /// points `pts` (None: nothing to touch), independent loads, as [`Tree::warm`] does for
+    /// the trails. Changes nothing.
     pub fn warm_holds(&self, cps: &[u32], pts: &[Option<usize>]) {
         let mut acc = false;
         for (&cp, &i) in cps.iter().zip(pts) {
