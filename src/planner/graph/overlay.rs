@@ -191,26 +191,13 @@ impl Scratch {
         // The checkpoint the walk ends at holds the whole overlay there: its points not
         // stamped by the diffs below are looked up in its index, not stamped.
         let trail = &tree.trails[node as usize];
-        if let Some(diffs) = trail.diffs() {
-            for &(s, n) in diffs {
-                stamp(s, n);
+        self.cp = match trail.diffs() {
+            Some(diffs) => {
+                diffs.iter().for_each(|&(s, n)| stamp(s, n));
+                trail.cp
             }
-            self.cp = trail.cp;
-        } else {
-            let mut cur = node;
-            loop {
-                let nd = &tree.links[cur as usize];
-                if nd.cp != NO_CHECKPOINT {
-                    self.cp = nd.cp;
-                    break;
-                }
-                stamp(nd.start, nd.len);
-                if cur == 0 {
-                    break;
-                }
-                cur = nd.parent;
-            }
-        }
+            None => tree.walk_links(node, stamp),
+        };
         self.ndiff = len;
         // The node's sums, computed when it was made ([`Child::sums`]).
         let (in_t, rw) = tree.sums[node as usize];

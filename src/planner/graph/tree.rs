@@ -621,23 +621,31 @@ impl Tree {
                 continue;
             };
             *cp = t.cp;
-            if let Some(d) = t.diffs() {
-                for &(s, _) in d {
-                    acc ^= touch(s);
+            match t.diffs() {
+                Some(d) => d.iter().for_each(|&(s, _)| acc ^= touch(s)),
+                None => {
+                    self.walk_links(node as u32, |s, _| acc ^= touch(s));
                 }
-                continue;
-            }
-            let mut cur = node as u32;
-            while cur != 0 {
-                let l = &self.links[cur as usize];
-                if l.cp != NO_CHECKPOINT {
-                    break;
-                }
-                acc ^= touch(l.start);
-                cur = l.parent;
             }
         }
         std::hint::black_box(acc);
+    }
+
+    /// Walks from `node` up its links to the nearest checkpoint, calling `f` with each
+    /// diff (start, len) met on the way, in the order a build stamps them, and returns that
+    /// checkpoint (NO_CHECKPOINT at the root, whose diff is empty): what a trail holds, for
+    /// the trails too long to keep.
+    pub fn walk_links(&self, node: u32, mut f: impl FnMut(u32, u32)) -> u32 {
+        let mut cur = node;
+        while cur != 0 {
+            let l = &self.links[cur as usize];
+            if l.cp != NO_CHECKPOINT {
+                return l.cp;
+            }
+            f(l.start, l.len);
+            cur = l.parent;
+        }
+        self.links[0].cp
     }
 
     /// Touches where the checkpoints `cps` (NO_CHECKPOINT: none) say whether they hold the
