@@ -11,6 +11,8 @@ FROM rust:1-bookworm AS build
 WORKDIR /src
 # Dependencies first: this layer is reused while only the sources change.
 COPY Cargo.toml Cargo.lock ./
+# The target CPU baseline (x86-64-v2 on x86-64; README "Build"): before any crate builds.
+COPY .cargo .cargo
 RUN mkdir -p src \
  && echo 'fn main() {}' > src/main.rs \
  && touch src/lib.rs \
