@@ -363,19 +363,8 @@ fn a_trail_is_the_walk_up_the_links() {
     with_grown_trees(|name, tree, _, _, _| {
         let mut kept = 0;
         for node in 0..tree.nodes.len() {
-            let (mut diffs, mut cp, mut cur) = (Vec::new(), NO_CHECKPOINT, node as u32);
-            loop {
-                let l = &tree.links[cur as usize];
-                if l.cp != NO_CHECKPOINT {
-                    cp = l.cp;
-                    break;
-                }
-                if cur == 0 {
-                    break;
-                }
-                diffs.push((l.start, l.len));
-                cur = l.parent;
-            }
+            let mut diffs = Vec::new();
+            let cp = tree.walk_links(node as u32, |s, len| diffs.push((s, len)));
             let t = &tree.trails[node];
             match t.diffs() {
                 Some(d) => {
