@@ -263,10 +263,11 @@ fn expand_batch(
 
 /// The streams of a batch's expansions `ks` (at most [`CHUNK`]) and their nodes, each the
 /// first word of its stream (the streams' first blocks computed two at a time): drawn
-/// together, so that the independent descents and trail loads overlap their cache misses; and in 3-D, as much a miss, the word
-/// of each node's checkpoint that says whether its first root position draw is refused
-/// (most positions are drawn from the root, and the checkpoints are too many to stay in
-/// cache). On the stack; the slots past `ks.len()` are unused.
+/// together, so that the independent descents and trail loads overlap their cache misses;
+/// and in 3-D, as much a miss, the word of each node's checkpoint that says whether its
+/// first root position draw is refused (most positions are drawn from the root, and the
+/// checkpoints are too many to stay in cache). On the stack; the slots past `ks.len()` are
+/// unused.
 fn draw_chunk(
     tree: &Tree,
     root: &Root,
