@@ -62,22 +62,19 @@ impl Stream {
     /// of dependent operations overlap (a block alone is latency-bound).
     pub fn many(key: &Key, first: u64, out: &mut [Stream]) {
         let fresh = |k: usize| Stream::new(key, first + k as u64);
+        // A fresh stream with block 0 in hand, as its first `refill` leaves it.
+        let started = |s: Stream, buf| Stream {
+            buf,
+            block: 1,
+            idx: 0,
+            ..s
+        };
         let mut k = 0;
         while k + 1 < out.len() {
             let (a, b) = (fresh(k), fresh(k + 1));
             let (ba, bb) = block2(&key.0, (0, a.nonce), (0, b.nonce));
-            out[k] = Stream {
-                buf: ba,
-                block: 1,
-                idx: 0,
-                ..a
-            };
-            out[k + 1] = Stream {
-                buf: bb,
-                block: 1,
-                idx: 0,
-                ..b
-            };
+            out[k] = started(a, ba);
+            out[k + 1] = started(b, bb);
             k += 2;
         }
         if k < out.len() {
