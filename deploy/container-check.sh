@@ -73,6 +73,7 @@ else
   rm -rf "$work/rootfs"
   debootstrap --variant=minbase bookworm "$work/rootfs" "$mirror" >"$work/debootstrap.log" 2>&1 \
     || { tail -n 20 "$work/debootstrap.log"; fail "debootstrap (log: $work/debootstrap.log)"; }
+  rm -rf "$work/rootfs/var/cache/apt/archives/"*.deb "$work/rootfs/var/lib/apt/lists/"*
   tar -C "$work/rootfs" -c . | podman import - localhost/debian:bookworm-slim >/dev/null \
     || fail "podman import"
   podman tag localhost/debian:bookworm-slim docker.io/library/debian:bookworm-slim
