@@ -93,11 +93,17 @@ else
   for d in bin lib libexec etc; do
     [ -d "$sysroot/$d" ] && cp -a "$sysroot/$d" "$ctx/toolchain/"
   done
+  # The machine's own extra certificate authorities (a proxy that inspects TLS, as here),
+  # so that cargo inside the build reaches crates.io as the host does.
+  mkdir -p "$ctx/ca"
+  cp /usr/local/share/ca-certificates/*.crt "$ctx/ca/" 2>/dev/null || true
   cat >"$ctx/Containerfile" <<'EOF'
 FROM docker.io/library/debian:bookworm-slim
 RUN apt-get update \
  && apt-get install -y --no-install-recommends ca-certificates gcc libc6-dev \
  && rm -rf /var/lib/apt/lists/*
+COPY ca/ /usr/local/share/ca-certificates/
+RUN update-ca-certificates
 COPY toolchain /usr/local
 ENV CARGO_HOME=/usr/local/cargo PATH=/usr/local/cargo/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 RUN mkdir -p /usr/local/cargo/bin && rustc --version && cargo --version
