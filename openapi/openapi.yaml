@@ -974,7 +974,7 @@ components:
           items: {type: number, exclusiveMinimum: 0}
 
     Planner:
-      description: The planner and its parameters; every parameter optional (docs/model.md defaults).
+      description: The planner and its parameters; every parameter optional (docs/model.md defaults), `kind` included (default graph-search).
       oneOf:
         - $ref: '#/components/schemas/GraphSearch'
         - $ref: '#/components/schemas/NonlinearOpt'
@@ -986,9 +986,8 @@ components:
     GraphSearch:
       type: object
       additionalProperties: false
-      required: [kind]
       properties:
-        kind: {const: graph-search}
+        kind: {const: graph-search, description: 'the default when `kind` is left out'}
         k_f: {type: integer, minimum: 1, maximum: 5000000, description: 'tree size per round (default 100000)'}
         a: {type: number, minimum: 0, maximum: 64}
         b: {type: number, minimum: 0}
@@ -1110,9 +1109,9 @@ components:
         elapsed_s: {type: number, minimum: 0}
     JobPage:
       type: object
-      required: [jobs, next_cursor]
+      required: [items, next_cursor]
       properties:
-        jobs:
+        items:
           type: array
           items: {$ref: '#/components/schemas/Job'}
         next_cursor: {type: ['string', 'null'], description: 'Pass as `cursor` for the next page; null on the last.'}

@@ -165,7 +165,7 @@ async fn submitted_by_is_recorded_and_only_the_owner_or_an_admin_may_cancel_or_d
     let seen = json_of(call(&s, Some(READER), Method::GET, &a_path).await, 200).await;
     assert_eq!(seen["submitted_by"], "robot-a");
     let list = json_of(call(&s, Some(READER), Method::GET, "/v1/jobs").await, 200).await;
-    let by: Vec<(String, String)> = list["jobs"]
+    let by: Vec<(String, String)> = list["items"]
         .as_array()
         .unwrap()
         .iter()

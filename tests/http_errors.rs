@@ -148,7 +148,7 @@ async fn every_model_validation_rule_is_422_naming_the_field_on_every_route() {
         }
     }
     // Nothing was queued.
-    assert!(s.get_json("/v1/jobs").await["jobs"]
+    assert!(s.get_json("/v1/jobs").await["items"]
         .as_array()
         .unwrap()
         .is_empty());

@@ -59,11 +59,11 @@ async fn full_job_lifecycle_submit_poll_result_list() {
     );
 
     let list = s.get_json("/v1/jobs").await;
-    assert_eq!(list["jobs"][0]["id"], id.as_str());
+    assert_eq!(list["items"][0]["id"], id.as_str());
     let list = s.get_json("/v1/jobs?state=succeeded").await;
-    assert_eq!(list["jobs"].as_array().unwrap().len(), 1);
+    assert_eq!(list["items"].as_array().unwrap().len(), 1);
     let list = s.get_json("/v1/jobs?state=queued").await;
-    assert!(list["jobs"].as_array().unwrap().is_empty());
+    assert!(list["items"].as_array().unwrap().is_empty());
     s.stop().await;
 }
 
@@ -233,7 +233,7 @@ async fn idempotency_key_same_body_same_job_other_body_422() {
     let b = s.submit(&fast_job()).await;
     assert_ne!(a["id"], b["id"]);
     assert_eq!(
-        s.get_json("/v1/jobs").await["jobs"]
+        s.get_json("/v1/jobs").await["items"]
             .as_array()
             .unwrap()
             .len(),
@@ -263,7 +263,7 @@ async fn listing_pages_with_a_cursor_and_filters_by_state() {
             None => "/v1/jobs?limit=2".to_string(),
         };
         let page = s.get_json(&q).await;
-        let jobs = page["jobs"].as_array().unwrap();
+        let jobs = page["items"].as_array().unwrap();
         assert!(jobs.len() <= 2);
         seen.extend(jobs.iter().map(|j| j["id"].as_str().unwrap().to_string()));
         match page["next_cursor"].as_str() {
@@ -274,9 +274,9 @@ async fn listing_pages_with_a_cursor_and_filters_by_state() {
     let newest_first: Vec<String> = ids.iter().rev().cloned().collect();
     assert_eq!(seen, newest_first);
     let queued = s.get_json("/v1/jobs?state=queued").await;
-    assert_eq!(queued["jobs"].as_array().unwrap().len(), 4);
+    assert_eq!(queued["items"].as_array().unwrap().len(), 4);
     let cancelled = s.get_json("/v1/jobs?state=cancelled&limit=10").await;
-    assert_eq!(cancelled["jobs"][0]["id"], ids[0].as_str());
+    assert_eq!(cancelled["items"][0]["id"], ids[0].as_str());
     problem(s.get("/v1/jobs?state=bogus").await, 400).await;
     problem(s.get("/v1/jobs?limit=0").await, 400).await;
     problem(s.get("/v1/jobs?limit=100000").await, 400).await;

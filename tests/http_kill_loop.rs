@@ -57,7 +57,7 @@ async fn every_accepted_job_succeeds_across_kill_9_cycles() {
             .json()
             .await
             .unwrap();
-        killed_running += running["jobs"].as_array().map_or(0, Vec::len);
+        killed_running += running["items"].as_array().map_or(0, Vec::len);
         b.kill9();
     }
     // The last start runs what is left to the end.

@@ -153,7 +153,7 @@ async fn work_over_the_memory_limit_is_refused_before_it_is_queued() {
     assert!(msg.contains("MiB") && msg.contains("256 MiB"), "{msg}");
     // Nothing was queued; a small job still is.
     let list = s.get_json("/v1/jobs").await;
-    assert_eq!(list["jobs"].as_array().unwrap().len(), 0, "{list}");
+    assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
     s.submit(&fast_job()).await;
     // Sessions are sized at creation too.
     let sess = json!({"scenario": "square-well",

@@ -79,7 +79,7 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
     let rerun = wait_state(&b, &running_id, &["succeeded"], Duration::from_secs(120)).await;
     assert!(rerun["error"].is_null(), "{rerun}");
     let (_, list) = get(&b, "/v1/jobs").await;
-    assert_eq!(list["jobs"].as_array().unwrap().len(), 3);
+    assert_eq!(list["items"].as_array().unwrap().len(), 3);
     b.kill9();
 }
 

@@ -174,7 +174,7 @@ async fn a_job_tells_its_scenario_planner_and_request() {
     let req = s.get_json(&format!("/v1/jobs/{nid}/request")).await;
     assert_eq!(req, fast_job());
     let list = s.get_json("/v1/jobs").await;
-    assert_eq!(list["jobs"][0]["scenario"], "square-well");
+    assert_eq!(list["items"][0]["scenario"], "square-well");
     s.wait_finished(id, Duration::from_secs(60)).await;
     // A problem given inline has no scenario; no planner means the default.
     let scenario = s.get_json("/v1/scenarios/square-well").await;

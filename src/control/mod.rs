@@ -406,7 +406,10 @@ pub fn parse_request<T: serde::de::DeserializeOwned>(
 fn planner_error(mut p: serde_json::Value) -> Option<ValidationError> {
     use crate::model::problem::from_value;
     use crate::planner::{GraphParams, NlpParams};
-    let kind = p.as_object_mut()?.remove("kind")?;
+    let kind = p
+        .as_object_mut()?
+        .remove("kind")
+        .unwrap_or_else(|| crate::planner::spec::DEFAULT_KIND.into());
     let err = match kind.as_str()? {
         "graph-search" => from_value::<GraphParams>(p).err(),
         "nonlinear-opt" => from_value::<NlpParams>(p).err(),

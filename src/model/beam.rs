@@ -17,6 +17,7 @@ pub const DEFAULT_MAX_ANGLE: f64 = 0.35;
 
 /// Tissue parameters: beta (J/mm^3, density x ablation enthalpy) and phi (J/mm^2, threshold).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Tissue {
     pub beta: f64,
     pub phi: f64,
@@ -73,8 +74,10 @@ impl Laser {
 }
 
 /// One laser cut: beam through (x, y, 0), tilted by theta_x / theta_y, fired at `power` W
-/// for the problem's exposure dt. 2-D cuts have y = theta_y = 0.
+/// for the problem's exposure dt. 2-D cuts have y = theta_y = 0. An unknown member is
+/// refused: a misspelt `theta_x` must not fire the beam vertically.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Cut {
     pub x: f64,
     #[serde(default)]

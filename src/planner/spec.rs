@@ -2,7 +2,8 @@
 //! receding-horizon settings every kind shares, and validation. Turning a spec into a
 //! planner is [`super::policy::resolve`]'s job.
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
+use serde_json::{Map, Value};
 
 use super::graph::GraphParams;
 use super::nonlinear::NlpParams;
@@ -14,12 +15,63 @@ pub const DEFAULT_EPS_C: f64 = 1e-3;
 pub const DEFAULT_MAX_CUTS: usize = 10_000;
 pub const DEFAULT_MAX_ROUNDS: usize = 500;
 
-/// The planner of a job: `{"kind": "graph-search" | "nonlinear-opt", ...parameters}`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The planner of a job: `{"kind": "graph-search" | "nonlinear-opt", ...parameters}`;
+/// `kind` left out is [`DEFAULT_KIND`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
 pub enum PlannerSpec {
     GraphSearch(GraphParams),
     NonlinearOpt(NlpParams),
+}
+
+/// The planner a request that names no `kind` gets.
+pub const DEFAULT_KIND: &str = "graph-search";
+/// The kinds a request may name.
+pub const KINDS: &[&str] = &["graph-search", "nonlinear-opt"];
+
+/// By hand rather than derived: serde's internally tagged enums require the tag, and the
+/// documented default is a planner object without one. The parameter types refuse unknown
+/// members themselves.
+impl<'de> Deserialize<'de> for PlannerSpec {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut m = Map::<String, Value>::deserialize(d)?;
+        let kind = match m.remove("kind") {
+            None => DEFAULT_KIND.to_string(),
+            Some(Value::String(k)) => k,
+            Some(other) => {
+                return Err(D::Error::invalid_type(
+                    unexpected(&other),
+                    &"a planner kind (\"graph-search\" or \"nonlinear-opt\")",
+                ))
+            }
+        };
+        let rest = Value::Object(m);
+        match kind.as_str() {
+            "graph-search" => GraphParams::deserialize(rest)
+                .map(PlannerSpec::GraphSearch)
+                .map_err(D::Error::custom),
+            "nonlinear-opt" => NlpParams::deserialize(rest)
+                .map(PlannerSpec::NonlinearOpt)
+                .map_err(D::Error::custom),
+            other => Err(D::Error::unknown_variant(other, KINDS)),
+        }
+    }
+}
+
+/// How a JSON value is described in a type error.
+fn unexpected(v: &Value) -> serde::de::Unexpected<'_> {
+    use serde::de::Unexpected;
+    match v {
+        Value::Null => Unexpected::Unit,
+        Value::Bool(b) => Unexpected::Bool(*b),
+        Value::Number(n) => n
+            .as_f64()
+            .map_or(Unexpected::Other("number"), Unexpected::Float),
+        Value::String(s) => Unexpected::Str(s),
+        Value::Array(_) => Unexpected::Seq,
+        Value::Object(_) => Unexpected::Map,
+    }
 }
 
 impl Default for PlannerSpec {

@@ -35,7 +35,7 @@ export function jobsPage(root) {
       if (disposed) return;
       note.textContent = "";
       nextCursor = page.next_cursor;
-      fill(body, page.jobs.length ? page.jobs.map(row) : h("tr", {}, h("td", { colspan: 7 }, "No jobs yet.")));
+      fill(body, page.items.length ? page.items.map(row) : h("tr", {}, h("td", { colspan: 7 }, "No jobs yet.")));
       prev.disabled = cursors.length < 2;
       next.disabled = !nextCursor;
     } catch (e) {

@@ -81,17 +81,17 @@ impl JobView {
     }
 }
 
-/// A page of `GET /v1/jobs`.
+/// A page of `GET /v1/jobs`: `items`, as every paged list names its array.
 #[derive(Debug, Serialize)]
 pub struct JobPage {
-    pub jobs: Vec<JobView>,
+    pub items: Vec<JobView>,
     pub next_cursor: Option<String>,
 }
 
 impl From<&JobList> for JobPage {
     fn from(l: &JobList) -> JobPage {
         JobPage {
-            jobs: l.jobs.iter().map(JobView::from).collect(),
+            items: l.jobs.iter().map(JobView::from).collect(),
             next_cursor: l.next_cursor.map(|s| s.to_string()),
         }
     }

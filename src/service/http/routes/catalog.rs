@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use super::{timeout, Routes};
 use crate::imaging::{Imported, Inspection};
 use crate::job::SimulateResult;
-use crate::model::problem::FieldError;
+use crate::model::problem::{FieldError, ValidationError};
 use crate::service::config::Config;
 use crate::service::http::error::ApiError;
 use crate::service::http::extract::JsonBody;
@@ -84,8 +84,16 @@ async fn read_form(mut form: Multipart) -> Result<ImportForm, ApiError> {
                     .map_err(|e| bad_part("options", format!("is not JSON: {e}")))?;
                 out.options = Some(v);
             }
-            // Other parts (a client's extra fields) are ignored.
-            _ => {}
+            // An unknown part is refused like an unknown member: a misnamed `options` part
+            // must not import with the defaults.
+            other => {
+                let name = other.unwrap_or("").to_string();
+                return Err(ValidationError::one(
+                    name.clone(),
+                    format!("unknown part {name:?}: the form takes `file` and `options`"),
+                )
+                .into());
+            }
         }
     }
     Ok(out)
