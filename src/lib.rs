@@ -15,11 +15,12 @@
 //!   views, problem+json), `store` (persistence behind a trait)
 //! - [`imaging`]: NIfTI label maps and DICOM RT Structure Sets to problems, results back to
 //!   NIfTI (docs/model.md 7)
-//! - [`report`]: `reproduce` and `bench`
+//! - [`report`]: `reproduce` and `bench`; [`cli`]: the other subcommands' bodies
 //!
 //! Planners and control are plain synchronous Rust: they take a problem, a seed, a cancel
 //! flag and a progress sink ([`planner::Steering`]) and return a plan.
 
+pub mod cli;
 pub mod control;
 pub mod imaging;
 pub mod job;

@@ -1,18 +1,14 @@
 //! The `ablation-planner` command line: `serve` (default), `simulate`, `plan`, `scenario`,
-//! `import`, `export`, `reproduce`, `bench`. A thin shell over the library: read JSON, call,
-//! write JSON.
+//! `import`, `export`, `reproduce`, `bench`. Only the argument parsing lives here; the
+//! bodies are in [`ablation_planner::cli`].
 
-use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use ablation_planner::imaging::{self, ImagingError, ImportOptions};
-use ablation_planner::job;
-use ablation_planner::model::problem::from_json_str;
-use ablation_planner::model::ValidationError;
-use ablation_planner::scenario;
+use ablation_planner::cli;
+use ablation_planner::service::config::parse_size;
 
 #[derive(Parser)]
 #[command(
@@ -34,7 +30,12 @@ enum Command {
     /// Plans a job read on stdin ({"problem" | "scenario", "planner", "control"?, "seed"?}) and
     /// writes {"cuts", "points", "metrics", "stats"}. `deadline_s` stops it with its best plan
     /// so far.
-    Plan,
+    Plan {
+        /// Refuse (exit status 2) a job estimated to need more memory at peak than this
+        /// (bytes, or with a unit: 512MiB, 4GiB), as the service does.
+        #[arg(long, env = "ABLATION_MAX_JOB_MEMORY", default_value = "4GiB", value_parser = parse_size)]
+        max_job_memory: usize,
+    },
     /// Sizes a job read on stdin without running it: writes the estimate the service checks
     /// against `--max-job-memory` ({"memory_bytes", "seconds"}, seconds of one round).
     Estimate,
@@ -78,95 +79,6 @@ enum Command {
     },
 }
 
-/// Exit status 2: the input was refused (message on stderr).
-const EXIT_BAD_INPUT: u8 = 2;
-
-fn read_stdin() -> Result<String, String> {
-    let mut s = String::new();
-    std::io::stdin()
-        .read_to_string(&mut s)
-        .map_err(|e| format!("reading stdin: {e}"))?;
-    Ok(s)
-}
-
-fn bad_input(e: &ValidationError) -> ExitCode {
-    eprintln!("invalid input: {e}");
-    ExitCode::from(EXIT_BAD_INPUT)
-}
-
-fn bad_image(e: &ImagingError) -> ExitCode {
-    eprintln!("invalid input: {e}");
-    ExitCode::from(EXIT_BAD_INPUT)
-}
-
-/// `import`: the options file and the image in, `{problem, import}` out.
-fn import(options: &Path, file: &Path) -> ExitCode {
-    let opts = match std::fs::read_to_string(options) {
-        Ok(t) => ImportOptions::from_json_str(&t),
-        Err(e) => Err(ImagingError::invalid(
-            "options",
-            format!("cannot read the options file: {e}"),
-        )),
-    };
-    let bytes = std::fs::read(file)
-        .map_err(|e| ImagingError::invalid("file", format!("cannot read the image file: {e}")));
-    match opts
-        .and_then(|o| bytes.map(|b| (o, b)))
-        .and_then(|(o, b)| imaging::import(&b, &o))
-    {
-        Ok(r) => print_json(&r),
-        Err(e) => bad_image(&e),
-    }
-}
-
-/// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
-fn export(out: &Path, dz: Option<f64>) -> ExitCode {
-    let text = match read_stdin() {
-        Ok(t) => t,
-        Err(e) => {
-            eprintln!("{e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export(dz)) {
-        Ok(b) => b,
-        Err(e) => return bad_image(&e),
-    };
-    match std::fs::write(out, bytes) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: writing {}: {e}", out.display());
-            ExitCode::FAILURE
-        }
-    }
-}
-
-/// Prints `v` as one line of JSON. A closed stdout (`plan | head`) is an error to report,
-/// not a panic (as `println!` would make it).
-fn print_json(v: &impl serde::Serialize) -> ExitCode {
-    match serde_json::to_string(v) {
-        Ok(s) => print_text(&s),
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
-        }
-    }
-}
-
-/// Prints `text` and a newline; a closed stdout is reported, not a panic.
-fn print_text(text: &str) -> ExitCode {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let written = writeln!(out, "{text}").and_then(|()| out.flush());
-    match written.map_err(|e| format!("writing the result: {e}")) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
-        }
-    }
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if !matches!(cli.command, None | Some(Command::Serve(_))) {
@@ -193,90 +105,16 @@ fn main() -> ExitCode {
             ablation_planner::service::run(args)
         }
         Some(Command::Serve(args)) => ablation_planner::service::run(args),
-        Some(Command::Simulate) => {
-            let text = match read_stdin() {
-                Ok(t) => t,
-                Err(e) => {
-                    eprintln!("{e}");
-                    return ExitCode::FAILURE;
-                }
-            };
-            let req: job::SimulateRequest = match from_json_str(&text) {
-                Ok(r) => r,
-                Err(e) => return bad_input(&e),
-            };
-            match job::simulate(&req) {
-                Ok(r) => print_json(&r),
-                Err(e) => bad_input(&e),
-            }
-        }
-        Some(Command::Plan) => {
-            let text = match read_stdin() {
-                Ok(t) => t,
-                Err(e) => {
-                    eprintln!("{e}");
-                    return ExitCode::FAILURE;
-                }
-            };
-            let job = match from_json_str::<serde_json::Value>(&text)
-                .and_then(ablation_planner::control::parse_job)
-            {
-                Ok(j) => j,
-                Err(e) => return bad_input(&e),
-            };
-            match ablation_planner::control::plan(&job) {
-                Ok(r) => print_json(&r),
-                Err(e) => bad_input(&e),
-            }
-        }
-        Some(Command::Estimate) => {
-            let text = match read_stdin() {
-                Ok(t) => t,
-                Err(e) => {
-                    eprintln!("{e}");
-                    return ExitCode::FAILURE;
-                }
-            };
-            let job = match from_json_str::<serde_json::Value>(&text)
-                .and_then(ablation_planner::control::parse_job)
-                .and_then(|j| j.validate())
-            {
-                Ok(j) => j,
-                Err(e) => return bad_input(&e),
-            };
-            print_json(&ablation_planner::control::cost::estimate(&job))
-        }
-        Some(Command::Import { options, file }) => import(&options, &file),
-        Some(Command::Export { out, dz }) => export(&out, dz),
+        Some(Command::Simulate) => cli::simulate(),
+        Some(Command::Plan { max_job_memory }) => cli::plan(max_job_memory as u64),
+        Some(Command::Estimate) => cli::estimate(),
+        Some(Command::Import { options, file }) => cli::import(&options, &file),
+        Some(Command::Export { out, dz }) => cli::export(&out, dz),
         Some(Command::Reproduce { seed }) => {
             ablation_planner::report::reproduce::reproduce(seed);
             ExitCode::SUCCESS
         }
         Some(Command::Bench(args)) => ablation_planner::report::bench::bench(args),
-        Some(Command::Scenario { name, list }) => {
-            if list || name.is_none() {
-                let lines: Vec<String> = scenario::SCENARIOS
-                    .iter()
-                    .map(|s| {
-                        format!(
-                            "{:<12} {}-D {:>6} points  {}",
-                            s.name, s.dims, s.points, s.description
-                        )
-                    })
-                    .collect();
-                return print_text(&lines.join("\n"));
-            }
-            let name = name.unwrap_or_default();
-            match scenario::problem(&name) {
-                Some(p) => print_json(&p),
-                None => bad_input(&ValidationError::one(
-                    "name",
-                    format!(
-                        "unknown scenario {name:?}; known: {}",
-                        scenario::names().collect::<Vec<_>>().join(", ")
-                    ),
-                )),
-            }
-        }
+        Some(Command::Scenario { name, list }) => cli::scenario(name.as_deref(), list),
     }
 }

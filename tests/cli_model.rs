@@ -322,3 +322,28 @@ fn a_closed_stdout_is_an_error_not_a_panic() {
     assert!(!err.contains("panicked"), "{err}");
     assert!(err.contains("error: writing the result"), "{err}");
 }
+
+#[test]
+fn plan_refuses_a_job_over_the_memory_limit_as_the_service_does() {
+    let job = json!({"scenario": "square-well", "planner": {"k_f": 2000, "max_rounds": 1}});
+    let (code, out, err) = run(&["plan", "--max-job-memory", "1MiB"], &job.to_string());
+    assert_eq!(code, 2, "{out} {err}");
+    assert!(out.is_empty(), "{out}");
+    assert!(
+        err.contains("--max-job-memory") && err.contains("lower"),
+        "{err}"
+    );
+    // Under the default limit the same job plans; `kind` defaults to graph-search.
+    let (code, out, err) = run(&["plan"], &job.to_string());
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert!(v["cuts"].is_array(), "{v}");
+}
+
+#[test]
+fn a_cut_with_an_unknown_member_is_refused_naming_it() {
+    let req = json!({"problem": problem(), "cuts": [{"x": 0.0, "theta": 0.3, "power": 9.0}]});
+    let (code, _, err) = run(&["simulate"], &req.to_string());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("cuts[0].theta"), "{err}");
+}

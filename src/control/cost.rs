@@ -32,6 +32,7 @@
 use serde::Serialize;
 
 use super::{Mode, Observe, ValidJob};
+use crate::model::problem::{FieldError, ValidationError};
 use crate::model::Problem;
 use crate::planner::graph::{Debulk, DEFAULT_K_F};
 use crate::planner::nonlinear::params::{estimated_pairs, DEFAULT_STARTS};
@@ -176,6 +177,33 @@ fn feedback_rounds(job: &ValidJob) -> Vec<(PlannerSpec, Execution)> {
 }
 
 /// The estimate of a validated job.
+fn mib(b: u64) -> String {
+    format!("{:.0} MiB", b as f64 / f64::from(1 << 20))
+}
+
+/// The job's estimate, or an error naming the field that drives its memory when it is over
+/// `max_bytes` (the field to lower, with the estimate and the limit in the message). The
+/// one gate the service (422) and the command line (exit status 2) share.
+pub fn admit(job: &ValidJob, max_bytes: u64) -> Result<Estimate, ValidationError> {
+    let e = estimate(job);
+    if e.memory_bytes <= max_bytes {
+        return Ok(e);
+    }
+    Err(ValidationError {
+        errors: vec![FieldError {
+            field: e.driver.to_string(),
+            message: format!(
+                "the job is estimated to need {} of memory at peak (and {:.0} s), over the \
+                 limit of {} (--max-job-memory): lower {}",
+                mib(e.memory_bytes),
+                e.seconds,
+                mib(max_bytes),
+                e.driver
+            ),
+        }],
+    })
+}
+
 pub fn estimate(job: &ValidJob) -> Estimate {
     let p = &job.problem;
     let (bytes, seconds, driver) = match job.mode {

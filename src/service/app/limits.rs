@@ -15,7 +15,6 @@ use super::jobs::Jobs;
 use super::AppError;
 use crate::control::cost::{self, Estimate};
 use crate::control::ValidJob;
-use crate::model::problem::{FieldError, ValidationError};
 use crate::service::config::{
     DEFAULT_MAX_JOB_MEMORY, DEFAULT_MAX_JOB_S, DEFAULT_MAX_STEP_S, DEFAULT_RETENTION_S,
 };
@@ -49,31 +48,11 @@ pub fn sweep_period(retention: Duration) -> Duration {
     (retention / 2).clamp(Duration::from_millis(50), Duration::from_secs(60))
 }
 
-fn mib(b: u64) -> String {
-    format!("{:.0} MiB", b as f64 / f64::from(1 << 20))
-}
-
 impl Limits {
     /// The job's estimate, or a 422 naming the field that drives its memory when it is over
     /// `max_memory` (the field to lower, with the estimate and the limit in the message).
     pub fn admit(&self, job: &ValidJob) -> Result<Estimate, AppError> {
-        let e = cost::estimate(job);
-        if e.memory_bytes <= self.max_memory {
-            return Ok(e);
-        }
-        Err(AppError::WorkLimit(ValidationError {
-            errors: vec![FieldError {
-                field: e.driver.to_string(),
-                message: format!(
-                    "the job is estimated to need {} of memory at peak (and {:.0} s), over the \
-                     server's limit of {} (--max-job-memory): lower {}",
-                    mib(e.memory_bytes),
-                    e.seconds,
-                    mib(self.max_memory),
-                    e.driver
-                ),
-            }],
-        }))
+        cost::admit(job, self.max_memory).map_err(AppError::WorkLimit)
     }
 }
 
