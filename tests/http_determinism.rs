@@ -18,7 +18,7 @@ async fn get(b: &Binary, path: &str) -> Value {
 
 /// The plan (cuts and final points) of a job, once it has succeeded.
 async fn plan(b: &Binary, id: &str) -> (Value, Value) {
-    let t0 = Instant::now();
+    let deadline = Instant::now() + Duration::from_secs(120);
     loop {
         let v = get(b, &format!("/v1/jobs/{id}")).await;
         match v["state"].as_str().unwrap() {
@@ -26,7 +26,7 @@ async fn plan(b: &Binary, id: &str) -> (Value, Value) {
             "queued" | "running" => {}
             other => panic!("job {id} {other}: {v}"),
         }
-        assert!(t0.elapsed() < Duration::from_secs(120), "{v}");
+        assert!(Instant::now() < deadline, "job {id} not finished after 120 s: {v}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let r = get(b, &format!("/v1/jobs/{id}/result")).await;

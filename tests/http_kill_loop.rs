@@ -1,4 +1,4 @@
-//! The kill -9 loop (issue 14): the real binary on one data directory, small jobs submitted,
+//! The kill -9 loop: the real binary on one data directory, small jobs submitted,
 //! SIGKILL at varying moments (jobs queued and mid-run), started again on the same
 //! directory, several cycles; at the end every job that was accepted (202) has succeeded.
 //! A short lease lets a restart take back the run the kill interrupted within a second.
@@ -30,7 +30,6 @@ async fn every_accepted_job_succeeds_across_kill_9_cycles() {
     let client = reqwest::Client::new();
     let mut accepted: Vec<String> = Vec::new();
     let mut killed_running = 0;
-    let t0 = Instant::now();
     for cycle in 0..CYCLES {
         let b = start(dir.path());
         for k in 0..JOBS_PER_CYCLE {
@@ -85,9 +84,8 @@ async fn every_accepted_job_succeeds_across_kill_9_cycles() {
     assert_eq!(accepted.len() as u64, CYCLES * JOBS_PER_CYCLE);
     eprintln!(
         "{} jobs accepted over {CYCLES} kill -9 cycles ({killed_running} killed mid-run), \
-         all succeeded, in {:?}",
+         all succeeded",
         accepted.len(),
-        t0.elapsed()
     );
     b.kill9();
 }

@@ -16,7 +16,7 @@ async fn get(b: &Binary, path: &str) -> (u16, Value) {
 }
 
 async fn wait_state(b: &Binary, id: &str, want: &[&str], timeout: Duration) -> Value {
-    let t0 = Instant::now();
+    let deadline = Instant::now() + timeout;
     loop {
         let (code, v) = get(b, &format!("/v1/jobs/{id}")).await;
         assert_eq!(code, 200, "{v}");
@@ -24,7 +24,7 @@ async fn wait_state(b: &Binary, id: &str, want: &[&str], timeout: Duration) -> V
             return v;
         }
         assert!(
-            t0.elapsed() < timeout,
+            Instant::now() < deadline,
             "job {id} not {want:?} after {timeout:?}: {v}"
         );
         tokio::time::sleep(Duration::from_millis(25)).await;
@@ -89,10 +89,8 @@ async fn sigterm_shuts_down_gracefully_and_requeues_the_running_job() {
     let b = Binary::start(dir.path(), &["--workers", "1"]);
     let id = b.submit(&slow_job()).await;
     wait_state(&b, &id, &["running"], Duration::from_secs(30)).await;
-    let t0 = Instant::now();
     let status = b.terminate(Duration::from_secs(20));
     assert!(status.success(), "exit status {status:?}");
-    eprintln!("SIGTERM to exit: {:?}", t0.elapsed());
 
     // Back on the queue, not cancelled: with no workers it stays queued.
     let b = Binary::start(dir.path(), &["--workers", "0"]);

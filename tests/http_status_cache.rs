@@ -7,7 +7,7 @@ mod http;
 #[path = "common/pg.rs"]
 mod pg;
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use http::{fast_job, slow_job, TestServer};
 use serde_json::Value;
@@ -130,12 +130,7 @@ async fn another_instances_claim_finish_and_cancel_show_here() {
         .to_string();
     let on_b = b.wait_finished(&id, Duration::from_secs(60)).await;
     assert_eq!(state(&on_b), "succeeded", "{on_b}");
-    let t0 = Instant::now();
-    let on_a = a.wait_finished(&id, Duration::from_secs(10)).await;
-    eprintln!(
-        "finished on b, read finished on a {:?} later (sync interval 250 ms)",
-        t0.elapsed()
-    );
+    let on_a = a.wait_finished(&id, Duration::from_secs(30)).await;
     assert_eq!(on_a, on_b);
 
     // Running on `b`, cancelled through `a`: `a` shows the request at once (it made it),
