@@ -98,7 +98,7 @@ fn scenario_prints_a_problem_and_lists() {
     assert!(err.contains("unknown scenario"));
 }
 
-/// Each rule of issue #2: (edit to a good problem, field the message must name).
+/// Each validation rule of the model: (edit to a good problem, field the message must name).
 #[test]
 fn every_validation_rule_exits_2_naming_the_field() {
     type Edit = Box<dyn Fn(&mut Value)>;

@@ -35,7 +35,7 @@ fn bowl() -> Value {
            "tissue": {"beta": 2.995, "phi": 1.939}})
 }
 
-/// The mismatched, noisy plant of issue 9's 3-D target: beta 10 % and phi 8 % low.
+/// The mismatched, noisy plant of the 3-D closed-loop target: beta 10 % and phi 8 % low.
 fn plant() -> Value {
     json!({"beta": 2.995 * 0.90, "phi": 1.939 * 0.92, "noise_std": 0.01})
 }

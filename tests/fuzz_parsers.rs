@@ -1,12 +1,13 @@
-//! Fuzzing of the parsers (issue 14, item 9). cargo-fuzz needs a nightly toolchain this
-//! project does not use, so these are proptest harnesses: each case starts from a valid
-//! input (a scenario's problem, a job, an observation, the NIfTI and RTSTRUCT fixtures of
-//! tests/data/imaging), mutates it from a seed (fields removed, added, retyped, set to
-//! huge, tiny, non-finite-looking or long values; bytes flipped, cut, repeated, header
-//! fields set to extremes) and feeds it to the parsing entry point. A case passes when the
-//! parser returns, whatever it returns: a panic fails it (proptest catches and shrinks it).
-//! Errors are typed by construction; the checks below add that they name something.
-//! Bounded by case counts, so the whole file runs in seconds in release.
+//! Fuzzing of the parsers. cargo-fuzz needs a nightly toolchain this project does not use,
+//! so these are proptest harnesses: each case starts from a valid input (a scenario's
+//! problem, a job, an observation, the NIfTI and RTSTRUCT fixtures of tests/data/imaging),
+//! mutates it from a seed (fields removed, added, retyped, set to huge, tiny,
+//! non-finite-looking or long values; bytes flipped, cut, repeated, header fields set to
+//! extremes) and feeds it to the parsing entry point. Every case has an outcome to check:
+//! success (then the value is usable: a job is sized to a finite estimate), or an error
+//! that names the field it is about (empty only when the input as a whole is not an object)
+//! with a message. A panic fails it too (proptest catches and shrinks it). Bounded by case
+//! counts, so the whole file runs in seconds in release.
 
 use std::io::{Read, Write};
 use std::path::PathBuf;
@@ -67,10 +68,17 @@ fn import_options() -> Value {
     })
 }
 
-/// A validation error names at least one field, each with a message.
-fn names_something(e: &ablation_planner::model::problem::ValidationError) {
+/// A validation error of `input` names at least one field, each with a message; a field is
+/// empty only when `input` is not an object (the error is about the input as a whole).
+fn names_something(input: &Value, e: &ablation_planner::model::problem::ValidationError) {
     assert!(!e.errors.is_empty(), "an error without fields");
     assert!(e.errors.iter().all(|f| !f.message.is_empty()), "{e}");
+    if input.is_object() {
+        assert!(
+            e.errors.iter().all(|f| !f.field.is_empty()),
+            "an error naming no field for {input}: {e}"
+        );
+    }
 }
 
 proptest! {
@@ -79,28 +87,28 @@ proptest! {
     #[test]
     fn problems_parse_or_say_why(seed in any::<u64>()) {
         let v = mutate_json(&problem_base(), seed);
-        match from_value::<ProblemSpec>(v) {
-            Ok(spec) => {
-                if let Err(e) = spec.validate() {
-                    names_something(&e);
-                }
-            }
-            Err(e) => names_something(&e),
+        match from_value::<ProblemSpec>(v.clone()) {
+            Ok(spec) => match spec.validate() {
+                Ok(p) => prop_assert!(p.len() > 0),
+                Err(e) => names_something(&v, &e),
+            },
+            Err(e) => names_something(&v, &e),
         }
     }
 
     #[test]
     fn jobs_parse_validate_and_size_or_say_why(seed in any::<u64>()) {
         let v = mutate_json(&job_base(), seed);
-        match control::parse_job(v) {
+        match control::parse_job(v.clone()) {
             Ok(job) => match job.validate() {
                 Ok(valid) => {
                     let e = cost::estimate(&valid);
                     prop_assert!(e.seconds.is_finite() && e.seconds >= 0.0, "{e:?}");
+                    prop_assert!(e.memory_bytes > 0, "{e:?}");
                 }
-                Err(e) => names_something(&e),
+                Err(e) => names_something(&v, &e),
             },
-            Err(e) => names_something(&e),
+            Err(e) => names_something(&v, &e),
         }
     }
 
@@ -110,21 +118,34 @@ proptest! {
         let heights = json!({"heights": vec![0.0; p.len()]});
         let v = mutate_json(&heights, seed);
         let h = v.get("heights").cloned().unwrap_or(Value::Null);
-        if let Err(e) = parse_heights(&p.grid, &h, "heights") {
-            names_something(&e);
+        match parse_heights(&p.grid, &h, "heights") {
+            Ok(z) => prop_assert_eq!(z.len(), p.len()),
+            // The field is always under `heights`.
+            Err(e) => names_something(&json!({}), &e),
         }
         let grid3 = scenario::problem("tumor-3d").unwrap().validate().unwrap();
         let rows = json!(vec![vec![0.0; grid3.grid.nx()]; grid3.grid.ny()]);
         let v = mutate_json(&rows, seed);
-        if let Err(e) = parse_heights(&grid3.grid, &v, "heights") {
-            names_something(&e);
+        match parse_heights(&grid3.grid, &v, "heights") {
+            Ok(z) => prop_assert_eq!(z.len(), grid3.len()),
+            // The field is always under `heights`.
+            Err(e) => names_something(&json!({}), &e),
         }
     }
 
     #[test]
     fn import_options_parse_or_say_why(seed in any::<u64>()) {
         let v = mutate_json(&import_options(), seed);
-        let _ = ImportOptions::from_value(v);
+        match ImportOptions::from_value(v.clone()).and_then(|o| o.check().map(|()| o)) {
+            Ok(o) => prop_assert!(!o.target.is_empty(), "{v}"),
+            Err(e) => {
+                prop_assert!(!e.errors.is_empty(), "an error naming no field for {v}: {e}");
+                prop_assert!(e.errors.iter().all(|f| !f.message.is_empty()), "{v}: {e}");
+                if v.is_object() {
+                    prop_assert!(e.errors.iter().all(|f| !f.field.is_empty()), "{v}: {e}");
+                }
+            }
+        }
     }
 }
 

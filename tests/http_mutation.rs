@@ -1,8 +1,9 @@
-//! The HTTP mutation test (issue 14, item 9): valid requests to every POST route, mutated
+//! The HTTP mutation test: valid requests to every POST route, mutated
 //! from a fixed seed (fields removed and added, wrong types, huge and tiny numbers,
 //! NaN-like and long strings, deep nesting, byte flips of the JSON text and of uploaded
-//! files), several hundred in all. No answer may be a 5xx, every error is problem+json, and
-//! the server still answers /healthz at the end (and every 50 requests on the way).
+//! files), several hundred in all. Every answer is a success or a 4xx problem+json that
+//! says what is wrong (a 422 names each refused field), and the server still answers
+//! /healthz at the end (and every 50 requests on the way).
 
 #[path = "common/http.rs"]
 mod http;
@@ -66,11 +67,32 @@ impl Tally {
             .to_string();
         let text = r.text().await.unwrap_or_default();
         assert!(status < 500, "{route} answered {status} to {what}: {text}");
+        assert!(
+            (200..300).contains(&status) || (400..500).contains(&status),
+            "{route} answered {status} to {what}: {text}"
+        );
         if status >= 400 {
             assert!(
                 ct.starts_with("application/problem+json"),
                 "{route} {status} is not problem+json ({ct}) for {what}: {text}"
             );
+            let p: Value = serde_json::from_str(&text)
+                .unwrap_or_else(|e| panic!("{route} {status}: the body is not JSON ({e}): {text}"));
+            assert_eq!(p["status"], status, "{route} for {what}: {text}");
+            assert!(
+                p["detail"].as_str().is_some_and(|d| !d.is_empty()),
+                "{route} {status} says nothing for {what}: {text}"
+            );
+            // A refused value names its field (syntax errors, 400, name a position instead).
+            if status == 422 {
+                let errors = p["errors"].as_array().cloned().unwrap_or_default();
+                assert!(
+                    !errors.is_empty()
+                        && errors.iter().all(|e| e["field"].is_string()
+                            && e["message"].as_str().is_some_and(|m| !m.is_empty())),
+                    "{route} 422 names no field for {what}: {text}"
+                );
+            }
         }
         *self.0.entry((route.to_string(), status)).or_default() += 1;
     }

@@ -63,21 +63,31 @@ impl ValidationError {
 
 /// Deserialises `value` into `T`, naming the offending field on failure.
 pub fn from_value<T: DeserializeOwned>(value: Value) -> Result<T, ValidationError> {
-    serde_path_to_error::deserialize(value).map_err(|e| {
-        let path = e.path().to_string();
-        let field = if path == "." { String::new() } else { path };
-        ValidationError::one(field, e.into_inner().to_string())
-    })
+    serde_path_to_error::deserialize(value).map_err(named)
+}
+
+/// The error of a failed parse under the field it is about: the path serde reached, and for
+/// a missing member that member (`problem.tissue`, not `problem`). An empty field is the
+/// whole input (not an object, say).
+fn named<E: std::fmt::Display>(e: serde_path_to_error::Error<E>) -> ValidationError {
+    let path = e.path().to_string();
+    let path = if path == "." { String::new() } else { path };
+    let msg = e.into_inner().to_string();
+    let missing = msg
+        .strip_prefix("missing field `")
+        .and_then(|r| r.split('`').next());
+    let field = match missing {
+        Some(m) if path.is_empty() => m.to_string(),
+        Some(m) => format!("{path}.{m}"),
+        None => path,
+    };
+    ValidationError::one(field, msg)
 }
 
 /// Parses JSON text into `T`, naming the offending field on failure.
 pub fn from_json_str<T: DeserializeOwned>(text: &str) -> Result<T, ValidationError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let v: T = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let path = e.path().to_string();
-        let field = if path == "." { String::new() } else { path };
-        ValidationError::one(field, e.into_inner().to_string())
-    })?;
+    let v: T = serde_path_to_error::deserialize(&mut de).map_err(named)?;
     de.end()
         .map_err(|e| ValidationError::one("", e.to_string()))?;
     Ok(v)

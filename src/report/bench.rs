@@ -27,7 +27,7 @@ pub struct BenchArgs {
     /// planners, the 2-D scenarios and an unseen problem) and print its table.
     #[arg(long)]
     pub feedback_sweep: bool,
-    /// Run only tumor-3d in identifying feedback against issue 9's plant (beta 10 % and phi
+    /// Run only tumor-3d in identifying feedback against the mismatched plant (beta 10 % and phi
     /// 8 % below nominal, noise 0.01 mm), graph search defaults, `observe_every` at its 3-D
     /// default, and print time, violations, remaining, overcut and the estimate.
     #[arg(long)]
@@ -98,7 +98,7 @@ pub struct BenchArgs {
     pub tumor_child: Option<String>,
 }
 
-/// `bench --feedback-3d`: issue 9's 3-D closed-loop target, printed.
+/// `bench --feedback-3d`: the 3-D closed-loop target (a mismatched, noisy plant), printed.
 fn feedback_3d(observe_every: Option<usize>) {
     let t = crate::model::Tissue::default();
     let (beta, phi) = (t.beta * 0.90, t.phi * 0.92);
