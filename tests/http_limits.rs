@@ -180,7 +180,8 @@ async fn retention_deletes_finished_jobs_and_idle_sessions_then_404() {
         .as_str()
         .unwrap()
         .to_string();
-    assert_eq!(s.get(&format!("/v1/jobs/{id}")).await.status(), 200);
+    // Whether the job is still there now depends on how long the session took to plan (the
+    // retention is 2 s): only its deletion is asserted.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
         let (j, ss) = (
