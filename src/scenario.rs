@@ -192,6 +192,7 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
             tissue,
             laser: canonical_laser(),
             frame: None,
+            source: None,
         });
     }
     let xs = linspace(-5.0, 5.0, 100);
@@ -209,6 +210,7 @@ pub fn problem(name: &str) -> Option<ProblemSpec> {
         tissue,
         laser: canonical_laser(),
         frame: None,
+        source: None,
     })
 }
 

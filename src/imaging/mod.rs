@@ -24,6 +24,7 @@ pub mod export;
 pub mod nifti;
 mod options;
 pub mod rtstruct;
+pub mod source;
 pub mod voxels;
 
 use serde::Serialize;
@@ -37,6 +38,7 @@ pub use options::{
 };
 
 use crate::model::problem::{heights_value, Frame, GridSpec, ProblemSpec};
+use crate::model::source::{ImageSource, SourceFormat};
 use crate::model::Grid;
 
 /// What the image was and how it was read.
@@ -68,6 +70,9 @@ pub struct ImportReport {
     pub grid: GridSummary,
     pub floor_margin: f64,
     pub avoid_margin: f64,
+    /// The frame of reference the DICOM exports will name (the source's, the option's, or
+    /// one made for this image: see the warnings).
+    pub frame_of_reference_uid: String,
     /// The target's volume in the image, mm^3 (NIfTI: its voxels; RTSTRUCT: each plane's
     /// area times its slab thickness, summed over the target ROIs).
     pub target_volume: f64,
@@ -95,6 +100,26 @@ struct Loaded {
     warnings: Vec<String>,
     /// Voxel spacings (NIfTI) or the thickest slab (RTSTRUCT), for the resolution warning.
     spacing: Vec<f64>,
+    source: ImageSource,
+}
+
+/// The frame of reference the exports name: the file's, else the option's, else one made
+/// from the file's bytes (the same image always gets the same one), with a warning.
+fn frame_of_reference(
+    found: Option<String>,
+    o: &ImportOptions,
+    bytes: &[u8],
+    warnings: &mut Vec<String>,
+) -> String {
+    found
+        .or_else(|| o.frame_of_reference_uid.clone())
+        .unwrap_or_else(|| {
+            let uid = source::derived_uid("frame-of-reference", bytes);
+            warnings.push(format!(
+                "no frame of reference in the file or the options: the DICOM exports name {uid}; pass frame_of_reference_uid (the images' Frame of Reference UID) to place them on the patient's images"
+            ));
+            uid
+        })
 }
 
 fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
@@ -103,21 +128,40 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
     }
     if nifti::is_gzip(bytes) || nifti::looks_like_nifti(bytes) {
         let m = nifti::read(bytes, &o.target, &o.avoid, o.limits.max_image_bytes)?;
+        let mut warnings = m.warnings.clone();
+        let source = ImageSource {
+            format: SourceFormat::Nifti,
+            frame_of_reference_uid: frame_of_reference(None, o, bytes, &mut warnings),
+            attributes: Default::default(),
+            planes: source::slice_planes(&m.m, &m.b, m.dims[2]),
+            rois: Vec::new(),
+        };
         return Ok(Loaded {
             image: ImageInfo::Nifti(m.info.clone()),
             target_volume: m.target_volume,
-            warnings: m.warnings.clone(),
+            warnings,
+            source,
             spacing: m.info.spacing.to_vec(),
             anatomy: Box::new(m),
         });
     }
     if dicom::looks_like_dicom(bytes) {
         let obj = dicom::open(bytes)?;
-        let s = rtstruct::read(&obj, &o.target, &o.avoid)?;
+        let mut s = rtstruct::read(&obj, &o.target, &o.avoid)?;
+        let mut warnings = std::mem::take(&mut s.warnings);
+        let found = source::frame_of_reference(&obj);
+        let source = ImageSource {
+            format: SourceFormat::Rtstruct,
+            frame_of_reference_uid: frame_of_reference(found, o, bytes, &mut warnings),
+            attributes: source::attributes(&obj),
+            planes: s.planes.clone(),
+            rois: std::mem::take(&mut s.source_rois),
+        };
         return Ok(Loaded {
             image: ImageInfo::Rtstruct(s.info.clone()),
             target_volume: s.target_volume,
-            warnings: s.warnings.clone(),
+            warnings,
+            source,
             spacing: vec![s.coarsest_slab],
             anatomy: Box::new(s),
         });
@@ -236,6 +280,7 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<Imported, Imaging
         tissue: options.tissue.unwrap_or_default(),
         laser: options.laser.clone().unwrap_or_default(),
         frame: Some(frame),
+        source: Some(Box::new(r.source.clone())),
     };
     let problem = spec
         .validate()
@@ -258,6 +303,7 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<Imported, Imaging
         },
         floor_margin: fm,
         avoid_margin: am,
+        frame_of_reference_uid: r.source.frame_of_reference_uid.clone(),
         target_volume: r.target_volume,
         original_volume,
         target_columns: scan.hits,

@@ -127,6 +127,10 @@ pub struct ImportOptions {
     pub tissue: Option<Tissue>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub laser: Option<LaserSpec>,
+    /// The frame of reference of the images a NIfTI label map was drawn on, for the DICOM
+    /// exports (a structure set names its own; this one is used only where it does not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_of_reference_uid: Option<String>,
     #[serde(skip)]
     pub limits: Limits,
 }
@@ -143,6 +147,7 @@ impl ImportOptions {
             avoid_margin: None,
             tissue: None,
             laser: None,
+            frame_of_reference_uid: None,
             limits: Limits::default(),
         }
     }
@@ -216,6 +221,14 @@ impl ImportOptions {
                     }
                 }
                 _ => push("frame", "give u and v together (or neither)".into()),
+            }
+        }
+        if let Some(u) = &self.frame_of_reference_uid {
+            if !crate::model::source::is_uid(u) {
+                push(
+                    "frame_of_reference_uid",
+                    "must be a DICOM UID (digits and dots, at most 64 characters)".into(),
+                );
             }
         }
         if let Some(g) = &self.grid {

@@ -5,7 +5,9 @@
 //! plane the ROI is the even-odd interior of all the plane's contours, so a contour inside
 //! another makes a hole; that interior is extruded +-s/2 along the normal, with s the
 //! plane's ContourSlabThickness or else the median gap between the ROI's planes; the ROI is
-//! the union of its slabs. Only the ROI tags are read: patient identifiers are never touched.
+//! the union of its slabs. The selected ROIs' contours and the target's planes are kept for
+//! the RTSTRUCT export; the patient and study attributes it copies are read apart
+//! ([`super::source`]) and never reach a message.
 
 use dicom_dictionary_std::tags;
 use dicom_object::InMemDicomObject;
@@ -16,6 +18,7 @@ use super::columns::{Anatomy, Region};
 use super::contours::{median_gap, Plane, Stack};
 use super::error::ImagingError;
 use super::options::{LabelRef, Labels};
+use crate::model::source::{SourcePlanes, SourceRoi, SourceRole};
 
 /// Contours whose offsets along the normal differ by less than this share a plane, mm.
 const PLANE_TOL: f64 = 1e-3;
@@ -62,6 +65,10 @@ pub struct StructureSet {
     pub target_volume: f64,
     /// The thickest slab of any selected ROI, mm.
     pub coarsest_slab: f64,
+    /// The selected ROIs' contours as the file gave them, for the RTSTRUCT export.
+    pub source_rois: Vec<SourceRoi>,
+    /// The target's contour planes (those of its stack with the most planes).
+    pub planes: SourcePlanes,
 }
 
 /// One ROI's raw contours, before they are grouped.
@@ -147,7 +154,28 @@ pub fn read(
         .chain(&avoid)
         .map(|r| r.info.slab_thickness)
         .fold(0.0, f64::max);
+    let source_rois = target
+        .iter()
+        .map(|r| (r, SourceRole::Target))
+        .chain(avoid.iter().map(|r| (r, SourceRole::Avoid)))
+        .filter_map(|(r, role)| {
+            let raw = rois.iter().find(|x| x.number == r.info.number)?;
+            Some(SourceRoi {
+                number: raw.number,
+                name: raw.name.chars().filter(|c| !c.is_control()).take(64).collect(),
+                role,
+                contours: raw
+                    .closed
+                    .iter()
+                    .map(|(pts, _)| pts.iter().flat_map(|p| [p.x, p.y, p.z]).collect())
+                    .collect(),
+            })
+        })
+        .collect();
+    let planes = target_planes(&target);
     Ok(StructureSet {
+        source_rois,
+        planes,
         info: RtstructInfo {
             target: target.iter().map(|r| r.info.clone()).collect(),
             avoid: avoid.iter().map(|r| r.info.clone()).collect(),
@@ -158,6 +186,29 @@ pub fn read(
         target_volume,
         coarsest_slab,
     })
+}
+
+/// The planes of the target's stack with the most planes, with every target plane parallel
+/// to them (a structure set whose target holds only degenerate contours falls back to
+/// axial planes through the origin).
+fn target_planes(target: &[Roi]) -> SourcePlanes {
+    let stacks = || target.iter().flat_map(|r| &r.stacks);
+    let Some(main) = stacks().max_by_key(|s| s.planes.len()) else {
+        return SourcePlanes {
+            normal: [0.0, 0.0, 1.0],
+            offsets: vec![0.0],
+        };
+    };
+    let mut offsets: Vec<f64> = stacks()
+        .filter(|s| s.n.dot(&main.n) > 1.0 - 1e-4)
+        .flat_map(|s| s.planes.iter().map(|p| p.d))
+        .collect();
+    offsets.sort_by(f64::total_cmp);
+    offsets.dedup_by(|a, b| (*a - *b).abs() <= PLANE_TOL);
+    SourcePlanes {
+        normal: [main.n.x, main.n.y, main.n.z],
+        offsets,
+    }
 }
 
 /// One ROI of a structure set as an inspection lists it.

@@ -16,6 +16,7 @@ pub mod grid;
 mod heights;
 pub mod kernel;
 pub mod problem;
+pub mod source;
 pub mod spatial;
 pub mod surface;
 

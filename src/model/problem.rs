@@ -10,6 +10,7 @@ use serde_json::Value;
 
 use super::beam::{self, Laser, Tissue};
 pub use super::frame::{Frame, FRAME_TOL};
+use super::source::ImageSource;
 use super::grid::{Field, Grid};
 use super::heights::{check_start_above, heights};
 pub use super::heights::{heights_value, parse_heights};
@@ -177,6 +178,10 @@ pub struct ProblemSpec {
     /// Where the problem sits in the patient (imaging import writes it, export reads it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame: Option<Frame>,
+    /// What the import read about the source image, for the DICOM exports (the physics
+    /// never reads it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<Box<ImageSource>>,
 }
 
 /// A validated problem: every array matches the grid, every number is finite and in range.
@@ -298,6 +303,9 @@ impl ProblemSpec {
         let laser = self.laser.check(&mut push);
         if let Some(f) = &self.frame {
             f.check("frame", &mut push);
+        }
+        if let Some(s) = &self.source {
+            s.check("source", &mut push);
         }
         // Height arrays: only checked against the grid when the grid itself is sound.
         let grid_ok = errs.is_empty() || errs.iter().all(|e| !e.field.starts_with("grid"));
