@@ -250,6 +250,80 @@ paths:
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
+  /v1/jobs/{id}/export.rtstruct.dcm:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs, imaging]
+      operationId: exportJobRtstruct
+      summary: A finished job's result as a DICOM RT Structure Set
+      description: |
+        For a job planned on an imported problem (one that carries `frame` and `source`): the
+        ROIs `planned removal`, `target left` and `overcut` (labels 1-3 of the NIfTI export) as
+        CLOSED_PLANAR contours on the source's planes (a structure set: its target's planes,
+        continued at their spacing; a label map: its k-slices), then a structure set's
+        imported target and avoid ROIs unchanged; the source's frame of reference, patient and
+        study attributes; new series and SOP instance UIDs (the same on every download of the
+        same job). 409 until the job has finished, and for a job not planned on an imported
+        problem (the problem+json says why).
+      parameters:
+        - name: dz
+          in: query
+          required: false
+          description: Voxel height of the label volume the regions are taken from, along the frame's w, mm (default the grid's x cell).
+          schema: {type: number, exclusiveMinimum: 0, maximum: 1000}
+      responses:
+        '200':
+          description: The RT Structure Set (a DICOM Part 10 file, explicit VR little endian).
+          content:
+            application/dicom:
+              schema: {type: string, format: binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
+  /v1/jobs/{id}/export.seg.dcm:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      tags: [jobs, imaging]
+      operationId: exportJobSeg
+      summary: A finished job's result as a DICOM Segmentation
+      description: |
+        For a job planned on an imported problem: a binary Segmentation on the NIfTI export's
+        voxel grid, one segment per label (1 planned removal, 2 target left, 3 overcut), one
+        frame per segment and slice along the frame's w, in the source's frame of reference
+        with its patient and study attributes. It references no source images (a label map or
+        structure set has none). 409 until the job has finished, and for a job not planned on
+        an imported problem.
+      parameters:
+        - name: dz
+          in: query
+          required: false
+          description: Voxel height of the label volume the regions are taken from, along the frame's w, mm (default the grid's x cell).
+          schema: {type: number, exclusiveMinimum: 0, maximum: 1000}
+      responses:
+        '200':
+          description: The Segmentation (a DICOM Part 10 file, explicit VR little endian).
+          content:
+            application/dicom:
+              schema: {type: string, format: binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
   /v1/jobs/{id}/events:
     parameters:
       - $ref: '#/components/parameters/JobId'
@@ -472,8 +546,10 @@ paths:
         The file's target labels (NIfTI integers, or RTSTRUCT ROI names or numbers) become the
         tissue to remove and its avoid labels the floor, on a planning frame in patient LPS mm
         (docs/model.md 7). The answer's `problem` is ready to submit as a job; `import`
-        reports the frame and grid used, the volumes, unreachable columns and warnings.
-        Patient identifiers are never echoed.
+        reports the frame and grid used, the frame of reference the DICOM exports will name,
+        the volumes, unreachable columns and warnings. An RT Structure Set's patient and study
+        attributes go only into `problem.source.attributes` (for the DICOM exports of the
+        job), never into the report, a message or a log line.
       requestBody:
         required: true
         content:
@@ -485,7 +561,7 @@ paths:
                 file: {type: string, format: binary, description: '.nii, .nii.gz or an RTSTRUCT .dcm'}
                 options:
                   type: string
-                  description: 'The import options as JSON: {target, avoid?, frame?, grid?, floor_margin?, avoid_margin?, tissue?, laser?}'
+                  description: 'The import options as JSON: {target, avoid?, frame?, grid?, floor_margin?, avoid_margin?, tissue?, laser?, frame_of_reference_uid?}; frame_of_reference_uid names the frame of reference of the images a label map was drawn on, for the DICOM exports'
       responses:
         '200':
           description: The problem and the import report.
@@ -946,6 +1022,45 @@ components:
             origin: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
             u: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
             v: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+        source:
+          type: object
+          additionalProperties: false
+          required: [format, frame_of_reference_uid, planes]
+          description: |
+            What imaging import read about the source image, for the DICOM exports
+            (docs/model.md 7.1); ignored by the physics. `attributes` holds the source's patient
+            and study attributes by DICOM keyword (only SpecificCharacterSet, PatientName,
+            PatientID, PatientBirthDate, PatientSex, StudyInstanceUID, StudyDate, StudyTime,
+            ReferringPhysicianName, StudyID, AccessionNumber, StudyDescription); they are
+            copied into the exports and never logged.
+          properties:
+            format: {type: string, enum: [nifti, rtstruct]}
+            frame_of_reference_uid: {type: string, maxLength: 64}
+            attributes:
+              type: object
+              additionalProperties: {type: string}
+            planes:
+              type: object
+              additionalProperties: false
+              required: [normal, offsets]
+              description: The source's contour planes (unit normal, patient LPS) and their increasing offsets along it, mm.
+              properties:
+                normal: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+                offsets: {type: array, minItems: 1, maxItems: 100000, items: {type: number}}
+            rois:
+              type: array
+              description: A structure set's imported target and avoid ROIs, as the file gave them.
+              items:
+                type: object
+                additionalProperties: false
+                required: [number, name, role, contours]
+                properties:
+                  number: {type: integer}
+                  name: {type: string, maxLength: 64}
+                  role: {type: string, enum: [target, avoid]}
+                  contours:
+                    type: array
+                    items: {type: array, minItems: 9, items: {type: number}, description: 'x, y, z triples, patient LPS mm'}
     Tissue:
       type: object
       additionalProperties: false

@@ -67,6 +67,9 @@ enum Command {
         /// Voxel height along the laser axis, mm (default: the grid's x cell size).
         #[arg(long)]
         dz: Option<f64>,
+        /// nifti (.nii.gz), rtstruct or seg (DICOM, for a problem imported from images).
+        #[arg(long, default_value = "nifti")]
+        format: String,
     },
     /// Prints a canonical scenario's problem JSON.
     Scenario {
@@ -120,7 +123,7 @@ fn import(options: &Path, file: &Path) -> ExitCode {
 }
 
 /// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
-fn export(out: &Path, dz: Option<f64>) -> ExitCode {
+fn export(out: &Path, dz: Option<f64>, format: &str) -> ExitCode {
     let text = match read_stdin() {
         Ok(t) => t,
         Err(e) => {
@@ -128,7 +131,7 @@ fn export(out: &Path, dz: Option<f64>) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export(dz)) {
+    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export_as(format, dz, text.as_bytes())) {
         Ok(b) => b,
         Err(e) => return bad_image(&e),
     };
@@ -247,7 +250,7 @@ fn main() -> ExitCode {
             print_json(&ablation_planner::control::cost::estimate(&job))
         }
         Some(Command::Import { options, file }) => import(&options, &file),
-        Some(Command::Export { out, dz }) => export(&out, dz),
+        Some(Command::Export { out, dz, format }) => export(&out, dz, &format),
         Some(Command::Reproduce { seed }) => {
             ablation_planner::report::reproduce::reproduce(seed);
             ExitCode::SUCCESS

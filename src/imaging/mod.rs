@@ -10,11 +10,14 @@
 //!   column per grid node for z_d and z_c. The answer is a valid problem (carrying its
 //!   frame) and an [`ImportReport`].
 //! - [`export_nifti_gz`] ([`export`]): a result as a NIfTI-1 label volume on the planning
-//!   frame (1 removed, 2 target left, 3 overcut).
+//!   frame (1 removed, 2 target left, 3 overcut); [`export_rtstruct`] and [`export_seg`]:
+//!   the same regions as DICOM RT Structure Set and Segmentation in the source's patient
+//!   space, which the import keeps in the problem ([`source`]).
 //!
 //! Every upload is untrusted: sizes are checked before anything is allocated from them, every
-//! refusal is an [`ImagingError`] that names what is wrong, and patient identifiers are never
-//! read, so they cannot reach an answer, a problem or a log line.
+//! refusal is an [`ImagingError`] that names what is wrong, and patient identifiers are read
+//! only into the problem's `source.attributes` (for the DICOM exports), whose `Debug` hides
+//! them: no message or log line quotes one.
 
 pub mod columns;
 pub mod contours;
@@ -31,7 +34,12 @@ use serde::Serialize;
 
 pub use columns::{Anatomy, Region};
 pub use error::{ErrorKind, ImagingError};
-pub use export::{export_labels, export_nifti_gz, ExportRequest, LabelVolume};
+pub use export::rtstruct::export_rtstruct;
+pub use export::seg::export_seg;
+pub use export::{
+    dicom_refusal, export_as, export_labels, export_nifti_gz, DicomExport, ExportFormat,
+    ExportRequest, LabelVolume,
+};
 pub use options::{
     FrameOption, GridOption, ImportOptions, LabelRef, Labels, Limits, DEFAULT_AVOID_MARGIN,
     DEFAULT_CELL, DEFAULT_FLOOR_MARGIN, DEFAULT_GRID_MARGIN, DEFAULT_MAX_IMAGE_BYTES,
@@ -70,9 +78,10 @@ pub struct ImportReport {
     pub grid: GridSummary,
     pub floor_margin: f64,
     pub avoid_margin: f64,
-    /// The frame of reference the DICOM exports will name (the source's, the option's, or
-    /// one made for this image: see the warnings).
+    /// The frame of reference the DICOM exports will name, and where it came from (made:
+    /// pass `frame_of_reference_uid` to place the exports on the patient's images).
     pub frame_of_reference_uid: String,
+    pub frame_of_reference_from: FrameOfReferenceFrom,
     /// The target's volume in the image, mm^3 (NIfTI: its voxels; RTSTRUCT: each plane's
     /// area times its slab thickness, summed over the target ROIs).
     pub target_volume: f64,
@@ -101,25 +110,37 @@ struct Loaded {
     /// Voxel spacings (NIfTI) or the thickest slab (RTSTRUCT), for the resolution warning.
     spacing: Vec<f64>,
     source: ImageSource,
+    for_from: FrameOfReferenceFrom,
+}
+
+/// Where the exports' frame of reference came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameOfReferenceFrom {
+    /// The structure set names one.
+    File,
+    /// The import option `frame_of_reference_uid`.
+    Options,
+    /// Neither: one made from the image's placement (a NIfTI image: its dims and affine, so
+    /// label maps on one voxel grid share it) or a structure set's bytes.
+    Made,
 }
 
 /// The frame of reference the exports name: the file's, else the option's, else one made
-/// from the file's bytes (the same image always gets the same one), with a warning.
+/// from `key`.
 fn frame_of_reference(
     found: Option<String>,
     o: &ImportOptions,
-    bytes: &[u8],
-    warnings: &mut Vec<String>,
-) -> String {
-    found
-        .or_else(|| o.frame_of_reference_uid.clone())
-        .unwrap_or_else(|| {
-            let uid = source::derived_uid("frame-of-reference", bytes);
-            warnings.push(format!(
-                "no frame of reference in the file or the options: the DICOM exports name {uid}; pass frame_of_reference_uid (the images' Frame of Reference UID) to place them on the patient's images"
-            ));
-            uid
-        })
+    key: &[u8],
+) -> (String, FrameOfReferenceFrom) {
+    match (found, &o.frame_of_reference_uid) {
+        (Some(u), _) => (u, FrameOfReferenceFrom::File),
+        (None, Some(u)) => (u.clone(), FrameOfReferenceFrom::Options),
+        (None, None) => (
+            source::derived_uid("frame-of-reference", key),
+            FrameOfReferenceFrom::Made,
+        ),
+    }
 }
 
 fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
@@ -128,10 +149,18 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
     }
     if nifti::is_gzip(bytes) || nifti::looks_like_nifti(bytes) {
         let m = nifti::read(bytes, &o.target, &o.avoid, o.limits.max_image_bytes)?;
-        let mut warnings = m.warnings.clone();
+        let placement: Vec<u8> = m
+            .dims
+            .iter()
+            .map(|d| *d as f64)
+            .chain(m.m.iter().copied())
+            .chain(m.b.iter().copied())
+            .flat_map(f64::to_le_bytes)
+            .collect();
+        let (uid, from) = frame_of_reference(None, o, &placement);
         let source = ImageSource {
             format: SourceFormat::Nifti,
-            frame_of_reference_uid: frame_of_reference(None, o, bytes, &mut warnings),
+            frame_of_reference_uid: uid,
             attributes: Default::default(),
             planes: source::slice_planes(&m.m, &m.b, m.dims[2]),
             rois: Vec::new(),
@@ -139,8 +168,9 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
         return Ok(Loaded {
             image: ImageInfo::Nifti(m.info.clone()),
             target_volume: m.target_volume,
-            warnings,
+            warnings: m.warnings.clone(),
             source,
+            for_from: from,
             spacing: m.info.spacing.to_vec(),
             anatomy: Box::new(m),
         });
@@ -148,11 +178,10 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
     if dicom::looks_like_dicom(bytes) {
         let obj = dicom::open(bytes)?;
         let mut s = rtstruct::read(&obj, &o.target, &o.avoid)?;
-        let mut warnings = std::mem::take(&mut s.warnings);
-        let found = source::frame_of_reference(&obj);
+        let (uid, from) = frame_of_reference(source::frame_of_reference(&obj), o, bytes);
         let source = ImageSource {
             format: SourceFormat::Rtstruct,
-            frame_of_reference_uid: frame_of_reference(found, o, bytes, &mut warnings),
+            frame_of_reference_uid: uid,
             attributes: source::attributes(&obj),
             planes: s.planes.clone(),
             rois: std::mem::take(&mut s.source_rois),
@@ -160,8 +189,9 @@ fn read(bytes: &[u8], o: &ImportOptions) -> Result<Loaded, ImagingError> {
         return Ok(Loaded {
             image: ImageInfo::Rtstruct(s.info.clone()),
             target_volume: s.target_volume,
-            warnings,
+            warnings: std::mem::take(&mut s.warnings),
             source,
+            for_from: from,
             spacing: vec![s.coarsest_slab],
             anatomy: Box::new(s),
         });
@@ -304,6 +334,7 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<Imported, Imaging
         floor_margin: fm,
         avoid_margin: am,
         frame_of_reference_uid: r.source.frame_of_reference_uid.clone(),
+        frame_of_reference_from: r.for_from,
         target_volume: r.target_volume,
         original_volume,
         target_columns: scan.hits,

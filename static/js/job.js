@@ -114,7 +114,10 @@ export function jobPage(root, id) {
     const g = gridOf(problem);
     const downloads = h("p.buttons", {},
       h("button", { type: "button", testid: "download-result", onclick: () => download(`/v1/jobs/${id}/result`, `${id}.json`) }, "Download result JSON"),
-      problem.frame ? h("button", { type: "button", testid: "download-nifti", onclick: () => download(`/v1/jobs/${id}/export.nii.gz`, `${id}.nii.gz`) }, "Download NIfTI export") : null);
+      problem.frame ? h("button", { type: "button", testid: "download-nifti", onclick: () => download(`/v1/jobs/${id}/export.nii.gz`, `${id}.nii.gz`) }, "Download NIfTI export") : null,
+      // The DICOM exports need the source an import writes into the problem.
+      problem.frame && problem.source ? h("button", { type: "button", testid: "download-rtstruct", onclick: () => download(`/v1/jobs/${id}/export.rtstruct.dcm`, `${id}.rtstruct.dcm`) }, "Download RTSTRUCT") : null,
+      problem.frame && problem.source ? h("button", { type: "button", testid: "download-seg", onclick: () => download(`/v1/jobs/${id}/export.seg.dcm`, `${id}.seg.dcm`) }, "Download SEG") : null);
     const hist = h("div.plot", { testid: "plot-error-histogram", role: "img", "aria-label": "Error histogram" });
     const parts = [h("h2", {}, "Result")];
     let drawing;

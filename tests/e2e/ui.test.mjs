@@ -296,6 +296,12 @@ test("upload an RTSTRUCT and a NIfTI label map: pick target and avoid from what 
     const dl = page.waitForEvent("download");
     await page.getByTestId("download-nifti").click();
     assert.match((await dl).suggestedFilename(), /\.nii\.gz$/);
+    // It came from an image, so it goes back as RTSTRUCT and SEG too.
+    for (const [testid, ext] of [["download-rtstruct", /\.rtstruct\.dcm$/], ["download-seg", /\.seg\.dcm$/]]) {
+      const d = page.waitForEvent("download");
+      await page.getByTestId(testid).click();
+      assert.match((await d).suggestedFilename(), ext);
+    }
     await shot(page, "9-import-result");
   });
 });

@@ -1,6 +1,7 @@
 //! Imaging in and out: an uploaded label map or RT Structure Set becomes a planning problem
 //! (run under the CPU budget: the column scan uses every core it is given), and a finished
-//! job whose problem came from images goes back as a NIfTI label volume.
+//! job whose problem came from images goes back as a NIfTI label volume, an RT Structure
+//! Set or a Segmentation.
 
 use std::sync::Arc;
 
@@ -9,7 +10,7 @@ use uuid::Uuid;
 
 use super::{blocking, App, AppError, AppResult, Jobs};
 use crate::control::{PlanJob, PlanResult};
-use crate::imaging::{self, ImportOptions, Imported, Inspection, Limits};
+use crate::imaging::{self, ExportFormat, ImportOptions, Imported, Inspection, Limits};
 use crate::model::problem::from_value;
 
 impl App {
@@ -44,17 +45,50 @@ impl Jobs {
     /// The result of finished job `id` as a gzipped NIfTI-1 label volume on its problem's
     /// planning frame (`dz`: the voxel height, default the grid's x cell).
     pub async fn export_nifti(self: &Arc<Self>, id: Uuid, dz: Option<f64>) -> AppResult<Vec<u8>> {
+        self.export(id, ExportFormat::Nifti, dz).await
+    }
+
+    /// The result of finished job `id` as `format`. The DICOM formats need a job planned on
+    /// an imported problem (a conflict otherwise); their UIDs derive from the job's id, so
+    /// the same export downloaded twice is the same instance.
+    pub async fn export(
+        self: &Arc<Self>,
+        id: Uuid,
+        format: ExportFormat,
+        dz: Option<f64>,
+    ) -> AppResult<Vec<u8>> {
         let result = self.result(id).await?;
         let me = self.clone();
         blocking(move || {
             let rec = me.record(id)?;
             let job: PlanJob = from_value(rec.body)
                 .map_err(|e| AppError::internal(format!("job {id}: stored request: {e}")))?;
+            if format != ExportFormat::Nifti {
+                let why = match &job.problem {
+                    None => Some("the DICOM exports need a problem imported from images: this job was planned on a scenario"),
+                    Some(spec) => imaging::dicom_refusal(spec),
+                };
+                if let Some(why) = why {
+                    return Err(AppError::Conflict(format!("job {id}: {why}")));
+                }
+            }
             let problem = crate::job::resolve(&job.problem, &job.scenario)
                 .map_err(|e| AppError::internal(format!("job {id}: stored problem: {e}")))?;
             let result: PlanResult = serde_json::from_str(&result)
                 .map_err(|e| AppError::internal(format!("job {id}: stored result: {e}")))?;
-            Ok(imaging::export_nifti_gz(&problem, &result, dz)?)
+            let created = rec.finished_at.unwrap_or(rec.created_at);
+            match &job.problem {
+                Some(spec) => Ok(imaging::export_as(
+                    spec,
+                    &problem,
+                    &result,
+                    format,
+                    dz,
+                    id.as_bytes(),
+                    created,
+                )?),
+                None => Ok(imaging::export_nifti_gz(&problem, &result, dz)?),
+            }
         })
         .await
     }

@@ -9,6 +9,7 @@ use axum::routing::get;
 use axum::Json;
 
 use super::{timeout, Routes};
+use crate::imaging::ExportFormat;
 use crate::service::app::JobState;
 use crate::service::config::Config;
 use crate::service::http::access::Caller;
@@ -40,7 +41,17 @@ pub fn routes(cfg: &Config) -> Routes {
         .add(
             "/v1/jobs/{id}/export.nii.gz",
             &["GET"],
-            get(export_nifti).layer(t),
+            get(export_nifti).layer(t.clone()),
+        )
+        .add(
+            "/v1/jobs/{id}/export.rtstruct.dcm",
+            &["GET"],
+            get(export_rtstruct).layer(t.clone()),
+        )
+        .add(
+            "/v1/jobs/{id}/export.seg.dcm",
+            &["GET"],
+            get(export_seg).layer(t),
         )
 }
 
@@ -112,9 +123,37 @@ async fn request(
 /// The result of a finished job on imaging as a NIfTI-1 label volume (`.nii.gz`); `?dz=`
 /// sets the voxel height along the frame's w, mm.
 async fn export_nifti(
+    s: State<ApiState>,
+    id: Path<String>,
+    q: Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
+    export(s, id, q, ExportFormat::Nifti).await
+}
+
+/// The same regions as a DICOM RT Structure Set in the source's patient space (409 for a
+/// job not planned on an imported problem).
+async fn export_rtstruct(
+    s: State<ApiState>,
+    id: Path<String>,
+    q: Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
+    export(s, id, q, ExportFormat::Rtstruct).await
+}
+
+/// The same regions as a binary DICOM Segmentation on the NIfTI export's voxel grid.
+async fn export_seg(
+    s: State<ApiState>,
+    id: Path<String>,
+    q: Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
+    export(s, id, q, ExportFormat::Seg).await
+}
+
+async fn export(
     State(s): State<ApiState>,
     Path(id): Path<String>,
     Query(q): Query<HashMap<String, String>>,
+    format: ExportFormat,
 ) -> Result<Response, ApiError> {
     let id = parse_id(&id, "job")?;
     if let Some(k) = q.keys().find(|k| k.as_str() != "dz") {
@@ -129,15 +168,17 @@ async fn export_nifti(
                 ApiError::malformed(format!("dz must be a number of mm, got {v:?}"))
             })?),
         };
-    let bytes = s.app.jobs.export_nifti(id, dz).await?;
-    let disposition = HeaderValue::from_str(&format!("attachment; filename=\"{id}.nii.gz\""))
+    let bytes = s.app.jobs.export(id, format, dz).await?;
+    let (ext, mime) = match format {
+        ExportFormat::Nifti => ("nii.gz", "application/gzip"),
+        ExportFormat::Rtstruct => ("rtstruct.dcm", "application/dicom"),
+        ExportFormat::Seg => ("seg.dcm", "application/dicom"),
+    };
+    let disposition = HeaderValue::from_str(&format!("attachment; filename=\"{id}.{ext}\""))
         .map_err(ApiError::internal)?;
     Ok((
         [
-            (
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/gzip"),
-            ),
+            (header::CONTENT_TYPE, HeaderValue::from_static(mime)),
             (header::CONTENT_DISPOSITION, disposition),
         ],
         bytes,

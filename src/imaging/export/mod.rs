@@ -15,8 +15,15 @@ use serde::Deserialize;
 use super::columns::axes;
 use super::error::ImagingError;
 use super::nifti::HEADER_LEN;
+
+mod dicom_out;
+pub mod rtstruct;
+pub mod sections;
+pub mod seg;
+
+pub use dicom_out::DicomExport;
 use crate::control::PlanResult;
-use crate::model::problem::ProblemSpec;
+use crate::model::problem::{Frame, ProblemSpec};
 use crate::model::Problem;
 
 /// Removed tissue above the objective.
@@ -43,6 +50,10 @@ pub struct LabelVolume {
     pub affine_ras: [[f64; 4]; 3],
     /// Centre height of the lowest voxel layer, frame mm.
     pub z0: f64,
+    /// The planning frame, and the frame x and y of voxel (0, 0)'s centre.
+    pub frame: Frame,
+    pub x0: f64,
+    pub y0: f64,
     /// One label per voxel, i fastest, then j, then k.
     pub labels: Vec<u8>,
 }
@@ -55,7 +66,83 @@ pub struct ExportRequest {
     pub result: PlanResult,
 }
 
+/// What an export writes: the NIfTI label volume, an RT Structure Set, or a Segmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportFormat {
+    Nifti,
+    Rtstruct,
+    Seg,
+}
+
+impl ExportFormat {
+    /// `nifti`, `rtstruct` or `seg`.
+    pub fn parse(s: &str) -> Result<Self, ImagingError> {
+        match s {
+            "nifti" => Ok(ExportFormat::Nifti),
+            "rtstruct" => Ok(ExportFormat::Rtstruct),
+            "seg" => Ok(ExportFormat::Seg),
+            other => Err(ImagingError::invalid(
+                "format",
+                format!("must be nifti, rtstruct or seg, got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// The reason a problem has no DICOM export, None when it has one: the DICOM objects go
+/// into the source's patient space, which only an imported problem knows.
+pub fn dicom_refusal(spec: &ProblemSpec) -> Option<&'static str> {
+    match (&spec.frame, &spec.source) {
+        (Some(_), Some(_)) => None,
+        _ => Some(
+            "the DICOM exports need a problem imported from images (POST /v1/imports or `ablation-planner import`): this problem has no `source` (and `frame`) to place the result in the patient's space",
+        ),
+    }
+}
+
+/// Exports `result` of `spec` (already validated as `problem`) as `format`; `key` seeds the
+/// DICOM objects' UIDs.
+pub fn export_as(
+    spec: &ProblemSpec,
+    problem: &Problem,
+    result: &PlanResult,
+    format: ExportFormat,
+    dz: Option<f64>,
+    key: &[u8],
+    created: chrono::DateTime<chrono::Utc>,
+) -> Result<Vec<u8>, ImagingError> {
+    if format == ExportFormat::Nifti {
+        return export_nifti_gz(problem, result, dz);
+    }
+    if let Some(why) = dicom_refusal(spec) {
+        return Err(ImagingError::invalid("problem.source", why));
+    }
+    let Some(source) = spec.source.as_deref() else {
+        return Err(ImagingError::invalid("problem.source", "required"));
+    };
+    let e = DicomExport {
+        source,
+        key: key.to_vec(),
+        created,
+    };
+    match format {
+        ExportFormat::Rtstruct => rtstruct::export_rtstruct(problem, result, &e, dz),
+        _ => seg::export_seg(problem, result, &e, dz),
+    }
+}
+
 impl ExportRequest {
+    /// Validates the problem and exports the result as `format` (`nifti`, `rtstruct`,
+    /// `seg`); the DICOM objects' UIDs derive from `key` (the request's bytes).
+    pub fn export_as(&self, format: &str, dz: Option<f64>, key: &[u8]) -> Result<Vec<u8>, ImagingError> {
+        let format = ExportFormat::parse(format)?;
+        let p = self
+            .problem
+            .validate()
+            .map_err(|e| ImagingError::from_validation(e, "problem"))?;
+        export_as(&self.problem, &p, &self.result, format, dz, key, chrono::Utc::now())
+    }
+
     pub fn from_json_str(text: &str) -> Result<Self, ImagingError> {
         crate::model::problem::from_json_str(text).map_err(|e| ImagingError::from_validation(e, ""))
     }
@@ -188,6 +275,9 @@ pub fn export_labels(
         spacing: [dx, dy, dz],
         affine_ras,
         z0,
+        frame,
+        x0: xs[0],
+        y0: ys[0],
         labels,
     })
 }
