@@ -128,12 +128,13 @@ pub fn import(options: &Path, file: &Path) -> ExitCode {
 }
 
 /// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
-pub fn export(out: &Path, dz: Option<f64>) -> ExitCode {
+pub fn export(out: &Path, dz: Option<f64>, format: &str) -> ExitCode {
     let text = match read_stdin() {
         Ok(t) => t,
         Err(code) => return code,
     };
-    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export(dz)) {
+    let bytes = match imaging::ExportRequest::from_json_str(&text)
+        .and_then(|r| r.export_as(format, dz, text.as_bytes())) {
         Ok(b) => b,
         Err(e) => return bad_image(&e),
     };

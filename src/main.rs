@@ -68,6 +68,9 @@ enum Command {
         /// Voxel height along the laser axis, mm (default: the grid's x cell size).
         #[arg(long)]
         dz: Option<f64>,
+        /// nifti (.nii.gz), rtstruct or seg (DICOM, for a problem imported from images).
+        #[arg(long, default_value = "nifti")]
+        format: String,
     },
     /// Prints a canonical scenario's problem JSON.
     Scenario {
@@ -109,7 +112,7 @@ fn main() -> ExitCode {
         Some(Command::Plan { max_job_memory }) => cli::plan(max_job_memory as u64),
         Some(Command::Estimate) => cli::estimate(),
         Some(Command::Import { options, file }) => cli::import(&options, &file),
-        Some(Command::Export { out, dz }) => cli::export(&out, dz),
+        Some(Command::Export { out, dz, format }) => cli::export(&out, dz, &format),
         Some(Command::Reproduce { seed }) => {
             ablation_planner::report::reproduce::reproduce(seed);
             ExitCode::SUCCESS
