@@ -33,6 +33,11 @@ pub struct Belief {
     /// fusion shrinks it by the weight it leaves the prediction. `var` includes its square.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub bias: Vec<f64>,
+    /// Whether the belief was read from height maps (docs/model.md, "The sensor"): points
+    /// may then lie under the visible surface, where no measurement reaches them, and a cut
+    /// that would push healthy tissue there is refused.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sensed: bool,
 }
 
 impl Belief {
@@ -43,6 +48,7 @@ impl Belief {
             var: Vec::new(),
             estimator: None,
             bias: Vec::new(),
+            sensed: false,
         }
     }
 
@@ -71,7 +77,7 @@ impl Belief {
     }
 
     /// Sizes `var` and `bias` to the surface (a belief known exactly has them empty).
-    fn sized(&mut self) {
+    pub(super) fn sized(&mut self) {
         let n = self.surface.len();
         if self.var.len() != n {
             self.var = vec![0.0; n];
@@ -157,6 +163,7 @@ impl Belief {
         if noise_sd <= 0.0 {
             return Belief {
                 estimator: self.estimator.clone(),
+                sensed: self.sensed,
                 ..Belief::of(observed)
             };
         }
@@ -166,6 +173,7 @@ impl Belief {
             var: vec![r; observed.len()],
             estimator: self.estimator.clone(),
             bias: vec![0.0; observed.len()],
+            sensed: self.sensed,
         };
         for (i, o) in out.surface.iter_mut().enumerate() {
             let Some(pred) = self.surface.get(i) else {

@@ -15,6 +15,7 @@ pub use super::belief::Belief;
 use super::identify::{
     Estimate, EstimateAt, EstimateReport, Estimator, Identification, Range, BOX_SDS,
 };
+pub use super::sensor::Observation;
 use super::{Observe, MAX_OBSERVE_EVERY};
 use crate::model::{Problem, Tissue};
 use crate::planner::{robust, PlannerSpec};
@@ -136,7 +137,7 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
 /// The surface the estimator's next rows difference against, and its sd relative to the
 /// sensor's: the last raw measurement (each of the sensor's sd), or, before the first, the
 /// surface the cuts were fired on (known exactly, or as uncertain as the belief says).
-fn fired_on(est: &Estimator, before: &Belief) -> (Surface, f64) {
+pub(super) fn fired_on(est: &Estimator, before: &Belief) -> (Surface, f64) {
     let sd = est.estimate().noise_sd;
     let believed = before.surface();
     match est.last_measured(&believed) {
@@ -187,14 +188,16 @@ fn relevel(p: &mut Problem, nominal: &Problem, phi_lo: f64) {
     }
 }
 
-/// The pending `next_cut` was executed and `observed` measured: update the belief, re-plan
-/// and choose the next cut. A state that is done answers done again and plans nothing.
+/// The pending `next_cut` was executed and `observed` measured (the points, or heights on
+/// the grid): update the belief, re-plan and choose the next cut. A state that is done
+/// answers done again and plans nothing.
 pub fn step(
     job: &ValidJob,
     state: &FeedbackState,
-    observed: Surface,
+    observed: impl Into<Observation>,
     steer: &Steering,
 ) -> (FeedbackState, Decision) {
+    let observed = observed.into();
     if state.is_done() {
         let d = Decision {
             next: Next::Done(state.reason.unwrap_or(StopReason::Converged)),
@@ -296,6 +299,17 @@ fn decide(
     // Past the deadline too, the first cut of the best plan found so far is worth executing:
     // a session step answers with it, and a job stops at its next decision.
     let cut = excite(job, &state.belief, &problem, now, r.cuts[0]);
+    // Read from heights, a cut must not push tissue under the visible surface below the
+    // objective, where the sensor would never see it (docs/model.md, "The sensor").
+    let cut = if state.belief.sensed {
+        let worst = problem.lead_corner.unwrap_or(problem.tissue);
+        match super::tunnel::guard(&problem, now, cut, &worst) {
+            Some(c) => c,
+            None => return (done(StopReason::Converged, r.work), true),
+        }
+    } else {
+        cut
+    };
     // Identifying, a nonlinear plan whose lead cut removes nothing from the believed
     // surface with the estimated tissue gains nothing expected, whatever the rest of the
     // plan promises: the lead cut, lowered until it is safe for the lead box, can sit at
@@ -692,7 +706,13 @@ fn plan_batch(
 /// One cut is learnt from and predicted exactly; a batch observed once learns from the points
 /// it moved in a way linear in theta ([`Estimator::observe_batch`]) and is predicted through
 /// every cut.
-fn update_belief(job: &ValidJob, before: &Belief, cuts: &[Cut], observed: &Surface) -> Belief {
+fn update_belief(job: &ValidJob, before: &Belief, cuts: &[Cut], observed: &Observation) -> Belief {
+    let observed = match observed {
+        Observation::Points(s) => s,
+        Observation::Heights(z) => {
+            return super::reading::read_heights(job, before, cuts, z, fired_on);
+        }
+    };
     let Some(est) = &before.estimator else {
         return Belief::of(observed);
     };
@@ -742,17 +762,23 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
         // Execute the batch (one cut unless `observe_every` says more), then measure once:
         // the noise of the measurement after cut k is drawn from stream k, as per cut.
         for cut in state.pending() {
-            truth = plant.execute(&truth, &cut);
+            truth = plant.execute(&truth, &cut, cuts.len());
             cuts.push(cut);
         }
         let observed = plant.observe(&truth, cuts.len() - 1);
         observations += 1;
-        (steer.progress)(&Progress {
+        // The cost the sensor shows: of the points measured, else of the belief after them.
+        let shown = match &observed {
+            Observation::Points(s) => Some(metrics::cost(p, s, lambda)),
+            Observation::Heights(_) => None,
+        };
+        let progress = Progress {
             round: state.rounds,
             nodes_expanded: state.work,
-            best_cost: metrics::cost(p, &observed, lambda),
+            best_cost: shown.unwrap_or(state.predicted_cost),
             cuts: cuts.len(),
-        });
+        };
+        (steer.progress)(&progress);
         (state, d) = step(job, &state, observed, steer);
         if let Some(est) = &state.belief.estimator {
             history.push(EstimateAt::of(cuts.len(), &est.estimate()));

@@ -115,7 +115,10 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
     drop(planner);
     let truth = match &job.plant {
         None => state,
-        Some(plant) => cuts.iter().fold(start, |s, c| plant.execute(&s, c)),
+        Some(plant) => cuts
+            .iter()
+            .enumerate()
+            .fold(start, |s, (k, c)| plant.execute(&s, c, k)),
     };
     Run {
         cuts,

@@ -680,6 +680,7 @@ mod tests {
             laser: p.laser.clone(),
             noise_std: noise,
             seed,
+            ..Plant::nominal(&p, seed)
         };
         let mut est = Estimator::new(p.tissue, 0.2, sensor.then_some(noise));
         let mut t = p.initial_surface();

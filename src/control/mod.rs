@@ -10,6 +10,9 @@ pub mod feedback;
 pub mod feedforward;
 pub mod identify;
 pub mod plant;
+pub mod reading;
+pub mod sensor;
+pub mod tunnel;
 
 use std::time::{Duration, Instant};
 

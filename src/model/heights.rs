@@ -52,6 +52,18 @@ pub(super) fn heights(
     is3: bool,
     errs: &mut Vec<FieldError>,
 ) -> Vec<f64> {
+    read(v, name, (nx, ny, is3), false, errs)
+}
+
+/// [`heights`], with `null` read as NaN where `nulls` allows it (a measurement's missing
+/// height).
+fn read(
+    v: &Value,
+    name: &str,
+    (nx, ny, is3): (usize, usize, bool),
+    nulls: bool,
+    errs: &mut Vec<FieldError>,
+) -> Vec<f64> {
     let mut out = Vec::with_capacity(nx * ny);
     let mut err = |f: String, m: String| {
         errs.push(FieldError {
@@ -70,6 +82,9 @@ pub(super) fn heights(
         return out;
     };
     let number = |x: &Value, f: String, err: &mut dyn FnMut(String, String)| -> f64 {
+        if nulls && x.is_null() {
+            return f64::NAN;
+        }
         match x.as_f64() {
             Some(z) if z.is_finite() && z.abs() <= MAX_MAGNITUDE => z,
             Some(z) => {
@@ -77,6 +92,10 @@ pub(super) fn heights(
                     f,
                     format!("must be finite and within +-{MAX_MAGNITUDE:e}, got {z}"),
                 );
+                f64::NAN
+            }
+            None if nulls => {
+                err(f, format!("must be a number or null (not seen), got {x}"));
                 f64::NAN
             }
             None => {
@@ -141,7 +160,12 @@ pub fn heights_value(grid: &Grid, z: &[f64]) -> Value {
 
 /// Reads measured heights on `grid` (a session's observation) by the rules of the problem's
 /// own height arrays; in 3-D one row-major array of every point is taken as well as rows.
-pub fn parse_heights(grid: &Grid, v: &Value, field: &str) -> Result<Vec<f64>, ValidationError> {
+/// A `null` is a height the sensor did not see (None); at least one must be a number.
+pub fn parse_heights(
+    grid: &Grid,
+    v: &Value,
+    field: &str,
+) -> Result<Vec<Option<f64>>, ValidationError> {
     let (nx, ny, is3) = (grid.nx(), grid.ny(), grid.is_3d());
     let flat = v
         .as_array()
@@ -158,12 +182,17 @@ pub fn parse_heights(grid: &Grid, v: &Value, field: &str) -> Result<Vec<f64>, Va
                 ),
             ))
         }
-        Some(_) => heights(v, field, nx * ny, 1, false, &mut errors),
-        None => heights(v, field, nx, ny, is3, &mut errors),
+        Some(_) => read(v, field, (nx * ny, 1, false), true, &mut errors),
+        None => read(v, field, (nx, ny, is3), true, &mut errors),
     };
-    if errors.is_empty() {
-        Ok(z)
-    } else {
-        Err(ValidationError { errors })
+    if !errors.is_empty() {
+        return Err(ValidationError { errors });
     }
+    if z.iter().all(|h| h.is_nan()) {
+        return Err(ValidationError::one(
+            field,
+            "every height is null: a measurement must see at least one",
+        ));
+    }
+    Ok(z.into_iter().map(|h| (!h.is_nan()).then_some(h)).collect())
 }

@@ -194,8 +194,11 @@ fn to_value<T: Serialize>(v: &T) -> AppResult<Value> {
     serde_json::to_value(v).map_err(AppError::internal)
 }
 
-/// Reads an observation into a surface of the problem's points.
-fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, ValidationError> {
+/// Reads an observation: the problem's points, or heights on its grid (with nulls).
+fn observed_surface(
+    problem: &Problem,
+    obs: &Observation,
+) -> Result<feedback::Observation, ValidationError> {
     match (&obs.heights, &obs.points) {
         (Some(_), Some(_)) => Err(ValidationError::one(
             "points",
@@ -226,14 +229,14 @@ fn observed_surface(problem: &Problem, obs: &Observation) -> Result<Surface, Val
                 })
                 .collect();
             if errors.is_empty() {
-                Ok(Surface::from_triples(pts))
+                Ok(Surface::from_triples(pts).into())
             } else {
                 Err(ValidationError { errors })
             }
         }
         (Some(h), None) => {
             let z = parse_heights(&problem.grid, h, "heights")?;
-            Ok(Surface::from_grid(&problem.grid, &z))
+            Ok(feedback::Observation::Heights(z))
         }
     }
 }
@@ -511,7 +514,10 @@ impl Sessions {
             // The whole batch runs, then one measurement (noise stream of the last cut).
             let truth = batch
                 .iter()
-                .fold(Surface::from_triples(&truth), |t, c| plant.execute(&t, c));
+                .enumerate()
+                .fold(Surface::from_triples(&truth), |t, (i, c)| {
+                    plant.execute(&t, c, rec.cuts_done + i)
+                });
             let observed = plant.observe(&truth, rec.cuts_done + batch.len() - 1);
             me.step(&rec, &job, observed, Some(truth), flag)
         })
@@ -551,7 +557,7 @@ impl Sessions {
         &self,
         rec: &SessionRecord,
         job: &ValidJob,
-        observed: Surface,
+        observed: feedback::Observation,
         truth: Option<Surface>,
         flag: &AtomicBool,
     ) -> AppResult<StepRecord> {
@@ -560,18 +566,25 @@ impl Sessions {
             return Err(done_error(rec));
         };
         let p = &job.problem;
+        let before: FeedbackState = rec.feedback_state(|| Belief::of(&p.initial_surface()));
+        let points = match &observed {
+            feedback::Observation::Points(s) => Some(s.clone()),
+            feedback::Observation::Heights(_) => None,
+        };
+        let (state, d) = feedback::step(job, &before, observed, &self.steering(flag));
+        if flag.load(Ordering::SeqCst) {
+            return Err(abandoned());
+        }
+        // Heights are read into the belief: its points are what was observed, as the
+        // controller understands the measurement (a missing height is no measurement).
+        let observed = points.unwrap_or_else(|| state.belief.surface());
         let m = metrics::evaluate(
             p,
             &p.initial_surface(),
             &observed,
             job.planner.horizon().lambda,
         );
-        let before: FeedbackState = rec.feedback_state(|| Belief::of(&p.initial_surface()));
         let triples = observed.to_triples();
-        let (state, d) = feedback::step(job, &before, observed, &self.steering(flag));
-        if flag.load(Ordering::SeqCst) {
-            return Err(abandoned());
-        }
         let step = StepRecord {
             step: state.cuts_done,
             at: Utc::now(),
