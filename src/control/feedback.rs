@@ -125,7 +125,8 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         predicted_cost: c0,
     };
     if let Some(id) = &job.identify {
-        state.belief.estimator = Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd));
+        state.belief.estimator =
+            Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd).with_shapes(&p.laser));
     }
     let (d, planned, batch) = decide_observing(job, &state, &start, steer);
     state.apply(&d, planned);
@@ -156,6 +157,8 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     };
     let e = est.estimate().in_box();
     let mut p = job.problem.clone();
+    // The crater shape in use, its spot widened to the credible set's widest.
+    p.laser = est.safety_laser(&job.problem.laser);
     p.tissue = e.tissue();
     p.lead_corner = Some(e.bounds.deepest());
     relevel(&mut p, &job.problem, e.bounds.phi.lo);
@@ -697,17 +700,18 @@ fn update_belief(job: &ValidJob, before: &Belief, cuts: &[Cut], observed: &Surfa
         return Belief::of(observed);
     };
     let mut est = est.clone();
-    let laser = &job.problem.laser;
     let (fired_on, rel) = fired_on(&est, before);
+    let laser = &job.problem.laser;
     match cuts {
         [cut] => est.observe_cut(&fired_on, observed, cut, laser, rel),
         _ => est.observe_batch(&fired_on, observed, cuts, laser, rel),
     };
     est.remember(observed);
     let sensor = est.estimate().noise_sd;
+    let shaped = est.laser(laser);
     let mut predicted = match cuts {
-        [cut] => before.predict(cut, &est, laser),
-        _ => before.predict_batch(cuts, &est, laser),
+        [cut] => before.predict(cut, &est, &shaped),
+        _ => before.predict_batch(cuts, &est, &shaped),
     };
     predicted.estimator = Some(est);
     predicted.fuse(observed, sensor)

@@ -21,7 +21,11 @@
 use serde::{Deserialize, Serialize};
 
 mod censored;
+pub mod shape;
+
 use censored::clipped_posterior;
+pub use shape::ShapeEstimate;
+use shape::Shapes;
 
 use crate::model::beam::CutKernel;
 use crate::model::{Cut, Laser, Surface, Tissue};
@@ -103,6 +107,8 @@ pub struct Estimate {
     pub noise_sd: f64,
     /// Regression rows used so far.
     pub rows: usize,
+    /// The crater's shape in use and its credible ranges, when the shape is identified.
+    pub shape: Option<ShapeEstimate>,
 }
 
 impl Estimate {
@@ -235,6 +241,9 @@ pub struct Estimator {
     /// dominates over the prior box's beta are kept.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     phi_floors: Vec<[f64; 2]>,
+    /// The candidate shapes of the crater (w, P), when the shape is identified too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shapes: Option<Shapes>,
 }
 
 impl Estimator {
@@ -262,6 +271,76 @@ impl Estimator {
             site_info: [0.0; 4],
             site_eta: [0.0; 2],
             phi_floors: Vec::new(),
+            shapes: None,
+        }
+    }
+
+    /// Identifies the crater's shape too, from candidates around `laser`'s ([`shape`]).
+    pub fn with_shapes(mut self, laser: &Laser) -> Estimator {
+        self.shapes = Some(Shapes::new(laser));
+        self
+    }
+
+    /// `laser` with the crater shape in use: its own until the data reject it.
+    pub fn laser(&self, laser: &Laser) -> Laser {
+        match &self.shapes {
+            Some(s) => s.laser(s.adopted, laser),
+            None => laser.clone(),
+        }
+    }
+
+    /// The laser a decision keeps the floor for: the shape in use, widened to the credible
+    /// set's widest spot once the data rejected the laser's own shape (at every distance
+    /// from the axis a wider spot delivers more energy, so it cuts deepest).
+    pub fn safety_laser(&self, laser: &Laser) -> Laser {
+        let mut l = self.laser(laser);
+        if let (Some(s), Some(e)) = (&self.shapes, self.estimate().shape) {
+            if (l.w - s.w0).abs() > 1e-12 || l.order != s.p0 {
+                l.w = e.w_box.hi.max(l.w);
+            }
+        }
+        l
+    }
+
+    /// Whether the data rejected the laser's own crater shape.
+    pub fn shape_rejected(&self) -> bool {
+        self.shapes.as_ref().is_some_and(|s| {
+            let c = &s.cands[s.adopted];
+            (c.w - s.w0).abs() > 1e-12 || c.order != s.p0
+        })
+    }
+
+    /// The shapes' scores for the current noise level.
+    fn shape_scores(&self, s: &Shapes) -> Vec<f64> {
+        let sd = match (self.sensor_sd, s.residual_var()) {
+            (Some(sd), _) => sd,
+            (None, Some(v)) => v.sqrt().max(MIN_NOISE_SD),
+            (None, None) => DEFAULT_NOISE_SD,
+        };
+        s.scores(self.prior_mean, self.prior_sd, sd)
+    }
+
+    /// After a cut's rows: adopts the best shape where it beats the one in use clearly; the
+    /// regression then restarts from that shape's statistics (the censored points' lessons
+    /// were learnt with the old shape and are dropped).
+    fn reconsider_shape(&mut self) {
+        let Some(s) = &self.shapes else { return };
+        let scores = self.shape_scores(s);
+        let pick = s.choose(&scores);
+        if pick == s.adopted {
+            return;
+        }
+        let (hh, hy, yy) = s.stats(pick);
+        let rows = s.rows;
+        self.hh = hh;
+        self.hy = hy;
+        self.yy = yy;
+        self.rows = rows;
+        self.site_info = [0.0; 4];
+        self.site_eta = [0.0; 2];
+        self.phi_floors.clear();
+        if let Some(s) = &mut self.shapes {
+            s.adopted = pick;
         }
     }
 
@@ -298,13 +377,27 @@ impl Estimator {
     ) -> usize {
         let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
         let bounds = self.estimate().bounds;
+        let laser = &self.laser(laser);
         // The tissue does not enter the delivered energy nor the beam's geometry.
         let k = CutKernel::new(cut, &Tissue::default(), laser);
         let ez = k.dir.z;
         let mut added = 0;
         let mut censored = Vec::new();
+        let energy = cut.power * laser.dt;
         for (p, q) in before.points.iter().zip(&observed.points) {
-            let a = k.delivered_at_distance(k.distance(p));
+            // A height the sensor did not give (or the gate refused) is no information.
+            if !(p.z.is_finite() && q.z.is_finite()) {
+                continue;
+            }
+            let d = k.distance(p);
+            if let Some(s) = &mut self.shapes {
+                let a = s.delivered(energy, d, laser);
+                let least = a.iter().copied().fold(f64::INFINITY, f64::min);
+                if (least - bounds.phi.hi) / bounds.beta.hi > MIN_DEPTH {
+                    s.add_row(&a, scale * ez, scale * (q.z - p.z));
+                }
+            }
+            let a = k.delivered_at_distance(d);
             // Shallowest tissue of the box: theta1 = 1/beta_hi, theta2 = phi_hi/beta_hi.
             let least = (a - bounds.phi.hi) / bounds.beta.hi;
             if least <= MIN_DEPTH {
@@ -317,6 +410,7 @@ impl Estimator {
             added += 1;
         }
         self.absorb_censored(added, &censored, bounds.beta.hi);
+        self.reconsider_shape();
         added
     }
 
@@ -424,6 +518,7 @@ impl Estimator {
         before_rel_sd: f64,
     ) -> usize {
         let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
+        let laser = &self.laser(laser);
         let e = self.estimate();
         let bounds = e.bounds;
         let deepest = bounds.deepest();
@@ -439,6 +534,9 @@ impl Estimator {
         let mut added = 0;
         let mut censored = Vec::new();
         for (p0, q) in before.points.iter().zip(&observed.points) {
+            if !(p0.z.is_finite() && q.z.is_finite()) {
+                continue;
+            }
             let mut p = *p0;
             let (mut h, mut clear, mut angled) = ([0.0, 0.0], 0usize, false);
             // Cuts that may have reached the point, and the last whose depth is censored.
@@ -583,6 +681,10 @@ impl Estimator {
             },
             noise_sd: sd,
             rows: self.rows,
+            shape: self.shapes.as_ref().map(|s| {
+                let scores = self.shape_scores(s);
+                s.estimate(s.adopted, &scores)
+            }),
         }
     }
 }

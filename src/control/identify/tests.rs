@@ -177,3 +177,77 @@ fn cuts_that_remove_nothing_raise_phi() {
     }
     assert!(held >= 38, "held {held} of 40");
 }
+
+/// [`identify`] with the shape identified too, on a plant whose spot is `w_rel` of the
+/// laser's and whose crater has order `order`.
+fn identify_shape(truth: Tissue, w_rel: f64, order: f64, noise: f64, seed: u64) -> Estimator {
+    let p = two_cut();
+    let mut laser = p.laser.clone();
+    laser.w *= w_rel;
+    laser.order = order;
+    let plant = Plant {
+        tissue: truth,
+        laser,
+        noise_std: noise,
+        seed,
+    };
+    let mut est = Estimator::new(p.tissue, 0.2, Some(noise)).with_shapes(&p.laser);
+    let mut t = p.initial_surface();
+    let mut seen = t.clone();
+    for (k, c) in cuts().iter().enumerate() {
+        let (t2, obs) = plant.step(&t, c, k);
+        let rel = if k == 0 { 0.0 } else { 1.0 };
+        est.observe_cut(&seen, &obs, c, &p.laser, rel);
+        t = t2;
+        seen = obs;
+    }
+    est
+}
+
+#[test]
+fn a_tighter_spot_is_recovered_within_3_percent_on_a_noiseless_plant() {
+    let p = two_cut();
+    let truth = Tissue {
+        beta: p.tissue.beta * 0.95,
+        phi: p.tissue.phi * 0.95,
+    };
+    for w_rel in [0.92, 0.85, 0.93, 1.1] {
+        let e = identify_shape(truth, w_rel, 1.0, 0.0, 1).estimate();
+        let s = e.shape.expect("shape identified");
+        let w = p.laser.w * w_rel;
+        assert!((s.w - w).abs() <= 0.03 * w, "w_rel {w_rel}: {s:?}");
+        assert!(s.w_box.lo <= w + 0.02 * w && s.w_box.hi >= w - 0.02 * w, "{s:?}");
+        assert!((e.beta - truth.beta).abs() < 0.05 * truth.beta, "{e:?}");
+    }
+}
+
+#[test]
+fn a_flat_top_crater_is_told_from_a_gaussian_one() {
+    let p = two_cut();
+    let e = identify_shape(p.tissue, 1.0, 2.0, 0.0, 1).estimate();
+    let s = e.shape.expect("shape identified");
+    assert_eq!(s.order, 2.0, "{s:?}");
+    assert!((s.w - p.laser.w).abs() <= 0.03 * p.laser.w, "{s:?}");
+}
+
+/// In class, the shape identification keeps the laser's shape and the estimate of beta
+/// and phi is the one without it, bit for bit.
+#[test]
+fn an_in_class_plant_keeps_the_lasers_shape() {
+    let p = two_cut();
+    let truth = Tissue {
+        beta: p.tissue.beta * 0.95,
+        phi: p.tissue.phi * 0.97,
+    };
+    let mut kept = 0;
+    for seed in 0..20 {
+        let with = identify_shape(truth, 1.0, 1.0, 0.01, seed);
+        let without = identify(truth, 0.01, seed, &cuts(), true);
+        kept += usize::from(!with.shape_rejected());
+        if !with.shape_rejected() {
+            let (a, b) = (with.estimate(), without.estimate());
+            assert_eq!((a.beta, a.phi, a.bounds), (b.beta, b.phi, b.bounds));
+        }
+    }
+    assert!(kept >= 19, "kept the laser's shape in {kept} of 20");
+}

@@ -1,0 +1,196 @@
+//! The model check (docs/model.md 5.6): does the model, with what the controller knows of
+//! its parameters, explain what the sensor saw?
+//!
+//! After every observation the innovation of each point that the executed cuts could have
+//! reached (observed minus predicted height) is normalised by the variance the controller
+//! expects of it: the sensor's, the prediction's (the estimate's covariance), and the
+//! spread of the depth over the credible box (which covers the crater's rim, where the
+//! prediction is not linear in the parameters). The check sums the normalised squares over
+//! the last [`WINDOW`] observations and compares their mean with the chi-square bound of
+//! that many terms at [`BOUND_SDS`] standard deviations (Wilson-Hilferty). Points the
+//! outlier gate refused are left out: they are the sensor's fault, not the model's.
+//!
+//! The statistic is a mean, 1 when the model explains the residuals exactly as expected.
+//! The status changes only when the statistic crosses the bound, and `since_step` names the
+//! observation at which it last changed.
+
+use serde::{Deserialize, Serialize};
+
+/// Observations in the sliding window.
+pub const WINDOW: usize = 5;
+/// The bound's quantile, in standard normal deviations (about 3e-5 one-sided).
+pub const BOUND_SDS: f64 = 4.0;
+/// The bound on the mean is never below this: the innovations of one cut's points share
+/// the estimate's error, so they are fewer independent terms than points.
+pub const MIN_BOUND: f64 = 2.0;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    #[default]
+    Consistent,
+    Mismatch,
+}
+
+/// `model_check` as a feedback result and a session step report it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelCheckReport {
+    pub status: Status,
+    /// Mean normalised innovation squared over the window.
+    pub statistic: f64,
+    /// Its bound: above it the status is `mismatch`.
+    pub threshold: f64,
+    /// The observation (1 = the first) since which the status holds (0: from the start).
+    pub since_step: usize,
+}
+
+/// One observation's innovations, summed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Innovations {
+    /// Sum of r^2 / S.
+    pub nis: f64,
+    /// Points counted.
+    pub points: usize,
+    /// Sum of r^2 - S: what the expected variance does not explain, mm^2.
+    pub excess: f64,
+    /// Points the gate refused as outliers.
+    pub gated: usize,
+}
+
+impl Innovations {
+    /// Adds one point's innovation `r` with expected variance `s`.
+    pub fn add(&mut self, r: f64, s: f64) {
+        self.nis += r * r / s;
+        self.excess += r * r - s;
+        self.points += 1;
+    }
+}
+
+/// The check's state between observations (it serialises with a session).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModelCheck {
+    window: Vec<Innovations>,
+    observations: usize,
+    status: Status,
+    since_step: usize,
+    statistic: f64,
+    threshold: f64,
+    /// The first observation at which the status was `mismatch`, if ever.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    first_mismatch: Option<usize>,
+}
+
+impl ModelCheck {
+    /// Records one observation's innovations and updates the status.
+    pub fn record(&mut self, inn: Innovations) {
+        self.observations += 1;
+        self.window.push(inn);
+        if self.window.len() > WINDOW {
+            self.window.remove(0);
+        }
+        let (nis, n) = self
+            .window
+            .iter()
+            .fold((0.0, 0usize), |(s, k), w| (s + w.nis, k + w.points));
+        if n == 0 {
+            return;
+        }
+        self.statistic = nis / n as f64;
+        self.threshold = chi2_bound_mean(n);
+        let status = if self.statistic > self.threshold {
+            Status::Mismatch
+        } else {
+            Status::Consistent
+        };
+        if status != self.status {
+            self.status = status;
+            self.since_step = self.observations;
+        }
+        if status == Status::Mismatch && self.first_mismatch.is_none() {
+            self.first_mismatch = Some(self.observations);
+        }
+    }
+
+    pub fn mismatch(&self) -> bool {
+        self.status == Status::Mismatch
+    }
+
+    /// The first observation that found a mismatch.
+    pub fn first_mismatch(&self) -> Option<usize> {
+        self.first_mismatch
+    }
+
+    /// The rms of the residual the expected variance does not explain over the window, mm:
+    /// what a safety margin adds on mismatch.
+    pub fn unexplained_sd(&self) -> f64 {
+        let (excess, n) = self
+            .window
+            .iter()
+            .fold((0.0, 0usize), |(s, k), w| (s + w.excess, k + w.points));
+        if n == 0 {
+            0.0
+        } else {
+            (excess / n as f64).max(0.0).sqrt()
+        }
+    }
+
+    pub fn report(&self) -> ModelCheckReport {
+        ModelCheckReport {
+            status: self.status,
+            statistic: self.statistic,
+            threshold: if self.threshold > 0.0 {
+                self.threshold
+            } else {
+                chi2_bound_mean(1)
+            },
+            since_step: self.since_step,
+        }
+    }
+}
+
+/// The [`BOUND_SDS`] upper quantile of chi-square with `n` degrees of freedom, divided by
+/// n (Wilson-Hilferty), at least [`MIN_BOUND`].
+pub fn chi2_bound_mean(n: usize) -> f64 {
+    let k = n.max(1) as f64;
+    let a = 2.0 / (9.0 * k);
+    let q = (1.0 - a + BOUND_SDS * a.sqrt()).powi(3);
+    q.max(MIN_BOUND)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bound_is_a_mean_and_tightens_with_more_terms() {
+        assert!(chi2_bound_mean(10_000) < chi2_bound_mean(100));
+        assert_eq!(chi2_bound_mean(10_000), MIN_BOUND);
+        assert!(chi2_bound_mean(1) > 5.0);
+    }
+
+    #[test]
+    fn residuals_beyond_the_bound_say_mismatch_and_when() {
+        let mut c = ModelCheck::default();
+        let ok = |c: &mut ModelCheck| {
+            let mut i = Innovations::default();
+            (0..50).for_each(|_| i.add(0.01, 1e-4));
+            c.record(i);
+        };
+        ok(&mut c);
+        ok(&mut c);
+        assert_eq!(c.report().status, Status::Consistent);
+        let mut bad = Innovations::default();
+        (0..50).for_each(|_| bad.add(0.1, 1e-4));
+        c.record(bad);
+        let r = c.report();
+        assert_eq!((r.status, r.since_step), (Status::Mismatch, 3));
+        assert!(r.statistic > r.threshold);
+        assert!(c.unexplained_sd() > 0.05);
+        for _ in 0..WINDOW {
+            ok(&mut c);
+        }
+        let r = c.report();
+        assert_eq!((r.status, r.since_step), (Status::Consistent, 3 + WINDOW));
+        assert_eq!(c.first_mismatch(), Some(3));
+    }
+}
