@@ -20,6 +20,13 @@
 
 use serde::{Deserialize, Serialize};
 
+mod censored;
+pub mod shape;
+
+use censored::clipped_posterior;
+pub use shape::ShapeEstimate;
+use shape::Shapes;
+
 use crate::model::beam::CutKernel;
 use crate::model::{Cut, Laser, Surface, Tissue};
 
@@ -100,6 +107,8 @@ pub struct Estimate {
     pub noise_sd: f64,
     /// Regression rows used so far.
     pub rows: usize,
+    /// The crater's shape in use and its credible ranges, when the shape is identified.
+    pub shape: Option<ShapeEstimate>,
 }
 
 impl Estimate {
@@ -232,6 +241,9 @@ pub struct Estimator {
     /// dominates over the prior box's beta are kept.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     phi_floors: Vec<[f64; 2]>,
+    /// The candidate shapes of the crater (w, P), when the shape is identified too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shapes: Option<Shapes>,
 }
 
 impl Estimator {
@@ -259,6 +271,76 @@ impl Estimator {
             site_info: [0.0; 4],
             site_eta: [0.0; 2],
             phi_floors: Vec::new(),
+            shapes: None,
+        }
+    }
+
+    /// Identifies the crater's shape too, from candidates around `laser`'s ([`shape`]).
+    pub fn with_shapes(mut self, laser: &Laser) -> Estimator {
+        self.shapes = Some(Shapes::new(laser));
+        self
+    }
+
+    /// `laser` with the crater shape in use: its own until the data reject it.
+    pub fn laser(&self, laser: &Laser) -> Laser {
+        match &self.shapes {
+            Some(s) => s.laser(s.adopted, laser),
+            None => laser.clone(),
+        }
+    }
+
+    /// The laser a decision keeps the floor for: the shape in use, widened to the credible
+    /// set's widest spot once the data rejected the laser's own shape (at every distance
+    /// from the axis a wider spot delivers more energy, so it cuts deepest).
+    pub fn safety_laser(&self, laser: &Laser) -> Laser {
+        let mut l = self.laser(laser);
+        if let (Some(s), Some(e)) = (&self.shapes, self.estimate().shape) {
+            if (l.w - s.w0).abs() > 1e-12 || l.order != s.p0 {
+                l.w = e.w_box.hi.max(l.w);
+            }
+        }
+        l
+    }
+
+    /// Whether the data rejected the laser's own crater shape.
+    pub fn shape_rejected(&self) -> bool {
+        self.shapes.as_ref().is_some_and(|s| {
+            let c = &s.cands[s.adopted];
+            (c.w - s.w0).abs() > 1e-12 || c.order != s.p0
+        })
+    }
+
+    /// The shapes' scores for the current noise level.
+    fn shape_scores(&self, s: &Shapes) -> Vec<f64> {
+        let sd = match (self.sensor_sd, s.residual_var()) {
+            (Some(sd), _) => sd,
+            (None, Some(v)) => v.sqrt().max(MIN_NOISE_SD),
+            (None, None) => DEFAULT_NOISE_SD,
+        };
+        s.scores(self.prior_mean, self.prior_sd, sd)
+    }
+
+    /// After a cut's rows: adopts the best shape where it beats the one in use clearly; the
+    /// regression then restarts from that shape's statistics (the censored points' lessons
+    /// were learnt with the old shape and are dropped).
+    fn reconsider_shape(&mut self) {
+        let Some(s) = &self.shapes else { return };
+        let scores = self.shape_scores(s);
+        let pick = s.choose(&scores);
+        if pick == s.adopted {
+            return;
+        }
+        let (hh, hy, yy) = s.stats(pick);
+        let rows = s.rows;
+        self.hh = hh;
+        self.hy = hy;
+        self.yy = yy;
+        self.rows = rows;
+        self.site_info = [0.0; 4];
+        self.site_eta = [0.0; 2];
+        self.phi_floors.clear();
+        if let Some(s) = &mut self.shapes {
+            s.adopted = pick;
         }
     }
 
@@ -295,13 +377,27 @@ impl Estimator {
     ) -> usize {
         let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
         let bounds = self.estimate().bounds;
+        let laser = &self.laser(laser);
         // The tissue does not enter the delivered energy nor the beam's geometry.
         let k = CutKernel::new(cut, &Tissue::default(), laser);
         let ez = k.dir.z;
         let mut added = 0;
         let mut censored = Vec::new();
+        let energy = cut.power * laser.dt;
         for (p, q) in before.points.iter().zip(&observed.points) {
-            let a = k.delivered_at_distance(k.distance(p));
+            // A height the sensor did not give (or the gate refused) is no information.
+            if !(p.z.is_finite() && q.z.is_finite()) {
+                continue;
+            }
+            let d = k.distance(p);
+            if let Some(s) = &mut self.shapes {
+                let a = s.delivered(energy, d, laser);
+                let least = a.iter().copied().fold(f64::INFINITY, f64::min);
+                if (least - bounds.phi.hi) / bounds.beta.hi > MIN_DEPTH {
+                    s.add_row(&a, scale * ez, scale * (q.z - p.z));
+                }
+            }
+            let a = k.delivered_at_distance(d);
             // Shallowest tissue of the box: theta1 = 1/beta_hi, theta2 = phi_hi/beta_hi.
             let least = (a - bounds.phi.hi) / bounds.beta.hi;
             if least <= MIN_DEPTH {
@@ -314,6 +410,7 @@ impl Estimator {
             added += 1;
         }
         self.absorb_censored(added, &censored, bounds.beta.hi);
+        self.reconsider_shape();
         added
     }
 
@@ -421,6 +518,7 @@ impl Estimator {
         before_rel_sd: f64,
     ) -> usize {
         let scale = 1.0 / (1.0 + before_rel_sd * before_rel_sd).sqrt();
+        let laser = &self.laser(laser);
         let e = self.estimate();
         let bounds = e.bounds;
         let deepest = bounds.deepest();
@@ -436,6 +534,9 @@ impl Estimator {
         let mut added = 0;
         let mut censored = Vec::new();
         for (p0, q) in before.points.iter().zip(&observed.points) {
+            if !(p0.z.is_finite() && q.z.is_finite()) {
+                continue;
+            }
             let mut p = *p0;
             let (mut h, mut clear, mut angled) = ([0.0, 0.0], 0usize, false);
             // Cuts that may have reached the point, and the last whose depth is censored.
@@ -580,6 +681,10 @@ impl Estimator {
             },
             noise_sd: sd,
             rows: self.rows,
+            shape: self.shapes.as_ref().map(|s| {
+                let scores = self.shape_scores(s);
+                s.estimate(s.adopted, &scores)
+            }),
         }
     }
 }
@@ -590,255 +695,5 @@ fn cuts_for_some(a: f64, b: &TissueBox) -> bool {
     (a - b.phi.lo) / b.beta.lo > MIN_DEPTH
 }
 
-/// Mean and variance of s given `y = c max(0, s) + N(0, sd^2)` and the prior s ~ N(mu, v):
-/// a mixture of the prior cut to s <= 0 (where y is pure noise) and the linear posterior
-/// cut to s > 0, weighted by their evidence. None when the numbers degenerate.
-fn clipped_posterior(mu: f64, v: f64, c: f64, y: f64, sd: f64) -> Option<(f64, f64)> {
-    if !(v > 0.0 && sd > 0.0) {
-        return None;
-    }
-    let r = sd * sd;
-    // s <= 0: evidence N(y; 0, r) Phi(-mu / sqrt v).
-    let sv = v.sqrt();
-    let lw_lo = log_normal_pdf(y, 0.0, r) + log_ndtr(-mu / sv);
-    let (m_lo, v_lo) = truncated(mu, v, false);
-    // s > 0: N(s; mu, v) N(y; c s, r) = N(y; c mu, r + c^2 v) N(s; m2, v2).
-    let v2 = 1.0 / (1.0 / v + c * c / r);
-    let m2 = v2 * (mu / v + c * y / r);
-    let lw_hi = log_normal_pdf(y, c * mu, r + c * c * v) + log_ndtr(m2 / v2.sqrt());
-    let (m_hi, v_hi) = truncated(m2, v2, true);
-    let top = lw_lo.max(lw_hi);
-    if !top.is_finite() {
-        return None;
-    }
-    let (w_lo, w_hi) = ((lw_lo - top).exp(), (lw_hi - top).exp());
-    let (p_lo, p_hi) = (w_lo / (w_lo + w_hi), w_hi / (w_lo + w_hi));
-    let mean = p_lo * m_lo + p_hi * m_hi;
-    let second = p_lo * (v_lo + m_lo * m_lo) + p_hi * (v_hi + m_hi * m_hi);
-    let var = second - mean * mean;
-    (mean.is_finite() && var.is_finite()).then_some((mean, var.max(0.0)))
-}
-
-/// Mean and variance of N(m, v) cut to s > 0 (`above`) or s <= 0.
-fn truncated(m: f64, v: f64, above: bool) -> (f64, f64) {
-    let sv = v.sqrt();
-    // x: the standardised distance of the mean inside the kept half-line.
-    let x = if above { m / sv } else { -m / sv };
-    // Inverse Mills ratio phi(x) / Phi(x), from logs so that deep tails stay finite.
-    let lam = (log_normal_pdf(x, 0.0, 1.0) - log_ndtr(x)).exp();
-    let shift = sv * lam;
-    let var = (v * (1.0 - x * lam - lam * lam)).max(0.0);
-    (if above { m + shift } else { m - shift }, var)
-}
-
-fn log_normal_pdf(x: f64, m: f64, var: f64) -> f64 {
-    -0.5 * ((x - m) * (x - m) / var + (2.0 * std::f64::consts::PI * var).ln())
-}
-
-/// ln Phi(x), the standard normal cdf, accurate in the lower tail: Phi(x) = erfc(-x/sqrt 2)/2
-/// with erfc in Chebyshev form t exp(-z^2 + P(t)) (fractional error under 1.2e-7).
-fn log_ndtr(x: f64) -> f64 {
-    let z = -x / std::f64::consts::SQRT_2;
-    if z > 0.0 {
-        log_erfc_pos(z) - std::f64::consts::LN_2
-    } else {
-        // Phi(x) = 1 - erfc(-z)/2 for x >= 0.
-        (-0.5 * log_erfc_pos(-z).exp()).ln_1p()
-    }
-}
-
-/// ln erfc(z) for z >= 0.
-fn log_erfc_pos(z: f64) -> f64 {
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    t.ln() - z * z + poly
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::control::Plant;
-    use crate::model::Problem;
-    use crate::scenario;
-
-    fn two_cut() -> Problem {
-        scenario::problem("two-cut").unwrap().validate().unwrap()
-    }
-
-    /// Fires `cuts` on a plant and feeds the estimator, as the feedback loop does.
-    fn identify(truth: Tissue, noise: f64, seed: u64, cuts: &[Cut], sensor: bool) -> Estimator {
-        let p = two_cut();
-        let plant = Plant {
-            tissue: truth,
-            laser: p.laser.clone(),
-            noise_std: noise,
-            seed,
-            ..Plant::nominal(&p, seed)
-        };
-        let mut est = Estimator::new(p.tissue, 0.2, sensor.then_some(noise));
-        let mut t = p.initial_surface();
-        let mut seen = t.clone();
-        for (k, c) in cuts.iter().enumerate() {
-            let (t2, obs) = plant.step(&t, c, k);
-            let rel = if k == 0 { 0.0 } else { 1.0 };
-            est.observe_cut(&seen, &obs, c, &p.laser, rel);
-            t = t2;
-            seen = obs;
-        }
-        est
-    }
-
-    fn cuts() -> Vec<Cut> {
-        (0..6)
-            .map(|i| Cut {
-                x: -2.0 + 0.8 * i as f64,
-                y: 0.0,
-                theta_x: if i % 2 == 0 { 0.0 } else { 0.2 },
-                theta_y: 0.0,
-                power: 4.0 + 1.2 * i as f64,
-            })
-            .collect()
-    }
-
-    #[test]
-    fn a_noiseless_plant_is_identified_exactly() {
-        let truth = Tissue {
-            beta: 2.995 * 0.85,
-            phi: 1.939 * 1.12,
-        };
-        let e = identify(truth, 0.0, 1, &cuts(), true).estimate();
-        assert!(e.rows > 20, "{e:?}");
-        assert!((e.beta - truth.beta).abs() < 1e-4 * truth.beta, "{e:?}");
-        assert!((e.phi - truth.phi).abs() < 1e-4 * truth.phi, "{e:?}");
-        assert!(e.bounds.contains(truth));
-    }
-
-    #[test]
-    fn without_data_the_box_is_the_prior_box() {
-        let p = two_cut();
-        let e = Estimator::new(p.tissue, 0.2, None).estimate();
-        assert_eq!(e.bounds, TissueBox::around(p.tissue, 0.2));
-        assert!((e.beta - p.tissue.beta).abs() < 1e-12);
-        assert_eq!(e.rows, 0);
-    }
-
-    #[test]
-    fn the_credible_box_holds_the_truth_on_noisy_plants() {
-        let truth = Tissue {
-            beta: 2.995 * 0.95,
-            phi: 1.939 * 0.95,
-        };
-        for sensor in [true, false] {
-            let mut held = 0;
-            for seed in 0..40 {
-                let e = identify(truth, 0.01, seed, &cuts(), sensor).estimate();
-                if e.bounds.contains(truth) {
-                    held += 1;
-                }
-                assert!(e.noise_sd > 0.0);
-            }
-            assert!(held >= 38, "sensor sd known: {sensor}; held {held} of 40");
-        }
-    }
-
-    #[test]
-    fn log_ndtr_matches_the_normal_cdf_into_its_tails() {
-        for (x, want) in [
-            (0.0, 0.5_f64),
-            (-1.0, 0.158_655_253_931_457_05),
-            (1.0, 0.841_344_746_068_542_9),
-            (-10.0, 7.619_853_024_160_527e-24),
-            (-40.0, 3.655_893_540_915_9e-350_f64.max(f64::MIN_POSITIVE)),
-        ] {
-            if want <= f64::MIN_POSITIVE {
-                // ln Phi(-40) = -804.608...: finite, where Phi itself underflows.
-                assert!(
-                    (log_ndtr(x) + 804.608_442_013_754).abs() < 1e-4,
-                    "{}",
-                    log_ndtr(x)
-                );
-                continue;
-            }
-            let got = log_ndtr(x);
-            assert!(
-                (got - want.ln()).abs() < 2e-7,
-                "x {x}: {got} against {}",
-                want.ln()
-            );
-        }
-    }
-
-    #[test]
-    fn far_from_the_clip_a_censored_point_is_a_linear_row() {
-        // Prior s ~ N(0.5, 0.01), the point moved 0.45 deep (c = -1), sd 0.01: the
-        // posterior along s is the linear one.
-        let (m, v) = clipped_posterior(0.5, 0.01, -1.0, -0.45, 0.01).unwrap();
-        let v_lin = 1.0 / (1.0 / 0.01 + 1.0 / 1e-4);
-        let m_lin = v_lin * (0.5 / 0.01 + 0.45 / 1e-4);
-        assert!(
-            (m - m_lin).abs() < 1e-9 && (v - v_lin).abs() < 1e-12,
-            "{m} {v}"
-        );
-    }
-
-    #[test]
-    fn a_point_that_did_not_move_puts_s_below_the_clip() {
-        // The prior expects a 0.03 mm cut, the sensor saw none: s moves below 0, its
-        // variance shrinks.
-        let (m, v) = clipped_posterior(0.03, 0.04, -1.0, 0.0, 0.01).unwrap();
-        assert!(m < 0.0 && v < 0.04, "{m} {v}");
-        // A noiseless sensor: the posterior is the prior cut at s <= 0.
-        let (m0, _) = clipped_posterior(0.03, 0.04, -1.0, 0.0, MIN_NOISE_SD).unwrap();
-        let sv = 0.2_f64;
-        let x = -0.03 / sv;
-        let lam = (log_normal_pdf(x, 0.0, 1.0) - log_ndtr(x)).exp();
-        assert!((m0 - (0.03 - sv * lam)).abs() < 1e-4, "{m0}");
-    }
-
-    /// Cuts fired with their peak delivered energy 6 % above the nominal threshold, on a
-    /// plant whose threshold is 15 % above it, remove nothing: no row. The points they
-    /// reached teach the estimator that phi is above that energy, and the box keeps the
-    /// truth (before censored points were used, the estimate stayed at nominal phi).
-    #[test]
-    fn cuts_that_remove_nothing_raise_phi() {
-        let p = two_cut();
-        let nominal = p.tissue;
-        let truth = Tissue {
-            beta: nominal.beta,
-            phi: nominal.phi * 1.15,
-        };
-        let probe = Cut {
-            x: 0.0,
-            y: 0.0,
-            theta_x: 0.0,
-            theta_y: 0.0,
-            power: 1.0,
-        };
-        let per_watt =
-            CutKernel::new(&probe, &Tissue::default(), &p.laser).delivered_at_distance(0.0);
-        let power = 1.06 * nominal.phi / per_watt;
-        let cuts: Vec<Cut> = [-1.5, -0.5, 0.5]
-            .iter()
-            .map(|&x| Cut { x, power, ..probe })
-            .collect();
-        let e = identify(truth, 0.0, 1, &cuts, true).estimate();
-        assert_eq!(e.rows, 0, "{e:?}");
-        assert!(e.phi >= 1.05 * nominal.phi, "{e:?}");
-        assert!(e.bounds.phi.lo >= 1.05 * nominal.phi, "{e:?}");
-        assert!(e.bounds.contains(truth), "{e:?}");
-        let mut held = 0;
-        for seed in 0..40 {
-            let e = identify(truth, 0.01, seed, &cuts, true).estimate();
-            assert!(e.phi > nominal.phi, "seed {seed}: {e:?}");
-            held += usize::from(e.bounds.contains(truth));
-        }
-        assert!(held >= 38, "held {held} of 40");
-    }
-}
+mod tests;
