@@ -8,6 +8,9 @@ use super as report;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
+    /// `bench sessions`: step latency of feedback sessions (see [`super::sessions`]).
+    #[command(subcommand)]
+    pub what: Option<BenchWhat>,
     /// Scenario of the graph-search comparison.
     #[arg(long, default_value = "two-cut")]
     pub scenario: String,
@@ -98,6 +101,13 @@ pub struct BenchArgs {
     pub tumor_child: Option<String>,
 }
 
+/// A benchmark of its own, beside the peers' comparison.
+#[derive(clap::Subcommand)]
+pub enum BenchWhat {
+    /// Session step latency and final MSE, `replan` full against repair, and N robots at once.
+    Sessions(super::sessions::SessionsArgs),
+}
+
 /// `bench --feedback-3d`: issue 9's 3-D closed-loop target, printed.
 fn feedback_3d(observe_every: Option<usize>) {
     let t = crate::model::Tissue::default();
@@ -138,6 +148,15 @@ fn feedback_3d(observe_every: Option<usize>) {
 
 /// Runs the benchmark and prints its figures.
 pub fn bench(args: BenchArgs) -> ExitCode {
+    if let Some(BenchWhat::Sessions(a)) = &args.what {
+        return match super::sessions::run(a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bench sessions: {e}");
+                ExitCode::from(2)
+            }
+        };
+    }
     if args.feedback_sweep {
         match super::sweep::run(&super::sweep::Sweep {
             offsets: args.sweep_offsets.iter().map(|p| p / 100.0).collect(),

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod reproduce;
+pub mod sessions;
 pub mod sweep;
 
 use std::path::{Path, PathBuf};
