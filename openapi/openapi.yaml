@@ -1044,6 +1044,7 @@ components:
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'feedback only: cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
         excite: {type: number, minimum: 0, maximum: 1, default: 0.01, description: 'identifying feedback only: while the estimate''s larger relative sd (beta''s or phi''s) exceeds this, the executed cut is fired stronger, up to the highest power with which no tissue of the credible box cuts a point it moves deeper below the objective; 0 turns it off, and so does a noiseless sensor (docs/model.md 5.5)'}
+        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: repair, description: 'feedback only: how each decision re-plans (default repair)'}
     Seed:
       type: integer
       minimum: 0
@@ -1249,6 +1250,7 @@ components:
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
         excite: {type: number, minimum: 0, maximum: 1, default: 0.01, description: 'identifying sessions only: while the estimate''s larger relative sd (beta''s or phi''s) exceeds this, the cut a step answers is fired stronger, up to the highest power with which no tissue of the credible box cuts a point it moves deeper below the objective; 0 turns it off, and so does a noiseless sensor (docs/model.md 5.5)'}
+        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: repair, description: 'how each step re-plans (default repair)'}
     Observation:
       type: object
       description: Exactly one of `heights` and `points`.
@@ -1263,7 +1265,7 @@ components:
     Step:
       type: object
       required: [session_id, step, at, cut, cuts, observed, metrics, done, reason, next_cut, next_cuts,
-                 predicted_cost, work, estimate]
+                 predicted_cost, work, estimate, replanned]
       properties:
         session_id: {type: string, format: uuid}
         step: {type: integer, minimum: 1, description: 'Cuts executed after this step.'}
@@ -1291,6 +1293,13 @@ components:
         estimate:
           description: With `identify`, the tissue estimate this decision planned with and the credible box its cut was kept safe for; null without.
           oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
+        replanned:
+          description: 'How this decision re-planned: `repair` (the rest of the last plan, repaired) or `full` (a full plan: `replan: full`, or a repair that fell short); null where no plan ran (a budget ended the session) and in steps stored before plan repair (docs/model.md, "Plan repair").'
+          oneOf: [{$ref: '#/components/schemas/Replan'}, {type: 'null'}]
+    Replan:
+      type: string
+      enum: [full, repair]
+      description: 'How a feedback decision re-plans: `repair` keeps the rest of the last plan, re-simulates it from the observed surface, keeps the cuts still safe and gaining, searches locally where the observation departed, and plans in full only when that falls clearly short; `full` plans from scratch after every observation (docs/model.md, "Plan repair").'
     Estimate:
       type: object
       required: [beta, phi, beta_sd, phi_sd, box]

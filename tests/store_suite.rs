@@ -15,7 +15,7 @@ use std::any::Any;
 use std::sync::Arc;
 
 use ablation_planner::control::feedback::{Belief, FeedbackState};
-use ablation_planner::control::StopReason;
+use ablation_planner::control::{Replan, StopReason};
 use ablation_planner::model::Cut;
 use ablation_planner::service::store::{
     Finish, JobState, Lease, NewAudit, NewJob, NewStep, ProgressSnapshot, Renewal, SessionRecord,
@@ -126,6 +126,14 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         },
         reason,
         predicted_cost: 3.25,
+        // Even states keep the rest of a plan (replan: repair): it survives the store too.
+        plan: if cuts_done > 0 && cuts_done % 2 == 0 {
+            vec![cut(0.5), cut(0.75)]
+        } else {
+            Vec::new()
+        },
+        // Not stored on the session: the step records it.
+        replanned: None,
     }
 }
 
@@ -149,6 +157,11 @@ fn new_step(k: usize, next: Option<Cut>, reason: Option<StopReason>) -> NewStep 
                 Vec::new()
             },
             next_cuts: st.next_cuts.clone(),
+            replanned: match k % 3 {
+                0 => None,
+                1 => Some(Replan::Repair),
+                _ => Some(Replan::Full),
+            },
         },
         state: st,
         truth: Some(vec![[0.0, 0.0, -(k as f64)]]),

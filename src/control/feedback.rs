@@ -26,6 +26,7 @@ use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::policy::{self, Execution};
 use crate::planner::{Progress, RoundPlan, Steering};
+use super::repair::{self, Replan, Replanning};
 
 /// A feedback controller between two cuts: everything the next decision needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +50,13 @@ pub struct FeedbackState {
     pub reason: Option<StopReason>,
     /// C* the nominal model predicts if the whole last re-plan were executed.
     pub predicted_cost: f64,
+    /// With `replan: repair`: the rest of the last plan after the cuts answered, which the
+    /// next decision repairs ([`super::repair`]); empty under `full`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub plan: Vec<Cut>,
+    /// How the last decision re-planned; None before any re-plan or where a budget stopped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replanned: Option<Replan>,
 }
 
 /// What to do next.
@@ -66,6 +74,10 @@ pub struct Decision {
     pub work: u64,
     /// C* the nominal model predicts if the whole re-plan were executed.
     pub predicted_cost: f64,
+    /// The rest of the plan after the cuts answered (kept for a repair).
+    pub plan: Vec<Cut>,
+    /// How this decision re-planned; None where it did not plan.
+    pub replanned: Option<Replan>,
 }
 
 impl FeedbackState {
@@ -95,6 +107,8 @@ impl FeedbackState {
         self.work += d.work;
         self.rounds += usize::from(planned);
         self.predicted_cost = d.predicted_cost;
+        self.plan = d.plan.clone();
+        self.replanned = d.replanned;
         match d.next {
             Next::Cut(c) => {
                 self.next_cut = Some(c);
@@ -123,6 +137,8 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         next_cuts: Vec::new(),
         reason: None,
         predicted_cost: c0,
+        plan: Vec::new(),
+        replanned: None,
     };
     if let Some(id) = &job.identify {
         state.belief.estimator = Some(Estimator::new(p.tissue, id.uncertainty, id.noise_sd));
@@ -200,6 +216,8 @@ pub fn step(
             next: Next::Done(state.reason.unwrap_or(StopReason::Converged)),
             work: 0,
             predicted_cost: state.predicted_cost,
+            plan: Vec::new(),
+            replanned: None,
         };
         return (state.clone(), d);
     }
@@ -264,22 +282,26 @@ fn decide(
         next: Next::Done(r),
         work,
         predicted_cost: cost_now,
+        plan: Vec::new(),
+        replanned: None,
     };
     // One round per executed cut: the round budget counts the cuts.
     if let Some(r) = budget_stop(job, state, steer, state.cuts_done) {
         return (done(r, 0), false);
     }
     let progress = progress_at(state, cost_now);
-    let (problem, spec) = planning(job, &state.belief);
-    let planner = policy::resolve(&spec, &problem, Execution::FirstCutOnly);
-    let r = planner.plan_round(
-        &problem,
+    let (problem, spec, worst) = batch_planning(job, &state.belief);
+    let (r, how) = repair::replan(&Replanning {
+        job,
+        state,
+        problem: &problem,
+        spec: &spec,
+        worst: &worst,
         now,
-        job.seed,
-        state.cuts_done + 1,
         steer,
         progress,
-    );
+        exec: Execution::FirstCutOnly,
+    });
     if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true);
     }
@@ -313,6 +335,8 @@ fn decide(
         next: Next::Cut(cut),
         work: r.work,
         predicted_cost: r.cost,
+        plan: rest_of(job, &r.cuts, 1),
+        replanned: Some(how),
     };
     (d, true)
 }
@@ -607,6 +631,8 @@ fn decide_batch(
         next: Next::Done(r),
         work,
         predicted_cost: cost_now,
+        plan: Vec::new(),
+        replanned: None,
     };
     if let Some(r) = budget_stop(job, state, steer, state.rounds) {
         return (done(r, 0), false, Vec::new());
@@ -614,10 +640,18 @@ fn decide_batch(
     let n = want.min(h.max_cuts - state.cuts_done);
     let progress = progress_at(state, cost_now);
     let (problem, spec, worst) = batch_planning(job, &state.belief);
-    let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
-    let (batch, r) = plan_batch(
-        &*planner, &problem, now, &worst, n, job, state, steer, progress,
-    );
+    let (full, how) = repair::replan(&Replanning {
+        job,
+        state,
+        problem: &problem,
+        spec: &spec,
+        worst: &worst,
+        now,
+        steer,
+        progress,
+        exec: Execution::AllCuts,
+    });
+    let (batch, r) = plan_batch(&problem, now, &full, n, job, steer);
     if steer.cancel_requested() {
         return (done(StopReason::Cancelled, r.work), true, Vec::new());
     }
@@ -639,51 +673,56 @@ fn decide_batch(
         next: Next::Cut(batch[0]),
         work: r.work,
         predicted_cost: r.cost,
+        plan: rest_of(job, &full.cuts, batch.len()),
+        replanned: Some(how),
     };
     (d, true, batch)
 }
 
-/// A batch decision's plan: one feed-forward round from `now` (on the planning problem),
-/// its cuts kept only as [`safe_batch`] keeps them on the low corner, at most `n`. Returns
-/// the batch and, as a round, its cuts, the state they reach, its cost and the round's
-/// work. (A second round from the state the kept cuts reach ended worse on tumor-3d: 2.59 %
-/// remaining.)
-#[allow(clippy::too_many_arguments)]
+/// A batch decision's plan: the first `n` cuts of the decision's plan `full` (one
+/// feed-forward round from `now` on the planning problem, or its repair, every cut kept
+/// safe on the low corner by [`safe_batch`]). Returns the batch and, as a round, its cuts,
+/// the state they reach, its cost and the round's work. (A second round from the state the
+/// kept cuts reach ended worse on tumor-3d: 2.59 % remaining.)
 fn plan_batch(
-    planner: &dyn crate::planner::Planner,
     problem: &Problem,
     now: &Surface,
-    worst: &Tissue,
+    full: &RoundPlan,
     n: usize,
     job: &ValidJob,
-    state: &FeedbackState,
     steer: &Steering,
-    progress: Progress,
 ) -> (Vec<Cut>, RoundPlan) {
     let lambda = job.planner.horizon().lambda;
     let mut out = RoundPlan {
         cuts: Vec::new(),
         state: now.clone(),
         cost: metrics::cost(problem, now, lambda),
-        work: 0,
+        work: full.work,
     };
     if steer.cancelled() {
         return (Vec::new(), out);
     }
-    let r = planner.plan_round(problem, now, job.seed, state.cuts_done + 1, steer, progress);
-    out.work = r.work;
-    out.cuts = safe_batch(problem, now, &r.cuts, worst, n);
+    out.cuts = full.cuts[..n.min(full.cuts.len())].to_vec();
     out.state
         .apply_all(&out.cuts, &problem.tissue, &problem.laser);
     out.cost = metrics::cost(problem, &out.state, lambda);
     tracing::debug!(
-        planned = r.cuts.len(),
-        planned_cost = r.cost,
+        planned = full.cuts.len(),
+        planned_cost = full.cost,
         kept = out.cuts.len(),
         cost = out.cost,
         "batch round"
     );
     (out.cuts.clone(), out)
+}
+
+/// What a repair keeps of a decision's plan `cuts` once its first `answered` cuts are
+/// answered: the rest under `replan: repair`, nothing under `full`.
+fn rest_of(job: &ValidJob, cuts: &[Cut], answered: usize) -> Vec<Cut> {
+    match job.replan {
+        Replan::Repair => cuts.get(answered..).unwrap_or_default().to_vec(),
+        Replan::Full => Vec::new(),
+    }
 }
 
 /// The belief after the executed `cuts` and the measurement `observed`. Without

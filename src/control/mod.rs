@@ -10,6 +10,7 @@ pub mod feedback;
 pub mod feedforward;
 pub mod identify;
 pub mod plant;
+pub mod repair;
 
 use std::time::{Duration, Instant};
 
@@ -21,6 +22,7 @@ use crate::model::{Cut, Problem};
 use crate::planner::{PlannerSpec, Steering};
 
 pub use plant::{Plant, PlantSpec};
+pub use repair::Replan;
 
 /// Default seed when a job names none: plans are reproducible even then.
 pub const DEFAULT_SEED: u64 = 1;
@@ -67,6 +69,11 @@ pub struct ControlSpec {
     /// (docs/model.md 5.5, "Excitation"). 0 turns it off; default [`DEFAULT_EXCITE`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub excite: Option<f64>,
+    /// Feedback only: how each decision re-plans (docs/model.md, "Plan repair"): `repair`
+    /// (default) repairs the rest of the last plan and plans in full only when the repair
+    /// falls short; `full` plans in full after every observation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replan: Option<Replan>,
 }
 
 /// Default `control.excite`: excite while beta's or phi's relative sd exceeds 1 %.
@@ -148,6 +155,8 @@ pub struct ValidJob {
     pub deadline: Option<Duration>,
     /// Cuts between observations (feedback only).
     pub observe: Observe,
+    /// How feedback decisions re-plan.
+    pub replan: Replan,
 }
 
 impl PlanJob {
@@ -171,6 +180,13 @@ impl PlanJob {
         };
         let identify = control.identify(&plant, &mut errors);
         let observe = control.observe(&problem, &mut errors);
+        if control.replan.is_some() && control.mode != Mode::Feedback {
+            errors.push(FieldError {
+                field: "control.replan".into(),
+                message: "re-planning needs feedback (mode: feedback): feed-forward plans once"
+                    .into(),
+            });
+        }
         let deadline = match self.deadline_s {
             None => None,
             Some(d) if d.is_finite() && d > 0.0 && d <= MAX_DEADLINE_S => {
@@ -198,6 +214,7 @@ impl PlanJob {
             identify,
             deadline,
             observe,
+            replan: control.replan.unwrap_or_default(),
         })
     }
 }

@@ -100,7 +100,7 @@ fn drive(job: &ValidJob) -> Driven {
         let t = Instant::now();
         (state, d) = unsteered(|s| feedback::step(job, &state, observed, s));
         steps_s.push(t.elapsed().as_secs_f64());
-        full_plans += 1;
+        full_plans += usize::from(state.replanned == Some(crate::control::Replan::Full));
     }
     let m = metrics::evaluate(p, &start, &truth, job.planner.horizon().lambda);
     Driven {

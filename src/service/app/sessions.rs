@@ -27,7 +27,7 @@ use uuid::Uuid;
 use super::{blocking, panic_message, AppError, AppResult, Limits};
 use crate::control::feedback::{self, Belief, FeedbackState};
 use crate::control::{
-    parse_request, ControlSpec, Mode, PlanJob, PlantSpec, ValidJob, DEFAULT_SEED,
+    parse_request, ControlSpec, Mode, PlanJob, PlantSpec, Replan, ValidJob, DEFAULT_SEED,
 };
 use crate::metrics;
 use crate::model::problem::{from_value, parse_heights, ProblemSpec, ValidationError};
@@ -69,6 +69,9 @@ pub struct SessionRequest {
     /// Excitation threshold (as a feedback job's `control.excite`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub excite: Option<f64>,
+    /// How each step re-plans (as a feedback job's `control.replan`; default `repair`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replan: Option<Replan>,
 }
 
 impl SessionRequest {
@@ -85,6 +88,7 @@ impl SessionRequest {
                 noise_std: self.noise_std,
                 observe_every: self.observe_every,
                 excite: self.excite,
+                replan: self.replan,
             }),
             seed: self.seed,
             deadline_s: None,
@@ -585,6 +589,7 @@ impl Sessions {
             estimate: state.estimate(),
             cuts: if batch.len() > 1 { batch } else { Vec::new() },
             next_cuts: state.next_cuts.clone(),
+            replanned: d.replanned,
         };
         let new = NewStep {
             step,

@@ -134,6 +134,8 @@ pub struct StepView {
     /// With identification: the tissue estimate this decision planned with and the credible
     /// box its cut was kept safe for; null without.
     pub estimate: Option<EstimateReport>,
+    /// How this decision re-planned (`repair` or `full`); null where no plan ran.
+    pub replanned: Option<crate::control::Replan>,
 }
 
 impl StepView {
@@ -157,6 +159,7 @@ impl StepView {
             predicted_cost: s.predicted_cost,
             work: s.work,
             estimate: s.estimate,
+            replanned: s.replanned,
         }
     }
 }

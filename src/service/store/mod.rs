@@ -29,6 +29,7 @@ use serde_json::Value;
 use uuid::Uuid;
 
 use crate::control::feedback::{Belief, FeedbackState};
+use crate::control::Replan;
 use crate::control::identify::EstimateReport;
 use crate::control::StopReason;
 use crate::model::Cut;
@@ -244,6 +245,8 @@ pub struct SessionRecord {
     /// The batch to execute before the next observation (`observe_every` above 1; its
     /// first is `next_cut`); empty when one cut is observed at a time.
     pub next_cuts: Vec<Cut>,
+    /// The rest of the last plan, which the next step repairs (`replan: repair`).
+    pub plan: Vec<Cut>,
 }
 
 impl SessionRecord {
@@ -273,6 +276,7 @@ impl SessionRecord {
             truth,
             submitted_by: None,
             next_cuts: state.next_cuts,
+            plan: state.plan,
         }
     }
 
@@ -288,6 +292,8 @@ impl SessionRecord {
             next_cuts: self.next_cuts.clone(),
             reason: self.reason,
             predicted_cost: self.predicted_cost,
+            plan: self.plan.clone(),
+            replanned: None,
         }
     }
 }
@@ -315,6 +321,9 @@ pub struct StepRecord {
     pub cuts: Vec<Cut>,
     /// The batch decided next when more than `next_cut` alone; empty otherwise.
     pub next_cuts: Vec<Cut>,
+    /// How this step's decision re-planned; None where it did not plan (a budget ended
+    /// it) and in steps stored before plan repair.
+    pub replanned: Option<Replan>,
 }
 
 /// A step to record and where the controller stands after it (`state.cuts_done` is

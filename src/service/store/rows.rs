@@ -127,6 +127,8 @@ pub(super) struct SessionRow {
     pub(super) submitted_by: Option<String>,
     /// JSON of the pending batch; NULL when one cut is observed at a time.
     pub(super) next_cuts: Option<String>,
+    /// JSON of the rest of the last plan (`replan: repair`); NULL when there is none.
+    pub(super) plan: Option<String>,
 }
 
 impl SessionRow {
@@ -151,6 +153,7 @@ impl SessionRow {
             truth: d.opt_json("truth", self.truth)?,
             submitted_by: self.submitted_by,
             next_cuts: d.opt_json("next_cuts", self.next_cuts)?.unwrap_or_default(),
+            plan: d.opt_json("plan", self.plan)?.unwrap_or_default(),
         })
     }
 }
@@ -171,6 +174,8 @@ pub(super) struct StepRow {
     /// JSON of the batch executed and the one decided; NULL when one cut at a time.
     pub(super) cuts: Option<String>,
     pub(super) next_cuts: Option<String>,
+    /// JSON of how the decision re-planned; NULL in steps stored before plan repair.
+    pub(super) replanned: Option<String>,
 }
 
 impl StepRow {
@@ -189,6 +194,7 @@ impl StepRow {
             estimate: d.opt_json("estimate", self.estimate)?,
             cuts: d.opt_json("cuts", self.cuts)?.unwrap_or_default(),
             next_cuts: d.opt_json("next_cuts", self.next_cuts)?.unwrap_or_default(),
+            replanned: d.opt_json("replanned", self.replanned)?,
         })
     }
 }

@@ -31,11 +31,12 @@ use super::{
 };
 
 /// The migrations in order; `ablation_schema` holds the versions applied.
-const MIGRATIONS: [&str; 4] = [
+const MIGRATIONS: [&str; 5] = [
     include_str!("../migrations/postgres/0001_initial.sql"),
     include_str!("../migrations/postgres/0002_access_keys_audit.sql"),
     include_str!("../migrations/postgres/0003_adaptive_step_estimate.sql"),
     include_str!("../migrations/postgres/0004_fb3d_observe_batches.sql"),
+    include_str!("../migrations/postgres/0005_plan_repair.sql"),
 ];
 
 /// The schema version this code writes.
@@ -49,13 +50,13 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
                         lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief, submitted_by, next_cuts";
+                            rounds, belief, submitted_by, next_cuts, plan";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 /// The advisory lock key that serialises audit appends (ASCII "audit" in the low bytes).
 const AUDIT_LOCK: i64 = 0x61_75_64_69_74;
 const STEP_COLS: &str =
     "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate, \
-     cuts, next_cuts";
+     cuts, next_cuts, replanned";
 
 type Manager = PostgresConnectionManager<NoTls>;
 
@@ -530,7 +531,7 @@ impl Store for PostgresStore {
             .execute(
                 &format!(
                     "INSERT INTO sessions ({SESSION_COLS}) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16)"
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17)"
                 ),
                 &[
                     &s.id.to_string(),
@@ -549,6 +550,7 @@ impl Store for PostgresStore {
                     &belief,
                     &s.submitted_by,
                     &opt_cuts(&s.next_cuts)?,
+                    &opt_cuts(&s.plan)?,
                 ],
             )
             .map_err(pg)?;
@@ -606,7 +608,8 @@ impl Store for PostgresStore {
             .execute(
                 "UPDATE sessions SET cuts_done = $3, updated_at = $4, \
                  truth = COALESCE($5, truth), next_cut = $6, reason = $7, \
-                 predicted_cost = $8, work = $9, rounds = $10, belief = $11, next_cuts = $12 \
+                 predicted_cost = $8, work = $9, rounds = $10, belief = $11, next_cuts = $12, \
+                 plan = $13 \
                  WHERE id = $1 AND cuts_done = $2 AND reason IS NULL",
                 &[
                     &id.to_string(),
@@ -621,6 +624,7 @@ impl Store for PostgresStore {
                     &int(st.rounds, "rounds")?,
                     &belief,
                     &opt_cuts(&st.next_cuts)?,
+                    &opt_cuts(&st.plan)?,
                 ],
             )
             .map_err(pg)?;
@@ -630,7 +634,7 @@ impl Store for PostgresStore {
         tx.execute(
             &format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)"
             ),
             &[
                 &id.to_string(),
@@ -646,6 +650,7 @@ impl Store for PostgresStore {
                 &estimate,
                 &opt_cuts(&s.cuts)?,
                 &opt_cuts(&s.next_cuts)?,
+                &opt_json(s.replanned.as_ref())?,
             ],
         )
         .map_err(pg)?;

@@ -56,6 +56,7 @@ pub(super) fn session(r: &Row) -> StoreResult<SessionRow> {
         belief: r.try_get(13).map_err(pg)?,
         submitted_by: r.try_get(14).map_err(pg)?,
         next_cuts: r.try_get(15).map_err(pg)?,
+        plan: r.try_get(16).map_err(pg)?,
     })
 }
 
@@ -73,6 +74,7 @@ pub(super) fn step(r: &Row) -> StoreResult<StepRow> {
         estimate: r.try_get(9).map_err(pg)?,
         cuts: r.try_get(10).map_err(pg)?,
         next_cuts: r.try_get(11).map_err(pg)?,
+        replanned: r.try_get(12).map_err(pg)?,
     })
 }
 

@@ -27,12 +27,13 @@ use super::{
 use crate::service::lock;
 
 /// The migrations in order; `user_version` is how many have been applied.
-const MIGRATIONS: [&str; 5] = [
+const MIGRATIONS: [&str; 6] = [
     include_str!("../migrations/0001_initial.sql"),
     include_str!("../migrations/0002_leases_and_beliefs.sql"),
     include_str!("../migrations/0003_access_keys_audit.sql"),
     include_str!("../migrations/0004_adaptive_step_estimate.sql"),
     include_str!("../migrations/0005_fb3d_observe_batches.sql"),
+    include_str!("../migrations/0006_plan_repair.sql"),
 ];
 
 /// The schema version this code writes.
@@ -43,10 +44,10 @@ const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, start
                         lease_until, submitted_by";
 const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, initial_cost, \
                             initial_metrics, truth, next_cut, reason, predicted_cost, work, \
-                            rounds, belief, submitted_by, next_cuts";
+                            rounds, belief, submitted_by, next_cuts, plan";
 const STEP_COLS: &str =
     "step, at, cut, observed, metrics, next_cut, reason, predicted_cost, work, estimate, \
-     cuts, next_cuts";
+     cuts, next_cuts, replanned";
 const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 const READERS: usize = 4;
 
@@ -473,7 +474,7 @@ impl Store for SqliteStore {
         self.write(|c| {
             c.prepare_cached(&format!(
                 "INSERT INTO sessions ({SESSION_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)"
             ))?
             .execute(params![
                 s.id.to_string(),
@@ -491,7 +492,8 @@ impl Store for SqliteStore {
                 int(s.rounds, "rounds")?,
                 belief,
                 s.submitted_by,
-                opt_cuts(&s.next_cuts)?
+                opt_cuts(&s.next_cuts)?,
+                opt_cuts(&s.plan)?
             ])?;
             Ok(())
         })
@@ -544,7 +546,8 @@ impl Store for SqliteStore {
                 .prepare_cached(
                     "UPDATE sessions SET cuts_done = ?3, updated_at = ?4, \
                      truth = COALESCE(?5, truth), next_cut = ?6, reason = ?7, \
-                     predicted_cost = ?8, work = ?9, rounds = ?10, belief = ?11, next_cuts = ?12 \
+                     predicted_cost = ?8, work = ?9, rounds = ?10, belief = ?11, next_cuts = ?12, \
+                     plan = ?13 \
                      WHERE id = ?1 AND cuts_done = ?2 AND reason IS NULL",
                 )?
                 .execute(params![
@@ -559,14 +562,15 @@ impl Store for SqliteStore {
                     int(st.work, "work")?,
                     int(st.rounds, "rounds")?,
                     belief,
-                    opt_cuts(&st.next_cuts)?
+                    opt_cuts(&st.next_cuts)?,
+                    opt_cuts(&st.plan)?
                 ])?;
             if updated != 1 {
                 return Ok(false);
             }
             tx.prepare_cached(&format!(
                 "INSERT INTO session_steps (session_id, {STEP_COLS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)"
             ))?
             .execute(params![
                 id.to_string(),
@@ -581,7 +585,8 @@ impl Store for SqliteStore {
                 int(s.work, "work")?,
                 estimate,
                 opt_cuts(&s.cuts)?,
-                opt_cuts(&s.next_cuts)?
+                opt_cuts(&s.next_cuts)?,
+                opt_json(s.replanned.as_ref())?
             ])?;
             tx.commit()?;
             Ok(true)

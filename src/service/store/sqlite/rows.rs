@@ -42,6 +42,7 @@ pub(super) fn session(r: &Row) -> rusqlite::Result<SessionRow> {
         belief: r.get(13)?,
         submitted_by: r.get(14)?,
         next_cuts: r.get(15)?,
+        plan: r.get(16)?,
     })
 }
 
@@ -59,6 +60,7 @@ pub(super) fn step(r: &Row) -> rusqlite::Result<StepRow> {
         estimate: r.get(9)?,
         cuts: r.get(10)?,
         next_cuts: r.get(11)?,
+        replanned: r.get(12)?,
     })
 }
 

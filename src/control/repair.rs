@@ -1,0 +1,188 @@
+//! Plan repair (docs/model.md, "Plan repair"): the re-plan of a feedback decision when
+//! `replan` is `repair`. Instead of searching again from scratch after every observation,
+//! the decision keeps the rest of the last plan, re-simulates it from the believed surface
+//! with the current estimate, keeps the cuts that are still safe and still gain, and
+//! searches again only where the observation departed from the prediction: a small tree (or
+//! a few nonlinear iterations) rooted at the state the kept cuts reach, where the error left
+//! is what the departure left. It plans in full only when the repaired plan keeps clearly
+//! less of the gain the last plan promised. Every cut a decision answers, repaired or not,
+//! is checked on the credible box's deepest corner ([`feedback::safe_batch`]).
+//!
+//! Like the rest of the step, a repair is a pure function of the stored state, the job and
+//! the step number: a restarted session repairs the same way.
+
+use serde::{Deserialize, Serialize};
+
+use super::feedback::{self, FeedbackState};
+use super::ValidJob;
+use crate::metrics;
+use crate::model::{Cut, Problem, Surface, Tissue};
+use crate::planner::policy::{self, Execution};
+use crate::planner::{GraphParams, NlpParams, PlannerSpec, Progress, RoundPlan, Steering};
+
+/// How a feedback decision re-plans: `control.replan`, a session's `replan`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Replan {
+    /// A full plan after every observation (the paper's loop).
+    Full,
+    /// Repair the rest of the last plan; plan in full only when the repair falls short.
+    #[default]
+    Repair,
+}
+
+/// Tree size of the local search of a graph-search repair: a few thousand expansions, tens
+/// of milliseconds in 2-D, against the full plan's 1e5.
+pub const LOCAL_K_F: usize = 1_500;
+/// Outer iterations of the local nonlinear solve of a repair (the full plan's default is
+/// 200), from the repaired state: the kept cuts are the warm start.
+pub const LOCAL_NLP_ITER: usize = 20;
+/// A repaired plan is clearly worse, and the decision plans in full, when it keeps less than
+/// this fraction of the gain that the last plan still promised from the observed state.
+pub const FALLBACK_GAIN: f64 = 0.5;
+/// The repaired plan's cost departs from the last plan's prediction once they differ by
+/// more than this, relative to the prediction (rounding only below it).
+pub const DEPARTED_REL: f64 = 1e-9;
+/// Offset of a local search's round number, so that its draws never repeat a full plan's.
+const LOCAL_ROUND: usize = 1 << 24;
+
+/// Everything a re-plan reads.
+pub(super) struct Replanning<'a> {
+    pub job: &'a ValidJob,
+    pub state: &'a FeedbackState,
+    /// The planning problem (estimated tissue, floor raised for the noise).
+    pub problem: &'a Problem,
+    pub spec: &'a PlannerSpec,
+    /// The deepest-cutting tissue every answered cut must keep the floor for.
+    pub worst: &'a Tissue,
+    /// The believed surface the decision plans from.
+    pub now: &'a Surface,
+    pub steer: &'a Steering<'a>,
+    pub progress: Progress,
+    /// How the planner's rounds are executed (a single cut, or every cut of a batch).
+    pub exec: Execution,
+}
+
+/// A decision's plan: every cut safe on the worst corner, in order, the state and cost the
+/// planning tissue predicts after them, the work spent, and how it was planned.
+pub(super) fn replan(r: &Replanning) -> (RoundPlan, Replan) {
+    if r.job.replan == Replan::Repair && !r.state.plan.is_empty() {
+        if let Some(p) = repair(r) {
+            return (p, Replan::Repair);
+        }
+    }
+    (full(r), Replan::Full)
+}
+
+/// A full round of the job's planner from the believed surface, its cuts kept only as
+/// [`feedback::safe_batch`] keeps them on the worst corner (the planner's lead box already
+/// keeps the first one safe; the check holds whatever the planner did).
+fn full(r: &Replanning) -> RoundPlan {
+    let planner = policy::resolve(r.spec, r.problem, r.exec);
+    let round = r.state.cuts_done + 1;
+    let p = planner.plan_round(
+        r.problem,
+        r.now,
+        r.job.seed,
+        round,
+        r.steer,
+        r.progress,
+    );
+    let cuts = feedback::safe_batch(r.problem, r.now, &p.cuts, r.worst, usize::MAX);
+    if cuts == p.cuts {
+        return p;
+    }
+    let lambda = r.job.planner.horizon().lambda;
+    let mut state = r.now.clone();
+    state.apply_all(&cuts, &r.problem.tissue, &r.problem.laser);
+    RoundPlan {
+        cost: metrics::cost(r.problem, &state, lambda),
+        cuts,
+        state,
+        work: p.work,
+    }
+}
+
+/// The repaired plan, or None when it is clearly worse than the last plan promised.
+fn repair(r: &Replanning) -> Option<RoundPlan> {
+    let lambda = r.job.planner.horizon().lambda;
+    let cost_now = metrics::cost(r.problem, r.now, lambda);
+    let mut kept = checked(r, &r.state.plan, r.now);
+    let promised = r.state.predicted_cost;
+    let departed = (kept.cost - promised).abs() > DEPARTED_REL * promised.abs().max(1e-12);
+    if departed && !r.steer.cancelled() {
+        let local = local_search(r, &kept.state);
+        let mut all = kept.cuts.clone();
+        all.extend_from_slice(&local.cuts);
+        let work = local.work;
+        let joined = checked(r, &all, r.now);
+        if joined.cost < kept.cost {
+            kept = joined;
+        }
+        kept.work = work;
+    }
+    let promised_gain = cost_now - promised;
+    let gain = cost_now - kept.cost;
+    if promised_gain > 0.0 && gain < FALLBACK_GAIN * promised_gain {
+        tracing::debug!(gain, promised_gain, "repair falls short: full plan");
+        return None;
+    }
+    Some(kept)
+}
+
+/// The local search of a repair, rooted at `from` (the state the kept cuts reach): the
+/// job's planner with a small tree ([`LOCAL_K_F`]) or a few outer iterations
+/// ([`LOCAL_NLP_ITER`]). Its first cut is only the answered one where nothing was kept,
+/// and [`checked`] keeps every cut safe whichever it is.
+fn local_search(r: &Replanning, from: &Surface) -> RoundPlan {
+    let spec = local_spec(r.spec);
+    let planner = policy::resolve(&spec, r.problem, Execution::FirstCutOnly);
+    let round = LOCAL_ROUND + r.state.cuts_done + 1;
+    planner.plan_round(r.problem, from, r.job.seed, round, r.steer, r.progress)
+}
+
+/// The planner of a local search: the job's, with the small budget (a request's smaller
+/// budget is kept).
+pub fn local_spec(spec: &PlannerSpec) -> PlannerSpec {
+    match spec {
+        PlannerSpec::GraphSearch(g) => PlannerSpec::GraphSearch(GraphParams {
+            k_f: Some(g.k_f.map_or(LOCAL_K_F, |k| k.min(LOCAL_K_F))),
+            ..g.clone()
+        }),
+        PlannerSpec::NonlinearOpt(n) => PlannerSpec::NonlinearOpt(NlpParams {
+            max_iter: Some(n.max_iter.map_or(LOCAL_NLP_ITER, |k| k.min(LOCAL_NLP_ITER))),
+            ..n.clone()
+        }),
+    }
+}
+
+/// `cuts` from `now`, each kept (or weakened) only where it keeps the floor on the worst
+/// corner ([`feedback::safe_batch`]), then cut back to the prefix that ends lowest on the
+/// planning tissue: cuts after that point only lose. (The last lowest point, so that a plan
+/// that still holds is kept whole.)
+fn checked(r: &Replanning, cuts: &[Cut], now: &Surface) -> RoundPlan {
+    let lambda = r.job.planner.horizon().lambda;
+    let safe = feedback::safe_batch(r.problem, now, cuts, r.worst, usize::MAX);
+    let mut s = now.clone();
+    let (mut n, mut cost) = (0, metrics::cost(r.problem, &s, lambda));
+    for (k, c) in safe.iter().enumerate() {
+        s.apply(c, &r.problem.tissue, &r.problem.laser);
+        let c = metrics::cost(r.problem, &s, lambda);
+        if c <= cost {
+            (n, cost) = (k + 1, c);
+        }
+    }
+    let state = if n == safe.len() {
+        s
+    } else {
+        let mut s = now.clone();
+        s.apply_all(&safe[..n], &r.problem.tissue, &r.problem.laser);
+        s
+    };
+    RoundPlan {
+        cuts: safe[..n].to_vec(),
+        state,
+        cost,
+        work: 0,
+    }
+}
