@@ -560,6 +560,28 @@ paths:
         '429': {$ref: '#/components/responses/RateLimited'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
+  /v1/defaults:
+    get:
+      tags: [catalog]
+      operationId: defaults
+      summary: What each optional request field is when left out
+      description: |
+        Read from the constants the service applies, so the UI and the docs show them
+        without copies; the `default` keywords of the schemas here are tested against it.
+        A default that depends on the problem (the graph planner's `theta_max` is the
+        laser's `max_angle`; `observe_every`) is not listed. `paging` gives each list's
+        default and largest `limit`.
+      responses:
+        '200':
+          description: The defaults, by their place in a request.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Defaults'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '429': {$ref: '#/components/responses/RateLimited'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+
   /v1/scenarios/{name}:
     parameters:
       - name: name
@@ -665,7 +687,7 @@ paths:
       operationId: metrics
       summary: Prometheus metrics
       description: |
-        Text exposition, per instance: `ablation_instance_info{instance,store}`; from the
+        OpenMetrics text, per instance: `ablation_instance_info{instance,store}`; from the
         store (shared by every instance on one PostgreSQL): `ablation_jobs{state}`,
         `ablation_queue_depth`; of this instance:
         `ablation_queue_capacity`, `ablation_workers`, `ablation_workers_busy`,
@@ -673,12 +695,13 @@ paths:
         `ablation_job_duration_seconds` (histogram by final state),
         `ablation_http_requests_total{method,route,status}`,
         `ablation_http_request_duration_seconds` (histogram by route),
-        `ablation_http_rate_limited_total` (requests refused by `--rate-limit`).
+        `ablation_http_rate_limited_total` (requests refused by `--rate-limit`),
+        `ablation_retention_deleted_total{kind}`, `ablation_uptime_seconds`.
       responses:
         '200':
           description: Metrics.
           content:
-            text/plain:
+            application/openmetrics-text:
               schema: {type: string}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '403': {$ref: '#/components/responses/Forbidden'}
@@ -956,14 +979,55 @@ components:
     Laser:
       type: object
       additionalProperties: false
-      description: Every field optional (defaults w 0.966, dt 1, max_power 11.07, order 1, power_levels 100, max_angle 0.35).
+      description: Every field optional; the defaults are those of `GET /v1/defaults` (`laser`).
       properties:
-        w: {type: number, exclusiveMinimum: 0, description: '1/e^2 beam radius, mm'}
-        dt: {type: number, exclusiveMinimum: 0, description: 'exposure per cut, s'}
-        max_power: {type: number, exclusiveMinimum: 0, description: W}
-        order: {type: number, minimum: 1, description: 'super-Gaussian order P (1 = Gaussian)'}
+        w: {type: number, exclusiveMinimum: 0, default: 0.966, description: '1/e^2 beam radius, mm'}
+        dt: {type: number, exclusiveMinimum: 0, default: 1.0, description: 'exposure per cut, s'}
+        max_power: {type: number, exclusiveMinimum: 0, default: 11.07, description: W}
+        order: {type: number, minimum: 1, default: 1.0, description: 'super-Gaussian order P (1 = Gaussian)'}
         power_levels: {$ref: '#/components/schemas/PowerLevels'}
-        max_angle: {type: number, minimum: 0, maximum: 1.4, description: rad}
+        max_angle: {type: number, minimum: 0, maximum: 1.4, default: 0.35, description: rad}
+    Defaults:
+      type: object
+      required: [seed, planner, laser, control, imports, paging]
+      properties:
+        seed: {type: integer}
+        planner:
+          type: object
+          description: The settings every kind shares, and each kind's own under its name.
+          required: [kind, lambda, eps_c, max_cuts, max_rounds, graph-search, nonlinear-opt]
+          properties:
+            kind: {type: string}
+            lambda: {type: number}
+            eps_c: {type: number}
+            max_cuts: {type: integer}
+            max_rounds: {type: integer}
+            graph-search: {type: object, additionalProperties: {type: number}}
+            nonlinear-opt:
+              type: object
+              description: Also `max_starts`, the most `starts` accepted.
+              additionalProperties: {type: number}
+        laser: {type: object, additionalProperties: {type: number}}
+        control:
+          type: object
+          properties:
+            mode: {type: string}
+            uncertainty: {type: number}
+            excite: {type: number}
+            plant: {type: object, additionalProperties: {type: number}}
+        imports:
+          type: object
+          description: floor_margin, avoid_margin (mm), and the default grid's grid_margin and cell (mm).
+          additionalProperties: {type: number}
+        paging:
+          type: object
+          description: For `jobs`, `steps` and `audit`, the `default` and `max` page `limit`.
+          additionalProperties:
+            type: object
+            required: [default, max]
+            properties:
+              default: {type: integer}
+              max: {type: integer}
     PowerLevels:
       description: A count (evenly from phi/dt to max_power) or an explicit list in W.
       oneOf:
@@ -974,7 +1038,7 @@ components:
           items: {type: number, exclusiveMinimum: 0}
 
     Planner:
-      description: The planner and its parameters; every parameter optional (docs/model.md defaults).
+      description: The planner and its parameters; every parameter optional, at the `default` given here (the same as `GET /v1/defaults`, `planner`).
       oneOf:
         - $ref: '#/components/schemas/GraphSearch'
         - $ref: '#/components/schemas/NonlinearOpt'
@@ -989,40 +1053,40 @@ components:
       required: [kind]
       properties:
         kind: {const: graph-search}
-        k_f: {type: integer, minimum: 1, maximum: 5000000, description: 'tree size per round (default 100000)'}
-        a: {type: number, minimum: 0, maximum: 64}
-        b: {type: number, minimum: 0}
-        lambda: {type: number, minimum: 1}
-        eps_n: {type: number, exclusiveMinimum: 0}
-        eps_l: {type: number, exclusiveMinimum: 0}
+        k_f: {type: integer, minimum: 1, maximum: 5000000, default: 100000, description: 'tree size per round'}
+        a: {type: number, minimum: 0, maximum: 64, default: 6.0}
+        b: {type: number, minimum: 0, default: 0.5}
+        lambda: {type: number, minimum: 1, default: 2.0}
+        eps_n: {type: number, exclusiveMinimum: 0, default: 1.0e-6}
+        eps_l: {type: number, exclusiveMinimum: 0, default: 1.0e-8}
         theta_max: {type: number, minimum: 0, maximum: 1.4}
         power_levels: {$ref: '#/components/schemas/PowerLevels'}
         target_cost: {type: number, minimum: 0}
-        pseudo_constraint: {type: number, minimum: 0, maximum: 1, description: 'plan against the floor raised this fraction towards the objective (docs/model.md 5.4); default 1 (never below the objective), 0 = the paper''s algorithm'}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1, default: 1.0, description: 'plan against the floor raised this fraction towards the objective (docs/model.md 5.4); 1 never below the objective, 0 = the paper''s algorithm'}
         aim: {type: string, enum: [surface, plane], description: 'surface (default): the beam is aimed through the sampled surface point; plane: through its (x, y) on z = 0, as the paper''s code'}
         debulk: {type: string, enum: [none, nonlinear-opt], description: 'nonlinear-opt: each round the nonlinear planner debulks with vertical cuts, then the search finishes (docs/model.md 5.4 hybrid); none: the paper''s Algorithm 1 alone. Default: nonlinear-opt in feed-forward (none where the nonlinear planner would refuse the problem), none in feedback and sessions'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
         robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
-        eps_c: {type: number, minimum: 0}
-        max_cuts: {type: integer, minimum: 1}
-        max_rounds: {type: integer, minimum: 1}
+        eps_c: {type: number, minimum: 0, default: 0.001}
+        max_cuts: {type: integer, minimum: 1, default: 10000}
+        max_rounds: {type: integer, minimum: 1, default: 500}
     NonlinearOpt:
       type: object
       additionalProperties: false
       required: [kind]
       properties:
         kind: {const: nonlinear-opt}
-        lambda: {type: number, minimum: 1}
-        eps_c: {type: number, minimum: 0}
-        max_cuts: {type: integer, minimum: 1}
-        max_rounds: {type: integer, minimum: 1}
-        max_iter: {type: integer, minimum: 1}
-        starts: {type: integer, minimum: 1, maximum: 5}
-        tol: {type: number, minimum: 0}
-        pseudo_constraint: {type: number, minimum: 0, maximum: 1}
+        lambda: {type: number, minimum: 1, default: 2.0}
+        eps_c: {type: number, minimum: 0, default: 0.001}
+        max_cuts: {type: integer, minimum: 1, default: 10000}
+        max_rounds: {type: integer, minimum: 1, default: 500}
+        max_iter: {type: integer, minimum: 1, default: 200}
+        starts: {type: integer, minimum: 1, maximum: 5, default: 2}
+        tol: {type: number, minimum: 0, default: 1.0e-6}
+        pseudo_constraint: {type: number, minimum: 0, maximum: 1, default: 0.0}
         robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'relative tissue uncertainty every cut of the plan must be safe under: feed-forward keeps the box''s low corner above the floor over all rounds (default 0)'}
         lead_robust: {type: number, minimum: 0, exclusiveMaximum: 0.5, description: 'uncertainty the first cut alone must be safe under (default 0.05 in feedback and sessions, 0 in feed-forward)'}
-        max_pairs: {type: integer, minimum: 1}
+        max_pairs: {type: integer, minimum: 1, default: 20000000}
     Plant:
       type: object
       description: The built-in plant simulator's true tissue (and beam) and its measurement noise.
@@ -1032,14 +1096,14 @@ components:
         beta: {type: number, exclusiveMinimum: 0}
         phi: {type: number, minimum: 0}
         w: {type: number, exclusiveMinimum: 0}
-        noise_std: {type: number, minimum: 0, description: 'mm, 1 sigma on each z'}
+        noise_std: {type: number, minimum: 0, default: 0.0, description: 'mm, 1 sigma on each z'}
     Control:
       type: object
       additionalProperties: false
       properties:
         mode: {enum: [feedforward, feedback], default: feedforward}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
+        identify: {type: boolean, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'feedback only: cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
@@ -1048,7 +1112,8 @@ components:
       type: integer
       minimum: 0
       maximum: 18446744073709551615
-      description: Fixes every random draw (default 1).
+      default: 1
+      description: Fixes every random draw.
 
     PlanJob:
       type: object
@@ -1244,7 +1309,7 @@ components:
         planner: {$ref: '#/components/schemas/Planner'}
         seed: {$ref: '#/components/schemas/Seed'}
         plant: {$ref: '#/components/schemas/Plant'}
-        identify: {type: boolean, default: true, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
+        identify: {type: boolean, description: 'feedback only (default true there): identify beta and phi online, plan with the estimate, each cut safe for its credible box (docs/model.md 5.5); false plans every cut with the nominal tissue and the fixed lead box, as the paper'}
         uncertainty: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.2, description: 'relative uncertainty of beta and phi the identification starts from'}
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}

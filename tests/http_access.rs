@@ -348,6 +348,59 @@ async fn over_the_rate_limit_429_with_retry_after_then_success_after_waiting() {
     s.stop().await;
 }
 
+/// A GET of the job list as if through a proxy that says the client is `client`.
+async fn forwarded(s: &TestServer, client: &str) -> u16 {
+    s.client
+        .get(s.url("/v1/jobs"))
+        .header("x-forwarded-for", format!("{client}, 10.1.2.3"))
+        .send()
+        .await
+        .unwrap()
+        .status()
+        .as_u16()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn behind_a_trusted_proxy_each_forwarded_client_has_its_own_bucket() {
+    // The test's own address is the proxy, and so is 10.0.0.0/8 (its upstream hop).
+    let s = TestServer::start(|c| {
+        c.workers = 0;
+        c.rate_limit = Some(1);
+        c.trusted_proxies = vec!["127.0.0.1".parse().unwrap(), "10.0.0.0/8".parse().unwrap()];
+    })
+    .await;
+    assert_eq!(forwarded(&s, "198.51.100.1").await, 200);
+    assert_eq!(forwarded(&s, "198.51.100.1").await, 429);
+    assert_eq!(forwarded(&s, "198.51.100.2").await, 200);
+    // The audit log names the forwarded client, not the proxy.
+    let r = s
+        .client
+        .post(s.url("/v1/jobs"))
+        .header("x-forwarded-for", "198.51.100.3")
+        .json(&fast_job())
+        .send()
+        .await
+        .unwrap();
+    json_of(r, 202).await;
+    let audit = s.get_json("/v1/audit").await;
+    assert_eq!(audit["entries"][0]["client_ip"], "198.51.100.3", "{audit}");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_untrusted_peers_forwarded_header_is_ignored() {
+    let s = TestServer::start(|c| {
+        c.workers = 0;
+        c.rate_limit = Some(1);
+        c.trusted_proxies = vec!["192.0.2.0/24".parse().unwrap()];
+    })
+    .await;
+    // Both count against the peer (127.0.0.1), whatever they claim.
+    assert_eq!(forwarded(&s, "198.51.100.1").await, 200);
+    assert_eq!(forwarded(&s, "198.51.100.2").await, 429);
+    s.stop().await;
+}
+
 /// A body of `n` bytes as 64 KiB chunks (sent chunked: no Content-Length).
 fn chunked(n: usize) -> reqwest::Body {
     let chunk = 64 << 10;

@@ -129,3 +129,64 @@ async fn every_route_answers_on_a_live_server() {
     }
     s.stop().await;
 }
+
+/// The `default` keywords of the request schemas, and each list's `limit` default and
+/// maximum, are what the service applies (`GET /v1/defaults`): the document copies no
+/// default by hand that could drift.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_documented_default_is_the_services() {
+    let s = TestServer::start(|c| c.workers = 0).await;
+    let d = s.get_json("/v1/defaults").await;
+    let doc = spec();
+    // Schema -> where its fields' defaults are in /v1/defaults (the first that has it).
+    let places: [(&str, &[&str]); 7] = [
+        ("GraphSearch", &["/planner/graph-search", "/planner"]),
+        ("NonlinearOpt", &["/planner/nonlinear-opt", "/planner"]),
+        ("Laser", &["/laser"]),
+        ("Plant", &["/control/plant"]),
+        ("Control", &["/control"]),
+        ("SessionRequest", &["/control"]),
+        ("SimulateRequest", &["/planner"]),
+    ];
+    let same = |a: &Value, b: &Value| match (a.as_f64(), b.as_f64()) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    };
+    let mut checked = 0;
+    for (schema, at) in places {
+        let props = doc["components"]["schemas"][schema]["properties"]
+            .as_object()
+            .unwrap_or_else(|| panic!("no schema {schema}"));
+        for (name, p) in props {
+            let Some(want) = p.get("default") else {
+                continue;
+            };
+            let served = at
+                .iter()
+                .find_map(|a| d.pointer(&format!("{a}/{name}")))
+                .unwrap_or_else(|| panic!("{schema}.{name}: no default served in {d}"));
+            assert!(
+                same(want, served),
+                "{schema}.{name}: documented {want}, served {served}"
+            );
+            checked += 1;
+        }
+    }
+    assert!(same(&doc["components"]["schemas"]["Seed"]["default"], &d["seed"]));
+    assert!(checked >= 25, "only {checked} defaults checked");
+    for (path, list) in [
+        ("/v1/jobs", "jobs"),
+        ("/v1/sessions/{id}/steps", "steps"),
+        ("/v1/audit", "audit"),
+    ] {
+        let limit = doc["paths"][path]["get"]["parameters"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["name"] == "limit")
+            .unwrap_or_else(|| panic!("{path}: no limit"));
+        assert_eq!(limit["schema"]["default"], d["paging"][list]["default"], "{path}");
+        assert_eq!(limit["schema"]["maximum"], d["paging"][list]["max"], "{path}");
+    }
+    s.stop().await;
+}

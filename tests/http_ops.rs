@@ -92,7 +92,7 @@ async fn health_readiness_and_prometheus_metrics() {
     assert!(r.headers()["content-type"]
         .to_str()
         .unwrap()
-        .starts_with("text/plain"));
+        .starts_with("application/openmetrics-text"));
     let text = r.text().await.unwrap();
     for needle in [
         "ablation_jobs{state=\"succeeded\"} 1",
@@ -101,7 +101,7 @@ async fn health_readiness_and_prometheus_metrics() {
         "ablation_workers 1",
         "# TYPE ablation_job_duration_seconds histogram",
         "ablation_job_duration_seconds_count{state=\"succeeded\"} 1",
-        "ablation_job_duration_seconds_bucket{state=\"succeeded\",le=\"+Inf\"} 1",
+        "ablation_job_duration_seconds_bucket{le=\"+Inf\",state=\"succeeded\"} 1",
         "ablation_http_requests_total{method=\"POST\",route=\"/v1/jobs\",status=\"202\"} 1",
         "ablation_http_requests_total{method=\"GET\",route=\"/v1/jobs/{id}\",status=\"404\"} 1",
         "# TYPE ablation_http_request_duration_seconds histogram",

@@ -1,7 +1,10 @@
 //! Service configuration: flags with environment fallbacks, resolved into a [`Config`].
 
+use std::net::IpAddr;
 use std::path::PathBuf;
 use std::time::Duration;
+
+use ipnet::IpNet;
 
 use super::keys::{read_keys_file, ApiKey, KeyRing};
 pub use crate::service::app::Limits;
@@ -74,6 +77,12 @@ pub struct ServeArgs {
     /// counted per client IP); beyond it 429 with Retry-After. Off by default.
     #[arg(long, env = "ABLATION_RATE_LIMIT")]
     pub rate_limit: Option<u32>,
+    /// A reverse proxy (an address or a CIDR network; repeat the flag or separate with
+    /// commas) whose `X-Forwarded-For` names the client: the rate limit and the audit log
+    /// then take the right-most address in it that is no trusted proxy. None by default:
+    /// the header is ignored and the client is the socket's peer.
+    #[arg(long, env = "ABLATION_TRUSTED_PROXY", value_delimiter = ',', value_parser = parse_net)]
+    pub trusted_proxy: Vec<IpNet>,
     /// Origins allowed by CORS (comma-separated, or `*`); none by default (same origin).
     #[arg(long, env = "ABLATION_CORS_ORIGIN", value_delimiter = ',')]
     pub cors_origin: Vec<String>,
@@ -136,6 +145,8 @@ pub struct Config {
     pub api_keys: Vec<ApiKey>,
     /// Requests per second per key or client IP; None: no limit.
     pub rate_limit: Option<u32>,
+    /// Proxies whose `X-Forwarded-For` names the client (`--trusted-proxy`).
+    pub trusted_proxies: Vec<IpNet>,
     pub cors_origins: Vec<String>,
     pub request_timeout: Duration,
     pub step_timeout: Duration,
@@ -186,6 +197,7 @@ impl Config {
             api_key: None,
             api_keys: Vec::new(),
             rate_limit: None,
+            trusted_proxies: Vec::new(),
             cors_origins: Vec::new(),
             request_timeout: Duration::from_secs_f64(DEFAULT_REQUEST_TIMEOUT_S),
             step_timeout: Duration::from_secs_f64(DEFAULT_STEP_TIMEOUT_S),
@@ -273,6 +285,7 @@ impl TryFrom<&ServeArgs> for Config {
             api_key: a.api_key.clone(),
             api_keys,
             rate_limit: a.rate_limit,
+            trusted_proxies: a.trusted_proxy.clone(),
             cors_origins: a
                 .cors_origin
                 .iter()
@@ -313,6 +326,14 @@ impl Config {
         self.database_url = url;
         self
     }
+}
+
+/// Parses `10.0.0.0/8`, `192.0.2.7` or `::1` (an address is a network of one).
+pub fn parse_net(s: &str) -> Result<IpNet, String> {
+    let s = s.trim();
+    s.parse::<IpNet>()
+        .or_else(|_| s.parse::<IpAddr>().map(IpNet::from))
+        .map_err(|_| format!("not an address or a CIDR network: {s:?}"))
 }
 
 /// Parses `16MiB`, `512KB`, `1048576` into bytes.
@@ -404,6 +425,31 @@ mod tests {
         assert!(parse_size("3 parsecs").is_err());
         assert!(parse_size("0").is_err());
         assert_eq!(parse_size("4GiB"), Ok(DEFAULT_MAX_JOB_MEMORY));
+    }
+
+    #[test]
+    fn trusted_proxies_are_addresses_or_networks() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        assert_eq!(parse_net("192.0.2.7"), Ok("192.0.2.7/32".parse().unwrap()));
+        assert_eq!(parse_net(" ::1 "), Ok("::1/128".parse().unwrap()));
+        assert_eq!(parse_net("10.0.0.0/8"), Ok("10.0.0.0/8".parse().unwrap()));
+        assert!(parse_net("10.0.0.0/33").is_err());
+        assert!(parse_net("proxy.local").is_err());
+        let cli = Cli::parse_from([
+            "serve",
+            "--trusted-proxy",
+            "10.0.0.0/8,192.0.2.7",
+            "--trusted-proxy",
+            "::1",
+        ]);
+        let cfg = Config::try_from(&cli.serve).unwrap();
+        assert_eq!(cfg.trusted_proxies.len(), 3);
+        assert!(Cli::try_parse_from(["serve", "--trusted-proxy", "nope"]).is_err());
     }
 
     #[test]

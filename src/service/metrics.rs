@@ -1,13 +1,21 @@
-//! The service's counters and histograms, and their Prometheus text exposition (written by
-//! hand; `GET /metrics` serves it). Job counts by state come from the store when scraped.
+//! The service's counters and histograms in a `prometheus-client` registry (`GET /metrics`
+//! encodes it as OpenMetrics text). The job counts by state and the other gauges are read
+//! from the store and the workers when scraped ([`Gauges`]), then set and encoded.
+//!
+//! To add a metric: a field here, one `register` line in [`Metrics::default`], and the
+//! call that records it where the event happens.
 
-use std::collections::{BTreeMap, HashMap};
-use std::fmt::Write;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+use std::sync::atomic::AtomicU64;
 use std::time::{Duration, Instant};
 
-use super::lock;
+use prometheus_client::encoding::text::encode;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
+
 use super::store::JobState;
 
 /// Upper bounds (s) of the job duration histogram.
@@ -19,83 +27,152 @@ const HTTP_BUCKETS: [f64; 10] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0,
 ];
 
-#[derive(Debug, Clone, Default)]
-struct Histogram {
-    /// Per bucket (not cumulative); the last entry is +Inf.
-    counts: Vec<u64>,
-    sum: f64,
-    count: u64,
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RequestLabels {
+    method: String,
+    route: String,
+    status: u16,
 }
 
-impl Histogram {
-    fn observe(&mut self, bounds: &[f64], v: f64) {
-        if self.counts.is_empty() {
-            self.counts = vec![0; bounds.len() + 1];
-        }
-        let i = bounds.iter().position(|b| v <= *b).unwrap_or(bounds.len());
-        self.counts[i] += 1;
-        self.sum += v;
-        self.count += 1;
-    }
-
-    fn render(&self, out: &mut String, name: &str, labels: &str, bounds: &[f64]) {
-        let sep = if labels.is_empty() { "" } else { "," };
-        let mut cum = 0;
-        for (i, b) in bounds.iter().enumerate() {
-            cum += self.counts.get(i).copied().unwrap_or(0);
-            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
-        }
-        let _ = writeln!(
-            out,
-            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}",
-            self.count
-        );
-        let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
-        let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
-    }
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RouteLabel {
+    route: String,
 }
 
-/// The requests of one route: counts by method and status, and their durations.
-#[derive(Debug, Default)]
-struct RouteStats {
-    /// (method, status, count): a route sees few of each, so a short list.
-    counts: Vec<(String, u16, u64)>,
-    durations: Histogram,
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StateLabel {
+    state: &'static str,
 }
 
-/// The service's own counters.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct KindLabel {
+    kind: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct InstanceLabels {
+    instance: String,
+    store: &'static str,
+}
+
+type Histograms<L> = Family<L, Histogram, fn() -> Histogram>;
+
+/// The service's own metrics and the registry that encodes them.
 pub struct Metrics {
-    /// route -> its requests. One lock and, once a route, method and status have been
-    /// seen, no allocation per request.
-    http: Mutex<HashMap<String, RouteStats>>,
-    job_durations: Mutex<HashMap<JobState, Histogram>>,
-    pub session_steps: AtomicU64,
-    /// Requests refused with 429 by the per-key rate limit (`--rate-limit`).
-    pub rate_limited: AtomicU64,
-    /// Finished jobs the retention sweep deleted.
-    pub retention_jobs: AtomicU64,
-    /// Ended or idle sessions the retention sweep deleted.
-    pub retention_sessions: AtomicU64,
+    registry: Registry,
+    http_requests: Family<RequestLabels, Counter>,
+    http_durations: Histograms<RouteLabel>,
+    job_durations: Histograms<StateLabel>,
+    /// Feedback-session decisions made.
+    pub session_steps: Counter,
+    /// Requests refused with 429 by the rate limit (`--rate-limit`).
+    pub rate_limited: Counter,
+    /// Records the retention sweep deleted, by kind (`job`, `session`).
+    retention_deleted: Family<KindLabel, Counter>,
+    // Set from [`Gauges`] at scrape time.
+    instance: Family<InstanceLabels, Gauge>,
+    jobs: Family<StateLabel, Gauge>,
+    queue_depth: Gauge,
+    queue_capacity: Gauge,
+    workers: Gauge,
+    workers_busy: Gauge,
+    sessions: Gauge,
+    uptime: Gauge<f64, AtomicU64>,
     started: Instant,
 }
 
 impl Default for Metrics {
     fn default() -> Self {
-        Metrics {
-            http: Mutex::default(),
-            job_durations: Mutex::default(),
-            session_steps: AtomicU64::new(0),
-            rate_limited: AtomicU64::new(0),
-            retention_jobs: AtomicU64::new(0),
-            retention_sessions: AtomicU64::new(0),
+        let mut r = Registry::with_prefix("ablation");
+        let m = Metrics {
+            http_requests: Family::default(),
+            http_durations: Family::new_with_constructor(|| Histogram::new(HTTP_BUCKETS)),
+            job_durations: Family::new_with_constructor(|| Histogram::new(JOB_BUCKETS)),
+            session_steps: Counter::default(),
+            rate_limited: Counter::default(),
+            retention_deleted: Family::default(),
+            instance: Family::default(),
+            jobs: Family::default(),
+            queue_depth: Gauge::default(),
+            queue_capacity: Gauge::default(),
+            workers: Gauge::default(),
+            workers_busy: Gauge::default(),
+            sessions: Gauge::default(),
+            uptime: Gauge::default(),
             started: Instant::now(),
-        }
+            registry: Registry::default(),
+        };
+        // The job gauges come from the store, which N instances may share; the rest is
+        // this instance's, told apart by its id.
+        r.register(
+            "instance_info",
+            "This instance and its store",
+            m.instance.clone(),
+        );
+        r.register("jobs", "Jobs in the store by state", m.jobs.clone());
+        r.register(
+            "queue_depth",
+            "Jobs waiting for a worker",
+            m.queue_depth.clone(),
+        );
+        r.register(
+            "queue_capacity",
+            "Most jobs that may wait",
+            m.queue_capacity.clone(),
+        );
+        r.register("workers", "Planner worker threads", m.workers.clone());
+        r.register(
+            "workers_busy",
+            "Worker threads running a job",
+            m.workers_busy.clone(),
+        );
+        r.register(
+            "sessions",
+            "Feedback sessions in the store",
+            m.sessions.clone(),
+        );
+        r.register(
+            "session_steps",
+            "Feedback-session decisions made",
+            m.session_steps.clone(),
+        );
+        r.register(
+            "http_rate_limited",
+            "Requests refused by the rate limit",
+            m.rate_limited.clone(),
+        );
+        r.register(
+            "uptime_seconds",
+            "Seconds since the service started",
+            m.uptime.clone(),
+        );
+        r.register(
+            "retention_deleted",
+            "Records the retention sweep of this instance deleted",
+            m.retention_deleted.clone(),
+        );
+        r.register(
+            "job_duration_seconds",
+            "Run time of finished jobs, by final state",
+            m.job_durations.clone(),
+        );
+        r.register(
+            "http_requests",
+            "HTTP requests by method, route and status",
+            m.http_requests.clone(),
+        );
+        r.register(
+            "http_request_duration_seconds",
+            "Time to the response head, by route",
+            m.http_durations.clone(),
+        );
+        Metrics { registry: r, ..m }
     }
 }
 
 /// Gauges read at scrape time.
 pub struct Gauges {
-    pub jobs: HashMap<JobState, u64>,
+    pub jobs: std::collections::HashMap<JobState, u64>,
     pub queue_capacity: usize,
     pub workers: usize,
     pub workers_busy: usize,
@@ -106,144 +183,118 @@ pub struct Gauges {
     pub store: &'static str,
 }
 
-fn escape(s: &str) -> String {
-    s.replace('\\', "\\\\")
-        .replace('"', "\\\"")
-        .replace('\n', "\\n")
+/// A count as a gauge's value (saturating: no count comes near it).
+fn int(n: impl TryInto<i64>) -> i64 {
+    n.try_into().unwrap_or(i64::MAX)
 }
 
 impl Metrics {
     pub fn record_http(&self, method: &str, route: &str, status: u16, took: Duration) {
-        let mut http = lock(&self.http);
-        let r = match http.get_mut(route) {
-            Some(r) => r,
-            None => http.entry(route.to_string()).or_default(),
+        let labels = RequestLabels {
+            method: method.to_string(),
+            route: route.to_string(),
+            status,
         };
-        match r
-            .counts
-            .iter_mut()
-            .find(|(m, s, _)| *s == status && m == method)
-        {
-            Some((_, _, n)) => *n += 1,
-            None => r.counts.push((method.to_string(), status, 1)),
-        }
-        r.durations.observe(&HTTP_BUCKETS, took.as_secs_f64());
+        self.http_requests.get_or_create(&labels).inc();
+        let route = RouteLabel { route: labels.route };
+        self.http_durations
+            .get_or_create(&route)
+            .observe(took.as_secs_f64());
     }
 
     pub fn record_job(&self, state: JobState, took: Duration) {
-        lock(&self.job_durations)
-            .entry(state)
-            .or_default()
-            .observe(&JOB_BUCKETS, took.as_secs_f64());
+        let state = StateLabel {
+            state: state.as_str(),
+        };
+        self.job_durations
+            .get_or_create(&state)
+            .observe(took.as_secs_f64());
     }
 
+    /// Counts what one retention sweep deleted.
+    pub fn record_retention(&self, jobs: u64, sessions: u64) {
+        for (kind, n) in [("job", jobs), ("session", sessions)] {
+            self.retention_deleted
+                .get_or_create(&KindLabel { kind })
+                .inc_by(n);
+        }
+    }
+
+    /// The OpenMetrics text of every metric, with the gauges set from `g`.
     pub fn render(&self, g: &Gauges) -> String {
-        let mut out = String::with_capacity(4096);
-        // The job gauges come from the store, which N instances may share; the rest is
-        // this instance's, told apart by its id.
-        let _ = writeln!(
-            out,
-            "# HELP ablation_instance_info This instance and its store.\n# TYPE ablation_instance_info gauge\n\
-             ablation_instance_info{{instance=\"{}\",store=\"{}\"}} 1",
-            escape(&g.instance),
-            g.store
-        );
-        out.push_str(
-            "# HELP ablation_jobs Jobs in the store by state.\n# TYPE ablation_jobs gauge\n",
-        );
+        let instance = InstanceLabels {
+            instance: g.instance.clone(),
+            store: g.store,
+        };
+        self.instance.get_or_create(&instance).set(1);
         for s in JobState::ALL {
-            let _ = writeln!(
-                out,
-                "ablation_jobs{{state=\"{}\"}} {}",
-                s.as_str(),
-                g.jobs.get(&s).copied().unwrap_or(0)
-            );
+            let n = g.jobs.get(&s).copied().unwrap_or(0);
+            self.jobs
+                .get_or_create(&StateLabel { state: s.as_str() })
+                .set(int(n));
         }
         let queued = g.jobs.get(&JobState::Queued).copied().unwrap_or(0);
-        let _ = write!(
-            out,
-            "# HELP ablation_queue_depth Jobs waiting for a worker.\n# TYPE ablation_queue_depth gauge\nablation_queue_depth {queued}\n\
-             # HELP ablation_queue_capacity Most jobs that may wait.\n# TYPE ablation_queue_capacity gauge\nablation_queue_capacity {}\n\
-             # HELP ablation_workers Planner worker threads.\n# TYPE ablation_workers gauge\nablation_workers {}\n\
-             # HELP ablation_workers_busy Worker threads running a job.\n# TYPE ablation_workers_busy gauge\nablation_workers_busy {}\n\
-             # HELP ablation_sessions Feedback sessions in the store.\n# TYPE ablation_sessions gauge\nablation_sessions {}\n\
-             # HELP ablation_session_steps_total Feedback-session decisions made.\n# TYPE ablation_session_steps_total counter\nablation_session_steps_total {}\n\
-             # HELP ablation_http_rate_limited_total Requests refused by the per-key rate limit.\n# TYPE ablation_http_rate_limited_total counter\nablation_http_rate_limited_total {}\n\
-             # HELP ablation_uptime_seconds Seconds since the service started.\n# TYPE ablation_uptime_seconds gauge\nablation_uptime_seconds {:.3}\n",
-            g.queue_capacity,
-            g.workers,
-            g.workers_busy,
-            g.sessions,
-            self.session_steps.load(Ordering::Relaxed),
-            self.rate_limited.load(Ordering::Relaxed),
-            self.started.elapsed().as_secs_f64()
-        );
-        let _ = write!(
-            out,
-            "# HELP ablation_retention_deleted_total Records the retention sweep of this instance deleted.\n\
-             # TYPE ablation_retention_deleted_total counter\n\
-             ablation_retention_deleted_total{{kind=\"job\"}} {}\n\
-             ablation_retention_deleted_total{{kind=\"session\"}} {}\n",
-            self.retention_jobs.load(Ordering::Relaxed),
-            self.retention_sessions.load(Ordering::Relaxed)
-        );
-        out.push_str(
-            "# HELP ablation_job_duration_seconds Run time of finished jobs, by final state.\n\
-             # TYPE ablation_job_duration_seconds histogram\n",
-        );
-        let jobs = lock(&self.job_durations).clone();
-        for s in JobState::ALL {
-            if let Some(h) = jobs.get(&s) {
-                h.render(
-                    &mut out,
-                    "ablation_job_duration_seconds",
-                    &format!("state=\"{}\"", s.as_str()),
-                    &JOB_BUCKETS,
-                );
-            }
-        }
-        out.push_str(
-            "# HELP ablation_http_requests_total HTTP requests by method, route and status.\n\
-             # TYPE ablation_http_requests_total counter\n",
-        );
-        // Sorted (by method, route, status; then by route) so that scrapes read alike.
-        let (counts, durations) = {
-            let http = lock(&self.http);
-            let mut counts: Vec<(String, String, u16, u64)> = http
-                .iter()
-                .flat_map(|(r, st)| {
-                    st.counts
-                        .iter()
-                        .map(move |(m, s, n)| (m.clone(), r.clone(), *s, *n))
-                })
-                .collect();
-            counts.sort_unstable();
-            let durations: BTreeMap<String, Histogram> = http
-                .iter()
-                .map(|(r, st)| (r.clone(), st.durations.clone()))
-                .collect();
-            (counts, durations)
-        };
-        for (m, r, s, n) in &counts {
-            let _ = writeln!(
-                out,
-                "ablation_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{s}\"}} {n}",
-                escape(m),
-                escape(r)
-            );
-        }
-        out.push_str(
-            "# HELP ablation_http_request_duration_seconds Time to the response head, by route.\n\
-             # TYPE ablation_http_request_duration_seconds histogram\n",
-        );
-        for (r, h) in &durations {
-            h.render(
-                &mut out,
-                "ablation_http_request_duration_seconds",
-                &format!("route=\"{}\"", escape(r)),
-                &HTTP_BUCKETS,
-            );
-        }
+        self.queue_depth.set(int(queued));
+        self.queue_capacity.set(int(g.queue_capacity));
+        self.workers.set(int(g.workers));
+        self.workers_busy.set(int(g.workers_busy));
+        self.sessions.set(int(g.sessions));
+        self.uptime.set(self.started.elapsed().as_secs_f64());
+        // Both kinds show from the first scrape, at 0 until a sweep deletes something.
+        self.record_retention(0, 0);
+        let mut out = String::with_capacity(4096);
+        // Writing to a String cannot fail.
+        let _ = encode(&mut out, &self.registry);
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exposition_names_every_metric_once_with_its_samples() {
+        let m = Metrics::default();
+        m.record_http("GET", "/v1/jobs/{id}", 404, Duration::from_millis(2));
+        m.record_http("GET", "/v1/jobs/{id}", 404, Duration::from_millis(3));
+        m.record_job(JobState::Succeeded, Duration::from_secs(2));
+        m.session_steps.inc();
+        m.record_retention(3, 1);
+        let g = Gauges {
+            jobs: [(JobState::Queued, 4)].into_iter().collect(),
+            queue_capacity: 1024,
+            workers: 2,
+            workers_busy: 1,
+            sessions: 5,
+            instance: "i-\"1\"".into(),
+            store: "sqlite",
+        };
+        let text = m.render(&g);
+        for needle in [
+            "ablation_instance_info{instance=\"i-\\\"1\\\"\",store=\"sqlite\"} 1\n",
+            "ablation_jobs{state=\"queued\"} 4\n",
+            "ablation_jobs{state=\"running\"} 0\n",
+            "ablation_queue_depth 4\n",
+            "ablation_queue_capacity 1024\n",
+            "ablation_workers 2\n",
+            "ablation_workers_busy 1\n",
+            "ablation_sessions 5\n",
+            "ablation_session_steps_total 1\n",
+            "ablation_http_rate_limited_total 0\n",
+            "ablation_retention_deleted_total{kind=\"job\"} 3\n",
+            "ablation_retention_deleted_total{kind=\"session\"} 1\n",
+            "# TYPE ablation_job_duration_seconds histogram\n",
+            "ablation_job_duration_seconds_bucket{le=\"1.0\",state=\"succeeded\"} 0\n",
+            "ablation_job_duration_seconds_bucket{le=\"2.5\",state=\"succeeded\"} 1\n",
+            "ablation_job_duration_seconds_count{state=\"succeeded\"} 1\n",
+            "ablation_http_requests_total{method=\"GET\",route=\"/v1/jobs/{id}\",status=\"404\"} 2\n",
+            "ablation_http_request_duration_seconds_count{route=\"/v1/jobs/{id}\"} 2\n",
+            "# TYPE ablation_uptime_seconds gauge\n",
+            "# EOF\n",
+        ] {
+            assert!(text.contains(needle), "no {needle:?} in\n{text}");
+        }
+        assert_eq!(text.matches("# TYPE ablation_jobs gauge").count(), 1);
     }
 }

@@ -8,15 +8,16 @@
 //! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded, or
 //!   PostgreSQL shared by N instances (`--database-url`)
 //!
-//! beside [`config`] (flags and environment, resolved into [`Config`]) and [`metrics`]
-//! (the counters behind `GET /metrics`). Tests start the service on a listener of their own
-//! with [`serve`].
+//! beside [`config`] (flags and environment, resolved into [`Config`]), [`metrics`] (the
+//! counters behind `GET /metrics`) and [`shutdown`] (the one token every long-lived task
+//! stops on). Tests start the service on a listener of their own with [`serve`].
 
 pub mod app;
 pub mod config;
 pub mod http;
 pub mod keys;
 pub mod metrics;
+pub mod shutdown;
 pub mod store;
 
 use std::future::Future;
@@ -25,10 +26,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio::sync::watch;
 
 use app::{App, JobsConfig};
 pub use config::{Config, PlannerPriority, PlannerSched, ServeArgs};
+pub use shutdown::Shutdown;
 use store::{PostgresStore, SqliteStore, Store, StoreError};
 
 #[derive(Debug, thiserror::Error)]
@@ -84,8 +85,9 @@ pub fn lower_priority(p: PlannerPriority) {
 const POOL_EXTRA: usize = 16;
 
 /// Opens the store (`cfg.database_url`, else SQLite in `cfg.data_dir`), starts the workers
-/// and serves HTTP on `listener` until `shutdown` resolves; then drains the open requests,
-/// interrupts running jobs (they go back to the queue) and waits for the workers.
+/// and serves HTTP on `listener` until `shutdown` resolves; then (the [`Shutdown`] token
+/// cancelled) stops accepting, drains the open requests, interrupts running jobs (they go
+/// back to the queue) and waits for the workers.
 pub async fn serve(
     listener: TcpListener,
     cfg: Config,
@@ -111,7 +113,7 @@ pub async fn serve_with_store(
     store: Arc<dyn Store>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
-    let (stop_tx, stop_rx) = watch::channel(false);
+    let stop = Shutdown::new();
     let jobs = JobsConfig {
         workers: cfg.workers,
         capacity: cfg.queue_capacity,
@@ -120,19 +122,23 @@ pub async fn serve_with_store(
         planner: cfg.planner,
         limits: cfg.limits,
     };
-    let app = Arc::new(App::start(store, jobs, stop_rx.clone()).await?);
-    let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop_rx);
+    let app = Arc::new(App::start(store, jobs, stop.clone()).await?);
+    let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop.clone());
     let router = http::app(state).map_err(ServiceError::Config)?;
     tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");
-    let on_stop = {
-        let app = app.clone();
+    // The caller's signal cancels the token; everything else waits on the token.
+    tokio::spawn({
+        let stop = stop.clone();
         async move {
-            shutdown.await;
-            tracing::info!("shutting down: draining requests, interrupting running jobs");
-            app.begin_shutdown();
-            let _ = stop_tx.send(true);
+            tokio::select! {
+                _ = shutdown => {
+                    tracing::info!("shutting down: draining requests, interrupting running jobs");
+                    stop.cancel();
+                }
+                _ = stop.cancelled() => {}
+            }
         }
-    };
+    });
     // With the peer address: rate limits and the audit log know the client's IP.
     let served = axum::serve(
         listener,
@@ -140,9 +146,10 @@ pub async fn serve_with_store(
             std::net::SocketAddr,
         >(router),
     )
-    .with_graceful_shutdown(on_stop)
+    .with_graceful_shutdown(stop.clone().cancelled_owned())
     .await;
-    app.begin_shutdown();
+    // Also when the server failed: the workers stop either way.
+    stop.cancel();
     app.join(Duration::from_secs(10)).await;
     tracing::info!("stopped");
     served.map_err(ServiceError::Io)

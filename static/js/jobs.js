@@ -7,9 +7,9 @@ const PAGE = 20;
 
 export function jobsPage(root) {
   let disposed = false;
-  // `?limit=N` sets the page size (1 to 500, as the API allows).
+  // `?limit=N` sets the page size (the service refuses one past its maximum, and says so).
   const asked = Number(new URLSearchParams(location.search).get("limit"));
-  const size = Number.isInteger(asked) && asked >= 1 && asked <= 500 ? asked : PAGE;
+  const size = Number.isInteger(asked) && asked >= 1 ? asked : PAGE;
   const cursors = [null]; // cursor of each page seen so far; the last is the current page's
   const stateSel = h("select", { id: "jobs-state" }, h("option", { value: "" }, "any"), ["queued", "running", "succeeded", "failed", "cancelled"].map((s) => h("option", { value: s }, s)));
   const body = h("tbody");

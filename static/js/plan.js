@@ -7,21 +7,36 @@ import { api, ApiError } from "./api.js";
 import { go } from "./nav.js";
 import { h, fill, field, num } from "./util.js";
 
+// The planner's fields: [key, label, kind, the default's place in GET /v1/defaults'
+// `planner` (shared) or its kind's object (own), or a fixed hint].
 const GRAPH = [
-  ["k_f", "k_f: tree size per round", "integer", "default 100000"],
-  ["max_rounds", "Max rounds", "integer", "planner default"],
-  ["max_cuts", "Max cuts", "integer", "planner default"],
-  ["lambda", "λ: overcut weight", "number", "default 2"],
+  ["k_f", "k_f: tree size per round", "integer", "own"],
+  ["max_rounds", "Max rounds", "integer", "shared"],
+  ["max_cuts", "Max cuts", "integer", "shared"],
+  ["lambda", "λ: overcut weight", "number", "shared"],
   ["theta_max", "Max tilt θ (rad)", "number", "laser max_angle"],
   ["debulk", "Debulk first", ["", "none", "nonlinear-opt"], "planner default"],
 ];
 const NONLINEAR = [
-  ["max_rounds", "Max rounds", "integer", "planner default"],
-  ["max_cuts", "Max cuts", "integer", "planner default"],
-  ["lambda", "λ: overcut weight", "number", "default 2"],
-  ["starts", "Starts (1 to 5)", "integer", "planner default"],
-  ["max_iter", "Max iterations", "integer", "planner default"],
+  ["max_rounds", "Max rounds", "integer", "shared"],
+  ["max_cuts", "Max cuts", "integer", "shared"],
+  ["lambda", "λ: overcut weight", "number", "shared"],
+  ["starts", "Starts", "integer", "own"],
+  ["max_iter", "Max iterations", "integer", "own"],
 ];
+
+// The service's defaults (GET /v1/defaults), once they have arrived: the form shows them
+// as placeholders and copies none of them.
+let defaults = null;
+
+/** The placeholder of planner field `key` of `kind`: its default, once known. */
+function plannerHint(kind, key, where) {
+  if (where !== "shared" && where !== "own") return where;
+  const v = defaults && (where === "shared" ? defaults.planner[key] : defaults.planner[kind]?.[key]);
+  if (v === undefined || v === null) return "planner default";
+  const most = key === "starts" ? defaults.planner[kind]?.max_starts : undefined;
+  return most === undefined ? `default ${v}` : `default ${v}, 1 to ${most}`;
+}
 
 function numberInput(path, kind, placeholder) {
   return h("input", { type: "number", step: kind === "integer" ? "1" : "any", min: "0", placeholder, "data-path": path, inputmode: kind === "integer" ? "numeric" : "decimal" });
@@ -57,8 +72,8 @@ export function planPage(root) {
 
   const imageFile = h("input", { type: "file", accept: ".nii,.gz,.dcm,application/dicom,application/gzip", testid: "image-file" });
   const labelsBox = h("div.labels", { testid: "image-labels" });
-  const floorMargin = h("input", { type: "number", step: "any", min: "0", placeholder: "0.5", "data-path": "options.floor_margin" });
-  const avoidMargin = h("input", { type: "number", step: "any", min: "0", placeholder: "0", "data-path": "options.avoid_margin" });
+  const floorMargin = h("input", { type: "number", step: "any", min: "0", "data-path": "options.floor_margin" });
+  const avoidMargin = h("input", { type: "number", step: "any", min: "0", "data-path": "options.avoid_margin" });
   const importBtn = h("button", { type: "button", testid: "import-image", disabled: true }, "Import");
   const importReport = h("div.report", { testid: "import-report", "aria-live": "polite" });
 
@@ -80,7 +95,8 @@ export function planPage(root) {
     const keep = {};
     for (const [k, inp] of Object.entries(paramInputs)) keep[k] = inp.value;
     paramInputs = {};
-    fill(params, spec.map(([k, label, kind, ph]) => {
+    fill(params, spec.map(([k, label, kind, where]) => {
+      const ph = plannerHint(kindSel.value, k, where);
       const inp = Array.isArray(kind)
         ? h("select", { "data-path": "planner." + k }, kind.map((o) => h("option", { value: o }, o || ph)))
         : numberInput("planner." + k, kind, ph);
@@ -97,10 +113,10 @@ export function planPage(root) {
   const plant = {
     beta: numberInput("control.plant.beta", "number", "problem's β"),
     phi: numberInput("control.plant.phi", "number", "problem's φ"),
-    noise_std: numberInput("control.plant.noise_std", "number", "0"),
+    noise_std: numberInput("control.plant.noise_std", "number", ""),
   };
   const identify = h("input", { type: "checkbox", id: "identify", "data-path": "control.identify" });
-  const seed = h("input", { type: "number", min: "0", step: "1", value: "1", "data-path": "seed", inputmode: "numeric" });
+  const seed = h("input", { type: "number", min: "0", step: "1", "data-path": "seed", inputmode: "numeric" });
   const submit = h("button.primary", { type: "submit", testid: "submit-plan" }, "Plan");
   const startSession = h("button", { type: "button", testid: "start-session" }, "Start feedback session");
 
@@ -123,6 +139,17 @@ export function planPage(root) {
       for (const t of sources) panes[t].hidden = t !== source();
     });
   }
+
+  // Left empty, a field takes the service's default: the placeholders say which.
+  api("/v1/defaults").then((d) => {
+    if (disposed) return;
+    defaults = d;
+    renderParams();
+    floorMargin.placeholder = String(d.imports.floor_margin);
+    avoidMargin.placeholder = String(d.imports.avoid_margin);
+    plant.noise_std.placeholder = String(d.control.plant.noise_std);
+    seed.placeholder = String(d.seed);
+  }).catch((e) => showError(e));
 
   let scenarios = [];
   api("/v1/scenarios").then((r) => {

@@ -1,6 +1,7 @@
 //! The status cache: the last known view of each job this instance has seen, so that
 //! `GET /v1/jobs/{id}` answers from memory, touching neither the store nor any lock a
-//! planner or the store holds for long (only a shard's `RwLock`, held for one clone).
+//! planner or the store holds for long. A `moka` cache: concurrent, bounded to
+//! [`CAPACITY`] jobs (TinyLFU admission, LRU eviction), and with a time to live per entry.
 //!
 //! How entries stay true:
 //! - every transition this instance makes (submit, claim, finish, cancel, hand-back) writes
@@ -12,17 +13,20 @@
 //!   claims, finishes or cancels reads so here within that interval plus one store round
 //!   trip;
 //! - a finished job never changes again, but the store may forget it (retention): finished
-//!   entries are re-read from the store after [`FINISHED_TTL`].
+//!   entries expire after [`FINISHED_TTL`] and are read from the store again; unfinished
+//!   ones do not expire (the sync poll keeps them true).
 //!
-//! Bounded: at most [`CAPACITY`] entries; when full, the least recently used eighth goes.
-//! Sixteen shards, each an `RwLock` held for one map operation: reads of different jobs do
-//! not meet, and nothing slow (no store call, no planner) runs under one.
+//! Every read-modify-write of one entry (update, fill, refresh, a conditional forget) is
+//! one `and_compute_with`, which moka runs under that key's lock alone.
 
-use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::RwLock;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use moka::notification::RemovalCause;
+use moka::ops::compute::Op;
+use moka::sync::Cache;
+use moka::Expiry;
 use uuid::Uuid;
 
 use super::jobs::Job;
@@ -31,33 +35,67 @@ use super::jobs::Job;
 pub const CAPACITY: usize = 16_384;
 /// How long a finished job is served without asking the store whether it still exists.
 pub const FINISHED_TTL: Duration = Duration::from_secs(10);
-const SHARDS: usize = 16;
 
+#[derive(Clone)]
 struct Entry {
     job: Job,
     /// Bumped on every write: a sync poll replaces only the version it saw.
     ver: u64,
-    /// When the entry was written or filled.
-    at: Instant,
-    /// The cache's clock at the last read: the eviction order.
-    used: AtomicU64,
+}
+
+/// Finished jobs live [`FINISHED_TTL`] from their last write; the others until removed.
+struct FinishedExpire;
+
+impl FinishedExpire {
+    fn ttl(e: &Entry) -> Option<Duration> {
+        e.job.state.is_terminal().then_some(FINISHED_TTL)
+    }
+}
+
+impl Expiry<Uuid, Entry> for FinishedExpire {
+    fn expire_after_create(&self, _: &Uuid, e: &Entry, _: Instant) -> Option<Duration> {
+        FinishedExpire::ttl(e)
+    }
+
+    fn expire_after_update(
+        &self,
+        _: &Uuid,
+        e: &Entry,
+        _: Instant,
+        _: Option<Duration>,
+    ) -> Option<Duration> {
+        FinishedExpire::ttl(e)
+    }
 }
 
 /// Job views by id (see the module doc).
 pub struct StatusCache {
-    shards: Vec<RwLock<HashMap<Uuid, Entry>>>,
+    jobs: Cache<Uuid, Entry>,
     /// Advances on every removal (eviction, forget): a fill whose store read started before
     /// one is dropped, since the removed entry may have been newer than the read.
-    removals: AtomicU64,
-    /// Versions and read stamps.
+    removals: Arc<AtomicU64>,
+    /// Versions.
     clock: AtomicU64,
 }
 
 impl Default for StatusCache {
     fn default() -> Self {
+        let removals = Arc::new(AtomicU64::new(0));
+        let evicted = removals.clone();
+        let jobs = Cache::builder()
+            .max_capacity(CAPACITY as u64)
+            .expire_after(FinishedExpire)
+            .eviction_listener(move |_, _, cause| {
+                // An expired entry was a finished job the store may read back as it is; one
+                // pushed out for room may have been newer than a read in flight.
+                if cause == RemovalCause::Size {
+                    evicted.fetch_add(1, Ordering::SeqCst);
+                }
+            })
+            .build();
         StatusCache {
-            shards: (0..SHARDS).map(|_| RwLock::new(HashMap::new())).collect(),
-            removals: AtomicU64::new(0),
+            jobs,
+            removals,
             clock: AtomicU64::new(1),
         }
     }
@@ -67,81 +105,67 @@ impl Default for StatusCache {
 #[derive(Debug, Clone, Copy)]
 pub struct FillToken(u64);
 
-type Shard = HashMap<Uuid, Entry>;
-
 impl StatusCache {
-    fn shard(&self, id: Uuid) -> &RwLock<Shard> {
-        // A v4 id's low bits are random.
-        &self.shards[(id.as_u128() as usize) % SHARDS]
-    }
-
-    fn read(&self, id: Uuid) -> std::sync::RwLockReadGuard<'_, Shard> {
-        self.shard(id).read().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn write(&self, id: Uuid) -> std::sync::RwLockWriteGuard<'_, Shard> {
-        self.shard(id).write().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn tick(&self) -> u64 {
-        self.clock.fetch_add(1, Ordering::Relaxed)
+    fn entry(&self, job: Job) -> Entry {
+        Entry {
+            job,
+            ver: self.clock.fetch_add(1, Ordering::Relaxed),
+        }
     }
 
     /// The cached view of `id`, unless absent or a finished job older than
     /// [`FINISHED_TTL`].
     pub fn get(&self, id: Uuid) -> Option<Job> {
-        let shard = self.read(id);
-        let e = shard.get(&id)?;
-        if expired(e) {
-            return None;
-        }
-        e.used.store(self.tick(), Ordering::Relaxed);
-        Some(e.job.clone())
+        self.jobs.get(&id).map(|e| e.job)
     }
 
     /// Writes a view this instance just committed to the store.
     pub fn put(&self, job: Job) {
-        self.make_room();
         let e = self.entry(job);
-        self.write(e.job.id).insert(e.job.id, e);
+        self.jobs.insert(e.job.id, e);
     }
 
     /// Changes the entry of `id`, if there is one, the way `f` says.
     pub fn update(&self, id: Uuid, f: impl FnOnce(&mut Job)) {
-        let ver = self.tick();
-        if let Some(e) = self.write(id).get_mut(&id) {
-            f(&mut e.job);
-            e.ver = ver;
-            e.at = Instant::now();
-        }
+        self.jobs.entry(id).and_compute_with(|old| match old {
+            Some(old) => {
+                let mut e = self.entry(old.into_value().job);
+                f(&mut e.job);
+                Op::Put(e)
+            }
+            None => Op::Nop,
+        });
     }
 
     /// Forgets `id` (the store deleted it, or its cached state can no longer be trusted).
     pub fn forget(&self, id: Uuid) {
         self.removals.fetch_add(1, Ordering::SeqCst);
-        self.write(id).remove(&id);
+        self.jobs.invalidate(&id);
+    }
+
+    /// Forgets the entries `drop` picks, each checked under its key's lock.
+    fn forget_if(&self, drop: impl Fn(&Job) -> bool) {
+        self.removals.fetch_add(1, Ordering::SeqCst);
+        for (id, e) in self.jobs.iter() {
+            if drop(&e.job) {
+                self.jobs.entry(*id).and_compute_with(|cur| match cur {
+                    Some(cur) if drop(&cur.value().job) => Op::Remove,
+                    _ => Op::Nop,
+                });
+            }
+        }
     }
 
     /// Forgets every job that finished before `cutoff`: the retention sweep deleted them
     /// from the store, and a read must answer 404 at once, not a finished view.
     pub fn forget_finished_before(&self, cutoff: chrono::DateTime<chrono::Utc>) {
-        self.removals.fetch_add(1, Ordering::SeqCst);
-        for s in &self.shards {
-            s.write()
-                .unwrap_or_else(|e| e.into_inner())
-                .retain(|_, e| !(e.job.state.is_terminal() && e.job.finished_at < Some(cutoff)));
-        }
+        self.forget_if(|j| j.state.is_terminal() && j.finished_at < Some(cutoff));
     }
 
     /// Forgets every job that has not finished: after a recovery sweep moved jobs this
     /// cache may hold.
     pub fn forget_unfinished(&self) {
-        self.removals.fetch_add(1, Ordering::SeqCst);
-        for s in &self.shards {
-            s.write()
-                .unwrap_or_else(|e| e.into_inner())
-                .retain(|_, e| e.job.state.is_terminal());
-        }
+        self.forget_if(|j| !j.state.is_terminal());
     }
 
     /// Take before reading the store for [`StatusCache::fill`].
@@ -153,100 +177,45 @@ impl StatusCache {
     /// live entry for it (written meanwhile: newer than the read) or removed anything since
     /// (the removed entry could have been newer). Returns whether it was kept.
     pub fn fill(&self, token: FillToken, job: Job) -> bool {
-        self.make_room();
-        let e = self.entry(job);
-        let mut shard = self.write(e.job.id);
-        if self.removals.load(Ordering::SeqCst) != token.0 {
-            return false;
-        }
-        if shard.get(&e.job.id).is_some_and(|old| !expired(old)) {
-            return false;
-        }
-        shard.insert(e.job.id, e);
-        true
+        let id = job.id;
+        let r = self.jobs.entry(id).and_compute_with(|cur| {
+            if cur.is_some() || self.removals.load(Ordering::SeqCst) != token.0 {
+                Op::Nop
+            } else {
+                Op::Put(self.entry(job))
+            }
+        });
+        matches!(r, moka::ops::compute::CompResult::Inserted(_))
     }
 
     /// The cached jobs that have not finished, with the version of each, for the sync poll.
     pub fn unfinished(&self) -> Vec<(Uuid, u64)> {
-        let mut out = Vec::new();
-        for s in &self.shards {
-            let s = s.read().unwrap_or_else(|e| e.into_inner());
-            out.extend(
-                s.iter()
-                    .filter(|(_, e)| !e.job.state.is_terminal())
-                    .map(|(id, e)| (*id, e.ver)),
-            );
-        }
-        out
+        self.jobs
+            .iter()
+            .filter(|(_, e)| !e.job.state.is_terminal())
+            .map(|(id, e)| (*id, e.ver))
+            .collect()
     }
 
     /// Replaces an entry by what a sync poll re-read, if it still has the version the poll
     /// saw (a write since is newer than the read).
     pub fn refresh(&self, ver: u64, job: Job) -> bool {
-        let next = self.tick();
-        let mut shard = self.write(job.id);
-        match shard.get_mut(&job.id) {
-            Some(e) if e.ver == ver => {
-                e.job = job;
-                e.ver = next;
-                e.at = Instant::now();
-                true
-            }
-            _ => false,
-        }
+        let r = self.jobs.entry(job.id).and_compute_with(|cur| match cur {
+            Some(cur) if cur.value().ver == ver => Op::Put(self.entry(job)),
+            _ => Op::Nop,
+        });
+        matches!(r, moka::ops::compute::CompResult::ReplacedWith(_))
     }
 
-    /// How many jobs are cached.
+    /// How many jobs are cached (after moka's pending evictions have run).
     pub fn len(&self) -> usize {
-        self.shards
-            .iter()
-            .map(|s| s.read().unwrap_or_else(|e| e.into_inner()).len())
-            .sum()
+        self.jobs.run_pending_tasks();
+        usize::try_from(self.jobs.entry_count()).unwrap_or(usize::MAX)
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
-
-    fn entry(&self, job: Job) -> Entry {
-        let now = self.tick();
-        Entry {
-            job,
-            ver: now,
-            at: Instant::now(),
-            used: AtomicU64::new(now),
-        }
-    }
-
-    /// Drops the least recently used eighth when full (O(n), once every n/8 inserts at
-    /// most).
-    fn make_room(&self) {
-        if self.len() < CAPACITY {
-            return;
-        }
-        self.removals.fetch_add(1, Ordering::SeqCst);
-        let mut stamps: Vec<u64> = Vec::with_capacity(CAPACITY);
-        for s in &self.shards {
-            let s = s.read().unwrap_or_else(|e| e.into_inner());
-            stamps.extend(s.values().map(|e| e.used.load(Ordering::Relaxed)));
-        }
-        if stamps.is_empty() {
-            return;
-        }
-        let k = (stamps.len() / 8).max(1);
-        let (_, cut, _) = stamps.select_nth_unstable(k - 1);
-        let cut = *cut;
-        for s in &self.shards {
-            s.write()
-                .unwrap_or_else(|e| e.into_inner())
-                .retain(|_, e| e.used.load(Ordering::Relaxed) > cut);
-        }
-    }
-}
-
-/// A finished entry old enough to be checked against the store again.
-fn expired(e: &Entry) -> bool {
-    e.job.state.is_terminal() && e.at.elapsed() >= FINISHED_TTL
 }
 
 #[cfg(test)]

@@ -5,7 +5,6 @@
 //! the cancel flag is; work is sized by [`crate::control::cost`] before a job is queued or a
 //! session created; the retention sweep runs on a thread of its own beside the workers.
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -94,10 +93,8 @@ impl Jobs {
                         // Always, not only when this sweep deleted some: another instance's
                         // sweep may have deleted what this cache still holds.
                         self.cache.forget_finished_before(cutoff);
-                        let m = &self.metrics;
-                        m.retention_jobs.fetch_add(d.jobs as u64, Ordering::Relaxed);
-                        m.retention_sessions
-                            .fetch_add(d.sessions as u64, Ordering::Relaxed);
+                        self.metrics
+                            .record_retention(d.jobs as u64, d.sessions as u64);
                         if d.jobs + d.sessions > 0 {
                             tracing::info!(
                                 jobs = d.jobs,

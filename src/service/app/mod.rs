@@ -22,7 +22,7 @@ pub mod workers;
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::Semaphore;
 
 pub use error::{AppError, AppResult};
 pub use jobs::{Job, JobList, Jobs, JobsConfig};
@@ -35,6 +35,7 @@ pub use crate::service::store::{
 };
 
 use crate::service::metrics::{Gauges, Metrics};
+use crate::service::shutdown::Shutdown;
 use crate::service::store::{Backend, Store, StoreError};
 
 /// The application a server (or a test) drives.
@@ -57,12 +58,13 @@ pub struct Readiness {
 }
 
 impl App {
-    /// Recovers expired jobs and starts the workers over `store`; sessions stop their
-    /// planners when `shutdown` turns true.
+    /// Recovers expired jobs and starts the workers over `store`. When `shutdown` is
+    /// cancelled the workers stop taking jobs and hand the running ones back to the queue,
+    /// and sessions stop their planners.
     pub async fn start(
         store: Arc<dyn Store>,
         cfg: JobsConfig,
-        shutdown: watch::Receiver<bool>,
+        shutdown: Shutdown,
     ) -> Result<App, StoreError> {
         let metrics = Arc::new(Metrics::default());
         let jobs = {
@@ -71,6 +73,13 @@ impl App {
                 .await
                 .map_err(|e| StoreError::Backend(format!("starting the workers: {e}")))??
         };
+        tokio::spawn({
+            let (jobs, shutdown) = (jobs.clone(), shutdown.clone());
+            async move {
+                shutdown.cancelled().await;
+                jobs.begin_shutdown();
+            }
+        });
         let sessions = Arc::new(Sessions::new(
             store.clone(),
             cfg.workers.max(1),
@@ -85,11 +94,6 @@ impl App {
             store,
             cpu: Arc::new(Semaphore::new(crate::service::config::cores())),
         })
-    }
-
-    /// Stops taking jobs and interrupts the running ones (they go back to the queue).
-    pub fn begin_shutdown(&self) {
-        self.jobs.begin_shutdown();
     }
 
     /// Waits (at most `timeout`) for the workers, then hands back what they still run.

@@ -21,7 +21,7 @@ use std::time::Instant;
 use chrono::Utc;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::Semaphore;
 use uuid::Uuid;
 
 use super::{blocking, panic_message, AppError, AppResult, Limits};
@@ -35,6 +35,7 @@ use crate::model::{Problem, Surface};
 use crate::planner::{PlannerSpec, Progress, Steering};
 use crate::service::lock;
 use crate::service::metrics::Metrics;
+use crate::service::shutdown::Shutdown;
 use crate::service::store::{NewStep, SessionRecord, StepRecord, Store};
 
 /// `POST /v1/sessions`.
@@ -181,7 +182,7 @@ pub struct Sessions {
     limits: Limits,
     permits: Arc<Semaphore>,
     metrics: Arc<Metrics>,
-    shutdown: watch::Receiver<bool>,
+    shutdown: Shutdown,
     /// Validated jobs of recent sessions (re-validating a 3-D problem per step is waste).
     cache: Mutex<HashMap<Uuid, Arc<ValidJob>>>,
 }
@@ -280,7 +281,7 @@ impl Sessions {
         permits: usize,
         limits: Limits,
         metrics: Arc<Metrics>,
-        shutdown: watch::Receiver<bool>,
+        shutdown: Shutdown,
     ) -> Sessions {
         Sessions {
             store,
@@ -311,14 +312,9 @@ impl Sessions {
             let _permit = permit;
             catch_unwind(AssertUnwindSafe(|| f(&inner)))
         });
-        let mut shutdown = self.shutdown.clone();
         let out = tokio::select! {
             r = &mut handle => r,
-            _ = async move {
-                if shutdown.wait_for(|v| *v).await.is_err() {
-                    std::future::pending::<()>().await;
-                }
-            } => {
+            _ = self.shutdown.cancelled() => {
                 // Shutting down: stop the planner, record nothing.
                 flag.store(true, Ordering::SeqCst);
                 handle.await
@@ -340,7 +336,7 @@ impl Sessions {
     /// re-plan stops and the step answers with the first cut of the best plan found so far
     /// (or ends the session, `deadline`, when that plan improves nothing).
     fn steering<'a>(&self, flag: &'a AtomicBool) -> Steering<'a> {
-        self.metrics.session_steps.fetch_add(1, Ordering::Relaxed);
+        self.metrics.session_steps.inc();
         Steering {
             cancel: flag,
             progress: &NO_PROGRESS,

@@ -3,7 +3,9 @@
 //!
 //! 1. identifies the API key of `Authorization: Bearer KEY` ([`crate::service::keys`]),
 //! 2. takes a token from the caller's bucket when `--rate-limit` is set (per key; callers
-//!    without a valid key per client IP, so guessing keys is limited too): 429 beyond it,
+//!    without a valid key per client address, so guessing keys is limited too; behind a
+//!    `--trusted-proxy` the address `X-Forwarded-For` names, see [`super::ratelimit`]):
+//!    429 beyond it,
 //! 3. answers 401 without a known key and 403 when the key's scope does not allow the call
 //!    (GET/HEAD need `read`, anything else `submit`, `/v1/audit` `admin`),
 //! 4. hands the handlers the [`Caller`] (whose name a job or session records as
@@ -14,11 +16,8 @@
 //! Without any key configured the service is open as before: every caller may do
 //! everything (the audit log included), and the log records no key name.
 
-use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
-use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::sync::{Arc, Weak};
 
 use axum::extract::{ConnectInfo, FromRequestParts, MatchedPath, Request, State};
 use axum::http::request::Parts;
@@ -28,25 +27,32 @@ use axum::response::{IntoResponse, Response};
 use chrono::Utc;
 
 use super::error::ApiError;
+use super::ratelimit::{Bucket, Limiter, TrustedProxies};
 use super::routes::audit::AUDIT_ROUTE;
 use super::ApiState;
 use crate::service::app::NewAudit;
 use crate::service::config::Config;
 use crate::service::keys::{KeyRing, Scope};
-use crate::service::lock;
 
-/// The keys and the rate limiter, built once from the configuration.
+/// The keys, the rate limiter and the trusted proxies, built once from the configuration.
 pub struct Access {
     keys: KeyRing,
-    limiter: Option<RateLimiter>,
+    limiter: Option<Arc<Limiter>>,
+    proxies: TrustedProxies,
 }
 
 impl Access {
     pub fn new(cfg: &Config) -> Result<Access, String> {
         Ok(Access {
             keys: KeyRing::new(&cfg.api_keys, cfg.api_key.as_deref())?,
-            limiter: cfg.rate_limit.map(RateLimiter::new),
+            limiter: cfg.rate_limit.map(|n| Arc::new(Limiter::new(n))),
+            proxies: TrustedProxies::new(cfg.trusted_proxies.clone()),
         })
+    }
+
+    /// The rate limiter, for the timer that sweeps it (which ends once the limiter is gone).
+    pub fn limiter(&self) -> Option<Weak<Limiter>> {
+        self.limiter.as_ref().map(Arc::downgrade)
     }
 }
 
@@ -170,10 +176,11 @@ pub async fn guard(State(g): State<Arc<Guarded>>, mut req: Request, next: Next) 
     // A reference count, not a copy of the path: reads (most calls) need no string.
     let matched = req.extensions().get::<MatchedPath>().cloned();
     let route = matched.as_ref().map_or("", MatchedPath::as_str);
-    let ip = req
+    let peer = req
         .extensions()
         .get::<ConnectInfo<SocketAddr>>()
         .map(|c| c.0.ip());
+    let ip = access.proxies.client(peer, req.headers());
     let method = req.method().clone();
     let key = if access.keys.is_empty() {
         None
@@ -185,8 +192,8 @@ pub async fn guard(State(g): State<Arc<Guarded>>, mut req: Request, next: Next) 
             Some(k) => Bucket::Key(k.name.clone()),
             None => Bucket::Ip(ip),
         };
-        if let Err(retry_after_s) = l.take(bucket, Instant::now()) {
-            s.app.metrics.rate_limited.fetch_add(1, Ordering::Relaxed);
+        if let Err(retry_after_s) = l.take(bucket) {
+            s.app.metrics.rate_limited.inc();
             return ApiError::RateLimited {
                 limit: l.per_s,
                 retry_after_s,
@@ -237,77 +244,9 @@ pub async fn guard(State(g): State<Arc<Guarded>>, mut req: Request, next: Next) 
     resp
 }
 
-/// Whose tokens a request takes.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub enum Bucket {
-    Key(String),
-    Ip(Option<IpAddr>),
-}
-
-/// Buckets kept before the full (idle) ones are dropped.
-const MAX_BUCKETS: usize = 10_000;
-
-/// A token bucket per [`Bucket`]: `per_s` tokens a second, at most `per_s` saved up.
-pub struct RateLimiter {
-    pub per_s: u32,
-    buckets: Mutex<HashMap<Bucket, (f64, Instant)>>,
-}
-
-impl RateLimiter {
-    pub fn new(per_s: u32) -> RateLimiter {
-        RateLimiter {
-            per_s: per_s.max(1),
-            buckets: Mutex::default(),
-        }
-    }
-
-    fn refill(&self, tokens: f64, since: Instant, now: Instant) -> f64 {
-        let rate = f64::from(self.per_s);
-        (tokens + now.saturating_duration_since(since).as_secs_f64() * rate).min(rate)
-    }
-
-    /// Takes a token from `b`'s bucket at `now`, or says how many whole seconds (>= 1) to
-    /// wait until one is there.
-    pub fn take(&self, b: Bucket, now: Instant) -> Result<(), u64> {
-        let burst = f64::from(self.per_s);
-        let mut m = lock(&self.buckets);
-        if m.len() >= MAX_BUCKETS {
-            m.retain(|_, (t, at)| self.refill(*t, *at, now) < burst);
-        }
-        let e = m.entry(b).or_insert((burst, now));
-        let tokens = self.refill(e.0, e.1, now);
-        if tokens >= 1.0 {
-            *e = (tokens - 1.0, now);
-            Ok(())
-        } else {
-            *e = (tokens, now);
-            let wait = (1.0 - tokens) / burst;
-            Err((wait.ceil() as u64).max(1))
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Duration;
-
-    #[test]
-    fn a_bucket_allows_its_burst_then_refills_at_the_rate() {
-        let l = RateLimiter::new(3);
-        let t0 = Instant::now();
-        let k = || Bucket::Key("a".into());
-        for _ in 0..3 {
-            assert_eq!(l.take(k(), t0), Ok(()));
-        }
-        assert_eq!(l.take(k(), t0), Err(1));
-        // Another bucket is untouched.
-        assert_eq!(l.take(Bucket::Ip(None), t0), Ok(()));
-        // A third of a second later one token is back.
-        let t1 = t0 + Duration::from_millis(340);
-        assert_eq!(l.take(k(), t1), Ok(()));
-        assert_eq!(l.take(k(), t1), Err(1));
-    }
 
     #[test]
     fn scopes_and_actions_by_route() {

@@ -6,7 +6,8 @@
 //! - [`extract`]: path ids and JSON bodies; [`views`]: the JSON shapes and their links
 //! - [`sse`]: a job's server-sent events
 //! - [`error`]: problem+json, including the mapping of the application's errors
-//! - [`access`]: API keys and scopes, rate limits and the audit log of the protected routes;
+//! - [`access`]: API keys and scopes, rate limits ([`ratelimit`]) and the audit log of the
+//!   protected routes;
 //!   [`headers`]: security headers on every answer; [`drain`]: a body the answer did not
 //!   need is read before the answer goes, so that the client reads it
 
@@ -15,6 +16,7 @@ pub mod drain;
 pub mod error;
 pub mod extract;
 pub mod headers;
+pub mod ratelimit;
 pub mod routes;
 pub mod sse;
 pub mod views;
@@ -26,7 +28,6 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, HeaderValue, Method};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use tokio::sync::watch;
 use tower::{Service, ServiceBuilder};
 use tower_http::compression::predicate::{DefaultPredicate, Predicate, SizeAbove};
 use tower_http::compression::CompressionLayer;
@@ -36,6 +37,7 @@ use tower_http::trace::TraceLayer;
 
 use super::app::App;
 use super::config::Config;
+use super::shutdown::Shutdown;
 
 /// What the handlers share: one `Arc`, since axum clones the state of every layer and
 /// handler for every request (a clone is one reference count, not four).
@@ -46,12 +48,12 @@ pub struct ApiState(Arc<Shared>);
 pub struct Shared {
     pub cfg: Arc<Config>,
     pub app: Arc<App>,
-    /// Turns true when the service begins to shut down (ends SSE streams).
-    pub shutdown: watch::Receiver<bool>,
+    /// Cancelled when the service begins to shut down (ends SSE streams).
+    pub shutdown: Shutdown,
 }
 
 impl ApiState {
-    pub fn new(cfg: Arc<Config>, app: Arc<App>, shutdown: watch::Receiver<bool>) -> ApiState {
+    pub fn new(cfg: Arc<Config>, app: Arc<App>, shutdown: Shutdown) -> ApiState {
         ApiState(Arc::new(Shared { cfg, app, shutdown }))
     }
 }
@@ -117,6 +119,9 @@ pub fn app(
         state: state.clone(),
         access: access::Access::new(&cfg)?,
     });
+    if let Some(limiter) = guarded.access.limiter() {
+        tokio::spawn(sweep_buckets(limiter, state.shutdown.clone()));
+    }
     let api = routes::protected(&cfg)
         .router
         .route_layer(middleware::from_fn_with_state(guarded, access::guard));
@@ -173,4 +178,19 @@ async fn track(State(state): State<ApiState>, req: Request, next: Next) -> Respo
         t0.elapsed(),
     );
     resp
+}
+
+/// Drops the rate limiter's full buckets every [`ratelimit::SWEEP_EVERY`], until the
+/// shutdown or until the router (and with it the limiter) is gone.
+async fn sweep_buckets(limiter: std::sync::Weak<ratelimit::Limiter>, stop: Shutdown) {
+    let mut tick = tokio::time::interval(ratelimit::SWEEP_EVERY);
+    tick.tick().await;
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = stop.cancelled() => return,
+        }
+        let Some(l) = limiter.upgrade() else { return };
+        l.sweep();
+    }
 }

@@ -37,7 +37,7 @@ pub async fn events(
     let id = parse_id(&id, "job")?;
     let (mut rx, now) = s.app.jobs.watch(id).await?;
     let (tx, out) = mpsc::channel::<Event>(32);
-    let mut shutdown = s.shutdown.clone();
+    let shutdown = s.shutdown.clone();
     tokio::spawn(async move {
         let mut n = 0u64;
         let jobs = s.app.jobs.clone();
@@ -54,7 +54,7 @@ pub async fn events(
         let mut live = true;
         loop {
             let next: Option<Job> = tokio::select! {
-                _ = shutdown.changed() => break,
+                _ = shutdown.cancelled() => break,
                 _ = tx.closed() => break,
                 r = rx.changed(), if live => match r {
                     Ok(()) => Some(rx.borrow_and_update().clone()),

@@ -1,4 +1,5 @@
-//! `/v1/simulate` (the forward model, synchronous), `/v1/scenarios`, and `/v1/imports`
+//! `/v1/simulate` (the forward model, synchronous), `/v1/scenarios`, `/v1/defaults` (what
+//! every optional request field is when left out), and `/v1/imports`
 //! (a label map or RT Structure Set upload becomes a problem).
 
 use axum::extract::{Multipart, Path, State};
@@ -20,6 +21,7 @@ pub fn routes(cfg: &Config) -> Routes {
     Routes::new()
         .add("/v1/simulate", &["POST"], post(simulate).layer(t))
         .add("/v1/scenarios", &["GET"], get(list).layer(t))
+        .add("/v1/defaults", &["GET"], get(defaults))
         .add("/v1/scenarios/{name}", &["GET"], get(one).layer(t))
         .add("/v1/imports", &["POST"], post(import).layer(t))
         .add("/v1/imports/inspect", &["POST"], post(inspect).layer(t))
@@ -30,6 +32,18 @@ async fn simulate(
     JsonBody(body): JsonBody,
 ) -> Result<Json<SimulateResult>, ApiError> {
     Ok(Json(s.app.simulate(body).await?))
+}
+
+/// What a request's optional fields default to, and the paging bounds of the lists.
+async fn defaults(State(s): State<ApiState>) -> Json<Value> {
+    use super::{audit, jobs, sessions};
+    let mut d = s.app.defaults();
+    d["paging"] = json!({
+        "jobs": {"default": jobs::DEFAULT_LIMIT, "max": jobs::MAX_LIMIT},
+        "steps": {"default": sessions::DEFAULT_STEPS_LIMIT, "max": sessions::MAX_STEPS_LIMIT},
+        "audit": {"default": audit::DEFAULT_LIMIT, "max": audit::MAX_LIMIT},
+    });
+    Json(d)
 }
 
 async fn list(State(s): State<ApiState>) -> Json<Value> {

@@ -43,12 +43,15 @@ async fn readyz(State(s): State<ApiState>) -> Result<Json<serde_json::Value>, Ap
     ))
 }
 
+/// The exposition's media type (Prometheus asks for it, and reads it since 2.5).
+const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
 async fn metrics(State(s): State<ApiState>) -> Result<Response, ApiError> {
     let text = s.app.metrics.render(&s.app.gauges().await?);
     Ok((
         [(
             header::CONTENT_TYPE,
-            HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+            HeaderValue::from_static(OPENMETRICS),
         )],
         text,
     )
