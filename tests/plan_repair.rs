@@ -53,7 +53,7 @@ proptest! {
         };
         check(&state);
         while let Next::Cut(c) = d.next {
-            truth = plant.execute(&truth, &c);
+            truth = plant.execute(&truth, &c, k);
             let observed = plant.observe(&truth, k);
             k += 1;
             (state, d) = unsteered(|s| feedback::step(&v, &state, observed, s));

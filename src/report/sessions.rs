@@ -12,6 +12,7 @@ use std::time::Instant;
 use serde_json::{json, Value};
 
 use crate::control::feedback::{self, Next};
+use crate::control::sensor::Observation;
 use crate::control::{PlanJob, ValidJob};
 use crate::metrics;
 use crate::model::problem::from_value;
@@ -93,7 +94,7 @@ fn drive(job: &ValidJob) -> Driven {
     let mut full_plans = 0;
     while let Next::Cut(_) = d.next {
         for c in state.pending() {
-            truth = plant.execute(&truth, &c);
+            truth = plant.execute(&truth, &c, cuts);
             cuts += 1;
         }
         let observed = plant.observe(&truth, cuts - 1);
@@ -260,11 +261,14 @@ async fn robot(
             _ => break,
         };
         for c in &pending {
-            truth = plant.execute(&truth, c);
+            truth = plant.execute(&truth, c, cuts);
             cuts += 1;
         }
         let observed = plant.observe(&truth, cuts - 1);
-        let obs = json!({"points": observed.to_triples(), "step": cuts});
+        let obs = match observed {
+            Observation::Points(s) => json!({"points": s.to_triples(), "step": cuts}),
+            Observation::Heights(z) => json!({"heights": z, "step": cuts}),
+        };
         let t = Instant::now();
         s = post(addr, &format!("/v1/sessions/{id}/observations"), &obs).await?;
         lat.push(t.elapsed().as_secs_f64());
