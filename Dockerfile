@@ -11,7 +11,7 @@ FROM rust:1-bookworm AS build
 WORKDIR /src
 # Dependencies first: this layer is reused while only the sources change.
 COPY Cargo.toml Cargo.lock ./
-# The target CPU baseline (x86-64-v2 on x86-64; README "Build"): before any crate builds.
+# The target CPU baseline (x86-64-v2 on x86-64; README "Set up"): before any crate builds.
 COPY .cargo .cargo
 # Stand-ins for the sources (and the bench target Cargo.toml names, which the image does not
 # build), so that this layer holds the dependencies alone.
