@@ -16,7 +16,10 @@ const END: &str = "<!-- reproduce: end -->";
 fn quoted() -> String {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/benchmarks.md");
     let doc = std::fs::read_to_string(&path).expect("docs/benchmarks.md is readable");
-    let start = doc.find(BEGIN).expect("docs/benchmarks.md has the begin marker") + BEGIN.len();
+    let start = doc
+        .find(BEGIN)
+        .expect("docs/benchmarks.md has the begin marker")
+        + BEGIN.len();
     let len = doc[start..]
         .find(END)
         .expect("docs/benchmarks.md has the end marker");
@@ -45,7 +48,10 @@ fn printed(r: &PlanResult) -> [String; 3] {
 /// compared).
 fn figures(group: &str) -> [String; 3] {
     let f: Vec<&str> = group.split_whitespace().collect();
-    assert!(f.len() >= 3, "a column group with fewer than 3 figures: {group:?}");
+    assert!(
+        f.len() >= 3,
+        "a column group with fewer than 3 figures: {group:?}"
+    );
     [f[0].into(), f[1].into(), f[2].into()]
 }
 
