@@ -10,6 +10,10 @@
 # Both base images stay in podman's store, so a second run skips them; the build layers
 # are cached as well (only the crate itself rebuilds when src/ changes).
 # Usage: deploy/container-check.sh        (as root, or with sudo for apt-get/debootstrap)
+# Time on a fresh machine (measured on the project's 2 shared cores at load 22-25, so a quiet
+# machine takes a fraction): debootstrap 3 min, import 1 min, the rust base image 7 min
+# (copying the toolchain), the podman build 52 min (dependencies 31 min, the crate 15 min),
+# running and planning through the container a few seconds.
 # Environment: CONTAINER_CHECK_WORK (default /var/tmp/ablation-container-check) keeps the
 # rootfs and the toolchain copy; CONTAINER_CHECK_PORT (default: a free port) the host port;
 # CONTAINER_CHECK_KEEP=1 keeps the image afterwards.
