@@ -366,7 +366,10 @@ async fn behind_a_trusted_proxy_each_forwarded_client_has_its_own_bucket() {
     let s = TestServer::start(|c| {
         c.workers = 0;
         c.rate_limit = Some(1);
-        c.trusted_proxies = vec!["127.0.0.1".parse().unwrap(), "10.0.0.0/8".parse().unwrap()];
+        c.trusted_proxies = vec![
+            "127.0.0.1/32".parse().unwrap(),
+            "10.0.0.0/8".parse().unwrap(),
+        ];
     })
     .await;
     assert_eq!(forwarded(&s, "198.51.100.1").await, 200);

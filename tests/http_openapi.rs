@@ -172,7 +172,10 @@ async fn every_documented_default_is_the_services() {
             checked += 1;
         }
     }
-    assert!(same(&doc["components"]["schemas"]["Seed"]["default"], &d["seed"]));
+    assert!(same(
+        &doc["components"]["schemas"]["Seed"]["default"],
+        &d["seed"]
+    ));
     assert!(checked >= 25, "only {checked} defaults checked");
     for (path, list) in [
         ("/v1/jobs", "jobs"),
@@ -185,8 +188,14 @@ async fn every_documented_default_is_the_services() {
             .iter()
             .find(|p| p["name"] == "limit")
             .unwrap_or_else(|| panic!("{path}: no limit"));
-        assert_eq!(limit["schema"]["default"], d["paging"][list]["default"], "{path}");
-        assert_eq!(limit["schema"]["maximum"], d["paging"][list]["max"], "{path}");
+        assert_eq!(
+            limit["schema"]["default"], d["paging"][list]["default"],
+            "{path}"
+        );
+        assert_eq!(
+            limit["schema"]["maximum"], d["paging"][list]["max"],
+            "{path}"
+        );
     }
     s.stop().await;
 }

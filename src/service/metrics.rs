@@ -196,7 +196,9 @@ impl Metrics {
             status,
         };
         self.http_requests.get_or_create(&labels).inc();
-        let route = RouteLabel { route: labels.route };
+        let route = RouteLabel {
+            route: labels.route,
+        };
         self.http_durations
             .get_or_create(&route)
             .observe(took.as_secs_f64());

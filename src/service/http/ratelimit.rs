@@ -72,7 +72,8 @@ impl<C: Clock> Limiter<C> {
             Bucket::Ip(_) if self.buckets.len() >= MAX_BUCKETS => {
                 let now = self.buckets.clock().now();
                 let mut swept = lock(&self.swept);
-                let due = swept.is_none_or(|t| Duration::from(now.duration_since(t)) >= SWEEP_EVERY_FULL);
+                let due =
+                    swept.is_none_or(|t| Duration::from(now.duration_since(t)) >= SWEEP_EVERY_FULL);
                 if due {
                     *swept = Some(now);
                     drop(swept);

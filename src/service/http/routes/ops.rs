@@ -49,10 +49,7 @@ const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=
 async fn metrics(State(s): State<ApiState>) -> Result<Response, ApiError> {
     let text = s.app.metrics.render(&s.app.gauges().await?);
     Ok((
-        [(
-            header::CONTENT_TYPE,
-            HeaderValue::from_static(OPENMETRICS),
-        )],
+        [(header::CONTENT_TYPE, HeaderValue::from_static(OPENMETRICS))],
         text,
     )
         .into_response())
