@@ -904,6 +904,19 @@ components:
           items:
             type: array
             items: {type: number}
+    ObservedHeights:
+      description: |
+        Measured heights on the grid, mm: the visible top of the surface (docs/model.md, "The
+        sensor"). 2-D problems - one value per x; 3-D - rows `z[iy][ix]` or one row-major array.
+        `null` is a height the sensor did not see: no information (never read as 0); at least one
+        must be a number.
+      anyOf:
+        - type: array
+          items: {type: [number, 'null']}
+        - type: array
+          items:
+            type: array
+            items: {type: [number, 'null']}
     ProblemSpec:
       type: object
       description: |
@@ -1025,14 +1038,44 @@ components:
         max_pairs: {type: integer, minimum: 1}
     Plant:
       type: object
-      description: The built-in plant simulator's true tissue (and beam) and its measurement noise.
+      description: |
+        The built-in plant simulator (docs/model.md, "Plants outside the model"): its true tissue,
+        beam and profile, tissue that differs by place or depth, pulse jitter, and its sensor. Every
+        draw comes from a stream of the job's seed. A sensor with outliers or dropouts measures
+        heights on the grid (the visible top of the surface, some missing), as a depth sensor does;
+        otherwise it measures the points.
       additionalProperties: false
       required: [beta, phi]
       properties:
         beta: {type: number, exclusiveMinimum: 0}
         phi: {type: number, minimum: 0}
-        w: {type: number, exclusiveMinimum: 0}
-        noise_std: {type: number, minimum: 0, description: 'mm, 1 sigma on each z'}
+        w: {type: number, exclusiveMinimum: 0, description: 'the true 1/e^2 beam radius, mm (default the laser''s)'}
+        order: {type: number, minimum: 1, maximum: 10, description: 'the true super-Gaussian order P (default the laser''s, 1: Gaussian)'}
+        patches:
+          type: array
+          description: Boxes of other tissue; a point takes the tissue of the first box holding its current position, else the plant's beta and phi.
+          items: {$ref: '#/components/schemas/PlantPatch'}
+        pulse_jitter: {type: number, minimum: 0, maximum: 1, description: 'each executed cut''s energy is multiplied by max(0, 1 + j N(0, 1))'}
+        outlier_rate: {type: number, minimum: 0, maximum: 1, description: 'probability that a measured height is off by +-outlier_mm (sign at random)'}
+        outlier_mm: {type: number, minimum: 0, maximum: 1000}
+        dropout: {type: number, minimum: 0, exclusiveMaximum: 1, description: 'probability that a measured height is missing'}
+        noise_std: {type: number, minimum: 0, maximum: 1000, description: 'mm, 1 sigma on each z'}
+    PlantPatch:
+      type: object
+      additionalProperties: false
+      required: [x, beta, phi]
+      properties:
+        x: {$ref: '#/components/schemas/Range'}
+        y: {$ref: '#/components/schemas/Range'}
+        z: {$ref: '#/components/schemas/Range'}
+        beta: {type: number, exclusiveMinimum: 0}
+        phi: {type: number, minimum: 0}
+    Range:
+      type: array
+      description: '[lo, hi] in problem coordinates, mm, lo <= hi'
+      items: {type: number}
+      minItems: 2
+      maxItems: 2
     Control:
       type: object
       additionalProperties: false
@@ -1254,7 +1297,7 @@ components:
       description: Exactly one of `heights` and `points`.
       additionalProperties: false
       properties:
-        heights: {$ref: '#/components/schemas/Heights'}
+        heights: {$ref: '#/components/schemas/ObservedHeights'}
         points:
           type: array
           description: One point per grid point, in grid order.
@@ -1275,6 +1318,7 @@ components:
           items: {$ref: '#/components/schemas/Cut'}
         observed:
           type: array
+          description: The points observed (as posted, or as the plant measured them); for heights, the points the controller believes after reading them (a height map does not say where each point is). `metrics` are of these.
           items: {$ref: '#/components/schemas/Point'}
         metrics: {$ref: '#/components/schemas/Metrics'}
         done: {type: boolean}

@@ -334,6 +334,27 @@ async fn bad_sessions_and_observations_are_422_naming_the_field() {
             "control.plant.beta",
         ),
         (
+            json!({"scenario": "square-well", "plant": {"beta": 1.0, "phi": 1.0,
+                   "patches": [{"x": [1.0, 0.0], "beta": 1.0, "phi": 1.0}]}}),
+            "control.plant.patches[0].x",
+        ),
+        (
+            json!({"scenario": "square-well", "plant": {"beta": 1.0, "phi": 1.0, "order": 11}}),
+            "control.plant.order",
+        ),
+        (
+            json!({"scenario": "square-well", "plant": {"beta": 1.0, "phi": 1.0, "dropout": -0.1}}),
+            "control.plant.dropout",
+        ),
+        (
+            json!({"scenario": "square-well", "plant": {"beta": 1.0, "phi": 1.0, "outlier_rate": -1}}),
+            "control.plant.outlier_rate",
+        ),
+        (
+            json!({"scenario": "square-well", "plant": {"beta": 1.0, "phi": 1.0, "focus": 1}}),
+            "",
+        ),
+        (
             json!({"scenario": "square-well", "planner": {"kind": "graph-search", "k_f": 0}}),
             "planner.k_f",
         ),
@@ -351,6 +372,7 @@ async fn bad_sessions_and_observations_are_422_naming_the_field() {
     let cases = [
         (json!({"heights": [0.0, 1.0]}), "heights"),
         (json!({"heights": heights}), "heights[3]"),
+        (json!({"heights": vec![Value::Null; 100]}), "heights"),
         (json!({"points": [[0.0, 0.0, 0.0]]}), "points"),
         (json!({"points": [[0.0, 0.0]]}), "points[0]"),
         (json!({}), "heights"),
@@ -427,6 +449,12 @@ async fn a_3d_session_takes_heights_as_rows_or_row_major() {
             .unwrap()
             .iter()
             .map(|p| p[2].as_f64().unwrap())
+            .collect();
+        // A sensor misses some heights: null, no information.
+        let z: Vec<Value> = z
+            .iter()
+            .enumerate()
+            .map(|(i, h)| if i % 7 == 3 { Value::Null } else { json!(h) })
             .collect();
         let body = if step == 1 {
             json!({"heights": z.chunks(9).map(|r| r.to_vec()).collect::<Vec<_>>()})

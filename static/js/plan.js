@@ -98,6 +98,12 @@ export function planPage(root) {
     beta: numberInput("control.plant.beta", "number", "problem's β"),
     phi: numberInput("control.plant.phi", "number", "problem's φ"),
     noise_std: numberInput("control.plant.noise_std", "number", "0"),
+    w: numberInput("control.plant.w", "number", "laser's w"),
+    order: numberInput("control.plant.order", "number", "laser's order"),
+    pulse_jitter: numberInput("control.plant.pulse_jitter", "number", "0"),
+    outlier_rate: numberInput("control.plant.outlier_rate", "number", "0"),
+    outlier_mm: numberInput("control.plant.outlier_mm", "number", "0"),
+    dropout: numberInput("control.plant.dropout", "number", "0"),
   };
   const identify = h("input", { type: "checkbox", id: "identify", "data-path": "control.identify" });
   const seed = h("input", { type: "number", min: "0", step: "1", value: "1", "data-path": "seed", inputmode: "numeric" });
@@ -110,8 +116,11 @@ export function planPage(root) {
     h("fieldset", {}, h("legend", {}, "Control and plant"),
       h("div.row", {}, field("Mode", modeSel),
         field("Plant β (J/mm³)", plant.beta), field("Plant φ (J/mm²)", plant.phi), field("Sensor noise σ (mm)", plant.noise_std),
+        field("Plant beam w (mm)", plant.w), field("Plant beam order P", plant.order),
+        field("Pulse jitter", plant.pulse_jitter), field("Outlier rate", plant.outlier_rate),
+        field("Outlier size (mm)", plant.outlier_mm), field("Dropout", plant.dropout),
         h("div.field.check", {}, identify, h("label", { for: "identify" }, "Identify β and φ online (feedback)"))),
-      h("p.hint", {}, "The plant is the simulated tissue the cuts act on (feedback and sessions); empty fields take the problem's tissue.")),
+      h("p.hint", {}, "The plant is the simulated tissue the cuts act on (feedback and sessions); empty fields take the problem's tissue and laser. With outliers or dropouts its sensor measures heights on the grid; patches of other tissue go in the JSON (control.plant.patches).")),
     h("div.row", {}, field("Seed", seed), h("div.field.end", {}, h("span.buttons", {}, submit, startSession))),
     errors);
 

@@ -1,0 +1,55 @@
+//! A session fed heights by an outside client (docs/model.md, "The sensor"): the height map
+//! is the visible surface, not the points, and angled graph-search cuts move points
+//! sideways; the controller must read it as safely and as well as the points themselves.
+
+use ablation_planner::control::{Plant, PlantSpec};
+use ablation_planner::metrics;
+use serde_json::json;
+
+#[path = "common/feedback.rs"]
+mod fbtest;
+use fbtest::{drive, job, Report};
+
+/// The job a client drives (no plant of its own: the client fires the cuts) and the
+/// client's tissue, beta -6 % and phi +3 % of nominal, with noise 0.01 mm.
+fn two_cut_graph(seed: u64) -> (ablation_planner::control::ValidJob, Plant) {
+    let v = job(json!({
+        "scenario": "two-cut",
+        "planner": {"kind": "graph-search", "k_f": 3000, "max_cuts": 150},
+        "control": {"mode": "feedback", "noise_std": 0.01},
+        "seed": seed
+    }))
+    .validate()
+    .unwrap();
+    let t = v.problem.tissue;
+    let mut spec = PlantSpec::tissue(0.94 * t.beta, 1.03 * t.phi);
+    spec.noise_std = Some(0.01);
+    let plant = spec.resolve(&v.problem, seed).unwrap();
+    (v, plant)
+}
+
+#[test]
+fn a_graph_search_session_fed_heights_is_as_safe_and_as_good_as_one_fed_points() {
+    for seed in [1] {
+        let (v, plant) = two_cut_graph(seed);
+        let p = &v.problem;
+        let start = p.initial_surface();
+        let lambda = v.planner.horizon().lambda;
+        let points = drive(&v, &plant, Report::Points, seed);
+        let heights = drive(&v, &plant, Report::Heights { drop_every: 0 }, seed);
+        let mp = metrics::evaluate(p, &start, &points.truth, lambda);
+        let mh = metrics::evaluate(p, &start, &heights.truth, lambda);
+        eprintln!(
+            "seed {seed}: points {} cuts mse {:.3e} viol {}; heights {} cuts mse {:.3e} viol {}",
+            points.cuts, mp.mse, mp.violating_points, heights.cuts, mh.mse, mh.violating_points
+        );
+        assert_eq!(mp.violating_points, 0);
+        assert_eq!(mh.violating_points, 0, "seed {seed}: fed heights");
+        assert!(
+            mh.mse <= 1.5 * mp.mse,
+            "seed {seed}: MSE fed heights {:.3e}, fed points {:.3e}",
+            mh.mse,
+            mp.mse
+        );
+    }
+}
