@@ -30,18 +30,23 @@ fn two_cut_graph(seed: u64) -> (ablation_planner::control::ValidJob, Plant) {
 
 #[test]
 fn a_graph_search_session_fed_heights_is_as_safe_and_as_good_as_one_fed_points() {
-    for seed in [1] {
+    for seed in [1, 2] {
         let (v, plant) = two_cut_graph(seed);
         let p = &v.problem;
         let start = p.initial_surface();
         let lambda = v.planner.horizon().lambda;
         let points = drive(&v, &plant, Report::Points, seed);
         let heights = drive(&v, &plant, Report::Heights { drop_every: 0 }, seed);
+        // A sensor that misses every 7th height: no information there, still safe.
+        let gaps = drive(&v, &plant, Report::Heights { drop_every: 7 }, seed);
+        let mg = metrics::evaluate(p, &start, &gaps.truth, lambda);
+        assert_eq!(mg.violating_points, 0, "seed {seed}: heights with nulls");
         let mp = metrics::evaluate(p, &start, &points.truth, lambda);
         let mh = metrics::evaluate(p, &start, &heights.truth, lambda);
         eprintln!(
-            "seed {seed}: points {} cuts mse {:.3e} viol {}; heights {} cuts mse {:.3e} viol {}",
-            points.cuts, mp.mse, mp.violating_points, heights.cuts, mh.mse, mh.violating_points
+            "seed {seed}: points {} cuts mse {:.3e} viol {}; heights {} cuts mse {:.3e} viol {}; with nulls {} cuts mse {:.3e}",
+            points.cuts, mp.mse, mp.violating_points, heights.cuts, mh.mse, mh.violating_points,
+            gaps.cuts, mg.mse
         );
         assert_eq!(mp.violating_points, 0);
         assert_eq!(mh.violating_points, 0, "seed {seed}: fed heights");
