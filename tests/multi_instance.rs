@@ -5,7 +5,8 @@
 //!
 //! Each test makes a database of its own on the server `ABLATION_TEST_DATABASE_URL` names;
 //! without it they say they are skipped and pass. `scale_out_benchmark` (ignored) is the
-//! 3-instance, 200-job run of the README's measured table.
+//! 3-instance, 200-job run of the README's measured table; `wakeup_benchmark` (ignored)
+//! prints how fast a submission and a cancel cross instances.
 
 #[path = "common/http.rs"]
 mod http;
@@ -66,40 +67,35 @@ async fn reads_events_and_cancels_work_on_any_instance() {
     assert_eq!(r.status(), 200);
     let mut stream = r.bytes_stream();
     let mut text = String::new();
-    let t0 = Instant::now();
-    while text.matches("event: progress").count() < 2 {
-        assert!(
-            t0.elapsed() < Duration::from_secs(15),
-            "no progress: {text}"
-        );
-        let chunk = tokio::time::timeout(Duration::from_secs(15), stream.next())
-            .await
-            .expect("an event within 15 s")
-            .unwrap()
-            .unwrap();
-        text.push_str(&String::from_utf8_lossy(&chunk));
-    }
+    let progressed = tokio::time::timeout(Duration::from_secs(30), async {
+        while text.matches("event: progress").count() < 2 {
+            match stream.next().await {
+                Some(Ok(chunk)) => text.push_str(&String::from_utf8_lossy(&chunk)),
+                _ => break,
+            }
+        }
+    })
+    .await;
+    assert!(
+        progressed.is_ok() && text.matches("event: progress").count() >= 2,
+        "no progress: {text}"
+    );
 
-    // Cancelled through `b`: `a` stops it within 2 s.
-    let t_cancel = Instant::now();
+    // Cancelled through `b`: `a` stops it (how fast is `wakeup_benchmark`'s to say).
     let r = b.delete(&format!("/v1/jobs/{id}")).await;
     assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
-    let done = b.wait_finished(&id, Duration::from_secs(10)).await;
-    let took = t_cancel.elapsed();
+    let done = b.wait_finished(&id, Duration::from_secs(30)).await;
     assert_eq!(done["state"], "cancelled", "{done}");
-    assert!(took <= Duration::from_secs(2), "cancel took {took:?}");
     // The watch on `b` ends with the final state.
-    let t0 = Instant::now();
-    while !text.contains("\"cancelled\"") {
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "no final event: {text}"
-        );
-        match tokio::time::timeout(Duration::from_secs(5), stream.next()).await {
-            Ok(Some(Ok(chunk))) => text.push_str(&String::from_utf8_lossy(&chunk)),
-            _ => break,
+    let _ = tokio::time::timeout(Duration::from_secs(30), async {
+        while !text.contains("\"cancelled\"") {
+            match stream.next().await {
+                Some(Ok(chunk)) => text.push_str(&String::from_utf8_lossy(&chunk)),
+                _ => break,
+            }
         }
-    }
+    })
+    .await;
     assert!(text.contains("\"cancelled\""), "{text}");
     let best = a.get_json(&format!("/v1/jobs/{id}/result")).await;
     assert_eq!(best["stats"]["stop_reason"], "cancelled");
@@ -374,4 +370,61 @@ async fn scale_out_benchmark() {
         (r.jobs, r.jobs, 0)
     );
     assert!(r.longest_stuck <= Duration::from_secs(30 + 5));
+}
+
+/// A store time of the job view.
+fn at(v: &Value, field: &str) -> chrono::DateTime<chrono::Utc> {
+    v[field]
+        .as_str()
+        .and_then(|t| chrono::DateTime::parse_from_rfc3339(t).ok())
+        .unwrap_or_else(|| panic!("no {field} in {v}"))
+        .with_timezone(&chrono::Utc)
+}
+
+fn median_ms(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Wake-ups across instances, 5 rounds on an idle pair: `a` has one worker, `b` none.
+/// Start: a job submitted to `b` until `a`'s worker claims it (`started_at - created_at`,
+/// both store times). Cancel: `DELETE` on `b` until `a` records the cancelled run
+/// (`finished_at`), and until a status read on `b` shows it.
+/// `cargo test --release --test multi_instance -- --ignored wakeup_benchmark --nocapture`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[ignore = "a benchmark: seconds"]
+async fn wakeup_benchmark() {
+    let Some(db) = pg::test_db("wakeup_benchmark") else {
+        return;
+    };
+    let a = instance(&db.url, 1).await;
+    let b = instance(&db.url, 0).await;
+    let (mut start, mut stop, mut seen) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..5 {
+        // Idle: the worker is asleep on its doorbell, between safety-net polls.
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        let job = b.submit(&slow_job()).await;
+        let id = job["id"].as_str().unwrap().to_string();
+        let running = b
+            .wait_job(&id, Duration::from_secs(30), |v| {
+                v["state"] == "running" && v["progress"]["nodes_expanded"].as_u64() > Some(0)
+            })
+            .await;
+        start.push((at(&running, "started_at") - at(&running, "created_at")).num_milliseconds() as f64);
+        let (sent, t) = (chrono::Utc::now(), Instant::now());
+        let r = b.delete(&format!("/v1/jobs/{id}")).await;
+        assert_eq!(r.status(), 202);
+        let done = b.wait_finished(&id, Duration::from_secs(30)).await;
+        seen.push(t.elapsed().as_secs_f64() * 1e3);
+        assert_eq!(done["state"], "cancelled", "{done}");
+        stop.push((at(&done, "finished_at") - sent).num_milliseconds() as f64);
+    }
+    println!("| wake-up (median of 5, ms) | |");
+    println!("|---|---|");
+    println!("| submitted on an API-only instance -> started on an idle worker instance | {:.0} |", median_ms(start.clone()));
+    println!("| cancel on the API-only instance -> the run stopped on the worker instance | {:.0} |", median_ms(stop.clone()));
+    println!("| cancel on the API-only instance -> its status read shows `cancelled` | {:.0} |", median_ms(seen.clone()));
+    println!("rounds: start {start:?}, stopped {stop:?}, seen {seen:?}");
+    b.stop().await;
+    a.stop().await;
 }

@@ -44,7 +44,10 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
     /// A `postgres://` URL: the store is that PostgreSQL database, which any number of
-    /// instances may share. Without it the embedded SQLite in `--data-dir`.
+    /// instances may share. Without it the embedded SQLite in `--data-dir`. TLS as libpq
+    /// reads the URL: `?sslmode=require` (encrypted), `?sslmode=verify-full&sslrootcert=
+    /// /path/ca.pem` (encrypted, the server's certificate checked against that authority
+    /// and the host name); `prefer` by default.
     #[arg(long, env = "ABLATION_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<String>,
     /// Planner worker threads (default: the number of cores). 0 accepts and queues jobs

@@ -1,6 +1,7 @@
 //! A throw-away PostgreSQL database per test, on the server `ABLATION_TEST_DATABASE_URL`
 //! names (`.ci/run` sets it). Without the variable the PostgreSQL tests say they are
-//! skipped and pass. Included with `#[path = "common/pg.rs"] mod pg;`.
+//! skipped and pass, except under `CI=true`, where a missing server fails them: CI must
+//! not go green on tests it never ran. Included with `#[path = "common/pg.rs"] mod pg;`.
 #![allow(dead_code)]
 
 use postgres::{Client, NoTls};
@@ -15,9 +16,19 @@ pub struct TestDb {
     name: String,
 }
 
-/// Whether a server is configured; says that `test` is skipped when not.
+/// Whether `CI=true` is set: then a PostgreSQL test without a server fails.
+pub fn in_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v.eq_ignore_ascii_case("true"))
+}
+
+/// Whether a server is configured; says that `test` is skipped when not, and fails it
+/// under `CI=true`.
 pub fn available(test: &str) -> bool {
     let set = std::env::var(URL_VAR).is_ok_and(|u| !u.is_empty());
+    assert!(
+        set || !in_ci(),
+        "{test}: {URL_VAR} is not set and CI=true: the PostgreSQL tests must run in CI"
+    );
     if !set {
         // Written past the test harness's capture, so that a run shows what it skipped.
         use std::io::Write;

@@ -113,6 +113,8 @@ pub struct Jobs {
     /// What status reads answer from.
     pub(super) cache: StatusCache,
     pub(super) bell: Doorbell,
+    /// Wakes the live-sync thread when the store says another instance changed a job.
+    pub(super) sync_bell: Doorbell,
     /// Wakes the lease keeper at shutdown.
     pub(super) stop: Stop,
     pub(super) stopping: AtomicBool,
@@ -156,6 +158,7 @@ impl Jobs {
             hub: Hub::default(),
             cache: StatusCache::default(),
             bell: Doorbell::default(),
+            sync_bell: Doorbell::default(),
             stop: Stop::default(),
             stopping: AtomicBool::new(false),
             busy: AtomicUsize::new(0),
@@ -165,6 +168,7 @@ impl Jobs {
             instance: Uuid::new_v4(),
         });
         jobs.spawn_threads()?;
+        jobs.listen();
         Ok(jobs)
     }
 

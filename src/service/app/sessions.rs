@@ -35,7 +35,7 @@ use crate::model::{Problem, Surface};
 use crate::planner::{PlannerSpec, Progress, Steering};
 use crate::service::lock;
 use crate::service::metrics::Metrics;
-use crate::service::store::{NewStep, SessionRecord, StepRecord, Store};
+use crate::service::store::{NewStep, SessionRecord, SessionStore, StepRecord};
 
 /// `POST /v1/sessions`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -176,7 +176,7 @@ fn summary(rec: &SessionRecord) -> AppResult<Summary> {
 }
 
 pub struct Sessions {
-    store: Arc<dyn Store>,
+    store: Arc<dyn SessionStore>,
     /// The step limit (`max_step`) and the memory limit a new session must fit.
     limits: Limits,
     permits: Arc<Semaphore>,
@@ -276,7 +276,7 @@ fn done_error(rec: &SessionRecord) -> AppError {
 
 impl Sessions {
     pub fn new(
-        store: Arc<dyn Store>,
+        store: Arc<dyn SessionStore>,
         permits: usize,
         limits: Limits,
         metrics: Arc<Metrics>,

@@ -1,15 +1,21 @@
 //! Live state across instances on a shared store: a job may run on one instance and be
-//! watched or cancelled through another. One thread per instance polls the store twice a
-//! second, and only for what it has live:
+//! watched or cancelled through another.
+//!
+//! The store's wake-ups ([`QueueEvent`], `LISTEN` / `NOTIFY` on PostgreSQL) carry the news
+//! at once: a job queued anywhere rings the workers' doorbell, a cancel requested anywhere
+//! reaches the planner's flag here, and a job changed anywhere wakes the sync thread. That
+//! thread also polls the store every [`SYNC_EVERY`] (the safety net for a wake-up missed
+//! while the store's listener reconnects), and only for what it has live:
 //! - the jobs its workers run: cancels requested elsewhere (between the run's progress
 //!   writes) reach the planner's flag;
 //! - the jobs it watches that another instance runs (or that wait in the queue): their
 //!   stored snapshot (the owner writes progress as often as this polls) goes to the
 //!   watchers, and the final one ends the watch;
 //! - the jobs in its status cache that have not finished and do not run here: re-read in
-//!   one query, so that a status read here shows another instance's claim, progress,
-//!   cancel or finish at most [`SYNC_EVERY`] plus one store round trip late (the staleness
-//!   bound of `GET /v1/jobs/{id}` across instances).
+//!   one query, so that a status read here shows another instance's claim, cancel or
+//!   finish a store round trip after its wake-up, and its progress at most [`SYNC_EVERY`]
+//!   plus one round trip late (the staleness bound of `GET /v1/jobs/{id}` across
+//!   instances).
 //!
 //! A single instance with its embedded store has everything in memory and runs no such
 //! thread.
@@ -19,8 +25,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use chrono::Utc;
+use uuid::Uuid;
 
 use super::jobs::{Job, Jobs};
+use crate::service::store::{EventSink, QueueEvent};
 
 /// How often the store is polled for other instances' changes.
 pub const SYNC_EVERY: Duration = Duration::from_millis(250);
@@ -30,9 +38,51 @@ const REFRESH_BATCH: usize = 500;
 impl Jobs {
     pub(super) fn sync_loop(self: Arc<Self>) {
         while !self.is_stopping() {
+            let seen = self.sync_bell.generation();
             self.sync_once();
-            if self.stop.wait(SYNC_EVERY) {
-                break;
+            self.sync_bell.wait_since(seen, SYNC_EVERY);
+        }
+    }
+
+    /// Hears the store's wake-ups from now on (a store without other instances has none).
+    pub(super) fn listen(self: &Arc<Self>) {
+        let me = Arc::downgrade(self);
+        let sink: EventSink = Box::new(move |ev| {
+            if let Some(j) = me.upgrade() {
+                j.on_event(ev);
+            }
+        });
+        match self.store.subscribe(sink) {
+            Ok(true) => tracing::debug!("listening for the store's wake-ups"),
+            Ok(false) => {}
+            Err(e) => tracing::warn!(error = %e, "no wake-ups from the store; polling only"),
+        }
+    }
+
+    /// One wake-up, on the store's thread: rings what waits for it and returns at once.
+    fn on_event(&self, ev: QueueEvent) {
+        match ev {
+            QueueEvent::Queued => self.bell.ring(false),
+            QueueEvent::CancelRequested(id) => {
+                self.cancel_from_elsewhere(id);
+                self.sync_bell.ring(true);
+            }
+            QueueEvent::Changed(_) => self.sync_bell.ring(true),
+            QueueEvent::Resync => {
+                self.bell.ring(true);
+                self.sync_bell.ring(true);
+            }
+        }
+    }
+
+    /// A cancel requested through another instance for a job running here: the planner's
+    /// flag, and the watchers see the request.
+    fn cancel_from_elsewhere(&self, id: Uuid) {
+        if let Some(l) = self.hub.get(id) {
+            if l.running_here.load(Ordering::SeqCst) && !l.user_cancel.load(Ordering::SeqCst) {
+                tracing::info!(job = %id, "cancel requested through another instance");
+                l.cancel_by_user();
+                l.tx.send_modify(|v| v.cancel_requested = true);
             }
         }
     }
@@ -49,13 +99,7 @@ impl Jobs {
             match self.store.cancel_requests(self.instance) {
                 Ok(ids) => {
                     for id in ids {
-                        if let Some(l) = self.hub.get(id) {
-                            if !l.user_cancel.load(Ordering::SeqCst) {
-                                tracing::info!(job = %id, "cancel requested through another instance");
-                                l.cancel_by_user();
-                                l.tx.send_modify(|v| v.cancel_requested = true);
-                            }
-                        }
+                        self.cancel_from_elsewhere(id);
                     }
                 }
                 Err(e) => tracing::warn!(error = %e, "polling for cancels failed"),

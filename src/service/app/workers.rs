@@ -1,7 +1,8 @@
 //! The worker pool: a fixed number of std threads claim the oldest queued job
-//! (`Store::claim_next_job`) and run the planner there, never on tokio's threads. A
-//! doorbell (condvar) wakes an idle worker when a job arrives; workers also poll the store
-//! every half second, which is what a shared queue needs.
+//! (`JobQueue::claim_next_job`) and run the planner there, never on tokio's threads. A
+//! doorbell (condvar) wakes an idle worker when a job arrives, here or (on a shared store,
+//! through the store's wake-ups, see [`super::sync`]) on another instance; workers also
+//! poll the store every half second, the safety net for a wake-up missed.
 //!
 //! Planner threads (the workers and rayon's pool) run under `SCHED_IDLE` or a nice value
 //! (`--planner-sched`, [`crate::service::lower_priority`]) and take no lock that anything
@@ -47,7 +48,7 @@ pub struct Doorbell {
 }
 
 impl Doorbell {
-    fn generation(&self) -> u64 {
+    pub(super) fn generation(&self) -> u64 {
         *lock(&self.generation)
     }
     pub fn ring(&self, all: bool) {
@@ -58,7 +59,7 @@ impl Doorbell {
             self.cv.notify_one();
         }
     }
-    fn wait_since(&self, seen: u64, timeout: Duration) {
+    pub(super) fn wait_since(&self, seen: u64, timeout: Duration) {
         let g = lock(&self.generation);
         let _ = self.cv.wait_timeout_while(g, timeout, |n| *n == seen);
     }
@@ -158,6 +159,7 @@ impl Jobs {
             }
         }
         self.bell.ring(true);
+        self.sync_bell.ring(true);
         self.stop.set();
     }
 

@@ -1,15 +1,42 @@
-//! Rows as the backends hold them (JSON and timestamps as text), and their decoding into
-//! the store's typed records: a column that does not decode is a [`StoreError::Corrupt`]
-//! naming the row and the column. Each backend reads its rows into these.
+//! Rows as the backends hold them (JSON and timestamps as text), read and decoded once for
+//! both backends: each backend only says how to read one column of its row ([`Columns`]),
+//! and the records are encoded for writing here too ([`SessionParams`], [`StepParams`]).
+//! A column that does not decode is a [`StoreError::Corrupt`] naming the row and the column.
 
 use chrono::{DateTime, Utc};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use uuid::Uuid;
 
+use crate::model::Cut;
 use crate::service::store::{
-    AuditEntry, JobRecord, JobState, NewAudit, SessionRecord, StepRecord, StoreError, StoreResult,
+    AuditEntry, JobRecord, JobState, NewAudit, NewStep, SessionRecord, StepRecord, StoreError,
+    StoreResult,
 };
+
+/// One column of a backend's row, by position, in the shapes the shared rows hold: text,
+/// integers (booleans and 32-bit counts widened), floats, and times as the store's RFC 3339
+/// text.
+pub(super) trait Columns {
+    fn text(&self, i: usize) -> StoreResult<String>;
+    fn opt_text(&self, i: usize) -> StoreResult<Option<String>>;
+    fn int(&self, i: usize) -> StoreResult<i64>;
+    fn float(&self, i: usize) -> StoreResult<f64>;
+    fn opt_float(&self, i: usize) -> StoreResult<Option<f64>>;
+    fn time(&self, i: usize) -> StoreResult<String>;
+    fn opt_time(&self, i: usize) -> StoreResult<Option<String>>;
+}
+
+/// The columns each row is read from, in the order the readers below expect.
+pub(super) const JOB_COLS: &str = "id, seq, state, body, idempotency_key, created_at, \
+    started_at, finished_at, progress, error, cancel_requested, attempts, owner, lease_until, \
+    submitted_by";
+pub(super) const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_done, \
+    initial_cost, initial_metrics, truth, next_cut, reason, predicted_cost, work, rounds, \
+    belief, submitted_by, next_cuts";
+pub(super) const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, \
+    predicted_cost, work, estimate, cuts, next_cuts";
+pub(super) const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 
 /// Names the row being decoded in a [`StoreError::Corrupt`].
 struct Decode(String);
@@ -56,7 +83,7 @@ pub(super) fn opt_json<T: Serialize>(v: Option<&T>) -> StoreResult<Option<String
 }
 
 /// A batch of cuts as a column: NULL when empty (one cut at a time).
-pub(super) fn opt_cuts(v: &[crate::model::Cut]) -> StoreResult<Option<String>> {
+pub(super) fn opt_cuts(v: &[Cut]) -> StoreResult<Option<String>> {
     if v.is_empty() {
         Ok(None)
     } else {
@@ -85,6 +112,27 @@ pub(super) struct JobRow {
 }
 
 impl JobRow {
+    /// Reads the columns of [`JOB_COLS`].
+    pub(super) fn read(r: &impl Columns) -> StoreResult<JobRow> {
+        Ok(JobRow {
+            id: r.text(0)?,
+            seq: r.int(1)?,
+            state: r.text(2)?,
+            body: r.text(3)?,
+            idempotency_key: r.opt_text(4)?,
+            created_at: r.time(5)?,
+            started_at: r.opt_time(6)?,
+            finished_at: r.opt_time(7)?,
+            progress: r.opt_text(8)?,
+            error: r.opt_text(9)?,
+            cancel_requested: r.int(10)?,
+            attempts: r.int(11)?,
+            owner: r.opt_text(12)?,
+            lease_until: r.opt_time(13)?,
+            submitted_by: r.opt_text(14)?,
+        })
+    }
+
     pub(super) fn decode(self) -> StoreResult<JobRecord> {
         let d = Decode(format!("job {} (seq {})", self.id, self.seq));
         Ok(JobRecord {
@@ -130,6 +178,28 @@ pub(super) struct SessionRow {
 }
 
 impl SessionRow {
+    /// Reads the columns of [`SESSION_COLS`].
+    pub(super) fn read(r: &impl Columns) -> StoreResult<SessionRow> {
+        Ok(SessionRow {
+            id: r.text(0)?,
+            body: r.text(1)?,
+            created_at: r.time(2)?,
+            updated_at: r.time(3)?,
+            cuts_done: r.int(4)?,
+            initial_cost: r.float(5)?,
+            initial_metrics: r.text(6)?,
+            truth: r.opt_text(7)?,
+            next_cut: r.opt_text(8)?,
+            reason: r.opt_text(9)?,
+            predicted_cost: r.opt_float(10)?,
+            work: r.int(11)?,
+            rounds: r.int(12)?,
+            belief: r.opt_text(13)?,
+            submitted_by: r.opt_text(14)?,
+            next_cuts: r.opt_text(15)?,
+        })
+    }
+
     pub(super) fn decode(self) -> StoreResult<SessionRecord> {
         let d = Decode(format!("session {}", self.id));
         Ok(SessionRecord {
@@ -174,6 +244,24 @@ pub(super) struct StepRow {
 }
 
 impl StepRow {
+    /// Reads the columns of [`STEP_COLS`].
+    pub(super) fn read(r: &impl Columns) -> StoreResult<StepRow> {
+        Ok(StepRow {
+            step: r.int(0)?,
+            at: r.time(1)?,
+            cut: r.text(2)?,
+            observed: r.text(3)?,
+            metrics: r.text(4)?,
+            next_cut: r.opt_text(5)?,
+            reason: r.opt_text(6)?,
+            predicted_cost: r.float(7)?,
+            work: r.int(8)?,
+            estimate: r.opt_text(9)?,
+            cuts: r.opt_text(10)?,
+            next_cuts: r.opt_text(11)?,
+        })
+    }
+
     pub(super) fn decode(self, session: Uuid) -> StoreResult<StepRecord> {
         let d = Decode(format!("step {} of session {session}", self.step));
         Ok(StepRecord {
@@ -205,6 +293,19 @@ pub(super) struct AuditRow {
 }
 
 impl AuditRow {
+    /// Reads the columns of [`AUDIT_COLS`].
+    pub(super) fn read(r: &impl Columns) -> StoreResult<AuditRow> {
+        Ok(AuditRow {
+            seq: r.int(0)?,
+            at: r.time(1)?,
+            actor: r.opt_text(2)?,
+            client_ip: r.opt_text(3)?,
+            action: r.text(4)?,
+            target: r.opt_text(5)?,
+            status: r.int(6)?,
+        })
+    }
+
     pub(super) fn decode(self) -> StoreResult<AuditEntry> {
         let d = Decode(format!("audit entry {}", self.seq));
         Ok(AuditEntry {
@@ -217,6 +318,134 @@ impl AuditRow {
                 target: self.target,
                 status: d.count("status", self.status)?,
             },
+        })
+    }
+}
+
+/// An id column read back as a job id.
+pub(super) fn job_id(id: &str) -> StoreResult<Uuid> {
+    Uuid::parse_str(id).map_err(|e| StoreError::Corrupt {
+        what: format!("job {id}"),
+        detail: format!("column id: {e}"),
+    })
+}
+
+/// A `(state, count)` row of the job counts.
+pub(super) fn job_count(state: &str, n: i64) -> StoreResult<(JobState, u64)> {
+    let s = JobState::parse(state).ok_or_else(|| StoreError::Corrupt {
+        what: format!("{n} job(s)"),
+        detail: format!("column state: unknown job state {state:?}"),
+    })?;
+    Ok((s, n.max(0) as u64))
+}
+
+/// i64 for the backends' integer columns (neither has unsigned ones).
+pub(super) fn int(v: impl TryInto<i64>, what: &str) -> StoreResult<i64> {
+    v.try_into()
+        .map_err(|_| StoreError::Backend(format!("{what} does not fit a 64-bit integer")))
+}
+
+/// A session's columns as written, in [`SESSION_COLS`] order (times apart: each backend
+/// writes its own kind).
+pub(super) struct SessionParams {
+    pub(super) id: String,
+    pub(super) body: String,
+    pub(super) cuts_done: i64,
+    pub(super) initial_cost: f64,
+    pub(super) initial_metrics: String,
+    pub(super) truth: Option<String>,
+    pub(super) next_cut: Option<String>,
+    pub(super) reason: Option<String>,
+    pub(super) predicted_cost: f64,
+    pub(super) work: i64,
+    pub(super) rounds: i64,
+    pub(super) belief: Option<String>,
+    pub(super) submitted_by: Option<String>,
+    pub(super) next_cuts: Option<String>,
+}
+
+impl SessionParams {
+    pub(super) fn of(s: &SessionRecord) -> StoreResult<SessionParams> {
+        Ok(SessionParams {
+            id: s.id.to_string(),
+            body: to_json(&s.body)?,
+            cuts_done: int(s.cuts_done, "cuts_done")?,
+            initial_cost: s.initial_cost,
+            initial_metrics: to_json(&s.initial_metrics)?,
+            truth: opt_json(s.truth.as_ref())?,
+            next_cut: opt_json(s.next_cut.as_ref())?,
+            reason: opt_json(s.reason.as_ref())?,
+            predicted_cost: s.predicted_cost,
+            work: int(s.work, "work")?,
+            rounds: int(s.rounds, "rounds")?,
+            belief: opt_json(s.belief.as_ref())?,
+            submitted_by: s.submitted_by.clone(),
+            next_cuts: opt_cuts(&s.next_cuts)?,
+        })
+    }
+}
+
+/// A recorded step as written: the session's new state (the `UPDATE`, guarded by
+/// `expected` cuts done) and the step row (the `INSERT`, in [`STEP_COLS`] order).
+pub(super) struct StepParams {
+    pub(super) session: String,
+    pub(super) expected: i64,
+    // The session's columns after the step.
+    pub(super) cuts_done: i64,
+    pub(super) truth: Option<String>,
+    pub(super) next_cut: Option<String>,
+    pub(super) reason: Option<String>,
+    pub(super) predicted_cost: f64,
+    pub(super) work: i64,
+    pub(super) rounds: i64,
+    pub(super) belief: String,
+    pub(super) next_cuts: Option<String>,
+    // The step's row.
+    pub(super) step: i64,
+    pub(super) cut: String,
+    pub(super) observed: String,
+    pub(super) metrics: String,
+    pub(super) step_next_cut: Option<String>,
+    pub(super) step_reason: Option<String>,
+    pub(super) step_predicted_cost: f64,
+    pub(super) step_work: i64,
+    pub(super) estimate: Option<String>,
+    pub(super) cuts: Option<String>,
+    pub(super) step_next_cuts: Option<String>,
+}
+
+impl StepParams {
+    pub(super) fn of(id: Uuid, expected: usize, n: &NewStep) -> StoreResult<StepParams> {
+        let (s, st) = (&n.step, &n.state);
+        if st.cuts_done != s.step {
+            return Err(StoreError::Backend(format!(
+                "step {} of session {id} leaves {} cuts done",
+                s.step, st.cuts_done
+            )));
+        }
+        Ok(StepParams {
+            session: id.to_string(),
+            expected: int(expected, "cuts_done")?,
+            cuts_done: int(st.cuts_done, "cuts_done")?,
+            truth: opt_json(n.truth.as_ref())?,
+            next_cut: opt_json(st.next_cut.as_ref())?,
+            reason: opt_json(st.reason.as_ref())?,
+            predicted_cost: st.predicted_cost,
+            work: int(st.work, "work")?,
+            rounds: int(st.rounds, "rounds")?,
+            belief: to_json(&st.belief)?,
+            next_cuts: opt_cuts(&st.next_cuts)?,
+            step: int(s.step, "step")?,
+            cut: to_json(&s.cut)?,
+            observed: to_json(&s.observed)?,
+            metrics: to_json(&s.metrics)?,
+            step_next_cut: opt_json(s.next_cut.as_ref())?,
+            step_reason: opt_json(s.reason.as_ref())?,
+            step_predicted_cost: s.predicted_cost,
+            step_work: int(s.work, "work")?,
+            estimate: opt_json(s.estimate.as_ref())?,
+            cuts: opt_cuts(&s.cuts)?,
+            step_next_cuts: opt_cuts(&s.next_cuts)?,
         })
     }
 }
