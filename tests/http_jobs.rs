@@ -420,7 +420,7 @@ async fn status_calls_stay_fast_while_every_worker_is_busy() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_that_cannot_run_is_failed_with_its_error_not_a_crash() {
-    use ablation_planner::service::store::{NewJob, SqliteStore, Store};
+    use ablation_planner::service::store::{JobQueue, NewJob, SqliteStore};
     let dir = tempfile::tempdir().unwrap();
     // A stored job whose body no longer validates (as after an incompatible upgrade).
     let id = uuid::Uuid::new_v4();

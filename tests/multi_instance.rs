@@ -410,7 +410,9 @@ async fn wakeup_benchmark() {
                 v["state"] == "running" && v["progress"]["nodes_expanded"].as_u64() > Some(0)
             })
             .await;
-        start.push((at(&running, "started_at") - at(&running, "created_at")).num_milliseconds() as f64);
+        start.push(
+            (at(&running, "started_at") - at(&running, "created_at")).num_milliseconds() as f64,
+        );
         let (sent, t) = (chrono::Utc::now(), Instant::now());
         let r = b.delete(&format!("/v1/jobs/{id}")).await;
         assert_eq!(r.status(), 202);
@@ -421,9 +423,18 @@ async fn wakeup_benchmark() {
     }
     println!("| wake-up (median of 5, ms) | |");
     println!("|---|---|");
-    println!("| submitted on an API-only instance -> started on an idle worker instance | {:.0} |", median_ms(start.clone()));
-    println!("| cancel on the API-only instance -> the run stopped on the worker instance | {:.0} |", median_ms(stop.clone()));
-    println!("| cancel on the API-only instance -> its status read shows `cancelled` | {:.0} |", median_ms(seen.clone()));
+    println!(
+        "| submitted on an API-only instance -> started on an idle worker instance | {:.0} |",
+        median_ms(start.clone())
+    );
+    println!(
+        "| cancel on the API-only instance -> the run stopped on the worker instance | {:.0} |",
+        median_ms(stop.clone())
+    );
+    println!(
+        "| cancel on the API-only instance -> its status read shows `cancelled` | {:.0} |",
+        median_ms(seen.clone())
+    );
     println!("rounds: start {start:?}, stopped {stop:?}, seen {seen:?}");
     b.stop().await;
     a.stop().await;

@@ -28,10 +28,19 @@ fn run(cmd: &mut Command) {
 /// Whether this machine can run the server; says why not (and fails under `CI=true`).
 fn can_run() -> bool {
     let missing = [
-        (Path::new(BIN).join("initdb").exists(), "the PostgreSQL 15 binaries"),
-        (Command::new("openssl").arg("version").output().is_ok(), "openssl"),
         (
-            Command::new("id").arg("postgres").output().is_ok_and(|o| o.status.success()),
+            Path::new(BIN).join("initdb").exists(),
+            "the PostgreSQL 15 binaries",
+        ),
+        (
+            Command::new("openssl").arg("version").output().is_ok(),
+            "openssl",
+        ),
+        (
+            Command::new("id")
+                .arg("postgres")
+                .output()
+                .is_ok_and(|o| o.status.success()),
             "a postgres user",
         ),
         (
@@ -39,7 +48,11 @@ fn can_run() -> bool {
             "runuser",
         ),
     ];
-    let why: Vec<&str> = missing.iter().filter(|(ok, _)| !ok).map(|(_, w)| *w).collect();
+    let why: Vec<&str> = missing
+        .iter()
+        .filter(|(ok, _)| !ok)
+        .map(|(_, w)| *w)
+        .collect();
     let ci = std::env::var("CI").is_ok_and(|v| v.eq_ignore_ascii_case("true"));
     assert!(why.is_empty() || !ci, "CI=true and no {}", why.join(", "));
     if !why.is_empty() {
@@ -53,15 +66,36 @@ fn certificates(dir: &Path) {
     let ossl = |args: &[&str]| run(Command::new("openssl").args(args).current_dir(dir));
     for ca in ["ca", "other-ca"] {
         ossl(&[
-            "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj",
-            &format!("/CN={ca}"), "-addext", "basicConstraints=critical,CA:TRUE",
-            "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-keyout",
-            &format!("{ca}.key"), "-out", &format!("{ca}.crt"),
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "2",
+            "-subj",
+            &format!("/CN={ca}"),
+            "-addext",
+            "basicConstraints=critical,CA:TRUE",
+            "-addext",
+            "keyUsage=critical,keyCertSign,cRLSign",
+            "-keyout",
+            &format!("{ca}.key"),
+            "-out",
+            &format!("{ca}.crt"),
         ]);
     }
     ossl(&[
-        "req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=localhost", "-keyout",
-        "server.key", "-out", "server.csr",
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-subj",
+        "/CN=localhost",
+        "-keyout",
+        "server.key",
+        "-out",
+        "server.csr",
     ]);
     std::fs::write(
         dir.join("server.ext"),
@@ -70,8 +104,21 @@ fn certificates(dir: &Path) {
     )
     .unwrap();
     ossl(&[
-        "x509", "-req", "-in", "server.csr", "-CA", "ca.crt", "-CAkey", "ca.key",
-        "-CAcreateserial", "-days", "2", "-extfile", "server.ext", "-out", "server.crt",
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.crt",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-extfile",
+        "server.ext",
+        "-out",
+        "server.crt",
     ]);
 }
 
@@ -88,9 +135,13 @@ impl Server {
         let d = dir.path().to_path_buf();
         certificates(&d);
         let data = d.join("data");
-        run(Command::new("chown").args(["-R", "postgres:postgres"]).arg(&d));
+        run(Command::new("chown")
+            .args(["-R", "postgres:postgres"])
+            .arg(&d));
         run(Command::new("chmod").args(["0700"]).arg(&d));
-        run(Command::new("chmod").args(["0600"]).arg(d.join("server.key")));
+        run(Command::new("chmod")
+            .args(["0600"])
+            .arg(d.join("server.key")));
         run(Command::new("runuser")
             .args(["-u", "postgres", "--"])
             .arg(Path::new(BIN).join("initdb"))
@@ -126,7 +177,10 @@ impl Server {
         let s = Server { child, port, dir };
         let t0 = Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(t0.elapsed() < Duration::from_secs(60), "the server did not start");
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "the server did not start"
+            );
             std::thread::sleep(Duration::from_millis(100));
         }
         s
@@ -175,33 +229,47 @@ fn tls_modes_against_a_server_with_its_own_authority() {
     drop(s);
 
     // verify-full: the chain to our authority and the name `localhost`.
-    let s = connect(&server.url("localhost", &format!("sslmode=verify-full&sslrootcert={ca}")))
-        .unwrap();
+    let s = connect(&server.url(
+        "localhost",
+        &format!("sslmode=verify-full&sslrootcert={ca}"),
+    ))
+    .unwrap();
     s.ping().unwrap();
     drop(s);
 
     // verify-full against the wrong host name: refused.
-    let err = connect(&server.url("127.0.0.1", &format!("sslmode=verify-full&sslrootcert={ca}")))
-        .err()
-        .expect("the certificate does not name 127.0.0.1");
-    assert!(err.to_string().to_lowercase().contains("certificate"), "{err}");
+    let err = connect(&server.url(
+        "127.0.0.1",
+        &format!("sslmode=verify-full&sslrootcert={ca}"),
+    ))
+    .err()
+    .expect("the certificate does not name 127.0.0.1");
+    assert!(
+        err.to_string().to_lowercase().contains("certificate"),
+        "{err}"
+    );
 
     // verify-ca checks the chain, not the name.
-    let s = connect(&server.url("127.0.0.1", &format!("sslmode=verify-ca&sslrootcert={ca}")))
-        .unwrap();
+    let s =
+        connect(&server.url("127.0.0.1", &format!("sslmode=verify-ca&sslrootcert={ca}"))).unwrap();
     s.ping().unwrap();
     drop(s);
 
     // Another authority: refused, whatever the name.
-    let err = connect(&server.url("localhost", &format!("sslmode=verify-full&sslrootcert={other}")))
-        .err()
-        .expect("not our authority");
-    assert!(err.to_string().to_lowercase().contains("certificate"), "{err}");
+    let err = connect(&server.url(
+        "localhost",
+        &format!("sslmode=verify-full&sslrootcert={other}"),
+    ))
+    .err()
+    .expect("not our authority");
+    assert!(
+        err.to_string().to_lowercase().contains("certificate"),
+        "{err}"
+    );
 
     // require with a root file checks the chain (libpq's reading of it).
     assert!(
-        connect(&server.url("localhost", &format!("sslmode=require&sslrootcert={other}")))
-            .is_err()
+        connect(&server.url("localhost", &format!("sslmode=require&sslrootcert={other}"))).is_err()
     );
 
     // A verifying mode without a root is a configuration error, before any connection.

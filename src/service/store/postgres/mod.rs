@@ -63,8 +63,20 @@ pub(super) fn pg(e: tokio_postgres::Error) -> StoreError {
         Some(db) => {
             StoreError::Backend(format!("postgres: {}: {}", db.code().code(), db.message()))
         }
-        None => StoreError::Backend(format!("postgres: {e}")),
+        None => StoreError::Backend(format!("postgres: {}", chain(&e))),
     }
+}
+
+/// An error with its causes (a TLS failure says why only in its source).
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cause = c.source();
+    }
+    s
 }
 
 pub(super) fn is_unique_violation(e: &tokio_postgres::Error) -> bool {
@@ -75,7 +87,7 @@ pub(super) fn is_unique_violation(e: &tokio_postgres::Error) -> bool {
 pub(super) async fn conn(pool: &Pool) -> StoreResult<Object> {
     pool.get()
         .await
-        .map_err(|e| StoreError::Backend(format!("no PostgreSQL connection: {e}")))
+        .map_err(|e| StoreError::Backend(format!("no PostgreSQL connection: {}", chain(&e))))
 }
 
 /// Millisecond precision, as the API and SQLite write times.

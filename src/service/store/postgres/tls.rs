@@ -12,7 +12,7 @@
 //!
 //! The two `verify-` modes need `sslrootcert`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use rustls::client::danger::{HandshakeSignatureValid, ServerCertVerified, ServerCertVerifier};
@@ -159,10 +159,7 @@ impl TlsSettings {
 }
 
 /// The standard verifier over the authorities in the PEM file `root`.
-fn webpki(
-    root: &PathBuf,
-    provider: &Arc<CryptoProvider>,
-) -> StoreResult<Arc<WebPkiServerVerifier>> {
+fn webpki(root: &Path, provider: &Arc<CryptoProvider>) -> StoreResult<Arc<WebPkiServerVerifier>> {
     let bad = |e: &dyn std::fmt::Display| {
         StoreError::Config(format!("sslrootcert {}: {e}", root.display()))
     };
