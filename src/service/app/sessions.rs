@@ -36,7 +36,7 @@ use crate::planner::{PlannerSpec, Progress, Steering};
 use crate::service::lock;
 use crate::service::metrics::Metrics;
 use crate::service::shutdown::Shutdown;
-use crate::service::store::{NewStep, SessionRecord, StepRecord, Store};
+use crate::service::store::{NewStep, SessionRecord, SessionStore, StepRecord};
 
 /// `POST /v1/sessions`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -181,7 +181,7 @@ fn summary(rec: &SessionRecord) -> AppResult<Summary> {
 }
 
 pub struct Sessions {
-    store: Arc<dyn Store>,
+    store: Arc<dyn SessionStore>,
     /// The step limit (`max_step`) and the memory limit a new session must fit.
     limits: Limits,
     permits: Arc<Semaphore>,
@@ -284,7 +284,7 @@ fn done_error(rec: &SessionRecord) -> AppError {
 
 impl Sessions {
     pub fn new(
-        store: Arc<dyn Store>,
+        store: Arc<dyn SessionStore>,
         permits: usize,
         limits: Limits,
         metrics: Arc<Metrics>,

@@ -1,4 +1,4 @@
--- Migration 6: plan repair (replan: repair).
+-- Migration 7: plan repair (replan: repair).
 --
 -- sessions.plan is the rest of the last plan after the cuts answered (JSON array of cuts),
 -- which the next step repairs instead of planning from scratch; NULL where there is none
