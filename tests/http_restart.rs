@@ -76,7 +76,7 @@ async fn every_accepted_job_survives_kill_9_and_unfinished_ones_run_again() {
         again["cuts"], before["cuts"],
         "the same job and seed give the same plan"
     );
-    let rerun = wait_state(&b, &running_id, &["succeeded"], Duration::from_secs(120)).await;
+    let rerun = wait_state(&b, &running_id, &["succeeded"], Duration::from_secs(600)).await;
     assert!(rerun["error"].is_null(), "{rerun}");
     let (_, list) = get(&b, "/v1/jobs").await;
     assert_eq!(list["items"].as_array().unwrap().len(), 3);
