@@ -227,6 +227,26 @@ mod tests {
         let e = from_value::<PlannerSpec>(json!({"kind": "graph-search", "kf": 10})).unwrap_err();
         assert!(e.to_string().contains("kf"), "{e}");
         assert!(from_value::<PlannerSpec>(json!({"kind": "magic"})).is_err());
+        assert!(from_value::<PlannerSpec>(json!({"kind": 3})).is_err());
+    }
+
+    #[test]
+    fn a_planner_without_kind_is_the_graph_search() {
+        let g: PlannerSpec = from_value(json!({"k_f": 2000})).unwrap();
+        assert!(matches!(
+            g,
+            PlannerSpec::GraphSearch(GraphParams {
+                k_f: Some(2000),
+                ..
+            })
+        ));
+        assert_eq!(
+            from_value::<PlannerSpec>(json!({})).unwrap(),
+            PlannerSpec::default()
+        );
+        // Without kind the members are the graph search's: a nonlinear one is unknown.
+        let e = from_value::<PlannerSpec>(json!({"max_iter": 5})).unwrap_err();
+        assert!(e.to_string().contains("max_iter"), "{e}");
     }
 
     #[test]

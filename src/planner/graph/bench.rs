@@ -8,9 +8,10 @@ use rand_chacha::ChaCha8Rng;
 use super::expansion::{expand, Levels};
 use super::overlay::Scratch;
 use super::params::{GraphParams, Settings};
+use super::root::Root;
 use super::sampling::PowerSampler;
 use super::stream::{Key, Stream};
-use super::tree::{Root, Spare, Tree};
+use super::tree::{Spare, Tree};
 use crate::model::Problem;
 
 /// A round's root and its one-node tree, ready to expand.

@@ -6,9 +6,10 @@ use rand::Rng;
 
 use super::overlay::{Mark, Scratch, View};
 use super::params::Settings;
+use super::root::Root;
 use super::sampling::{ideal_power, PowerSampler};
 use super::stream::Stream;
-use super::tree::{Child, Entry, Root, Tree, CHECKPOINT_BUDGET, CHECKPOINT_EVERY};
+use super::tree::{Child, Entry, Tree, CHECKPOINT_BUDGET, CHECKPOINT_EVERY};
 use crate::metrics::point_cost;
 use crate::model::beam::CutKernel;
 use crate::model::kernel::crater_radius;

@@ -45,6 +45,7 @@ pub mod bench;
 mod expansion;
 mod overlay;
 pub mod params;
+mod root;
 pub mod sampling;
 mod search;
 mod stream;

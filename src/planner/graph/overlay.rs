@@ -15,9 +15,10 @@ use std::cell::RefCell;
 use nalgebra::Point3;
 use rand::Rng;
 
+use super::root::Root;
 use super::sampling::position_weight;
 use super::stream::Stream;
-use super::tree::{Checkpoint, Entry, Root, Tree, NO_CHECKPOINT};
+use super::tree::{Checkpoint, Entry, Tree, NO_CHECKPOINT};
 use crate::model::beam::CutKernel;
 use crate::model::{Problem, Tissue};
 

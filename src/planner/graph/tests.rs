@@ -6,11 +6,12 @@ use rand_chacha::ChaCha8Rng;
 
 use super::overlay::Scratch;
 use super::params::{GraphParams, Settings};
+use super::root::{Guide, Root};
 use super::sampling::{node_weight, position_weight, Fenwick};
 use super::stream::{Key, Stream};
 use super::tree::{
-    next_tree_id, Checkpoint, Child, Entry, Guide, Link, Node, Root, Spare, Trail, Tree,
-    CHECKPOINT_EVERY, LONG_TRAIL, NO_CHECKPOINT,
+    next_tree_id, Checkpoint, Child, Entry, Link, Node, Spare, Trail, Tree, CHECKPOINT_EVERY,
+    LONG_TRAIL, NO_CHECKPOINT,
 };
 use crate::model::spatial::BucketGrid;
 use crate::model::{Cut, Problem, Surface};
