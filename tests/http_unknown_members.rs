@@ -157,3 +157,34 @@ async fn a_planner_without_kind_is_the_graph_search() {
     assert!(page.get("jobs").is_none(), "{page}");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn list_routes_refuse_an_unknown_query_parameter_naming_it() {
+    let s = TestServer::start(|c| c.workers = 0).await;
+    let r = s
+        .post(
+            "/v1/sessions",
+            &json!({"scenario": "square-well", "planner": {"k_f": 100}}),
+        )
+        .await;
+    assert_eq!(r.status(), 201);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    for (path, param) in [
+        ("/v1/jobs?stat=running".to_string(), "stat"),
+        (
+            format!("/v1/sessions/{id}/steps?limit=5&afterr=2"),
+            "afterr",
+        ),
+    ] {
+        let v = problem(s.get(&path).await, 400).await;
+        assert!(fields(&v).iter().any(|f| f == param), "{path}: {v}");
+    }
+    // The parameters each takes are accepted.
+    assert_eq!(s.get("/v1/jobs?state=queued&limit=5").await.status(), 200);
+    let steps = format!("/v1/sessions/{id}/steps?limit=5&after=0");
+    assert_eq!(s.get(&steps).await.status(), 200);
+    s.stop().await;
+}

@@ -27,6 +27,29 @@ pub fn page_limit(v: Option<&String>, default: usize, max: usize) -> Result<usiz
     }
 }
 
+/// Refuses a query parameter `route` does not take (400 naming it), as a body refuses an
+/// unknown member: a misspelt `?stat=running` must not list every job.
+pub fn known_params(
+    q: &std::collections::HashMap<String, String>,
+    known: &[&str],
+    route: &str,
+) -> Result<(), ApiError> {
+    let Some(k) = q.keys().find(|k| !known.contains(&k.as_str())) else {
+        return Ok(());
+    };
+    let message = format!(
+        "unknown query parameter {k:?}: {route} takes {}",
+        known.join(", ")
+    );
+    Err(ApiError::Malformed {
+        detail: message.clone(),
+        errors: vec![FieldError {
+            field: k.clone(),
+            message,
+        }],
+    })
+}
+
 pub fn parse_id(s: &str, what: &'static str) -> Result<Uuid, ApiError> {
     Uuid::parse_str(s).map_err(|_| ApiError::not_found(what, s))
 }

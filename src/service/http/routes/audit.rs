@@ -10,7 +10,7 @@ use axum::Json;
 use super::{timeout, Routes};
 use crate::service::config::Config;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::page_limit;
+use crate::service::http::extract::{known_params, page_limit};
 use crate::service::http::views::AuditPage;
 use crate::service::http::ApiState;
 
@@ -31,11 +31,7 @@ async fn list(
     State(s): State<ApiState>,
     Query(q): Query<HashMap<String, String>>,
 ) -> Result<Json<AuditPage>, ApiError> {
-    if let Some(k) = q.keys().find(|k| !matches!(k.as_str(), "limit" | "after")) {
-        return Err(ApiError::malformed(format!(
-            "unknown query parameter {k:?}: the audit log takes limit and after"
-        )));
-    }
+    known_params(&q, &["limit", "after"], "the audit log")?;
     let limit = page_limit(q.get("limit"), DEFAULT_LIMIT, MAX_LIMIT)?;
     let after = match q.get("after").map(String::as_str) {
         None | Some("") => None,

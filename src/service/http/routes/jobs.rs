@@ -13,7 +13,7 @@ use crate::service::app::JobState;
 use crate::service::config::Config;
 use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::{page_limit, parse_id, JsonBody};
+use crate::service::http::extract::{known_params, page_limit, parse_id, JsonBody};
 use crate::service::http::sse::events;
 use crate::service::http::views::{JobPage, JobView};
 use crate::service::http::ApiState;
@@ -117,11 +117,7 @@ async fn export_nifti(
     Query(q): Query<HashMap<String, String>>,
 ) -> Result<Response, ApiError> {
     let id = parse_id(&id, "job")?;
-    if let Some(k) = q.keys().find(|k| k.as_str() != "dz") {
-        return Err(ApiError::malformed(format!(
-            "unknown query parameter {k:?}: the export takes only dz"
-        )));
-    }
+    known_params(&q, &["dz"], "the export")?;
     let dz =
         match q.get("dz") {
             None => None,
@@ -169,6 +165,7 @@ async fn list(
     State(s): State<ApiState>,
     Query(q): Query<HashMap<String, String>>,
 ) -> Result<Json<JobPage>, ApiError> {
+    known_params(&q, &["state", "limit", "cursor"], "the job list")?;
     let state = match q.get("state").map(String::as_str) {
         None | Some("") => None,
         Some(v) => Some(JobState::parse(v).ok_or_else(|| {

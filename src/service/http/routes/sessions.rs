@@ -13,7 +13,7 @@ use super::{timeout, Routes};
 use crate::service::config::Config;
 use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::{page_limit, parse_id, JsonBody};
+use crate::service::http::extract::{known_params, page_limit, parse_id, JsonBody};
 use crate::service::http::views::{SessionView, StepPageView, StepView};
 use crate::service::http::ApiState;
 
@@ -67,6 +67,7 @@ pub const DEFAULT_STEPS_LIMIT: usize = 50;
 
 /// `?limit=N&after=K`: N in 1..=500 (default 50), K a step number (default 0, the start).
 fn page_params(q: &HashMap<String, String>) -> Result<(usize, usize), ApiError> {
+    known_params(q, &["limit", "after"], "the step list")?;
     let limit = page_limit(q.get("limit"), DEFAULT_STEPS_LIMIT, MAX_STEPS_LIMIT)?;
     let after = match q.get("after") {
         None => 0,
