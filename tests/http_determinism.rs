@@ -26,7 +26,10 @@ async fn plan(b: &Binary, id: &str) -> (Value, Value) {
             "queued" | "running" => {}
             other => panic!("job {id} {other}: {v}"),
         }
-        assert!(Instant::now() < deadline, "job {id} not finished after 120 s: {v}");
+        assert!(
+            Instant::now() < deadline,
+            "job {id} not finished after 120 s: {v}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let r = get(b, &format!("/v1/jobs/{id}/result")).await;

@@ -25,7 +25,10 @@ async fn a_job_past_its_deadline_succeeds_with_its_best_plan_so_far() {
     let r = result(&s, &id).await;
     assert_eq!(r["stats"]["stop_reason"], "deadline", "{}", r["stats"]);
     let runtime = r["stats"]["runtime_s"].as_f64().unwrap();
-    assert!(runtime >= 0.9, "stopped at the deadline, not before: {runtime}");
+    assert!(
+        runtime >= 0.9,
+        "stopped at the deadline, not before: {runtime}"
+    );
     // Its best so far: the cuts of the partial tree, the metrics of where they lead.
     assert_eq!(r["points"].as_array().unwrap().len(), 100);
     assert!(
