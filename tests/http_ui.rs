@@ -142,6 +142,27 @@ async fn files_come_from_the_binary_with_type_etag_and_gzip() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_favicon_is_served_and_linked_so_no_page_asks_in_vain() {
+    let s = TestServer::start(|c| c.workers = 0).await;
+    let r = s.get("/favicon.ico").await;
+    assert_eq!(r.status(), StatusCode::OK);
+    let ct = r.headers()["content-type"].to_str().unwrap().to_string();
+    assert!(ct.starts_with("image/"), "{ct}");
+    let icon = r.bytes().await.unwrap();
+    // An ICO file: reserved 0, type 1 (icon), at least one image.
+    assert_eq!(&icon[..4], &[0, 0, 1, 0]);
+    assert!(icon[4] >= 1 && icon.len() > 22);
+    for page in ["/", "/jobs", "/jobs/x", "/sessions/x"] {
+        let html = s.get(page).await.text().await.unwrap();
+        assert!(
+            html.contains(r#"<link rel="icon" href="/favicon.ico""#),
+            "{page} links no favicon"
+        );
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_ui_is_open_without_the_key_and_the_api_is_not() {
     let s = TestServer::start(|c| {
         c.workers = 0;

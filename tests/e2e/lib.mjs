@@ -60,7 +60,8 @@ export function launch() {
 
 /**
  * A fresh context and page on `base` at 1280 x 900. `guard.check()` throws on any console
- * error (except those matching `allow`), page error, or request that left the service;
+ * error or 4xx/5xx response (except those matching `allow`), page error, or request that
+ * left the service;
  * `guard.bytes()` sums the encoded (transferred) body sizes of every response so far.
  */
 export async function openPage(browser, base, { allow = [] } = {}) {
@@ -74,6 +75,13 @@ export async function openPage(browser, base, { allow = [] } = {}) {
   });
   page.on("pageerror", (e) => problems.push(`page error: ${e.message}`));
   page.on("requestfinished", (r) => responses.push(r));
+  // A failed load is a console error in a desktop browser (headless Chromium does not always
+  // log it, nor ask for /favicon.ico): counted here whatever the browser logs.
+  page.on("response", (r) => {
+    if (r.status() < 400) return;
+    const text = `Failed to load resource: the server responded with a status of ${r.status()} (${r.request().method()} ${new URL(r.url()).pathname})`;
+    if (!allow.some((re) => re.test(text))) problems.push(`console error: ${text}`);
+  });
   await context.route("**/*", async (route) => {
     const req = route.request();
     if (new URL(req.url()).origin !== origin) {

@@ -62,6 +62,34 @@ test("the pages run under the Content-Security-Policy: an inline script is refus
   }, { allow: [/inline script violates the following Content Security Policy directive 'script-src 'self''/] });
 });
 
+test("every page links a favicon the service serves, and logs no error", async () => {
+  const r = await fetch(`${server.url}/v1/jobs`, {
+    method: "POST",
+    headers: { "content-type": "application/json" },
+    body: JSON.stringify({ scenario: "square-well", planner: { k_f: 200, max_rounds: 1 } }),
+  });
+  assert.equal(r.status, 202);
+  const job = await r.json();
+  const s = await fetch(`${server.url}/v1/sessions`, {
+    method: "POST",
+    headers: { "content-type": "application/json" },
+    body: JSON.stringify({ scenario: "square-well", planner: { k_f: 200 } }),
+  });
+  assert.equal(s.status, 201);
+  const session = await s.json();
+  for (const path of ["/", "/jobs", `/jobs/${job.id}`, `/sessions/${session.id}`]) {
+    await withPage(path, async (page) => {
+      await page.waitForLoadState("networkidle");
+      const href = await page.locator('link[rel="icon"]').getAttribute("href");
+      assert.equal(href, "/favicon.ico", path);
+      const icon = await page.request.get(server.url + href);
+      assert.equal(icon.status(), 200, `${path}: ${href}`);
+      assert.match(icon.headers()["content-type"], /^image\//, path);
+      assert.ok((await icon.body()).length > 0, path);
+    });
+  }
+});
+
 test("plan a 2-D scenario from the form: it succeeds and its plots are drawn", async () => {
   await withPage("/", async (page, g) => {
     await pickScenario(page, "square-well");
