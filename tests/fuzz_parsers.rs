@@ -89,7 +89,7 @@ proptest! {
         let v = mutate_json(&problem_base(), seed);
         match from_value::<ProblemSpec>(v.clone()) {
             Ok(spec) => match spec.validate() {
-                Ok(p) => prop_assert!(p.len() > 0),
+                Ok(p) => prop_assert!(!p.is_empty()),
                 Err(e) => names_something(&v, &e),
             },
             Err(e) => names_something(&v, &e),
