@@ -59,9 +59,10 @@ enum Command {
         file: PathBuf,
     },
     /// Writes a plan's result as a NIfTI-1 label volume on the planning frame (1 removed,
-    /// 2 target left, 3 overcut); reads {"problem", "result"} on stdin.
+    /// 2 target left, 3 overcut), or as DICOM RTSTRUCT or SEG; reads {"problem", "result"}
+    /// on stdin.
     Export {
-        /// Where to write the .nii.gz.
+        /// Where to write the .nii.gz (or .dcm).
         #[arg(long)]
         out: PathBuf,
         /// Voxel height along the laser axis, mm (default: the grid's x cell size).
@@ -122,7 +123,7 @@ fn import(options: &Path, file: &Path) -> ExitCode {
     }
 }
 
-/// `export`: `{problem, result}` on stdin, a .nii.gz written to `out`.
+/// `export`: `{problem, result}` on stdin, a .nii.gz (or DICOM file) written to `out`.
 fn export(out: &Path, dz: Option<f64>, format: &str) -> ExitCode {
     let text = match read_stdin() {
         Ok(t) => t,
@@ -131,7 +132,9 @@ fn export(out: &Path, dz: Option<f64>, format: &str) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let bytes = match imaging::ExportRequest::from_json_str(&text).and_then(|r| r.export_as(format, dz, text.as_bytes())) {
+    let bytes = match imaging::ExportRequest::from_json_str(&text)
+        .and_then(|r| r.export_as(format, dz, text.as_bytes()))
+    {
         Ok(b) => b,
         Err(e) => return bad_image(&e),
     };

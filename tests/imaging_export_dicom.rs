@@ -59,8 +59,8 @@ fn export(spec: &ProblemSpec, res: &PlanResult, format: ExportFormat) -> Vec<u8>
     imaging::export_as(spec, &p, res, format, None, b"test-job", t).unwrap()
 }
 
-/// Runs dciodvfy on `path`; its error lines (none expected).
-fn dciodvfy(path: &Path) -> Option<Vec<String>> {
+/// Runs dciodvfy on `path`, which must name the IOD `iod`; its error lines (none expected).
+fn dciodvfy(path: &Path, iod: &str) -> Option<Vec<String>> {
     let out = match Command::new("dciodvfy").arg(path).output() {
         Ok(o) => o,
         Err(_) => {
@@ -68,9 +68,14 @@ fn dciodvfy(path: &Path) -> Option<Vec<String>> {
             return None;
         }
     };
-    let text = String::from_utf8_lossy(&out.stderr).to_string()
-        + &String::from_utf8_lossy(&out.stdout);
+    let text =
+        String::from_utf8_lossy(&out.stderr).to_string() + &String::from_utf8_lossy(&out.stdout);
     eprintln!("dciodvfy {}:\n{text}", path.display());
+    assert!(
+        text.lines().any(|l| l.trim() == iod),
+        "dciodvfy did not read {} as {iod}:\n{text}",
+        path.display()
+    );
     Some(
         text.lines()
             .filter(|l| l.starts_with("Error"))
@@ -105,8 +110,8 @@ fn check_with_tools(spec: &ProblemSpec, res: &PlanResult, extra: Value) {
     let seg = dir.path().join("plan.seg.dcm");
     std::fs::write(&rt, export(spec, res, ExportFormat::Rtstruct)).unwrap();
     std::fs::write(&seg, export(spec, res, ExportFormat::Seg)).unwrap();
-    for f in [&rt, &seg] {
-        if let Some(errors) = dciodvfy(f) {
+    for (f, iod) in [(&rt, "RTStructureSet"), (&seg, "Segmentation")] {
+        if let Some(errors) = dciodvfy(f, iod) {
             assert!(errors.is_empty(), "{}: {errors:#?}", f.display());
         }
     }
@@ -175,7 +180,11 @@ fn the_rtstruct_copies_the_source_and_reads_back_through_the_importer() {
     let bytes = export(&spec, &res, ExportFormat::Rtstruct);
     let src_bytes = std::fs::read(data("rtstruct.dcm")).unwrap();
     let (o, s) = (open(&bytes), open(&src_bytes));
-    for t in [tags::PATIENT_NAME, tags::PATIENT_ID, tags::STUDY_INSTANCE_UID] {
+    for t in [
+        tags::PATIENT_NAME,
+        tags::PATIENT_ID,
+        tags::STUDY_INSTANCE_UID,
+    ] {
         assert_eq!(text(&o, t), text(&s, t), "{t}");
     }
     assert_eq!(text(&o, tags::MODALITY), "RTSTRUCT");
@@ -187,12 +196,18 @@ fn the_rtstruct_copies_the_source_and_reads_back_through_the_importer() {
         derived_uid("rtstruct-instance", b"test-job")
     );
     let src = spec.source.as_ref().unwrap();
-    assert_eq!(text(&o, tags::FRAME_OF_REFERENCE_UID), src.frame_of_reference_uid);
+    assert_eq!(
+        text(&o, tags::FRAME_OF_REFERENCE_UID),
+        src.frame_of_reference_uid
+    );
     // The problem carries the patient for the export, but its debug form (what a log line
     // would show) does not.
     assert_eq!(src.attributes.get("PatientName"), Some("Doe^Jane"));
     let debug = format!("{spec:?}");
-    assert!(!debug.contains("Doe") && !debug.contains("PID-12345"), "{debug}");
+    assert!(
+        !debug.contains("Doe") && !debug.contains("PID-12345"),
+        "{debug}"
+    );
 
     // The importer reads the export: the planned removal is the job's label 1 (here the
     // planes are the grid's layers, so exactly), and the source's ROIs come back unchanged.
@@ -237,8 +252,8 @@ fn an_oblique_frame_cuts_the_source_planes_at_an_angle() {
     let bytes = export(&spec, &res, ExportFormat::Rtstruct);
     let p = spec.validate().unwrap();
     let vol = export_labels(&p, &res, None).unwrap();
-    let want = vol.labels.iter().filter(|&&l| l == 1).count() as f64
-        * vol.spacing.iter().product::<f64>();
+    let want =
+        vol.labels.iter().filter(|&&l| l == 1).count() as f64 * vol.spacing.iter().product::<f64>();
     let back = imaging::import(
         &bytes,
         &ImportOptions::from_value(json!({"target": "planned removal"})).unwrap(),
@@ -278,7 +293,10 @@ fn the_cli_writes_rtstruct_and_seg_and_refuses_a_problem_not_imported() {
             .unwrap();
         c.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
         let o = c.wait_with_output().unwrap();
-        (o.status.code(), String::from_utf8_lossy(&o.stderr).to_string())
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).to_string(),
+        )
     };
     for (format, modality, what) in [("rtstruct", "RTSTRUCT", "rtstruct"), ("seg", "SEG", "seg")] {
         let out = dir.path().join(format!("{format}.dcm"));

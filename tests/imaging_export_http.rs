@@ -63,7 +63,10 @@ async fn an_imported_job_downloads_as_rtstruct_and_seg_and_a_scenario_job_is_a_c
         .as_str()
         .unwrap()
         .to_string();
-    assert_eq!(imported["problem"]["source"]["frame_of_reference_uid"], for_uid);
+    assert_eq!(
+        imported["problem"]["source"]["frame_of_reference_uid"],
+        for_uid
+    );
 
     let job = json!({"problem": imported["problem"],
                      "planner": {"kind": "nonlinear-opt", "max_rounds": 5}});
@@ -100,10 +103,7 @@ async fn an_imported_job_downloads_as_rtstruct_and_seg_and_a_scenario_job_is_a_c
     s.wait_finished(&sid, Duration::from_secs(120)).await;
     for path in ["rtstruct.dcm", "seg.dcm"] {
         let p = problem(s.get(&format!("/v1/jobs/{sid}/export.{path}")).await, 409).await;
-        assert!(
-            p["detail"].as_str().unwrap().contains("imported"),
-            "{p}"
-        );
+        assert!(p["detail"].as_str().unwrap().contains("imported"), "{p}");
     }
     s.stop().await;
 }

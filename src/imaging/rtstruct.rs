@@ -162,7 +162,12 @@ pub fn read(
             let raw = rois.iter().find(|x| x.number == r.info.number)?;
             Some(SourceRoi {
                 number: raw.number,
-                name: raw.name.chars().filter(|c| !c.is_control()).take(64).collect(),
+                name: raw
+                    .name
+                    .chars()
+                    .filter(|c| !c.is_control())
+                    .take(64)
+                    .collect(),
                 role,
                 contours: raw
                     .closed

@@ -53,9 +53,13 @@ pub(crate) fn attributes(obj: &InMemDicomObject) -> Attributes {
         let v = obj
             .get(tag)
             .and_then(|e| e.to_str().ok())
-            .map(|s| s.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string())
+            .map(|s| {
+                s.trim_matches(|c: char| c == '\0' || c.is_whitespace())
+                    .to_string()
+            })
             .filter(|s| {
-                !s.is_empty() && s.len() <= crate::model::source::MAX_ATTRIBUTE_LEN
+                !s.is_empty()
+                    && s.len() <= crate::model::source::MAX_ATTRIBUTE_LEN
                     && !s.chars().any(|c| c.is_control())
             });
         if let Some(v) = v {
@@ -71,7 +75,10 @@ pub(crate) fn attributes(obj: &InMemDicomObject) -> Attributes {
 fn uid_of(o: &InMemDicomObject, tag: Tag) -> Option<String> {
     o.get(tag)
         .and_then(|e| e.to_str().ok())
-        .map(|s| s.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string())
+        .map(|s| {
+            s.trim_matches(|c: char| c == '\0' || c.is_whitespace())
+                .to_string()
+        })
         .filter(|s| crate::model::source::is_uid(s))
 }
 

@@ -10,10 +10,10 @@ use serde_json::Value;
 
 use super::beam::{self, Laser, Tissue};
 pub use super::frame::{Frame, FRAME_TOL};
-use super::source::ImageSource;
 use super::grid::{Field, Grid};
 use super::heights::{check_start_above, heights};
 pub use super::heights::{heights_value, parse_heights};
+use super::source::ImageSource;
 use super::surface::Surface;
 
 /// Largest problem accepted: the planners hold a few copies of the state per thread.

@@ -111,7 +111,9 @@ pub struct ImageSource {
 pub fn is_uid(s: &str) -> bool {
     s.len() <= 64
         && s.split('.').all(|c| {
-            !c.is_empty() && c.bytes().all(|b| b.is_ascii_digit()) && (c == "0" || !c.starts_with('0'))
+            !c.is_empty()
+                && c.bytes().all(|b| b.is_ascii_digit())
+                && (c == "0" || !c.starts_with('0'))
         })
 }
 
@@ -182,7 +184,9 @@ impl ImageSource {
                 points = points.saturating_add(pts.len() / 3);
                 if pts.len() < 9
                     || pts.len() % 3 != 0
-                    || pts.iter().any(|v| !v.is_finite() || v.abs() > MAX_MAGNITUDE)
+                    || pts
+                        .iter()
+                        .any(|v| !v.is_finite() || v.abs() > MAX_MAGNITUDE)
                 {
                     push(
                         &format!("{field}.rois[{i}].contours[{c}]"),

@@ -115,12 +115,9 @@ pub(crate) fn common(
             "StudyInstanceUID" => {}
             // Type 3 and type 1C: only where the source had them.
             "SpecificCharacterSet" | "StudyDescription" if v.is_empty() => {}
-            _ if vr == VR::CS && v.contains('\\') => put_strs(
-                &mut o,
-                tag,
-                vr,
-                v.split('\\').map(str::to_string).collect(),
-            ),
+            _ if vr == VR::CS && v.contains('\\') => {
+                put_strs(&mut o, tag, vr, v.split('\\').map(str::to_string).collect())
+            }
             _ => put_str(&mut o, tag, vr, v),
         }
     }
@@ -168,8 +165,6 @@ pub(crate) fn common(
         env!("CARGO_PKG_VERSION"),
     );
     put_is(&mut o, tags::INSTANCE_NUMBER, 1);
-    put_str(&mut o, tags::CONTENT_DATE, VR::DA, &date);
-    put_str(&mut o, tags::CONTENT_TIME, VR::TM, &time);
     (o, uids)
 }
 

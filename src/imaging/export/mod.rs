@@ -21,10 +21,10 @@ pub mod rtstruct;
 pub mod sections;
 pub mod seg;
 
-pub use dicom_out::DicomExport;
 use crate::control::PlanResult;
 use crate::model::problem::{Frame, ProblemSpec};
 use crate::model::Problem;
+pub use dicom_out::DicomExport;
 
 /// Removed tissue above the objective.
 pub const LABEL_REMOVED: u8 = 1;
@@ -134,13 +134,26 @@ pub fn export_as(
 impl ExportRequest {
     /// Validates the problem and exports the result as `format` (`nifti`, `rtstruct`,
     /// `seg`); the DICOM objects' UIDs derive from `key` (the request's bytes).
-    pub fn export_as(&self, format: &str, dz: Option<f64>, key: &[u8]) -> Result<Vec<u8>, ImagingError> {
+    pub fn export_as(
+        &self,
+        format: &str,
+        dz: Option<f64>,
+        key: &[u8],
+    ) -> Result<Vec<u8>, ImagingError> {
         let format = ExportFormat::parse(format)?;
         let p = self
             .problem
             .validate()
             .map_err(|e| ImagingError::from_validation(e, "problem"))?;
-        export_as(&self.problem, &p, &self.result, format, dz, key, chrono::Utc::now())
+        export_as(
+            &self.problem,
+            &p,
+            &self.result,
+            format,
+            dz,
+            key,
+            chrono::Utc::now(),
+        )
     }
 
     pub fn from_json_str(text: &str) -> Result<Self, ImagingError> {

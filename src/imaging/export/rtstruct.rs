@@ -16,7 +16,12 @@ use crate::model::Problem;
 
 /// The exported regions: label, ROI name, display colour, RT ROI Interpreted Type.
 pub const RESULT_ROIS: [(u8, &str, [u8; 3], &str); 3] = [
-    (LABEL_REMOVED, "planned removal", [255, 200, 0], "TREATED_VOLUME"),
+    (
+        LABEL_REMOVED,
+        "planned removal",
+        [255, 200, 0],
+        "TREATED_VOLUME",
+    ),
     (LABEL_TARGET_LEFT, "target left", [255, 0, 0], "CONTROL"),
     (LABEL_OVERCUT, "overcut", [160, 0, 255], "CONTROL"),
 ];
@@ -92,7 +97,11 @@ pub fn export_rtstruct(
     put_str(&mut o, tags::STRUCTURE_SET_TIME, VR::TM, &time);
     let mut rf = Obj::new_empty();
     put_str(&mut rf, tags::FRAME_OF_REFERENCE_UID, VR::UI, for_uid);
-    put_seq(&mut o, tags::REFERENCED_FRAME_OF_REFERENCE_SEQUENCE, vec![rf]);
+    put_seq(
+        &mut o,
+        tags::REFERENCED_FRAME_OF_REFERENCE_SEQUENCE,
+        vec![rf],
+    );
 
     let mut set = Vec::new();
     let mut contours = Vec::new();
@@ -100,7 +109,12 @@ pub fn export_rtstruct(
     for r in &rois {
         let mut s = Obj::new_empty();
         put_is(&mut s, tags::ROI_NUMBER, r.number);
-        put_str(&mut s, tags::REFERENCED_FRAME_OF_REFERENCE_UID, VR::UI, for_uid);
+        put_str(
+            &mut s,
+            tags::REFERENCED_FRAME_OF_REFERENCE_UID,
+            VR::UI,
+            for_uid,
+        );
         put_str(&mut s, tags::ROI_NAME, VR::LO, &r.name);
         put_str(&mut s, tags::ROI_GENERATION_ALGORITHM, VR::CS, r.generation);
         set.push(s);
@@ -121,8 +135,17 @@ pub fn export_rtstruct(
                 .map(|(i, pts)| {
                     let mut it = Obj::new_empty();
                     put_is(&mut it, tags::CONTOUR_NUMBER, i as i64 + 1);
-                    put_str(&mut it, tags::CONTOUR_GEOMETRIC_TYPE, VR::CS, "CLOSED_PLANAR");
-                    put_is(&mut it, tags::NUMBER_OF_CONTOUR_POINTS, (pts.len() / 3) as i64);
+                    put_str(
+                        &mut it,
+                        tags::CONTOUR_GEOMETRIC_TYPE,
+                        VR::CS,
+                        "CLOSED_PLANAR",
+                    );
+                    put_is(
+                        &mut it,
+                        tags::NUMBER_OF_CONTOUR_POINTS,
+                        (pts.len() / 3) as i64,
+                    );
                     put_ds(&mut it, tags::CONTOUR_DATA, pts);
                     it
                 })

@@ -48,9 +48,7 @@ pub fn plane_offsets(
     if count(lo, first) + count(last, hi) + o.len() as f64 > MAX_PLANES as f64 {
         return Err(ImagingError::too_large(
             "source.planes",
-            format!(
-                "the result spans more than {MAX_PLANES} of the source's {s:.3} mm planes"
-            ),
+            format!("the result spans more than {MAX_PLANES} of the source's {s:.3} mm planes"),
         ));
     }
     let mut out = Vec::new();
@@ -60,7 +58,11 @@ pub fn plane_offsets(
         d -= s;
     }
     out.reverse();
-    out.extend(o.iter().copied().filter(|d| *d >= lo - 1e-9 && *d <= hi + 1e-9));
+    out.extend(
+        o.iter()
+            .copied()
+            .filter(|d| *d >= lo - 1e-9 && *d <= hi + 1e-9),
+    );
     let mut d = last + s;
     while d <= hi + 1e-9 {
         out.push(d);
@@ -107,7 +109,11 @@ fn corners(vol: &LabelVolume) -> Vec<Vector3<f64>> {
     let [nx, ny, nz] = vol.dims;
     let [dx, dy, dz] = vol.spacing;
     let ext = |t0: f64, d: f64, n: usize| [t0 - d / 2.0, t0 + (n as f64 - 0.5) * d];
-    let (xe, ye, ze) = (ext(vol.x0, dx, nx), ext(vol.y0, dy, ny), ext(vol.z0, dz, nz));
+    let (xe, ye, ze) = (
+        ext(vol.x0, dx, nx),
+        ext(vol.y0, dy, ny),
+        ext(vol.z0, dz, nz),
+    );
     (0..8)
         .map(|c| o + u * xe[c & 1] + v * ye[c >> 1 & 1] + w * ze[c >> 2 & 1])
         .collect()
@@ -115,9 +121,11 @@ fn corners(vol: &LabelVolume) -> Vec<Vector3<f64>> {
 
 /// The extent of the volume's box along `n`.
 pub fn extent_along(vol: &LabelVolume, n: &Vector3<f64>) -> (f64, f64) {
-    corners(vol).iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
-        (a.min(n.dot(p)), b.max(n.dot(p)))
-    })
+    corners(vol)
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(n.dot(p)), b.max(n.dot(p)))
+        })
 }
 
 fn raster(vol: &LabelVolume, n: &Vector3<f64>, d: f64) -> Result<Raster, ImagingError> {
@@ -129,7 +137,11 @@ fn raster(vol: &LabelVolume, n: &Vector3<f64>, d: f64) -> Result<Raster, Imaging
         // A layer: the raster is the grid, at the height where the plane crosses w.
         let t = (d - n.dot(&o)) / nw;
         let p0 = o + u * (vol.x0 - dx / 2.0) + v * (vol.y0 - dy / 2.0) + w * t;
-        let (ea, eb) = if nw > 0.0 { (u * dx, v * dy) } else { (v * dy, u * dx) };
+        let (ea, eb) = if nw > 0.0 {
+            (u * dx, v * dy)
+        } else {
+            (v * dy, u * dx)
+        };
         let (w_, h_) = if nw > 0.0 { (nx, ny) } else { (ny, nx) };
         return Ok(Raster {
             p0,
@@ -151,16 +163,19 @@ fn raster(vol: &LabelVolume, n: &Vector3<f64>, d: f64) -> Result<Raster, Imaging
     let px = dx.min(dy).min(dz);
     let cs = corners(vol);
     let span = |e: &Vector3<f64>| {
-        cs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-            (lo.min(e.dot(p)), hi.max(e.dot(p)))
-        })
+        cs.iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(e.dot(p)), hi.max(e.dot(p)))
+            })
     };
     let ((alo, ahi), (blo, bhi)) = (span(&a), span(&b));
     let (wn, hn) = (((ahi - alo) / px).ceil(), ((bhi - blo) / px).ceil());
     if wn * hn > MAX_PLANE_PIXELS as f64 {
         return Err(ImagingError::too_large(
             "source.planes",
-            format!("an oblique section would take {wn} x {hn} pixels, more than {MAX_PLANE_PIXELS}"),
+            format!(
+                "an oblique section would take {wn} x {hn} pixels, more than {MAX_PLANE_PIXELS}"
+            ),
         ));
     }
     Ok(Raster {
@@ -220,7 +235,11 @@ pub fn sections(
 /// crossing. Collinear corners are dropped.
 pub fn trace(mask: &[bool], w: usize, h: usize) -> Vec<Vec<(i64, i64)>> {
     let set = |c: i64, r: i64| {
-        c >= 0 && r >= 0 && (c as usize) < w && (r as usize) < h && mask[c as usize + w * r as usize]
+        c >= 0
+            && r >= 0
+            && (c as usize) < w
+            && (r as usize) < h
+            && mask[c as usize + w * r as usize]
     };
     // Directed edges, keyed by their start corner.
     let mut out_edges: HashMap<(i64, i64), Vec<(i64, i64)>> = HashMap::new();

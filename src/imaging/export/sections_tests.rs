@@ -29,10 +29,18 @@ fn inside(loops: &[Vec<(i64, i64)>], c: usize, r: usize) -> bool {
 fn check(mask: &[bool], w: usize, h: usize) -> Vec<Vec<(i64, i64)>> {
     let loops = trace(mask, w, h);
     let area: i64 = loops.iter().map(|l| signed_area(l)).sum();
-    assert_eq!(area, 2 * mask.iter().filter(|&&m| m).count() as i64, "{loops:?}");
+    assert_eq!(
+        area,
+        2 * mask.iter().filter(|&&m| m).count() as i64,
+        "{loops:?}"
+    );
     for r in 0..h {
         for c in 0..w {
-            assert_eq!(inside(&loops, c, r), mask[c + w * r], "pixel ({c}, {r}) {loops:?}");
+            assert_eq!(
+                inside(&loops, c, r),
+                mask[c + w * r],
+                "pixel ({c}, {r}) {loops:?}"
+            );
         }
     }
     loops
@@ -85,5 +93,8 @@ fn planes_continue_at_the_source_spacing() {
         normal: [0.0, 0.0, 1.0],
         offsets: vec![0.0],
     };
-    assert_eq!(plane_offsets(&single, 0.0, 1.0, 0.5).unwrap(), vec![0.0, 0.5, 1.0]);
+    assert_eq!(
+        plane_offsets(&single, 0.0, 1.0, 0.5).unwrap(),
+        vec![0.0, 0.5, 1.0]
+    );
 }

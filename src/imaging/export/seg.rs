@@ -47,6 +47,18 @@ pub fn export_seg(
         "seg",
         "ablation plan: planned removal, target left, overcut",
     );
+    put_str(
+        &mut o,
+        tags::CONTENT_DATE,
+        VR::DA,
+        &e.created.format("%Y%m%d").to_string(),
+    );
+    put_str(
+        &mut o,
+        tags::CONTENT_TIME,
+        VR::TM,
+        &e.created.format("%H%M%S").to_string(),
+    );
     put_strs(
         &mut o,
         tags::IMAGE_TYPE,
@@ -62,7 +74,12 @@ pub fn export_seg(
     );
     put_str(&mut o, tags::CONTENT_CREATOR_NAME, VR::PN, "");
     put_us(&mut o, tags::SAMPLES_PER_PIXEL, 1);
-    put_str(&mut o, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2");
+    put_str(
+        &mut o,
+        tags::PHOTOMETRIC_INTERPRETATION,
+        VR::CS,
+        "MONOCHROME2",
+    );
     put_us(&mut o, tags::ROWS, ny as u16);
     put_us(&mut o, tags::COLUMNS, nx as u16);
     put_us(&mut o, tags::BITS_ALLOCATED, 1);
@@ -80,7 +97,12 @@ pub fn export_seg(
             put_us(&mut s, tags::SEGMENT_NUMBER, label as u16);
             put_str(&mut s, tags::SEGMENT_LABEL, VR::LO, name);
             put_str(&mut s, tags::SEGMENT_ALGORITHM_TYPE, VR::CS, "AUTOMATIC");
-            put_str(&mut s, tags::SEGMENT_ALGORITHM_NAME, VR::LO, "ablation-planner");
+            put_str(
+                &mut s,
+                tags::SEGMENT_ALGORITHM_NAME,
+                VR::LO,
+                "ablation-planner",
+            );
             put_seq(
                 &mut s,
                 tags::SEGMENTED_PROPERTY_CATEGORY_CODE_SEQUENCE,
@@ -98,11 +120,15 @@ pub fn export_seg(
 
     // Frames vary by segment, then by position along w.
     let dim_org = derived_uid("seg-dimensions", uids.instance.as_bytes());
-    put_seq(&mut o, tags::DIMENSION_ORGANIZATION_SEQUENCE, vec![{
-        let mut d = Obj::new_empty();
-        put_str(&mut d, tags::DIMENSION_ORGANIZATION_UID, VR::UI, &dim_org);
-        d
-    }]);
+    put_seq(
+        &mut o,
+        tags::DIMENSION_ORGANIZATION_SEQUENCE,
+        vec![{
+            let mut d = Obj::new_empty();
+            put_str(&mut d, tags::DIMENSION_ORGANIZATION_UID, VR::UI, &dim_org);
+            d
+        }],
+    );
     put_str(&mut o, tags::DIMENSION_ORGANIZATION_TYPE, VR::CS, "3D");
     let index = |pointer, group, label: &str| {
         let mut d = Obj::new_empty();
@@ -140,23 +166,35 @@ pub fn export_seg(
     let (org, u, v, w) = axes(&vol.frame);
     let [dx, dy, dz] = vol.spacing;
     let mut shared = Obj::new_empty();
-    put_seq(&mut shared, tags::PIXEL_MEASURES_SEQUENCE, vec![{
-        let mut m = Obj::new_empty();
-        put_ds(&mut m, tags::PIXEL_SPACING, &[dy, dx]);
-        put_ds(&mut m, tags::SLICE_THICKNESS, &[dz]);
-        put_ds(&mut m, tags::SPACING_BETWEEN_SLICES, &[dz]);
-        m
-    }]);
-    put_seq(&mut shared, tags::PLANE_ORIENTATION_SEQUENCE, vec![{
-        let mut p = Obj::new_empty();
-        put_ds(
-            &mut p,
-            tags::IMAGE_ORIENTATION_PATIENT,
-            &[u.x, u.y, u.z, v.x, v.y, v.z],
-        );
-        p
-    }]);
-    put_seq(&mut o, tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE, vec![shared]);
+    put_seq(
+        &mut shared,
+        tags::PIXEL_MEASURES_SEQUENCE,
+        vec![{
+            let mut m = Obj::new_empty();
+            put_ds(&mut m, tags::PIXEL_SPACING, &[dy, dx]);
+            put_ds(&mut m, tags::SLICE_THICKNESS, &[dz]);
+            put_ds(&mut m, tags::SPACING_BETWEEN_SLICES, &[dz]);
+            m
+        }],
+    );
+    put_seq(
+        &mut shared,
+        tags::PLANE_ORIENTATION_SEQUENCE,
+        vec![{
+            let mut p = Obj::new_empty();
+            put_ds(
+                &mut p,
+                tags::IMAGE_ORIENTATION_PATIENT,
+                &[u.x, u.y, u.z, v.x, v.y, v.z],
+            );
+            p
+        }],
+    );
+    put_seq(
+        &mut o,
+        tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
+        vec![shared],
+    );
 
     let plane = nx * ny;
     let mut bits = vec![0u8; (frames * plane).div_ceil(8).next_multiple_of(2)];
@@ -165,26 +203,38 @@ pub fn export_seg(
         for k in 0..nz {
             let f = si * nz + k;
             let mut g = Obj::new_empty();
-            put_seq(&mut g, tags::FRAME_CONTENT_SEQUENCE, vec![{
-                let mut c = Obj::new_empty();
-                c.put(DataElement::new(
-                    tags::DIMENSION_INDEX_VALUES,
-                    VR::UL,
-                    PrimitiveValue::U32([label as u32, k as u32 + 1].into_iter().collect()),
-                ));
-                c
-            }]);
+            put_seq(
+                &mut g,
+                tags::FRAME_CONTENT_SEQUENCE,
+                vec![{
+                    let mut c = Obj::new_empty();
+                    c.put(DataElement::new(
+                        tags::DIMENSION_INDEX_VALUES,
+                        VR::UL,
+                        PrimitiveValue::U32([label as u32, k as u32 + 1].into_iter().collect()),
+                    ));
+                    c
+                }],
+            );
             let p = org + u * vol.x0 + v * vol.y0 + w * (vol.z0 + k as f64 * dz);
-            put_seq(&mut g, tags::PLANE_POSITION_SEQUENCE, vec![{
-                let mut pp = Obj::new_empty();
-                put_ds(&mut pp, tags::IMAGE_POSITION_PATIENT, &[p.x, p.y, p.z]);
-                pp
-            }]);
-            put_seq(&mut g, tags::SEGMENT_IDENTIFICATION_SEQUENCE, vec![{
-                let mut s = Obj::new_empty();
-                put_us(&mut s, tags::REFERENCED_SEGMENT_NUMBER, label as u16);
-                s
-            }]);
+            put_seq(
+                &mut g,
+                tags::PLANE_POSITION_SEQUENCE,
+                vec![{
+                    let mut pp = Obj::new_empty();
+                    put_ds(&mut pp, tags::IMAGE_POSITION_PATIENT, &[p.x, p.y, p.z]);
+                    pp
+                }],
+            );
+            put_seq(
+                &mut g,
+                tags::SEGMENT_IDENTIFICATION_SEQUENCE,
+                vec![{
+                    let mut s = Obj::new_empty();
+                    put_us(&mut s, tags::REFERENCED_SEGMENT_NUMBER, label as u16);
+                    s
+                }],
+            );
             per_frame.push(g);
             let layer = &vol.labels[k * plane..(k + 1) * plane];
             for (at, _) in layer.iter().enumerate().filter(|(_, &l)| l == label) {
@@ -193,7 +243,11 @@ pub fn export_seg(
             }
         }
     }
-    put_seq(&mut o, tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE, per_frame);
+    put_seq(
+        &mut o,
+        tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
+        per_frame,
+    );
     o.put(DataElement::new(
         tags::PIXEL_DATA,
         VR::OB,
