@@ -41,12 +41,12 @@ pub fn routes(cfg: &Config) -> Routes {
         .add(
             "/v1/jobs/{id}/export.nii.gz",
             &["GET"],
-            get(export_nifti).layer(t.clone()),
+            get(export_nifti).layer(t),
         )
         .add(
             "/v1/jobs/{id}/export.rtstruct.dcm",
             &["GET"],
-            get(export_rtstruct).layer(t.clone()),
+            get(export_rtstruct).layer(t),
         )
         .add(
             "/v1/jobs/{id}/export.seg.dcm",
