@@ -60,9 +60,10 @@ enum Command {
         file: PathBuf,
     },
     /// Writes a plan's result as a NIfTI-1 label volume on the planning frame (1 removed,
-    /// 2 target left, 3 overcut); reads {"problem", "result"} on stdin.
+    /// 2 target left, 3 overcut), or as DICOM RTSTRUCT or SEG; reads {"problem", "result"}
+    /// on stdin.
     Export {
-        /// Where to write the .nii.gz.
+        /// Where to write the .nii.gz (or .dcm).
         #[arg(long)]
         out: PathBuf,
         /// Voxel height along the laser axis, mm (default: the grid's x cell size).

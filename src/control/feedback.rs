@@ -16,7 +16,7 @@ use super::identify::{
     Estimate, EstimateAt, EstimateReport, Estimator, Identification, Range, BOX_SDS,
 };
 pub use super::sensor::Observation;
-use batch::decide_batch;
+use batch::{batch_planning, decide_batch, rest_of};
 pub use batch::{safe_batch, SAFE_POWER_STEPS};
 
 mod batch;
@@ -29,7 +29,7 @@ const MAX_LEAD_U: f64 = 0.45;
 use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
-use crate::planner::policy::{self, Execution};
+use crate::planner::policy::Execution;
 use crate::planner::{Progress, RoundPlan, Steering};
 use super::repair::{self, Replan, Replanning};
 

@@ -5,11 +5,12 @@
 use super::{
     budget_stop, planning, progress_at, worth_cutting, Belief, Decision, FeedbackState, Next,
 };
+use crate::control::repair::{self, Replan, Replanning};
 use crate::control::{StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Problem, Surface, Tissue};
 use crate::planner::policy::{self, Execution};
-use crate::planner::{robust, PlannerSpec, Progress, RoundPlan, Steering};
+use crate::planner::{robust, PlannerSpec, RoundPlan, Steering};
 
 /// What a batch decision plans with: [`planning`]'s problem (the estimate, the floor raised
 /// for the noise) and planner (its first cut safe for the box), and the box's low corner
@@ -19,7 +20,7 @@ use crate::planner::{robust, PlannerSpec, Progress, RoundPlan, Steering};
 /// itself: a robust search replays each node's whole path on every point (its cost grows
 /// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
 /// afterwards costs one pass per cut.
-fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
+pub(super) fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
     let (problem, spec) = planning(job, belief);
     // With identification, `planning` set the credible box's own corner.
     let worst = match (problem.lead_corner, spec.robust()) {
@@ -207,7 +208,7 @@ fn plan_batch(
 
 /// What a repair keeps of a decision's plan `cuts` once its first `answered` cuts are
 /// answered: the rest under `replan: repair`, nothing under `full`.
-fn rest_of(job: &ValidJob, cuts: &[Cut], answered: usize) -> Vec<Cut> {
+pub(super) fn rest_of(job: &ValidJob, cuts: &[Cut], answered: usize) -> Vec<Cut> {
     match job.replan {
         Replan::Repair => cuts.get(answered..).unwrap_or_default().to_vec(),
         Replan::Full => Vec::new(),
