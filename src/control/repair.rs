@@ -157,30 +157,47 @@ pub fn local_spec(spec: &PlannerSpec) -> PlannerSpec {
 }
 
 /// `cuts` from `now`, each kept (or weakened) only where it keeps the floor on the worst
-/// corner ([`feedback::safe_batch`]), then cut back to the prefix that ends lowest on the
-/// planning tissue: cuts after that point only lose. (The last lowest point, so that a plan
-/// that still holds is kept whole.)
+/// corner ([`feedback::safe_batch`]) and left out where it removes nothing on the planning
+/// tissue (a cut at the threshold answered first would end the session), then cut back to
+/// the prefix that ends lowest on the planning tissue: cuts after that point only lose.
+/// (The last lowest point, so that a plan that still holds is kept whole.)
 fn checked(r: &Replanning, cuts: &[Cut], now: &Surface) -> RoundPlan {
     let lambda = r.job.planner.horizon().lambda;
+    let (tissue, laser) = (&r.problem.tissue, &r.problem.laser);
     let safe = feedback::safe_batch(r.problem, now, cuts, r.worst, usize::MAX);
+    let mut kept = Vec::with_capacity(safe.len());
     let mut s = now.clone();
     let (mut n, mut cost) = (0, metrics::cost(r.problem, &s, lambda));
-    for (k, c) in safe.iter().enumerate() {
-        s.apply(c, &r.problem.tissue, &r.problem.laser);
+    let mut moved = s.clone();
+    for c in &safe {
+        moved.apply(c, tissue, laser);
+        let removes = moved
+            .points
+            .iter()
+            .zip(&s.points)
+            .any(|(a, b)| (a - b).norm() > feedback::MIN_REMOVED_DEPTH);
+        if !removes {
+            moved.points.clone_from(&s.points);
+            continue;
+        }
+        s.points.clone_from(&moved.points);
+        kept.push(*c);
         let c = metrics::cost(r.problem, &s, lambda);
         if c <= cost {
-            (n, cost) = (k + 1, c);
+            (n, cost) = (kept.len(), c);
         }
     }
-    let state = if n == safe.len() {
+    let whole = n == kept.len();
+    kept.truncate(n);
+    let state = if whole {
         s
     } else {
         let mut s = now.clone();
-        s.apply_all(&safe[..n], &r.problem.tissue, &r.problem.laser);
+        s.apply_all(&kept, tissue, laser);
         s
     };
     RoundPlan {
-        cuts: safe[..n].to_vec(),
+        cuts: kept,
         state,
         cost,
         work: 0,

@@ -14,6 +14,10 @@ use super::store::JobState;
 const JOB_BUCKETS: [f64; 13] = [
     0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0, 7200.0,
 ];
+/// Upper bounds (s) of the session step duration histogram: a robot waits on it.
+const STEP_BUCKETS: [f64; 12] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
 /// Upper bounds (s) of the HTTP request duration histogram.
 const HTTP_BUCKETS: [f64; 10] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0,
@@ -70,6 +74,8 @@ pub struct Metrics {
     http: Mutex<HashMap<String, RouteStats>>,
     job_durations: Mutex<HashMap<JobState, Histogram>>,
     pub session_steps: AtomicU64,
+    /// Planner kind -> how long its session decisions took.
+    step_durations: Mutex<BTreeMap<&'static str, Histogram>>,
     /// Requests refused with 429 by the per-key rate limit (`--rate-limit`).
     pub rate_limited: AtomicU64,
     /// Finished jobs the retention sweep deleted.
@@ -85,6 +91,7 @@ impl Default for Metrics {
             http: Mutex::default(),
             job_durations: Mutex::default(),
             session_steps: AtomicU64::new(0),
+            step_durations: Mutex::default(),
             rate_limited: AtomicU64::new(0),
             retention_jobs: AtomicU64::new(0),
             retention_sessions: AtomicU64::new(0),
@@ -135,6 +142,14 @@ impl Metrics {
             .entry(state)
             .or_default()
             .observe(&JOB_BUCKETS, took.as_secs_f64());
+    }
+
+    /// A session decision (a step, or a session's first cut) of a `planner` kind.
+    pub fn record_session_step(&self, planner: &'static str, took: Duration) {
+        lock(&self.step_durations)
+            .entry(planner)
+            .or_default()
+            .observe(&STEP_BUCKETS, took.as_secs_f64());
     }
 
     pub fn render(&self, g: &Gauges) -> String {
@@ -201,6 +216,14 @@ impl Metrics {
                     &JOB_BUCKETS,
                 );
             }
+        }
+        out.push_str(
+            "# HELP ablation_session_step_seconds Time a session decision took, by planner.\n\
+             # TYPE ablation_session_step_seconds histogram\n",
+        );
+        for (p, h) in lock(&self.step_durations).clone() {
+            let labels = format!("planner=\"{}\"", escape(p));
+            h.render(&mut out, "ablation_session_step_seconds", &labels, &STEP_BUCKETS);
         }
         out.push_str(
             "# HELP ablation_http_requests_total HTTP requests by method, route and status.\n\

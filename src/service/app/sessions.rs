@@ -7,9 +7,11 @@
 //! it, and the step fixes its random draws by seed and step number. Recording is
 //! optimistic: it holds only if the session still has the cut count the step started from.
 //!
-//! Each decision runs the planner, on tokio's blocking pool under a semaphore of as many
-//! permits as there are workers, beside the job workers (a robot waiting for its next cut
-//! does not queue behind plan jobs). If the request goes away (client gone, step timeout)
+//! Each decision runs the planner under a semaphore of as many permits as there are
+//! workers, on a rayon pool of its own (as many threads): the planners' parallel work
+//! runs there, not on the pool the plan jobs keep busy, so a robot waiting for its next
+//! cut never queues behind plan jobs. `/metrics` shows each decision's time by planner
+//! (`ablation_session_step_seconds`). If the request goes away (client gone, step timeout)
 //! or the service shuts down, the planner is cancelled and nothing is recorded.
 
 use std::collections::HashMap;
@@ -184,6 +186,9 @@ pub struct Sessions {
     /// The step limit (`max_step`) and the memory limit a new session must fit.
     limits: Limits,
     permits: Arc<Semaphore>,
+    /// The session decisions' own rayon pool (None where it could not be built: then
+    /// rayon's global pool).
+    pool: Option<Arc<rayon::ThreadPool>>,
     metrics: Arc<Metrics>,
     shutdown: watch::Receiver<bool>,
     /// Validated jobs of recent sessions (re-validating a 3-D problem per step is waste).
@@ -286,10 +291,18 @@ impl Sessions {
         metrics: Arc<Metrics>,
         shutdown: watch::Receiver<bool>,
     ) -> Sessions {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(permits.max(1))
+            .thread_name(|i| format!("session-step-{i}"))
+            .build()
+            .map_err(|e| tracing::warn!(error = %e, "no pool of its own for session steps"))
+            .ok()
+            .map(Arc::new);
         Sessions {
             store,
             limits,
             permits: Arc::new(Semaphore::new(permits.max(1))),
+            pool,
             metrics,
             shutdown,
             cache: Mutex::new(HashMap::new()),
@@ -311,9 +324,13 @@ impl Sessions {
         let flag = Arc::new(AtomicBool::new(false));
         let mut guard = CancelOnDrop(flag.clone(), false);
         let inner = flag.clone();
+        let pool = self.pool.clone();
         let mut handle = tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            catch_unwind(AssertUnwindSafe(|| f(&inner)))
+            catch_unwind(AssertUnwindSafe(|| match &pool {
+                Some(pool) => pool.install(|| f(&inner)),
+                None => f(&inner),
+            }))
         });
         let mut shutdown = self.shutdown.clone();
         let out = tokio::select! {
@@ -572,7 +589,10 @@ impl Sessions {
         );
         let before: FeedbackState = rec.feedback_state(|| Belief::of(&p.initial_surface()));
         let triples = observed.to_triples();
+        let t0 = Instant::now();
         let (state, d) = feedback::step(job, &before, observed, &self.steering(flag));
+        self.metrics
+            .record_session_step(job.planner.kind(), t0.elapsed());
         if flag.load(Ordering::SeqCst) {
             return Err(abandoned());
         }
