@@ -60,11 +60,8 @@ pub fn case_job(case: &str, replan: &str, seed: u64, max_cuts: Option<usize>) ->
     if let Some(n) = max_cuts {
         planner["max_cuts"] = json!(n);
     }
-    let mut control = json!({"mode": "feedback",
+    let control = json!({"mode": "feedback", "replan": replan,
         "plant": {"beta": t.beta * low, "phi": t.phi * low, "noise_std": NOISE}});
-    if replan != "full" {
-        control["replan"] = json!(replan);
-    }
     Some(json!({"scenario": scenario, "planner": planner, "control": control, "seed": seed}))
 }
 
@@ -237,11 +234,8 @@ async fn robot(
     let job: PlanJob = from_value(j.clone()).map_err(|e| e.to_string())?;
     let valid = Arc::new(job.validate().map_err(|e| e.to_string())?);
     let plant = valid.plant.clone().ok_or("no plant")?;
-    let mut body = json!({"scenario": j["scenario"], "planner": j["planner"],
-        "seed": seed, "noise_std": NOISE});
-    if replan != "full" {
-        body["replan"] = json!(replan);
-    }
+    let body = json!({"scenario": j["scenario"], "planner": j["planner"],
+        "seed": seed, "noise_std": NOISE, "replan": replan});
     let t = Instant::now();
     let mut s = post(addr, "/v1/sessions", &body).await?;
     let create = t.elapsed().as_secs_f64();
