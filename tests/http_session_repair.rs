@@ -33,7 +33,10 @@ async fn many_sessions_step_at_once_without_a_lost_or_doubled_step() {
         let mut tasks = Vec::new();
         for (k, id) in ids.iter().enumerate() {
             for _ in 0..2 {
-                let (client, url) = (s.client.clone(), s.url(&format!("/v1/sessions/{id}/advance")));
+                let (client, url) = (
+                    s.client.clone(),
+                    s.url(&format!("/v1/sessions/{id}/advance")),
+                );
                 tasks.push(tokio::spawn(async move {
                     let r = client.post(url).json(&json!({})).send().await.unwrap();
                     let status = r.status().as_u16();
@@ -70,10 +73,18 @@ async fn many_sessions_step_at_once_without_a_lost_or_doubled_step() {
             .collect();
         let n = steps.len() as u64;
         assert!(n >= 1, "every session stepped");
-        assert_eq!(steps, (1..=n).collect::<Vec<_>>(), "no step lost or doubled");
+        assert_eq!(
+            steps,
+            (1..=n).collect::<Vec<_>>(),
+            "no step lost or doubled"
+        );
         let unique: BTreeSet<u64> = answered[k].iter().copied().collect();
         assert_eq!(unique.len(), answered[k].len(), "no step answered twice");
-        assert_eq!(unique, steps.iter().copied().collect(), "every answer recorded");
+        assert_eq!(
+            unique,
+            steps.iter().copied().collect(),
+            "every answer recorded"
+        );
         let sess = s.get_json(&format!("/v1/sessions/{id}")).await;
         assert_eq!(sess["cuts_done"].as_u64(), Some(n));
     }

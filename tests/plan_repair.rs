@@ -73,7 +73,11 @@ fn a_repair_of_a_plan_nothing_departed_from_is_its_rest() {
         "control": {"mode": "feedback", "identify": false}, "seed": 5}));
     assert_eq!(v.replan, Replan::Repair, "repair is the default");
     let (s1, d1) = unsteered(|s| feedback::begin(&v, s));
-    assert_eq!(d1.replanned, Some(Replan::Full), "the first decision plans in full");
+    assert_eq!(
+        d1.replanned,
+        Some(Replan::Full),
+        "the first decision plans in full"
+    );
     assert!(s1.plan.len() >= 2, "a plan of several cuts: {:?}", s1.plan);
     let Next::Cut(first) = d1.next else {
         panic!("the first plan cuts")
@@ -104,7 +108,10 @@ fn a_repair_that_falls_short_plans_in_full_and_says_so() {
         assert_eq!(d2.replanned, Some(Replan::Full), "{replan}");
         assert_eq!(s2.replanned, Some(Replan::Full), "{replan}");
         if replan == "full" {
-            assert!(s1.plan.is_empty() && s2.plan.is_empty(), "full keeps no plan");
+            assert!(
+                s1.plan.is_empty() && s2.plan.is_empty(),
+                "full keeps no plan"
+            );
         }
     }
 }

@@ -21,12 +21,12 @@ use crate::planner::{robust, PlannerSpec};
 
 /// The widest lead box a decision plans with (the planners take u below 0.5).
 const MAX_LEAD_U: f64 = 0.45;
+use super::repair::{self, Replan, Replanning};
 use super::{Plant, StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Surface};
 use crate::planner::policy::{self, Execution};
 use crate::planner::{Progress, RoundPlan, Steering};
-use super::repair::{self, Replan, Replanning};
 
 /// A feedback controller between two cuts: everything the next decision needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

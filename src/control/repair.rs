@@ -80,14 +80,7 @@ pub(super) fn replan(r: &Replanning) -> (RoundPlan, Replan) {
 fn full(r: &Replanning) -> RoundPlan {
     let planner = policy::resolve(r.spec, r.problem, r.exec);
     let round = r.state.cuts_done + 1;
-    let p = planner.plan_round(
-        r.problem,
-        r.now,
-        r.job.seed,
-        round,
-        r.steer,
-        r.progress,
-    );
+    let p = planner.plan_round(r.problem, r.now, r.job.seed, round, r.steer, r.progress);
     let cuts = feedback::safe_batch(r.problem, r.now, &p.cuts, r.worst, usize::MAX);
     if cuts == p.cuts {
         return p;

@@ -22,7 +22,11 @@ use crate::planner::unsteered;
 pub struct SessionsArgs {
     /// Cases: 2d-graph (two-cut, graph search defaults, plant 5 % low), 2d-nlp (the same,
     /// nonlinear planner), tumor-3d (graph search defaults, plant 8 % low).
-    #[arg(long, value_delimiter = ',', default_value = "2d-graph,2d-nlp,tumor-3d")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "2d-graph,2d-nlp,tumor-3d"
+    )]
     pub cases: Vec<String>,
     /// `replan` modes to compare.
     #[arg(long, value_delimiter = ',', default_value = "full,repair")]

@@ -223,7 +223,12 @@ impl Metrics {
         );
         for (p, h) in lock(&self.step_durations).clone() {
             let labels = format!("planner=\"{}\"", escape(p));
-            h.render(&mut out, "ablation_session_step_seconds", &labels, &STEP_BUCKETS);
+            h.render(
+                &mut out,
+                "ablation_session_step_seconds",
+                &labels,
+                &STEP_BUCKETS,
+            );
         }
         out.push_str(
             "# HELP ablation_http_requests_total HTTP requests by method, route and status.\n\

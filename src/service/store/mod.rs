@@ -29,8 +29,8 @@ use serde_json::Value;
 use uuid::Uuid;
 
 use crate::control::feedback::{Belief, FeedbackState};
-use crate::control::Replan;
 use crate::control::identify::EstimateReport;
+use crate::control::Replan;
 use crate::control::StopReason;
 use crate::model::Cut;
 
