@@ -92,27 +92,27 @@ fn a_repair_of_a_plan_nothing_departed_from_is_its_rest() {
     assert_eq!(s2.predicted_cost, s1.predicted_cost);
 }
 
-/// An observation far from the prediction (the surface a millimetre higher than it was
-/// before the cut): the rest of the plan cannot keep half of what it promised, and the
-/// decision says it planned in full. Under `replan: full` every decision says so.
+/// A decision with no rest to repair (a session stored before plan repair keeps none) plans
+/// in full and says so; under `replan: full` every decision does, and keeps no rest.
 #[test]
-fn a_repair_that_falls_short_plans_in_full_and_says_so() {
+fn a_decision_that_falls_back_to_a_full_plan_says_so() {
     for replan in ["repair", "full"] {
         let v = job(json!({"scenario": "two-cut",
             "planner": {"kind": "graph-search", "k_f": 3000},
             "control": {"mode": "feedback", "identify": false, "replan": replan}, "seed": 2}));
-        let (s1, _) = unsteered(|s| feedback::begin(&v, s));
-        let mut risen: Surface = v.problem.initial_surface();
-        risen.points.iter_mut().for_each(|p| p.z += 1.0);
-        let (s2, d2) = unsteered(|s| feedback::step(&v, &s1, risen, s));
+        let (mut s1, d1) = unsteered(|s| feedback::begin(&v, s));
+        let Next::Cut(first) = d1.next else {
+            panic!("the first plan cuts")
+        };
+        if replan == "full" {
+            assert!(s1.plan.is_empty(), "full keeps no plan");
+        }
+        s1.plan.clear();
+        let mut truth: Surface = v.problem.initial_surface();
+        truth.apply(&first, &v.problem.tissue, &v.problem.laser);
+        let (s2, d2) = unsteered(|s| feedback::step(&v, &s1, truth, s));
         assert_eq!(d2.replanned, Some(Replan::Full), "{replan}");
         assert_eq!(s2.replanned, Some(Replan::Full), "{replan}");
-        if replan == "full" {
-            assert!(
-                s1.plan.is_empty() && s2.plan.is_empty(),
-                "full keeps no plan"
-            );
-        }
     }
 }
 

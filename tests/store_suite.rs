@@ -1221,7 +1221,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
         let v: u32 = c
             .pragma_query_value(None, "user_version", |r| r.get(0))
             .unwrap();
-        assert_eq!(v, 5);
+        assert_eq!(v, 6);
     }
 
     /// The audit table refuses updates and deletes, whoever connects.
