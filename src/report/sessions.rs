@@ -23,7 +23,11 @@ use crate::planner::unsteered;
 pub struct SessionsArgs {
     /// Cases: 2d-graph (two-cut, graph search defaults, plant 5 % low), 2d-nlp (the same,
     /// nonlinear planner), tumor-3d (graph search defaults, plant 8 % low).
-    #[arg(long, value_delimiter = ',', default_value = "2d-graph,2d-nlp,tumor-3d")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "2d-graph,2d-nlp,tumor-3d"
+    )]
     pub cases: Vec<String>,
     /// `replan` modes to compare.
     #[arg(long, value_delimiter = ',', default_value = "full,repair")]
@@ -61,11 +65,8 @@ pub fn case_job(case: &str, replan: &str, seed: u64, max_cuts: Option<usize>) ->
     if let Some(n) = max_cuts {
         planner["max_cuts"] = json!(n);
     }
-    let mut control = json!({"mode": "feedback",
+    let control = json!({"mode": "feedback", "replan": replan,
         "plant": {"beta": t.beta * low, "phi": t.phi * low, "noise_std": NOISE}});
-    if replan != "full" {
-        control["replan"] = json!(replan);
-    }
     Some(json!({"scenario": scenario, "planner": planner, "control": control, "seed": seed}))
 }
 
@@ -238,11 +239,8 @@ async fn robot(
     let job: PlanJob = from_value(j.clone()).map_err(|e| e.to_string())?;
     let valid = Arc::new(job.validate().map_err(|e| e.to_string())?);
     let plant = valid.plant.clone().ok_or("no plant")?;
-    let mut body = json!({"scenario": j["scenario"], "planner": j["planner"],
-        "seed": seed, "noise_std": NOISE});
-    if replan != "full" {
-        body["replan"] = json!(replan);
-    }
+    let body = json!({"scenario": j["scenario"], "planner": j["planner"],
+        "seed": seed, "noise_std": NOISE, "replan": replan});
     let t = Instant::now();
     let mut s = post(addr, "/v1/sessions", &body).await?;
     let create = t.elapsed().as_secs_f64();

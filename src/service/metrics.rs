@@ -22,6 +22,10 @@ use super::store::JobState;
 const JOB_BUCKETS: [f64; 13] = [
     0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0, 7200.0,
 ];
+/// Upper bounds (s) of the session step duration histogram: a robot waits on it.
+const STEP_BUCKETS: [f64; 12] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
 /// Upper bounds (s) of the HTTP request duration histogram.
 const HTTP_BUCKETS: [f64; 10] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 10.0,
@@ -45,6 +49,11 @@ struct StateLabel {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PlannerLabel {
+    planner: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct KindLabel {
     kind: &'static str,
 }
@@ -65,6 +74,8 @@ pub struct Metrics {
     job_durations: Histograms<StateLabel>,
     /// Feedback-session decisions made.
     pub session_steps: Counter,
+    /// How long session decisions took, by planner kind.
+    step_durations: Histograms<PlannerLabel>,
     /// Requests refused with 429 by the rate limit (`--rate-limit`).
     pub rate_limited: Counter,
     /// Records the retention sweep deleted, by kind (`job`, `session`).
@@ -89,6 +100,7 @@ impl Default for Metrics {
             http_durations: Family::new_with_constructor(|| Histogram::new(HTTP_BUCKETS)),
             job_durations: Family::new_with_constructor(|| Histogram::new(JOB_BUCKETS)),
             session_steps: Counter::default(),
+            step_durations: Family::new_with_constructor(|| Histogram::new(STEP_BUCKETS)),
             rate_limited: Counter::default(),
             retention_deleted: Family::default(),
             instance: Family::default(),
@@ -135,6 +147,11 @@ impl Default for Metrics {
             "session_steps",
             "Feedback-session decisions made",
             m.session_steps.clone(),
+        );
+        r.register(
+            "session_step_seconds",
+            "Time of a session decision (observation in, next cut out), by planner",
+            m.step_durations.clone(),
         );
         r.register(
             "http_rate_limited",
@@ -189,6 +206,13 @@ fn int(n: impl TryInto<i64>) -> i64 {
 }
 
 impl Metrics {
+    /// A session decision by a `planner` that took `took`.
+    pub fn record_session_step(&self, planner: &'static str, took: Duration) {
+        self.step_durations
+            .get_or_create(&PlannerLabel { planner })
+            .observe(took.as_secs_f64());
+    }
+
     pub fn record_http(&self, method: &str, route: &str, status: u16, took: Duration) {
         let labels = RequestLabels {
             method: method.to_string(),
