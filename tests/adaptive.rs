@@ -268,6 +268,7 @@ fn the_noise_threshold_is_rarely_exceeded_by_pure_noise() {
         var: vec![sigma * sigma; n],
         estimator: None,
         bias: Vec::new(),
+        sensed: false,
     };
     let tau = feedback::noise_gain(&belief);
     let expect = sigma * sigma * (n as f64 / 2.0 + 3.0 * (1.25 * n as f64).sqrt());

@@ -79,8 +79,8 @@ fn batches_of_observe_every_cuts_are_safe_for_the_box_and_observed_once() {
                 );
             }
         }
-        for c in &batch {
-            truth = plant.execute(&truth, c);
+        for (i, c) in batch.iter().enumerate() {
+            truth = plant.execute(&truth, c, cuts + i);
         }
         cuts += batch.len();
         batches += 1;

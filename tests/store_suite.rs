@@ -117,6 +117,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
             }),
             // So does the share of each sd that comes from the tissue estimate.
             bias: vec![0.0, 1e-3 * cuts_done as f64],
+            sensed: false,
         },
         next_cut: next,
         // Odd states hold a batch (observe_every above 1): it survives the store too.
@@ -1171,6 +1172,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
                 var: Vec::new(),
                 estimator: None,
                 bias: Vec::new(),
+                sensed: false,
             }),
             "the belief is the latest observation, to the bit"
         );
@@ -1192,6 +1194,7 @@ CREATE TABLE IF NOT EXISTS session_steps (
             var: Vec::new(),
             estimator: None,
             bias: Vec::new(),
+            sensed: false,
         };
         assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
         // The migrated session takes its next step.

@@ -357,17 +357,6 @@ impl Plant {
                 _ => None,
             };
         }
-        // A sensor that missed everything still returns the one height it saw first.
-        if z.iter().all(Option::is_none) {
-            if let Some((i, v)) = env
-                .on_grid(&self.grid)
-                .into_iter()
-                .enumerate()
-                .find_map(|(i, v)| v.map(|v| (i, v)))
-            {
-                z[i] = Some(v);
-            }
-        }
         Observation::Heights(z)
     }
 
