@@ -118,6 +118,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
             }),
             // So does the share of each sd that comes from the tissue estimate.
             bias: vec![0.0, 1e-3 * cuts_done as f64],
+            sensed: false,
         },
         next_cut: next,
         // Odd states hold a batch (observe_every above 1): it survives the store too.

@@ -270,6 +270,7 @@ fn a_database_of_the_first_release_upgrades_in_place() {
             var: Vec::new(),
             estimator: None,
             bias: Vec::new(),
+            sensed: false,
         }),
         "the belief is the latest observation, to the bit"
     );
@@ -291,6 +292,7 @@ fn a_database_of_the_first_release_upgrades_in_place() {
         var: Vec::new(),
         estimator: None,
         bias: Vec::new(),
+        sensed: false,
     };
     assert_eq!(f.feedback_state(|| initial.clone()).belief, initial);
     // The migrated session takes its next step.
