@@ -1216,6 +1216,7 @@ components:
             beta_sd: {type: number}
             phi_sd: {type: number}
             bounds: {type: object, description: 'the credible box {beta: {lo, hi}, phi: {lo, hi}} of the last decision'}
+            shape: {$ref: '#/components/schemas/ShapeEstimate'}
             history:
               type: array
               items:
@@ -1227,6 +1228,25 @@ components:
                   phi: {type: number}
                   beta_sd: {type: number}
                   phi_sd: {type: number}
+        model_check: {$ref: '#/components/schemas/ModelCheck'}
+    ModelCheck:
+      type: object
+      description: Feedback only. Whether the model explains the observations (docs/model.md 5.6) - the mean normalised innovation squared over the last 5 observations against its chi-square bound.
+      required: [status, statistic, threshold, since_step]
+      properties:
+        status: {enum: [consistent, mismatch]}
+        statistic: {type: number, minimum: 0}
+        threshold: {type: number, minimum: 0}
+        since_step: {type: integer, minimum: 0, description: 'The observation since which the status holds (0 - from the start).'}
+    ShapeEstimate:
+      type: object
+      description: The crater shape in use (beam radius w, super-Gaussian order) and the ranges of the credible shapes.
+      required: [w, order, w_box, order_box]
+      properties:
+        w: {type: number}
+        order: {type: number}
+        w_box: {type: object, required: [lo, hi], properties: {lo: {type: number}, hi: {type: number}}}
+        order_box: {type: object, required: [lo, hi], properties: {lo: {type: number}, hi: {type: number}}}
     StopReason:
       description: |
         Why a plan stopped. `deadline`: a job past its `deadline_s` or the server's
@@ -1263,7 +1283,7 @@ components:
     Step:
       type: object
       required: [session_id, step, at, cut, cuts, observed, metrics, done, reason, next_cut, next_cuts,
-                 predicted_cost, work, estimate]
+                 predicted_cost, work, estimate, model_check]
       properties:
         session_id: {type: string, format: uuid}
         step: {type: integer, minimum: 1, description: 'Cuts executed after this step.'}
@@ -1291,6 +1311,9 @@ components:
         estimate:
           description: With `identify`, the tissue estimate this decision planned with and the credible box its cut was kept safe for; null without.
           oneOf: [{$ref: '#/components/schemas/Estimate'}, {type: 'null'}]
+        model_check:
+          description: With `identify`, the model check after this observation; null without.
+          oneOf: [{$ref: '#/components/schemas/ModelCheck'}, {type: 'null'}]
     Estimate:
       type: object
       required: [beta, phi, beta_sd, phi_sd, box]
@@ -1306,6 +1329,8 @@ components:
           properties:
             beta: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
             phi: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+        shape: {$ref: '#/components/schemas/ShapeEstimate'}
+        model_check: {$ref: '#/components/schemas/ModelCheck'}
     Session:
       type: object
       required: [id, state, created_at, updated_at, scenario, planner, seed, plant, submitted_by, cuts_done,

@@ -126,6 +126,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         },
         reason,
         predicted_cost: 3.25,
+        model_check: Default::default(),
     }
 }
 

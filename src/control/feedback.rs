@@ -15,6 +15,7 @@ pub use super::belief::Belief;
 use super::identify::{
     Estimate, EstimateAt, EstimateReport, Estimator, Identification, Range, BOX_SDS,
 };
+use super::model_check::{self, Innovations, ModelCheck, ModelCheckReport};
 use super::{Observe, MAX_OBSERVE_EVERY};
 use crate::model::{Problem, Tissue};
 use crate::planner::{robust, PlannerSpec};
@@ -49,6 +50,9 @@ pub struct FeedbackState {
     pub reason: Option<StopReason>,
     /// C* the nominal model predicts if the whole last re-plan were executed.
     pub predicted_cost: f64,
+    /// Whether the model explains the observations so far (docs/model.md 5.6).
+    #[serde(default)]
+    pub model_check: ModelCheck,
 }
 
 /// What to do next.
@@ -88,7 +92,14 @@ impl FeedbackState {
     /// without identification.
     pub fn estimate(&self) -> Option<EstimateReport> {
         let est = self.belief.estimator.as_ref()?;
-        Some(EstimateReport::from(&est.estimate()))
+        let mut r = EstimateReport::from(&est.estimate());
+        r.model_check = Some(self.model_check());
+        Some(r)
+    }
+
+    /// The model check after the last observation.
+    pub fn model_check(&self) -> ModelCheckReport {
+        self.model_check.report()
     }
 
     fn apply(&mut self, d: &Decision, planned: bool) {
@@ -123,6 +134,7 @@ pub fn begin(job: &ValidJob, steer: &Steering) -> (FeedbackState, Decision) {
         next_cuts: Vec::new(),
         reason: None,
         predicted_cost: c0,
+        model_check: ModelCheck::default(),
     };
     if let Some(id) = &job.identify {
         state.belief.estimator =
@@ -151,7 +163,8 @@ fn fired_on(est: &Estimator, before: &Belief) -> (Surface, f64) {
 /// it: the estimated tissue for the cost, the floor raised by three sds of the belief's
 /// heights (the noise), and a lead box wide enough to hold the estimate's credible box (the
 /// lead box is (1 - u) of the estimate, so u covers the deeper of the box's two low edges).
-fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
+fn planning(job: &ValidJob, state: &FeedbackState) -> (Problem, PlannerSpec) {
+    let belief = &state.belief;
     let Some(est) = &belief.estimator else {
         return (job.problem.clone(), job.planner.clone());
     };
@@ -162,17 +175,40 @@ fn planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec) {
     p.tissue = e.tissue();
     p.lead_corner = Some(e.bounds.deepest());
     relevel(&mut p, &job.problem, e.bounds.phi.lo);
-    let margin = BOX_SDS * belief.max_sd();
+    // On a mismatch the floor is raised by the residual the model does not explain too.
+    let check = &state.model_check;
+    let unexplained = if check.mismatch() {
+        BOX_SDS * check.unexplained_sd()
+    } else {
+        0.0
+    };
+    let margin = BOX_SDS * belief.max_sd() + unexplained;
     if margin > 0.0 {
         if let Some(c) = &mut p.constraint {
             c.values.iter_mut().for_each(|z| *z += margin);
         }
     }
-    let mut spec = job.planner.with_lead_robust_at_least(box_u(&e));
+    let mut spec = job
+        .planner
+        .with_lead_robust_at_least(conservative_u(&e, check));
     if let PlannerSpec::GraphSearch(g) = &mut spec {
         g.lead_on_planning_floor = true;
     }
     (p, spec)
+}
+
+/// How much a mismatch widens the lead box (relative u), beside the estimate's own box.
+pub const MISMATCH_WIDEN: f64 = 0.1;
+
+/// [`box_u`], widened by [`MISMATCH_WIDEN`] while the model check says mismatch: the
+/// planner then keeps the first cut safe for a deeper-cutting tissue, so it cuts less.
+fn conservative_u(e: &Estimate, check: &ModelCheck) -> f64 {
+    let u = box_u(e);
+    if check.mismatch() {
+        (u + MISMATCH_WIDEN).min(MAX_LEAD_U)
+    } else {
+        u
+    }
 }
 
 /// The graph search's power levels for a tissue whose threshold may be as low as `phi_lo`:
@@ -209,10 +245,18 @@ pub fn step(
     let mut next = state.clone();
     let batch = state.pending();
     next.cuts_done += batch.len().max(1);
-    if batch.len() > 1 {
-        next.belief = update_belief(job, &state.belief, &batch, &observed);
-    } else if let Some(cut) = state.next_cut {
-        next.belief = update_belief(job, &state.belief, std::slice::from_ref(&cut), &observed);
+    let fired: Vec<Cut> = if batch.len() > 1 {
+        batch
+    } else {
+        state.next_cut.into_iter().collect()
+    };
+    if !fired.is_empty() {
+        let (belief, inn) = update_belief(job, &state.belief, &fired, &observed);
+        next.belief = belief;
+        next.model_check.record(inn);
+        if let Some(est) = &mut next.belief.estimator {
+            est.check = Some(next.model_check.clone());
+        }
     }
     let now = next.belief.surface();
     let (d, planned, batch) = decide_observing(job, &next, &now, steer);
@@ -273,7 +317,7 @@ fn decide(
         return (done(r, 0), false);
     }
     let progress = progress_at(state, cost_now);
-    let (problem, spec) = planning(job, &state.belief);
+    let (problem, spec) = planning(job, state);
     let planner = policy::resolve(&spec, &problem, Execution::FirstCutOnly);
     let r = planner.plan_round(
         &problem,
@@ -509,8 +553,8 @@ fn box_u(e: &Estimate) -> f64 {
 /// itself: a robust search replays each node's whole path on every point (its cost grows
 /// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
 /// afterwards costs one pass per cut.
-fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
-    let (problem, spec) = planning(job, belief);
+fn batch_planning(job: &ValidJob, state: &FeedbackState) -> (Problem, PlannerSpec, Tissue) {
+    let (problem, spec) = planning(job, state);
     // With identification, `planning` set the credible box's own corner.
     let worst = match (problem.lead_corner, spec.robust()) {
         (Some(corner), None) => corner,
@@ -616,7 +660,7 @@ fn decide_batch(
     }
     let n = want.min(h.max_cuts - state.cuts_done);
     let progress = progress_at(state, cost_now);
-    let (problem, spec, worst) = batch_planning(job, &state.belief);
+    let (problem, spec, worst) = batch_planning(job, state);
     let planner = policy::resolve(&spec, &problem, Execution::AllCuts);
     let (batch, r) = plan_batch(
         &*planner, &problem, now, &worst, n, job, state, steer, progress,
@@ -689,32 +733,90 @@ fn plan_batch(
     (out.cuts.clone(), out)
 }
 
-/// The belief after the executed `cuts` and the measurement `observed`. Without
-/// identification, the measurement itself. With it, the estimator first learns from the
-/// cuts, then the belief is predicted with the new estimate and fused with the measurement.
-/// One cut is learnt from and predicted exactly; a batch observed once learns from the points
-/// it moved in a way linear in theta ([`Estimator::observe_batch`]) and is predicted through
-/// every cut.
-fn update_belief(job: &ValidJob, before: &Belief, cuts: &[Cut], observed: &Surface) -> Belief {
+/// The belief after the executed `cuts` and the measurement `observed`, and the
+/// innovations the model check records. Without identification, the measurement itself
+/// (its innovations against the nominal model's prediction). With it: the prediction with
+/// the estimate before the measurement gives the innovations, and the outlier gate refuses
+/// isolated spikes ([`model_check::gate`]), which then count as missing; the estimator
+/// learns from the cuts, and the belief is predicted with the new estimate and fused with
+/// the measurement (a refused height keeps the prediction). One cut is learnt from and
+/// predicted exactly; a batch observed once learns from the points it moved in a way
+/// linear in theta ([`Estimator::observe_batch`]) and is predicted through every cut.
+fn update_belief(
+    job: &ValidJob,
+    before: &Belief,
+    cuts: &[Cut],
+    observed: &Surface,
+) -> (Belief, Innovations) {
+    let laser = &job.problem.laser;
     let Some(est) = &before.estimator else {
-        return Belief::of(observed);
+        let mut s = before.surface();
+        s.apply_all(cuts, &job.problem.tissue, laser);
+        let predicted = Belief::of(&s);
+        let sensor = job.plant.as_ref().map_or(0.0, |p| p.noise_std);
+        let sensor = sensor.max(super::identify::MIN_NOISE_SD);
+        let (sd, reached) = model_check::expected(
+            before,
+            &predicted,
+            cuts,
+            None,
+            job.problem.tissue,
+            laser,
+            sensor,
+        );
+        let inn = model_check::innovations(&predicted, observed, &sd, &reached, &[]);
+        return (Belief::of(observed), inn);
     };
+    let predict = |est: &Estimator, laser: &crate::model::Laser| match cuts {
+        [cut] => before.predict(cut, est, laser),
+        _ => before.predict_batch(cuts, est, laser),
+    };
+    let shaped = est.laser(laser);
+    let prior = predict(est, &shaped);
+    let (sd, reached) = model_check::expected(
+        before,
+        &prior,
+        cuts,
+        Some(est),
+        job.problem.tissue,
+        &shaped,
+        est.estimate().noise_sd,
+    );
+    let gated = model_check::gate(&prior, observed, &sd);
+    let inn = model_check::innovations(&prior, observed, &sd, &reached, &gated);
+    let mut seen = observed.clone();
+    for (p, g) in seen.points.iter_mut().zip(&gated) {
+        if *g {
+            p.z = f64::NAN;
+        }
+    }
     let mut est = est.clone();
     let (fired_on, rel) = fired_on(&est, before);
-    let laser = &job.problem.laser;
     match cuts {
-        [cut] => est.observe_cut(&fired_on, observed, cut, laser, rel),
-        _ => est.observe_batch(&fired_on, observed, cuts, laser, rel),
+        [cut] => est.observe_cut(&fired_on, &seen, cut, laser, rel),
+        _ => est.observe_batch(&fired_on, &seen, cuts, laser, rel),
     };
-    est.remember(observed);
+    est.remember(&seen);
     let sensor = est.estimate().noise_sd;
-    let shaped = est.laser(laser);
-    let mut predicted = match cuts {
-        [cut] => before.predict(cut, &est, &shaped),
-        _ => before.predict_batch(cuts, &est, &shaped),
-    };
+    let mut predicted = predict(&est, &est.laser(laser));
     predicted.estimator = Some(est);
-    predicted.fuse(observed, sensor)
+    let mut filled = seen;
+    for (i, p) in filled.points.iter_mut().enumerate() {
+        if !p.z.is_finite() {
+            p.z = predicted.surface.get(i).map_or(0.0, |q| q[2]);
+        }
+    }
+    let mut out = predicted.fuse(&filled, sensor);
+    for (i, g) in gated.iter().enumerate() {
+        if *g && i < out.surface.len() && i < predicted.surface.len() {
+            out.surface[i] = predicted.surface[i];
+            if let (Some(v), Some(b)) = (out.var.get_mut(i), out.bias.get_mut(i)) {
+                *v = predicted.var_at(i);
+                *b = predicted.bias_at(i);
+            }
+        }
+    }
+    (out, inn)
 }
 
 /// What a feedback run did.
@@ -728,6 +830,10 @@ pub struct Run {
     pub observations: usize,
     /// The tissue estimate after every cut, when the job identifies.
     pub identification: Option<Identification>,
+    /// The model check after the last observation, and the first observation that found
+    /// a mismatch.
+    pub model_check: ModelCheckReport,
+    pub first_mismatch: Option<usize>,
 }
 
 /// The receding-horizon loop in feedback mode: execute each decided cut on the plant (the
@@ -779,15 +885,18 @@ pub fn run(job: &ValidJob, steer: &Steering) -> Run {
             beta_sd: e.beta_sd,
             phi_sd: e.phi_sd,
             bounds: e.bounds,
+            shape: e.shape,
             history,
         }
     });
     Run {
         cuts,
         truth,
-        state,
         stop,
         observations,
         identification,
+        model_check: state.model_check(),
+        first_mismatch: state.model_check.first_mismatch(),
+        state,
     }
 }

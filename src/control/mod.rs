@@ -9,6 +9,7 @@ pub mod cost;
 pub mod feedback;
 pub mod feedforward;
 pub mod identify;
+pub mod model_check;
 pub mod plant;
 
 use std::time::{Duration, Instant};
@@ -329,6 +330,9 @@ pub struct PlanResult {
     /// Feedback with identification: the tissue estimate at the end and after every cut.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub identification: Option<identify::Identification>,
+    /// Feedback only: whether the model explained the observations (docs/model.md 5.6).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_check: Option<model_check::ModelCheckReport>,
 }
 
 /// Runs a job to the end (or to cancellation, or to its deadline: the job's own
@@ -337,10 +341,10 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
     let t0 = Instant::now();
     let steer = &steer.with_deadline(job.deadline.and_then(|d| t0.checked_add(d)));
     let p = &job.problem;
-    let (cuts, truth, rounds, work, stop, identification, observations) = match job.mode {
+    let (cuts, truth, rounds, work, stop, identification, observations, check) = match job.mode {
         Mode::Feedforward => {
             let r = feedforward::run(job, steer);
-            (r.cuts, r.truth, r.rounds, r.work, r.stop, None, None)
+            (r.cuts, r.truth, r.rounds, r.work, r.stop, None, None, None)
         }
         Mode::Feedback => {
             let r = feedback::run(job, steer);
@@ -354,6 +358,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
                 r.stop,
                 r.identification,
                 seen,
+                Some(r.model_check),
             )
         }
     };
@@ -371,6 +376,7 @@ pub fn run_plan(job: &ValidJob, steer: &Steering) -> PlanResult {
             observations,
         },
         identification,
+        model_check: check,
     }
 }
 

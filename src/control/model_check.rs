@@ -16,6 +16,21 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::belief::Belief;
+use super::identify::Estimator;
+use crate::model::beam::CutKernel;
+use crate::model::{Cut, Laser, Surface, Tissue};
+
+/// The outlier gate: an innovation is refused when it stands out from both neighbours'
+/// (in grid order) by more than this many of its sds, in the same direction...
+pub const GATE_SDS: f64 = 6.0;
+/// ... and by at least this much, mm: a spike, where a wrong model's residuals vary smoothly
+/// along the surface.
+pub const GATE_MIN_MM: f64 = 0.05;
+/// The reach of the check around a cut: points up to this many crater radii (of the box's
+/// deepest tissue) from its axis, so that a wider crater than predicted shows.
+const REACH: f64 = 1.3;
+
 /// Observations in the sliding window.
 pub const WINDOW: usize = 5;
 /// The bound's quantile, in standard normal deviations (about 3e-5 one-sided).
@@ -146,6 +161,111 @@ impl ModelCheck {
             since_step: self.since_step,
         }
     }
+}
+
+/// Which heights of `observed` the outlier gate refuses, given the prediction `predicted`
+/// and the expected innovation sd `sd` of each point: isolated spikes of the innovation.
+pub fn gate(predicted: &Belief, observed: &Surface, sd: &[f64]) -> Vec<bool> {
+    let r: Vec<f64> = observed
+        .points
+        .iter()
+        .enumerate()
+        .map(|(i, q)| q.z - predicted.surface.get(i).map_or(q.z, |p| p[2]))
+        .collect();
+    let n = r.len();
+    (0..n)
+        .map(|i| {
+            let g = (GATE_SDS * sd.get(i).copied().unwrap_or(0.0)).max(GATE_MIN_MM);
+            let side = |j: usize| r[i] - r[j];
+            let (a, b) = match (i.checked_sub(1), (i + 1 < n).then_some(i + 1)) {
+                (Some(a), Some(b)) => (side(a), side(b)),
+                (Some(a), None) => (side(a), side(a)),
+                (None, Some(b)) => (side(b), side(b)),
+                (None, None) => return false,
+            };
+            r[i].is_finite() && a.signum() == b.signum() && a.abs().min(b.abs()) > g
+        })
+        .collect()
+}
+
+/// The expected sd of each point's innovation and the points the `cuts` could have
+/// reached: the sensor's `sensor_sd`, the prediction's variance, and, identifying, half
+/// the spread of the depth over the credible box (with the crater shape in use, `laser`).
+pub fn expected(
+    before: &Belief,
+    predicted: &Belief,
+    cuts: &[Cut],
+    est: Option<&Estimator>,
+    nominal: Tissue,
+    laser: &Laser,
+    sensor_sd: f64,
+) -> (Vec<f64>, Vec<bool>) {
+    let pts = before.surface();
+    let (deep, shallow) = match est {
+        Some(e) => {
+            let b = e.estimate().bounds;
+            (b.deepest(), b.shallowest())
+        }
+        None => (nominal, nominal),
+    };
+    let wide = Laser {
+        w: laser.w * REACH,
+        ..laser.clone()
+    };
+    let kernels: Vec<(CutKernel, CutKernel, f64)> = cuts
+        .iter()
+        .map(|c| {
+            let reach = CutKernel::new(c, &deep, &wide).radius;
+            (
+                CutKernel::new(c, &deep, laser),
+                CutKernel::new(c, &shallow, laser),
+                reach,
+            )
+        })
+        .collect();
+    let mut sd = Vec::with_capacity(pts.len());
+    let mut reached = Vec::with_capacity(pts.len());
+    for (i, p) in pts.points.iter().enumerate() {
+        let mut spread = 0.0;
+        let mut hit = false;
+        for (kd, ks, reach) in &kernels {
+            let d = kd.distance(p);
+            if d < *reach {
+                hit = true;
+                spread += kd.depth_at_distance(d) - ks.depth_at_distance(d);
+            }
+        }
+        let v = sensor_sd * sensor_sd + predicted.var_at(i) + 0.25 * spread * spread;
+        sd.push(v.sqrt());
+        reached.push(hit);
+    }
+    (sd, reached)
+}
+
+/// The innovations of the `reached` points the gate let through.
+pub fn innovations(
+    predicted: &Belief,
+    observed: &Surface,
+    sd: &[f64],
+    reached: &[bool],
+    gated: &[bool],
+) -> Innovations {
+    let mut inn = Innovations::default();
+    for (i, q) in observed.points.iter().enumerate() {
+        if gated.get(i).copied().unwrap_or(false) {
+            inn.gated += 1;
+            continue;
+        }
+        let (Some(p), Some(&s), Some(true)) =
+            (predicted.surface.get(i), sd.get(i), reached.get(i).copied())
+        else {
+            continue;
+        };
+        if q.z.is_finite() && s > 0.0 {
+            inn.add(q.z - p[2], s * s);
+        }
+    }
+    inn
 }
 
 /// The [`BOUND_SDS`] upper quantile of chi-square with `n` degrees of freedom, divided by

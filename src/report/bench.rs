@@ -27,6 +27,13 @@ pub struct BenchArgs {
     /// planners, the 2-D scenarios and an unseen problem) and print its table.
     #[arg(long)]
     pub feedback_sweep: bool,
+    /// Run only the out-of-class sweep (crater shapes the model does not assume: the spot
+    /// off by -20..+20 %, orders 1.5 and 2; both planners, the 2-D scenarios) and print it.
+    #[arg(long)]
+    pub out_of_class: bool,
+    /// Out-of-class sweep: cut budget of every run.
+    #[arg(long, default_value_t = 60)]
+    pub out_of_class_max_cuts: usize,
     /// Run only tumor-3d in identifying feedback against issue 9's plant (beta 10 % and phi
     /// 8 % below nominal, noise 0.01 mm), graph search defaults, `observe_every` at its 3-D
     /// default, and print time, violations, remaining, overcut and the estimate.
@@ -138,6 +145,10 @@ fn feedback_3d(observe_every: Option<usize>) {
 
 /// Runs the benchmark and prints its figures.
 pub fn bench(args: BenchArgs) -> ExitCode {
+    if args.out_of_class {
+        super::out_of_class::run(args.sweep_k_f, args.out_of_class_max_cuts);
+        return ExitCode::SUCCESS;
+    }
     if args.feedback_sweep {
         match super::sweep::run(&super::sweep::Sweep {
             offsets: args.sweep_offsets.iter().map(|p| p / 100.0).collect(),

@@ -3,6 +3,7 @@
 //! printed, never asserted.
 
 pub mod bench;
+pub mod out_of_class;
 pub mod reproduce;
 pub mod sweep;
 

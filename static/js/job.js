@@ -183,7 +183,16 @@ function identification(res) {
     h("caption", {}, "Tissue identified online"),
     h("tbody", {},
       h("tr", {}, h("th", { scope: "row" }, "β (J/mm³)"), h("td", {}, `${num(id.beta)} ± ${num(id.beta_sd)}`), h("td", {}, box(id.bounds && id.bounds.beta))),
-      h("tr", {}, h("th", { scope: "row" }, "φ (J/mm²)"), h("td", {}, `${num(id.phi)} ± ${num(id.phi_sd)}`), h("td", {}, box(id.bounds && id.bounds.phi)))));
+      h("tr", {}, h("th", { scope: "row" }, "φ (J/mm²)"), h("td", {}, `${num(id.phi)} ± ${num(id.phi_sd)}`), h("td", {}, box(id.bounds && id.bounds.phi))),
+      id.shape ? h("tr", {}, h("th", { scope: "row" }, "Spot w (mm), order"), h("td", {}, `${num(id.shape.w)}, ${num(id.shape.order)}`), h("td", {}, box(id.shape.w_box))) : null,
+      modelCheckRow(res.model_check)));
+}
+
+/** The model check's row (docs/model.md 5.6): status, statistic against its bound. */
+function modelCheckRow(mc) {
+  if (!mc) return null;
+  return h("tr", { testid: "model-check" }, h("th", { scope: "row" }, "Model check"),
+    h("td", {}, `${mc.status} since observation ${mc.since_step}`), h("td", {}, `${num(mc.statistic)} / bound ${num(mc.threshold)}`));
 }
 
 /** The cut list; a column header's button sorts by it (again: the other way). */

@@ -167,6 +167,12 @@ pub struct EstimateReport {
     pub phi_sd: f64,
     #[serde(rename = "box")]
     pub bounds: BoxReport,
+    /// The crater shape in use (w, order) and its credible ranges.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shape: Option<ShapeEstimate>,
+    /// The model check after the observation this estimate learnt from (docs/model.md 5.6).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_check: Option<crate::control::model_check::ModelCheckReport>,
 }
 
 /// A [`TissueBox`] as `[lo, hi]` pairs.
@@ -187,6 +193,8 @@ impl From<&Estimate> for EstimateReport {
                 beta: [e.bounds.beta.lo, e.bounds.beta.hi],
                 phi: [e.bounds.phi.lo, e.bounds.phi.hi],
             },
+            shape: e.shape,
+            model_check: None,
         }
     }
 }
@@ -200,6 +208,9 @@ pub struct Identification {
     pub phi_sd: f64,
     /// The credible box the last decision planned against.
     pub bounds: TissueBox,
+    /// The crater shape in use at the end and its credible ranges.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shape: Option<ShapeEstimate>,
     pub history: Vec<EstimateAt>,
 }
 
@@ -244,6 +255,9 @@ pub struct Estimator {
     /// The candidate shapes of the crater (w, P), when the shape is identified too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     shapes: Option<Shapes>,
+    /// The model check, kept here so that it travels with a stored session's belief.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub check: Option<crate::control::model_check::ModelCheck>,
 }
 
 impl Estimator {
@@ -272,6 +286,7 @@ impl Estimator {
             site_eta: [0.0; 2],
             phi_floors: Vec::new(),
             shapes: None,
+            check: None,
         }
     }
 

@@ -216,7 +216,10 @@ fn a_tighter_spot_is_recovered_within_3_percent_on_a_noiseless_plant() {
         let s = e.shape.expect("shape identified");
         let w = p.laser.w * w_rel;
         assert!((s.w - w).abs() <= 0.03 * w, "w_rel {w_rel}: {s:?}");
-        assert!(s.w_box.lo <= w + 0.02 * w && s.w_box.hi >= w - 0.02 * w, "{s:?}");
+        assert!(
+            s.w_box.lo <= w + 0.02 * w && s.w_box.hi >= w - 0.02 * w,
+            "{s:?}"
+        );
         assert!((e.beta - truth.beta).abs() < 0.05 * truth.beta, "{e:?}");
     }
 }

@@ -134,6 +134,8 @@ pub struct StepView {
     /// With identification: the tissue estimate this decision planned with and the credible
     /// box its cut was kept safe for; null without.
     pub estimate: Option<EstimateReport>,
+    /// With identification: the model check after this observation (docs/model.md 5.6).
+    pub model_check: Option<crate::control::model_check::ModelCheckReport>,
 }
 
 impl StepView {
@@ -157,6 +159,7 @@ impl StepView {
             predicted_cost: s.predicted_cost,
             work: s.work,
             estimate: s.estimate,
+            model_check: s.estimate.and_then(|e| e.model_check),
         }
     }
 }
@@ -261,7 +264,10 @@ impl From<&Session> for SessionView {
                 .belief
                 .as_ref()
                 .and_then(|b| b.estimator.as_ref())
-                .map(|e| EstimateReport::from(&e.estimate())),
+                .map(|e| EstimateReport {
+                    model_check: e.check.as_ref().map(|c| c.report()),
+                    ..EstimateReport::from(&e.estimate())
+                }),
             last_step: s.last_step.as_ref().map(|st| StepView::of(rec.id, st)),
             observations: s.steps,
             steps_total: rec.cuts_done,

@@ -288,6 +288,12 @@ impl SessionRecord {
             next_cuts: self.next_cuts.clone(),
             reason: self.reason,
             predicted_cost: self.predicted_cost,
+            // It travels inside the estimator (without identification it is not kept).
+            model_check: self
+                .belief
+                .as_ref()
+                .and_then(|b| b.estimator.as_ref()?.check.clone())
+                .unwrap_or_default(),
         }
     }
 }
