@@ -2,7 +2,6 @@
 //! crater shape's identification in the loop, and outliers that move nothing.
 
 use ablation_planner::control::feedback::{self, Next};
-use ablation_planner::control::model_check::Status;
 use ablation_planner::control::{PlanJob, ValidJob};
 use ablation_planner::model::problem::from_value;
 use ablation_planner::planner::unsteered;
@@ -113,8 +112,10 @@ fn outliers_move_neither_the_estimate_nor_the_belief() {
     let (dirty, truth, hit) = drive(true);
     assert!(!hit.is_empty(), "the test sensor threw outliers");
     let (a, b) = (clean.estimate().unwrap(), dirty.estimate().unwrap());
-    assert!((a.beta - b.beta).abs() < 2e-3 * a.beta, "{a:?} {b:?}");
-    assert!((a.phi - b.phi).abs() < 2e-3 * a.phi, "{a:?} {b:?}");
+    // Unrefused, one 0.5 mm outlier among rows of 0.01 mm noise moves theta by many sds;
+    // refused, the two runs differ by the rows left out and the plans that follow.
+    assert!((a.beta - b.beta).abs() < 0.5 * a.beta_sd, "{a:?} {b:?}");
+    assert!((a.phi - b.phi).abs() < 0.5 * a.phi_sd, "{a:?} {b:?}");
     for i in hit {
         let z = dirty.belief.surface[i][2];
         assert!(
