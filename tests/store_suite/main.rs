@@ -136,6 +136,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         },
         // Not stored on the session: the step records it.
         replanned: None,
+        model_check: Default::default(),
     }
 }
 

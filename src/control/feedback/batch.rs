@@ -20,8 +20,8 @@ use crate::planner::{robust, PlannerSpec, RoundPlan, Steering};
 /// itself: a robust search replays each node's whole path on every point (its cost grows
 /// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
 /// afterwards costs one pass per cut.
-pub(super) fn batch_planning(job: &ValidJob, belief: &Belief) -> (Problem, PlannerSpec, Tissue) {
-    let (problem, spec) = planning(job, belief);
+pub(super) fn batch_planning(job: &ValidJob, state: &FeedbackState) -> (Problem, PlannerSpec, Tissue) {
+    let (problem, spec) = planning(job, state);
     // With identification, `planning` set the credible box's own corner.
     let worst = match (problem.lead_corner, spec.robust()) {
         (Some(corner), None) => corner,
@@ -129,7 +129,7 @@ pub(super) fn decide_batch(
     }
     let n = want.min(h.max_cuts - state.cuts_done);
     let progress = progress_at(state, cost_now);
-    let (problem, spec, worst) = batch_planning(job, &state.belief);
+    let (problem, spec, worst) = batch_planning(job, state);
     let (full, how) = repair::replan(&Replanning {
         job,
         state,

@@ -136,6 +136,8 @@ pub struct StepView {
     pub estimate: Option<EstimateReport>,
     /// How this decision re-planned (`repair` or `full`); null where no plan ran.
     pub replanned: Option<crate::control::Replan>,
+    /// With identification: the model check after this observation (docs/model.md 5.6).
+    pub model_check: Option<crate::control::model_check::ModelCheckReport>,
 }
 
 impl StepView {
@@ -160,6 +162,7 @@ impl StepView {
             work: s.work,
             estimate: s.estimate,
             replanned: s.replanned,
+            model_check: s.estimate.and_then(|e| e.model_check),
         }
     }
 }
@@ -264,7 +267,10 @@ impl From<&Session> for SessionView {
                 .belief
                 .as_ref()
                 .and_then(|b| b.estimator.as_ref())
-                .map(|e| EstimateReport::from(&e.estimate())),
+                .map(|e| EstimateReport {
+                    model_check: e.check.as_ref().map(|c| c.report()),
+                    ..EstimateReport::from(&e.estimate())
+                }),
             last_step: s.last_step.as_ref().map(|st| StepView::of(rec.id, st)),
             observations: s.steps,
             steps_total: rec.cuts_done,

@@ -243,6 +243,12 @@ impl SessionRecord {
             predicted_cost: self.predicted_cost,
             plan: self.plan.clone(),
             replanned: None,
+            // It travels inside the estimator (without identification it is not kept).
+            model_check: self
+                .belief
+                .as_ref()
+                .and_then(|b| b.estimator.as_ref()?.check.clone())
+                .unwrap_or_default(),
         }
     }
 }
