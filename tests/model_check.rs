@@ -1,7 +1,7 @@
 //! Feedback when the model is wrong: the model check's false alarms and detections, the
 //! crater shape's identification in the loop, and outliers that move nothing.
 
-use ablation_planner::control::feedback::{self, Next};
+use ablation_planner::control::feedback::{self, Next, Observation};
 use ablation_planner::control::{PlanJob, ValidJob};
 use ablation_planner::model::problem::from_value;
 use ablation_planner::planner::unsteered;
@@ -90,8 +90,11 @@ fn outliers_move_neither_the_estimate_nor_the_belief() {
         let mut k = 0;
         let mut hit = Vec::new();
         while let Next::Cut(cut) = d.next {
-            truth = plant.execute(&truth, &cut);
-            let mut obs = plant.observe(&truth, k);
+            truth = plant.execute(&truth, &cut, k);
+            // This plant's sensor tracks points (no dropouts or outliers of its own).
+            let Observation::Points(mut obs) = plant.observe(&truth, k) else {
+                panic!("a points sensor")
+            };
             if outliers {
                 for (i, p) in obs.points.iter_mut().enumerate() {
                     if rng.random::<f64>() < 0.01 {

@@ -3,7 +3,7 @@
 //! the box's low corner.
 
 use super::{
-    budget_stop, planning, progress_at, worth_cutting, Belief, Decision, FeedbackState, Next,
+    budget_stop, planning, progress_at, worth_cutting, Decision, FeedbackState, Next,
 };
 use crate::control::repair::{self, Replan, Replanning};
 use crate::control::{StopReason, ValidJob};
