@@ -1265,7 +1265,7 @@ components:
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'feedback only: cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
         excite: {type: number, minimum: 0, maximum: 1, default: 0.01, description: 'identifying feedback only: while the estimate''s larger relative sd (beta''s or phi''s) exceeds this, the executed cut is fired stronger, up to the highest power with which no tissue of the credible box cuts a point it moves deeper below the objective; 0 turns it off, and so does a noiseless sensor (docs/model.md 5.5)'}
-        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: repair, description: 'feedback only: how each decision re-plans (default repair)'}
+        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: full, description: 'feedback only: how each decision re-plans (default full; repair is opt-in)'}
     Seed:
       type: integer
       minimum: 0
@@ -1492,7 +1492,7 @@ components:
         noise_std: {type: number, minimum: 0, maximum: 1000, description: 'the sensor noise sd, mm, when known (default the plant''s; else estimated from residuals)'}
         observe_every: {type: integer, minimum: 1, maximum: 10000, description: 'cuts executed between observations, the first n of each re-plan, every one safe for the credible box (default 1 in 2-D; in 3-D one at a time until the estimate settles, then every cut of each re-plan; docs/model.md 5.5)'}
         excite: {type: number, minimum: 0, maximum: 1, default: 0.01, description: 'identifying sessions only: while the estimate''s larger relative sd (beta''s or phi''s) exceeds this, the cut a step answers is fired stronger, up to the highest power with which no tissue of the credible box cuts a point it moves deeper below the objective; 0 turns it off, and so does a noiseless sensor (docs/model.md 5.5)'}
-        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: repair, description: 'how each step re-plans (default repair)'}
+        replan: {allOf: [{$ref: '#/components/schemas/Replan'}], default: full, description: 'how each step re-plans (default full; repair is opt-in)'}
     Observation:
       type: object
       description: Exactly one of `heights` and `points`.

@@ -134,7 +134,8 @@ pub fn export(out: &Path, dz: Option<f64>, format: &str) -> ExitCode {
         Err(code) => return code,
     };
     let bytes = match imaging::ExportRequest::from_json_str(&text)
-        .and_then(|r| r.export_as(format, dz, text.as_bytes())) {
+        .and_then(|r| r.export_as(format, dz, text.as_bytes()))
+    {
         Ok(b) => b,
         Err(e) => return bad_image(&e),
     };

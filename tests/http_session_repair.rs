@@ -91,7 +91,7 @@ async fn many_sessions_step_at_once_without_a_lost_or_doubled_step() {
     let m = s.client.get(s.url("/metrics")).send().await.unwrap();
     let text = m.text().await.unwrap();
     assert!(
-        text.contains("ablation_session_step_seconds_bucket{planner=\"graph-search\",le=\"+Inf\"}"),
+        text.contains("ablation_session_step_seconds_bucket{le=\"+Inf\",planner=\"graph-search\"}"),
         "{text}"
     );
     s.stop().await;

@@ -70,8 +70,8 @@ proptest! {
 fn a_repair_of_a_plan_nothing_departed_from_is_its_rest() {
     let v = job(json!({"scenario": "two-cut",
         "planner": {"kind": "graph-search", "k_f": 3000, "lead_robust": 0.0},
-        "control": {"mode": "feedback", "identify": false}, "seed": 5}));
-    assert_eq!(v.replan, Replan::Repair, "repair is the default");
+        "control": {"mode": "feedback", "identify": false, "replan": "repair"}, "seed": 5}));
+    assert_eq!(v.replan, Replan::Repair);
     let (s1, d1) = unsteered(|s| feedback::begin(&v, s));
     assert_eq!(
         d1.replanned,

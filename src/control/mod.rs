@@ -12,9 +12,9 @@ pub mod identify;
 pub mod model_check;
 pub mod plant;
 pub mod reading;
+pub mod repair;
 pub mod sensor;
 pub mod tunnel;
-pub mod repair;
 
 use std::time::{Duration, Instant};
 
@@ -74,8 +74,8 @@ pub struct ControlSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub excite: Option<f64>,
     /// Feedback only: how each decision re-plans (docs/model.md, "Plan repair"): `repair`
-    /// (default) repairs the rest of the last plan and plans in full only when the repair
-    /// falls short; `full` plans in full after every observation.
+    /// repairs the rest of the last plan and plans in full only when the repair falls
+    /// short; `full` (default) plans in full after every observation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replan: Option<Replan>,
 }

@@ -283,7 +283,7 @@ mod tests {
 
     #[test]
     fn the_bound_is_a_mean_and_tightens_with_more_terms() {
-        assert!(chi2_bound_mean(10_000) < chi2_bound_mean(100));
+        assert!(chi2_bound_mean(100) < chi2_bound_mean(10));
         assert_eq!(chi2_bound_mean(10_000), MIN_BOUND);
         assert!(chi2_bound_mean(1) > 5.0);
     }

@@ -24,10 +24,12 @@ use crate::planner::{GraphParams, NlpParams, PlannerSpec, Progress, RoundPlan, S
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Replan {
-    /// A full plan after every observation (the paper's loop).
+    /// A full plan after every observation (the paper's loop). The default until the
+    /// repair keeps the credible-box safety property on every plant (tests/adaptive.rs
+    /// found an overcut on a box corner under repair, seed 63).
+    #[default]
     Full,
     /// Repair the rest of the last plan; plan in full only when the repair falls short.
-    #[default]
     Repair,
 }
 

@@ -578,7 +578,10 @@ mod tests {
                 Box::new(|v| v["objective"] = json!([0.0, "a", 0.0])),
                 "objective[1]",
             ),
-            (Box::new(|v| v["tissue"] = json!({"beta": 1.0})), "tissue"),
+            (
+                Box::new(|v| v["tissue"] = json!({"beta": 1.0})),
+                "tissue.phi",
+            ),
         ];
         for (edit, field) in cases {
             let mut v = base();

@@ -2,9 +2,7 @@
 //! cuts"): a feed-forward round from the belief, its cuts kept only where they are safe for
 //! the box's low corner.
 
-use super::{
-    budget_stop, planning, progress_at, worth_cutting, Decision, FeedbackState, Next,
-};
+use super::{budget_stop, planning, progress_at, worth_cutting, Decision, FeedbackState, Next};
 use crate::control::repair::{self, Replan, Replanning};
 use crate::control::{StopReason, ValidJob};
 use crate::metrics;
@@ -20,7 +18,10 @@ use crate::planner::{robust, PlannerSpec, RoundPlan, Steering};
 /// itself: a robust search replays each node's whole path on every point (its cost grows
 /// with the path times the grid, prohibitive on a 3-D grid), while the check of the plan
 /// afterwards costs one pass per cut.
-pub(super) fn batch_planning(job: &ValidJob, state: &FeedbackState) -> (Problem, PlannerSpec, Tissue) {
+pub(super) fn batch_planning(
+    job: &ValidJob,
+    state: &FeedbackState,
+) -> (Problem, PlannerSpec, Tissue) {
     let (problem, spec) = planning(job, state);
     // With identification, `planning` set the credible box's own corner.
     let worst = match (problem.lead_corner, spec.robust()) {
@@ -214,4 +215,3 @@ pub(super) fn rest_of(job: &ValidJob, cuts: &[Cut], answered: usize) -> Vec<Cut>
         Replan::Full => Vec::new(),
     }
 }
-

@@ -60,6 +60,7 @@ pub fn request_defaults() -> Value {
             "mode": "feedforward",
             "uncertainty": control::DEFAULT_UNCERTAINTY,
             "excite": control::DEFAULT_EXCITE,
+            "replan": crate::control::Replan::default(),
             "plant": {"noise_std": 0.0},
         },
         "imports": {

@@ -72,7 +72,7 @@ pub struct SessionRequest {
     /// Excitation threshold (as a feedback job's `control.excite`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub excite: Option<f64>,
-    /// How each step re-plans (as a feedback job's `control.replan`; default `repair`).
+    /// How each step re-plans (as a feedback job's `control.replan`; default `full`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replan: Option<Replan>,
 }

@@ -109,8 +109,9 @@ mod tests {
 
     #[test]
     fn old_counts_map_onto_the_list() {
-        assert_eq!(legacy_version(Legacy::Sqlite, 5).unwrap(), LATEST);
-        assert_eq!(legacy_version(Legacy::Postgres, 4).unwrap(), LATEST);
+        // The last releases before this numbering stood at what is now migration 6.
+        assert_eq!(legacy_version(Legacy::Sqlite, 5).unwrap(), 6);
+        assert_eq!(legacy_version(Legacy::Postgres, 4).unwrap(), 6);
         assert_eq!(legacy_version(Legacy::Postgres, 1).unwrap(), 3);
         assert!(matches!(
             legacy_version(Legacy::Sqlite, 99),
