@@ -126,7 +126,7 @@ impl Checks {
                 format!("must be a finite number > 0, got {beta}"),
             );
         }
-        if !phi.is_finite() || phi < 0.0 || phi > MAX_MAGNITUDE {
+        if !phi.is_finite() || !(0.0..=MAX_MAGNITUDE).contains(&phi) {
             self.bad(
                 &format!("{prefix}phi"),
                 format!("must be a finite number >= 0, got {phi}"),

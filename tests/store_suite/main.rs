@@ -129,7 +129,7 @@ fn state(cuts_done: usize, next: Option<Cut>, reason: Option<StopReason>) -> Fee
         reason,
         predicted_cost: 3.25,
         // Even states keep the rest of a plan (replan: repair): it survives the store too.
-        plan: if cuts_done > 0 && cuts_done % 2 == 0 {
+        plan: if cuts_done > 0 && cuts_done.is_multiple_of(2) {
             vec![cut(0.5), cut(0.75)]
         } else {
             Vec::new()
