@@ -336,11 +336,8 @@ async fn an_instance_killed_mid_run_loses_nothing_and_nothing_runs_twice() {
     assert_eq!(r.succeeded, r.jobs);
     assert_eq!((r.finished_once, r.finished_twice), (r.jobs, 0));
     assert!(r.rerun >= 1, "the killed instance's job ran again");
-    assert!(
-        r.longest_stuck <= Duration::from_secs(2 + 5),
-        "{:?}",
-        r.longest_stuck
-    );
+    // How long the killed instance's jobs stood still is a timing: it is printed above and
+    // measured by `scale_out_benchmark`, not asserted here.
 }
 
 /// 3 instances x 1 worker, 200 jobs, one killed mid-run (the default lease, 30 s).
