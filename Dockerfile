@@ -13,12 +13,13 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 # The target CPU baseline (x86-64-v2 on x86-64; README "Set up"): before any crate builds.
 COPY .cargo .cargo
-# Stand-ins for the sources (and the bench target Cargo.toml names, which the image does not
+# Stand-ins for the sources (and the bench targets Cargo.toml names, which the image does not
 # build), so that this layer holds the dependencies alone.
 RUN mkdir -p src benches \
  && echo 'fn main() {}' > src/main.rs \
  && touch src/lib.rs \
  && echo 'fn main() {}' > benches/kernels.rs \
+ && echo 'fn main() {}' > benches/multi_instance.rs \
  && cargo build --release --locked --bin ablation-planner \
  && rm -rf src
 COPY src src

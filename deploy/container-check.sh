@@ -118,8 +118,11 @@ EOF
 fi
 
 stage "podman build of the Dockerfile (a release build inside the container)"
-podman build "${run_flags[@]}" -t "$image" -f Dockerfile . || fail "podman build"
+# --format docker: the OCI image format has no HEALTHCHECK, and podman drops it there.
+podman build --format docker "${run_flags[@]}" -t "$image" -f Dockerfile . || fail "podman build"
 podman image ls "$image"
+hc=$(podman inspect -f '{{.Config.Healthcheck}}' "$image" 2>/dev/null || true)
+case $hc in *healthz*) echo "HEALTHCHECK kept: $hc" ;; *) fail "the image has no HEALTHCHECK (${hc:-none})" ;; esac
 
 stage "run the container"
 port=${CONTAINER_CHECK_PORT:-$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])' 2>/dev/null || echo 18080)}
@@ -142,6 +145,9 @@ done
 [ "$code" = 200 ] || { podman logs "$name" | tail -n 30; fail "/healthz answered ${code:-nothing}"; }
 curl -s "$api/healthz"
 echo
+# The image's own HEALTHCHECK, run once inside the container.
+podman healthcheck run "$name" || fail "the HEALTHCHECK failed in the container"
+echo "HEALTHCHECK passed in the container"
 
 stage "plan a job through the container (two-cut, nonlinear-opt)"
 job='{"scenario":"two-cut","planner":{"kind":"nonlinear-opt"}}'

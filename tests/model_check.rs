@@ -128,3 +128,42 @@ fn outliers_move_neither_the_estimate_nor_the_belief() {
         );
     }
 }
+
+/// The same through a depth sensor that returns heights on the grid with gaps (dropouts):
+/// in class no false alarm in 20 seeded runs, and a spot 15 % tighter is a mismatch
+/// within 10 cuts with 0 violating points. (Before the model check read height maps, a
+/// heights sensor gave it nothing: every such run reported `consistent`.)
+#[test]
+fn a_heights_sensor_feeds_the_model_check() {
+    let mut quiet = 0;
+    for seed in 0..20 {
+        let beta = 2.995 * (0.92 + 0.008 * seed as f64);
+        let phi = 1.939 * (1.06 - 0.006 * seed as f64);
+        let v = job(
+            json!({"beta": beta, "phi": phi, "noise_std": 0.01, "dropout": 0.02}),
+            seed,
+            8,
+        );
+        let r = unsteered(|s| feedback::run(&v, s));
+        quiet += usize::from(r.first_mismatch.is_none());
+    }
+    assert!(quiet >= 19, "{quiet} of 20 in-class runs stayed consistent");
+    for seed in [1, 2] {
+        let v = job(
+            json!({"beta": 2.845, "phi": 1.842, "w": 0.966 * 0.85, "noise_std": 0.01,
+                   "dropout": 0.02}),
+            seed,
+            10,
+        );
+        let r = unsteered(|s| feedback::run(&v, s));
+        let first = r.first_mismatch.expect("a mismatch");
+        assert!(first <= 10, "seed {seed}: first mismatch at {first}");
+        let m = ablation_planner::metrics::evaluate(
+            &v.problem,
+            &v.problem.initial_surface(),
+            &r.truth,
+            2.0,
+        );
+        assert_eq!(m.violating_points, 0, "seed {seed}");
+    }
+}

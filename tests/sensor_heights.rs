@@ -58,3 +58,58 @@ fn a_graph_search_session_fed_heights_is_as_safe_and_as_good_as_one_fed_points()
         );
     }
 }
+
+/// Batches (every cut of a plan, as 3-D feedback executes them) keep the tunnel guard when
+/// the belief is read from heights: an angled cut that pushes a crater's wall under the
+/// healthy surface beside it, below the objective, is weakened until it digs none, or
+/// left out; without heights the batch keeps it (the floor alone allows it).
+#[test]
+fn a_batch_read_from_heights_digs_no_tunnel() {
+    use ablation_planner::control::{feedback, tunnel};
+    use ablation_planner::model::Cut;
+    let (v, _) = two_cut_graph(1);
+    let p = &v.problem;
+    // The objective's own two cuts: the crater's right wall leans at 0.35 rad.
+    let mut now = p.initial_surface();
+    now.apply(&Cut::vertical(-1.0, 0.0, 10.0), &p.tissue, &p.laser);
+    let lean = Cut {
+        x: 1.0,
+        y: 0.0,
+        theta_x: 0.3491,
+        theta_y: 0.0,
+        power: 10.0,
+    };
+    now.apply(&lean, &p.tissue, &p.laser);
+    // More beams along that wall push its points on, under the healthy surface beside it.
+    let candidates = (0..=11).flat_map(|i| {
+        [(0.4, 4.0), (0.5, 6.0), (0.6, 4.0), (0.6, 6.0), (0.6, 8.0)].map(|(t, power)| Cut {
+            x: 0.9 + 0.1 * i as f64,
+            y: 0.0,
+            theta_x: t,
+            theta_y: 0.0,
+            power,
+        })
+    });
+    let digs = |s: &ablation_planner::model::Surface, kept: &[Cut]| {
+        let mut s = s.clone();
+        kept.iter().any(|k| {
+            let d = tunnel::tunnels(p, &s, k, &p.tissue);
+            s.apply(k, &p.tissue, &p.laser);
+            d
+        })
+    };
+    let mut guarded = 0;
+    for c in candidates {
+        // The floor alone keeps (or weakens) the cut, and what it keeps digs a tunnel.
+        if !digs(
+            &now,
+            &feedback::safe_batch(p, &now, &[c, c], &p.tissue, 2, false),
+        ) {
+            continue;
+        }
+        guarded += 1;
+        let kept = feedback::safe_batch(p, &now, &[c, c], &p.tissue, 2, true);
+        assert!(!digs(&now, &kept), "{c:?}: {kept:?} digs a tunnel");
+    }
+    assert!(guarded > 0, "some floor-safe cut digs a tunnel");
+}

@@ -172,6 +172,12 @@ pub fn gate(predicted: &Belief, observed: &Surface, sd: &[f64]) -> Vec<bool> {
         .enumerate()
         .map(|(i, q)| q.z - predicted.surface.get(i).map_or(q.z, |p| p[2]))
         .collect();
+    gate_residuals(&r, sd)
+}
+
+/// The gate on innovations `r` in grid order (NaN: not measured) with expected sds `sd`:
+/// a residual is refused when it stands out from both neighbours' in the same direction.
+pub fn gate_residuals(r: &[f64], sd: &[f64]) -> Vec<bool> {
     let n = r.len();
     (0..n)
         .map(|i| {

@@ -8,45 +8,46 @@
 //! the measured height at its own (x, y); a point under it keeps the model's position (it
 //! still counts for safety), only never above what the sensor saw there; a missing height
 //! tells nothing. The tissue estimator learns from the same seen points.
+//!
+//! The model check reads the same map: at each node, the measured height against the
+//! visible top the prediction (before the measurement) puts there, normalised by the sd the
+//! controller expects of the point that started on that node. The outlier gate refuses
+//! isolated spikes of those node innovations, and a refused height counts as not seen.
 
 use super::belief::Belief;
-use super::identify::Estimator;
+use super::identify::{Estimator, MIN_NOISE_SD};
+use super::model_check::{self, Innovations};
 use super::sensor::{Envelope, VISIBLE_TOL};
 use super::ValidJob;
 use crate::model::grid::{Field, Grid};
 use crate::model::{Cut, Laser, Surface};
 
 /// The belief after the executed `cuts` and the heights `z` measured on the problem's grid
-/// (row-major; None: not seen).
+/// (row-major; None: not seen), and the innovations the model check records.
 pub fn read_heights(
     job: &ValidJob,
     before: &Belief,
     cuts: &[Cut],
     z: &[Option<f64>],
     fired_on: impl Fn(&Estimator, &Belief) -> (Surface, f64),
-) -> Belief {
+) -> (Belief, Innovations) {
     let p = &job.problem;
     let laser = &p.laser;
+    let (prior, inn, z) = check_heights(job, before, cuts, z);
+    let z = &z[..];
     let mut out = match &before.estimator {
-        None => {
-            let mut b = before.clone();
-            let mut s = b.surface();
-            s.apply_all(cuts, &p.tissue, laser);
-            b.surface = s.to_triples();
-            b
-        }
+        None => prior,
         Some(est) => {
             let mut est = est.clone();
             // Where the current estimate puts the points: which of them the sensor saw.
-            let first = predict(before, cuts, &est, laser);
-            let seen = seen_heights(&first.surface(), &p.grid, z).0;
+            let seen = seen_heights(&prior.surface(), &p.grid, z).0;
             let (on, rel) = fired_on(&est, before);
-            let (b, o) = seen_subset(&on, &first.surface(), &seen);
+            let (b, o) = seen_subset(&on, &prior.surface(), &seen);
             match cuts {
                 [cut] => est.observe_cut(&b, &o, cut, laser, rel),
                 _ => est.observe_batch(&b, &o, cuts, laser, rel),
             };
-            let mut b = predict(before, cuts, &est, laser);
+            let mut b = predict(before, cuts, &est, &est.laser(laser));
             b.estimator = Some(est);
             b
         }
@@ -67,7 +68,68 @@ pub fn read_heights(
         est.remember(&s);
     }
     out.sensed = true;
-    out
+    (out, inn)
+}
+
+/// The prediction through `cuts` before the measurement (with the estimate and the crater
+/// shape in use, or the nominal model), the model check's innovations of the heights `z`
+/// against its visible top, and the heights with the gate's refusals taken out.
+fn check_heights(
+    job: &ValidJob,
+    before: &Belief,
+    cuts: &[Cut],
+    z: &[Option<f64>],
+) -> (Belief, Innovations, Vec<Option<f64>>) {
+    let p = &job.problem;
+    let (prior, est, shaped, sensor) = match &before.estimator {
+        None => {
+            let mut b = before.clone();
+            let mut s = b.surface();
+            s.apply_all(cuts, &p.tissue, &p.laser);
+            b.surface = s.to_triples();
+            let sensor = job.plant.as_ref().map_or(0.0, |pl| pl.noise_std);
+            (b, None, p.laser.clone(), sensor.max(MIN_NOISE_SD))
+        }
+        Some(e) => {
+            let shaped = e.laser(&p.laser);
+            let b = predict(before, cuts, e, &shaped);
+            (b, Some(e), shaped, e.estimate().noise_sd)
+        }
+    };
+    let (sd, reached) = model_check::expected(before, &prior, cuts, est, p.tissue, &shaped, sensor);
+    let top = Envelope::new(&prior.surface(), &p.grid).on_grid(&p.grid);
+    let r: Vec<f64> = top
+        .iter()
+        .zip(z)
+        .map(|(t, m)| match (t, m) {
+            (Some(t), Some(m)) => m - t,
+            _ => f64::NAN,
+        })
+        .collect();
+    // As for points: without identification the check only reports (nothing is refused).
+    let gated = match est {
+        Some(_) => model_check::gate_residuals(&r, &sd),
+        None => vec![false; r.len()],
+    };
+    let mut inn = Innovations::default();
+    for (k, r) in r.iter().enumerate() {
+        if gated[k] {
+            inn.gated += 1;
+            continue;
+        }
+        let (Some(&s), Some(true)) = (sd.get(k), reached.get(k).copied()) else {
+            continue;
+        };
+        if r.is_finite() && s > 0.0 {
+            inn.add(*r, s * s);
+        }
+    }
+    let z = z
+        .iter()
+        .zip(&gated)
+        .map(|(m, g)| if *g { None } else { *m })
+        .collect();
+    (prior, inn, z)
 }
 
 fn predict(before: &Belief, cuts: &[Cut], est: &Estimator, laser: &Laser) -> Belief {

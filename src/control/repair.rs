@@ -24,12 +24,13 @@ use crate::planner::{GraphParams, NlpParams, PlannerSpec, Progress, RoundPlan, S
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Replan {
-    /// A full plan after every observation (the paper's loop). The default until the
-    /// repair keeps the credible-box safety property on every plant (tests/adaptive.rs
-    /// found an overcut on a box corner under repair, seed 63).
+    /// A full plan after every observation (the paper's loop). The default: under repair,
+    /// graph-search sessions on two-cut can steer into states that no plan can finish
+    /// (seed 2 of tests/sensor_heights.rs ends at 3.3 % remaining against 0.2 % in full).
     #[default]
     Full,
-    /// Repair the rest of the last plan; plan in full only when the repair falls short.
+    /// Repair the rest of the last plan; plan in full only when the repair falls short, would
+    /// end the session, or its answered cut fails the full plan's lead check.
     Repair,
 }
 
@@ -69,12 +70,53 @@ pub(super) struct Replanning<'a> {
 /// planning tissue predicts after them, the work spent, and how it was planned.
 pub(super) fn replan(r: &Replanning) -> (RoundPlan, Replan) {
     if r.job.replan == Replan::Repair && !r.state.plan.is_empty() {
-        if let Some(p) = repair(r) {
+        // A repair that would end the session (nothing left worth a cut) is not trusted to
+        // say so: only a full plan decides that the work is done.
+        let usable = |p: &RoundPlan| {
+            !p.cuts.is_empty()
+                && feedback::worth_cutting(r.job, r.state, r.now, p)
+                && lead_safe(r, p)
+        };
+        if let Some(p) = repair(r).filter(usable) {
             return (p, Replan::Repair);
         }
     }
     (full(r), Replan::Full)
 }
+
+/// Whether the repaired plan's first cut, the one answered, passes what a full plan's first
+/// cut passes in its planner: fired alone on the believed surface with the lead box's low
+/// corner, no point goes below the floor, nor, where the planner keeps its lead cut on the
+/// planning floor (identifying graph search, docs/model.md 5.5), below that floor. A repair
+/// built from an older plan's cuts planned against an older, wider box has no such check of
+/// its own; one that fails it is planned in full.
+fn lead_safe(r: &Replanning, p: &RoundPlan) -> bool {
+    let Some(cut) = p.cuts.first() else {
+        return true;
+    };
+    let corner = r.problem.lead_corner.unwrap_or(*r.worst);
+    let pseudo = match r.spec {
+        PlannerSpec::GraphSearch(g) if g.lead_on_planning_floor => g
+            .pseudo_constraint
+            .unwrap_or(crate::planner::graph::DEFAULT_PSEUDO_CONSTRAINT),
+        _ => 0.0,
+    };
+    let mut after = r.now.clone();
+    after.apply(cut, &corner, &r.problem.laser);
+    let prob = r.problem;
+    let below = |q: &nalgebra::Point3<f64>| {
+        prob.violates(q.x, q.y, q.z)
+            || (pseudo > 0.0 && q.z < prob.planning_floor(q.x, q.y, pseudo) - LEAD_TOL)
+    };
+    r.now
+        .points
+        .iter()
+        .zip(&after.points)
+        .all(|(b, a)| below(b) || !below(a))
+}
+
+/// How far below the planning floor a repaired lead cut may leave a point, mm (rounding).
+const LEAD_TOL: f64 = 1e-9;
 
 /// A full round of the job's planner from the believed surface, its cuts kept only as
 /// [`feedback::safe_batch`] keeps them on the worst corner (the planner's lead box already
@@ -83,7 +125,14 @@ fn full(r: &Replanning) -> RoundPlan {
     let planner = policy::resolve(r.spec, r.problem, r.exec);
     let round = r.state.cuts_done + 1;
     let p = planner.plan_round(r.problem, r.now, r.job.seed, round, r.steer, r.progress);
-    let cuts = feedback::safe_batch(r.problem, r.now, &p.cuts, r.worst, usize::MAX);
+    let cuts = feedback::safe_batch(
+        r.problem,
+        r.now,
+        &p.cuts,
+        r.worst,
+        usize::MAX,
+        r.state.belief.sensed,
+    );
     if cuts == p.cuts {
         return p;
     }
@@ -159,7 +208,14 @@ pub fn local_spec(spec: &PlannerSpec) -> PlannerSpec {
 fn checked(r: &Replanning, cuts: &[Cut], now: &Surface) -> RoundPlan {
     let lambda = r.job.planner.horizon().lambda;
     let (tissue, laser) = (&r.problem.tissue, &r.problem.laser);
-    let safe = feedback::safe_batch(r.problem, now, cuts, r.worst, usize::MAX);
+    let safe = feedback::safe_batch(
+        r.problem,
+        now,
+        cuts,
+        r.worst,
+        usize::MAX,
+        r.state.belief.sensed,
+    );
     let mut kept = Vec::with_capacity(safe.len());
     let mut s = now.clone();
     let (mut n, mut cost) = (0, metrics::cost(r.problem, &s, lambda));

@@ -19,6 +19,12 @@ pub const TUNNEL_POWER_STEPS: usize = 8;
 pub fn tunnels(problem: &Problem, now: &Surface, cut: &Cut, tissue: &Tissue) -> bool {
     let mut after = now.clone();
     after.apply(cut, tissue, &problem.laser);
+    digs(problem, now, &after)
+}
+
+/// Whether going from `now` to `after` (one cut's effect) leaves a point it moved under the
+/// visible surface and below the objective.
+pub fn digs(problem: &Problem, now: &Surface, after: &Surface) -> bool {
     let moved: Vec<usize> = (0..now.len())
         .filter(|&i| now.points[i] != after.points[i])
         .filter(|&i| {
@@ -29,7 +35,7 @@ pub fn tunnels(problem: &Problem, now: &Surface, cut: &Cut, tissue: &Tissue) -> 
     if moved.is_empty() {
         return false;
     }
-    let env = Envelope::new(&after, &problem.grid);
+    let env = Envelope::new(after, &problem.grid);
     moved.iter().any(|&i| env.hides(&after.points[i]))
 }
 

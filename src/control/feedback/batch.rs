@@ -4,6 +4,7 @@
 
 use super::{budget_stop, planning, progress_at, worth_cutting, Decision, FeedbackState, Next};
 use crate::control::repair::{self, Replan, Replanning};
+use crate::control::tunnel;
 use crate::control::{StopReason, ValidJob};
 use crate::metrics;
 use crate::model::{Cut, Problem, Surface, Tissue};
@@ -53,20 +54,25 @@ pub(super) fn batch_planning(
 /// nothing; then the next one is tried. Dropping the cut would leave a hole in a plan of
 /// superposed cuts, while a slightly weaker one keeps most of what it removes. At most
 /// `n` cuts. Depth grows as beta and phi shrink, so a batch safe on the low corner is safe
-/// for every tissue of the box.
+/// for every tissue of the box. With `tunnels` (the belief is read from heights) a cut must
+/// also dig no tunnel on the low corner's state ([`crate::control::tunnel`]): a sensor
+/// would never see the points it pushed under the surface.
 pub fn safe_batch(
     problem: &Problem,
     now: &Surface,
     plan: &[Cut],
     worst: &Tissue,
     n: usize,
+    tunnels: bool,
 ) -> Vec<Cut> {
     let mut shadow = now.clone();
     let mut kept = Vec::new();
     let fired = |shadow: &Surface, c: &Cut| {
         let mut next = shadow.clone();
         next.apply(c, worst, &problem.laser);
-        robust::respects(problem, shadow, &next).then_some(next)
+        let safe = robust::respects(problem, shadow, &next)
+            && !(tunnels && tunnel::digs(problem, shadow, &next));
+        safe.then_some(next)
     };
     // Below this power the low corner ablates nothing.
     let threshold = worst.phi / problem.laser.dt;

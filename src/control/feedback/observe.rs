@@ -23,12 +23,10 @@ pub(super) fn update_belief(
 ) -> (Belief, Innovations) {
     let observed = match observed {
         Observation::Points(s) => s,
-        // A height map is read as the visible surface ([`super::reading`]); its
-        // innovations do not reach the model check yet (they are taken per grid column
-        // there, not per point).
+        // A height map is read as the visible surface, its innovations taken at the grid's
+        // nodes ([`crate::control::reading`]).
         Observation::Heights(z) => {
-            let b = crate::control::reading::read_heights(job, before, cuts, z, fired_on);
-            return (b, Innovations::default());
+            return crate::control::reading::read_heights(job, before, cuts, z, fired_on);
         }
     };
     let laser = &job.problem.laser;
