@@ -1,6 +1,9 @@
 //! The model CLI as a user calls it: `scenario`, `simulate`, and every validation rule
 //! answered with exit status 2 and a message naming the field.
 
+#[path = "common/bad_problems.rs"]
+mod bad_problems;
+
 use std::io::Write;
 use std::process::{Command, Stdio};
 
@@ -29,8 +32,7 @@ fn run(args: &[&str], stdin: &str) -> (i32, String, String) {
 }
 
 fn problem() -> Value {
-    json!({"grid": {"x": [-2.0, -1.0, 0.0, 1.0, 2.0]}, "objective": [0.0, -1.0, -1.5, -1.0, 0.0],
-           "constraint": [-0.2, -1.5, -2.0, -1.5, -0.2], "tissue": {"beta": 2.995, "phi": 1.939}})
+    bad_problems::good_problem()
 }
 
 #[test]
@@ -101,113 +103,7 @@ fn scenario_prints_a_problem_and_lists() {
 /// Each validation rule of the model: (edit to a good problem, field the message must name).
 #[test]
 fn every_validation_rule_exits_2_naming_the_field() {
-    type Edit = Box<dyn Fn(&mut Value)>;
-    let cases: Vec<(&str, Edit, &str)> = vec![
-        (
-            "objective length",
-            Box::new(|p| p["objective"] = json!([0.0, 1.0])),
-            "problem.objective",
-        ),
-        (
-            "initial length",
-            Box::new(|p| p["initial"] = json!([0.0])),
-            "problem.initial",
-        ),
-        (
-            "constraint length",
-            Box::new(|p| p["constraint"] = json!(vec![-1.0; 7])),
-            "problem.constraint",
-        ),
-        (
-            "3-D rows",
-            Box::new(|p| {
-                p["grid"]["y"] = json!([0.0, 1.0]);
-            }),
-            "problem.objective",
-        ),
-        (
-            "grid not increasing",
-            Box::new(|p| p["grid"]["x"] = json!([-2.0, -1.0, -1.0, 1.0, 2.0])),
-            "problem.grid.x[2]",
-        ),
-        (
-            "grid decreasing y",
-            Box::new(|p| {
-                p["grid"]["y"] = json!([1.0, 0.0]);
-            }),
-            "problem.grid.y[1]",
-        ),
-        (
-            "grid too small",
-            Box::new(|p| {
-                p["grid"]["x"] = json!([0.0]);
-                p["objective"] = json!([0.0]);
-            }),
-            "problem.grid.x",
-        ),
-        (
-            "not a number",
-            Box::new(|p| p["objective"][1] = json!("deep")),
-            "problem.objective[1]",
-        ),
-        (
-            "infinite",
-            Box::new(|p| p["objective"][1] = json!(null)),
-            "problem.objective[1]",
-        ),
-        (
-            "beta 0",
-            Box::new(|p| p["tissue"]["beta"] = json!(0.0)),
-            "problem.tissue.beta",
-        ),
-        (
-            "beta < 0",
-            Box::new(|p| p["tissue"]["beta"] = json!(-3.0)),
-            "problem.tissue.beta",
-        ),
-        (
-            "phi < 0",
-            Box::new(|p| p["tissue"]["phi"] = json!(-0.1)),
-            "problem.tissue.phi",
-        ),
-        (
-            "w 0",
-            Box::new(|p| p["laser"] = json!({"w": 0.0})),
-            "problem.laser.w",
-        ),
-        (
-            "dt < 0",
-            Box::new(|p| p["laser"] = json!({"dt": -1.0})),
-            "problem.laser.dt",
-        ),
-        (
-            "max_power 0",
-            Box::new(|p| p["laser"] = json!({"max_power": 0.0})),
-            "problem.laser.max_power",
-        ),
-        (
-            "order < 1",
-            Box::new(|p| p["laser"] = json!({"order": 0.9})),
-            "problem.laser.order",
-        ),
-        (
-            "constraint above initial",
-            Box::new(|p| p["constraint"][0] = json!(0.1)),
-            "problem.constraint[0]",
-        ),
-        (
-            "unknown field",
-            Box::new(|p| p["objectve"] = json!([0.0])),
-            "problem",
-        ),
-        (
-            "tissue missing",
-            Box::new(|p| {
-                p.as_object_mut().unwrap().remove("tissue");
-            }),
-            "problem",
-        ),
-    ];
+    let cases = bad_problems::cases();
     for (what, edit, field) in cases {
         let mut p = problem();
         edit(&mut p);

@@ -1,17 +1,15 @@
 //! Every class of bad input is a 4xx with `application/problem+json`; validation errors name
 //! each bad field. The rules are those of the model (README "The problem format").
 
+#[path = "common/bad_problems.rs"]
+mod bad_problems;
 #[path = "common/http.rs"]
 mod http;
 
+use bad_problems::good_problem;
 use futures_util::stream;
 use http::{fields, problem, TestServer};
 use serde_json::{json, Value};
-
-fn good_problem() -> Value {
-    json!({"grid": {"x": [-2.0, -1.0, 0.0, 1.0, 2.0]}, "objective": [0.0, -1.0, -1.5, -1.0, 0.0],
-           "constraint": [-0.2, -1.5, -2.0, -1.5, -0.2], "tissue": {"beta": 2.995, "phi": 1.939}})
-}
 
 fn job(p: Value) -> Value {
     json!({"problem": p, "planner": {"kind": "graph-search", "k_f": 100, "max_rounds": 1}})
@@ -20,114 +18,7 @@ fn job(p: Value) -> Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_model_validation_rule_is_422_naming_the_field_on_every_route() {
     let s = TestServer::start(|c| c.workers = 0).await;
-    type Edit = Box<dyn Fn(&mut Value)>;
-    let cases: Vec<(&str, Edit, &str)> = vec![
-        (
-            "objective length",
-            Box::new(|p| p["objective"] = json!([0.0, 1.0])),
-            "problem.objective",
-        ),
-        (
-            "initial length",
-            Box::new(|p| p["initial"] = json!([0.0])),
-            "problem.initial",
-        ),
-        (
-            "constraint length",
-            Box::new(|p| p["constraint"] = json!(vec![-1.0; 7])),
-            "problem.constraint",
-        ),
-        (
-            "3-D rows",
-            Box::new(|p| p["grid"]["y"] = json!([0.0, 1.0])),
-            "problem.objective",
-        ),
-        (
-            "grid not increasing",
-            Box::new(|p| p["grid"]["x"] = json!([-2.0, -1.0, -1.0, 1.0, 2.0])),
-            "problem.grid.x[2]",
-        ),
-        (
-            "grid decreasing y",
-            Box::new(|p| p["grid"]["y"] = json!([1.0, 0.0])),
-            "problem.grid.y[1]",
-        ),
-        (
-            "grid too small",
-            Box::new(|p| {
-                p["grid"]["x"] = json!([0.0]);
-                p["objective"] = json!([0.0]);
-            }),
-            "problem.grid.x",
-        ),
-        (
-            "not a number",
-            Box::new(|p| p["objective"][1] = json!("deep")),
-            "problem.objective[1]",
-        ),
-        (
-            "null",
-            Box::new(|p| p["objective"][1] = json!(null)),
-            "problem.objective[1]",
-        ),
-        (
-            "beta 0",
-            Box::new(|p| p["tissue"]["beta"] = json!(0.0)),
-            "problem.tissue.beta",
-        ),
-        (
-            "beta < 0",
-            Box::new(|p| p["tissue"]["beta"] = json!(-3.0)),
-            "problem.tissue.beta",
-        ),
-        (
-            "phi < 0",
-            Box::new(|p| p["tissue"]["phi"] = json!(-0.1)),
-            "problem.tissue.phi",
-        ),
-        (
-            "w 0",
-            Box::new(|p| p["laser"] = json!({"w": 0.0})),
-            "problem.laser.w",
-        ),
-        (
-            "dt < 0",
-            Box::new(|p| p["laser"] = json!({"dt": -1.0})),
-            "problem.laser.dt",
-        ),
-        (
-            "max_power 0",
-            Box::new(|p| p["laser"] = json!({"max_power": 0.0})),
-            "problem.laser.max_power",
-        ),
-        (
-            "order < 1",
-            Box::new(|p| p["laser"] = json!({"order": 0.9})),
-            "problem.laser.order",
-        ),
-        (
-            "constraint above initial",
-            Box::new(|p| p["constraint"][0] = json!(0.1)),
-            "problem.constraint[0]",
-        ),
-        (
-            "unknown field",
-            Box::new(|p| p["objectve"] = json!([0.0])),
-            "problem",
-        ),
-        (
-            "tissue missing",
-            Box::new(|p| {
-                p.as_object_mut().unwrap().remove("tissue");
-            }),
-            "problem",
-        ),
-        (
-            "tissue a string",
-            Box::new(|p| p["tissue"] = json!("soft")),
-            "problem.tissue",
-        ),
-    ];
+    let cases = bad_problems::cases();
     for (what, edit, field) in cases {
         let mut p = good_problem();
         edit(&mut p);
