@@ -3,7 +3,7 @@
 //!
 //! Three layers, each calling only the one below it:
 //! - [`http`]: routes, extractors, views, SSE and problem+json; thin
-//! - [`app`]: jobs, the queue and its workers, live progress, sessions, the CPU budget;
+//! - [`app`]: the job queue, its runner and background tasks, sessions, the CPU budget;
 //!   plain Rust with its own error, no HTTP in it
 //! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded, or
 //!   PostgreSQL shared by N instances (`--database-url`)
@@ -125,7 +125,7 @@ pub async fn serve_with_store(
     let app = Arc::new(App::start(store, jobs, stop.clone()).await?);
     let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop.clone());
     let router = http::app(state).map_err(ServiceError::Config)?;
-    tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");
+    tracing::info!(addr = %listener.local_addr()?, workers = app.workers(), instance = %app.instance(), store = app.backend().as_str(), "serving");
     // The caller's signal cancels the token; everything else waits on the token.
     tokio::spawn({
         let stop = stop.clone();

@@ -1,26 +1,21 @@
 //! The one shutdown signal of the service: a [`Shutdown`] token, cloned into every
 //! long-lived task and thread (the HTTP server, the SSE streams, the session steps, the
-//! rate limiter's sweep, the workers and their helpers), as tokio's mini-redis hands its
-//! shutdown broadcast around.
+//! rate limiter's sweep, and the job side's tasks and planner threads), as tokio's
+//! mini-redis hands its shutdown broadcast around.
 //!
 //! SIGTERM (or Ctrl-C, or the future a test passes to [`super::serve`]) cancels it once;
-//! then the server stops accepting and drains the open requests, the running jobs are
-//! interrupted and handed back to the queue, and `serve` waits for the workers and returns.
-
-use std::sync::{Arc, Condvar, Mutex};
-use std::time::Duration;
+//! then the server stops accepting and drains the open requests, the runner interrupts the
+//! running jobs and hands them back to the queue, every task of the job side ends, and
+//! `serve` waits for them ([`super::app::App::join`]) and returns. Tasks await
+//! [`Shutdown::cancelled`]; planner threads, which never wait on it, read
+//! [`Shutdown::is_cancelled`] between jobs and are woken by the runner.
 
 use tokio_util::sync::{CancellationToken, WaitForCancellationFutureOwned};
 
-use super::lock;
-
-/// A cancellation token that async tasks await and planner threads (plain std threads)
-/// can block on with a timeout.
+/// A cancellation token: async tasks await it, planner threads read it.
 #[derive(Clone, Default)]
 pub struct Shutdown {
     token: CancellationToken,
-    /// For the std threads: set with the token, waited on with a timeout.
-    threads: Arc<(Mutex<bool>, Condvar)>,
 }
 
 impl Shutdown {
@@ -30,9 +25,6 @@ impl Shutdown {
 
     /// Begins the shutdown (idempotent).
     pub fn cancel(&self) {
-        let (m, cv) = &*self.threads;
-        *lock(m) = true;
-        cv.notify_all();
         self.token.cancel();
     }
 
@@ -49,17 +41,6 @@ impl Shutdown {
     pub fn cancelled_owned(self) -> WaitForCancellationFutureOwned {
         self.token.cancelled_owned()
     }
-
-    /// Blocks the calling (non-async) thread for up to `timeout`; whether the shutdown
-    /// has begun.
-    pub fn wait_timeout(&self, timeout: Duration) -> bool {
-        let (m, cv) = &*self.threads;
-        let g = lock(m);
-        let (g, _) = cv
-            .wait_timeout_while(g, timeout, |cancelled| !*cancelled)
-            .unwrap_or_else(|e| e.into_inner());
-        *g
-    }
 }
 
 #[cfg(test)]
@@ -70,17 +51,15 @@ mod tests {
     async fn one_cancel_reaches_tasks_and_threads() {
         let s = Shutdown::new();
         assert!(!s.is_cancelled());
-        assert!(!s.wait_timeout(Duration::from_millis(1)));
-        let thread = {
-            let s = s.clone();
-            std::thread::spawn(move || s.wait_timeout(Duration::from_secs(600)))
-        };
         let task = tokio::spawn(s.clone().cancelled_owned());
         s.cancel();
         s.cancel();
         task.await.unwrap();
+        let thread = {
+            let s = s.clone();
+            std::thread::spawn(move || s.is_cancelled())
+        };
         assert!(thread.join().unwrap());
-        assert!(s.is_cancelled());
         s.cancelled().await;
     }
 }

@@ -8,7 +8,7 @@
 //!   its entry through, after the store committed it;
 //! - a miss reads the store and fills the entry, unless a write or a removal came in
 //!   between (then the read is answered but not kept: a fill never overwrites newer news);
-//! - on a shared store, the sync thread re-reads every cached job that is neither finished
+//! - on a shared store, live sync ([`super::sync`]) re-reads every cached job that is neither finished
 //!   nor run here once per [`super::sync::SYNC_EVERY`], so a job that another instance
 //!   claims, finishes or cancels reads so here within that interval plus one store round
 //!   trip;
@@ -29,7 +29,7 @@ use moka::sync::Cache;
 use moka::Expiry;
 use uuid::Uuid;
 
-use super::jobs::Job;
+use super::job::Job;
 
 /// Most jobs held.
 pub const CAPACITY: usize = 16_384;

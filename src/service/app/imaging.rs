@@ -3,12 +3,10 @@
 //! job whose problem came from images goes back as a NIfTI label volume, an RT Structure
 //! Set or a Segmentation.
 
-use std::sync::Arc;
-
 use serde_json::Value;
 use uuid::Uuid;
 
-use super::{blocking, App, AppError, AppResult, Jobs};
+use super::{blocking, App, AppError, AppResult};
 use crate::control::{PlanJob, PlanResult};
 use crate::imaging::{self, ExportFormat, ImportOptions, Imported, Inspection, Limits};
 use crate::model::problem::from_value;
@@ -39,28 +37,20 @@ impl App {
             .map_err(AppError::internal)?;
         blocking(move || Ok(imaging::inspect(&file, &Limits::default())?)).await
     }
-}
-
-impl Jobs {
-    /// The result of finished job `id` as a gzipped NIfTI-1 label volume on its problem's
-    /// planning frame (`dz`: the voxel height, default the grid's x cell).
-    pub async fn export_nifti(self: &Arc<Self>, id: Uuid, dz: Option<f64>) -> AppResult<Vec<u8>> {
-        self.export(id, ExportFormat::Nifti, dz).await
-    }
 
     /// The result of finished job `id` as `format`. The DICOM formats need a job planned on
     /// an imported problem (a conflict otherwise); their UIDs derive from the job's id, so
     /// the same export downloaded twice is the same instance.
     pub async fn export(
-        self: &Arc<Self>,
+        &self,
         id: Uuid,
         format: ExportFormat,
         dz: Option<f64>,
     ) -> AppResult<Vec<u8>> {
-        let result = self.result(id).await?;
-        let me = self.clone();
+        let result = self.jobs.result(id).await?;
+        let queue = self.jobs.clone();
         blocking(move || {
-            let rec = me.record(id)?;
+            let rec = queue.record(id)?;
             let job: PlanJob = from_value(rec.body)
                 .map_err(|e| AppError::internal(format!("job {id}: stored request: {e}")))?;
             if format != ExportFormat::Nifti {

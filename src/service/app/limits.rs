@@ -3,14 +3,11 @@
 //!
 //! Deadlines reach the planners through [`crate::planner::Steering`]'s deadline, checked where
 //! the cancel flag is; work is sized by [`crate::control::cost`] before a job is queued or a
-//! session created; the retention sweep runs on a thread of its own beside the workers.
+//! session created; the retention sweep ([`super::keeper::Retention`]) runs every
+//! [`sweep_period`].
 
-use std::sync::Arc;
 use std::time::Duration;
 
-use chrono::Utc;
-
-use super::jobs::Jobs;
 use super::AppError;
 use crate::control::cost::{self, Estimate};
 use crate::control::ValidJob;
@@ -52,43 +49,6 @@ impl Limits {
     /// `max_memory` (the field to lower, with the estimate and the limit in the message).
     pub fn admit(&self, job: &ValidJob) -> Result<Estimate, AppError> {
         cost::admit(job, self.max_memory).map_err(AppError::WorkLimit)
-    }
-}
-
-impl Jobs {
-    /// Deletes finished jobs and ended or idle sessions older than the retention, every
-    /// [`sweep_period`], until shutdown. Safe beside other instances on the same store:
-    /// each deletion is one statement over rows no run owns.
-    pub(super) fn retention_loop(self: Arc<Self>) {
-        let retention = self.cfg.limits.retention;
-        let every = sweep_period(retention);
-        loop {
-            let cutoff = chrono::Duration::from_std(retention)
-                .ok()
-                .and_then(|r| Utc::now().checked_sub_signed(r));
-            if let Some(cutoff) = cutoff {
-                match self.store.delete_expired(cutoff) {
-                    Ok(d) => {
-                        // Always, not only when this sweep deleted some: another instance's
-                        // sweep may have deleted what this cache still holds.
-                        self.cache.forget_finished_before(cutoff);
-                        self.metrics
-                            .record_retention(d.jobs as u64, d.sessions as u64);
-                        if d.jobs + d.sessions > 0 {
-                            tracing::info!(
-                                jobs = d.jobs,
-                                sessions = d.sessions,
-                                "retention: deleted expired records"
-                            );
-                        }
-                    }
-                    Err(e) => tracing::warn!(error = %e, "the retention sweep failed"),
-                }
-            }
-            if self.is_stopping() || self.stop.wait(every) {
-                break;
-            }
-        }
     }
 }
 

@@ -1,12 +1,14 @@
-//! Live state across instances on a shared store: a job may run on one instance and be
-//! watched or cancelled through another.
+//! Live sync: what this instance shows of jobs that other instances on a shared store
+//! change. A job may run on one instance and be watched or cancelled through another.
 //!
-//! The store's wake-ups ([`QueueEvent`], `LISTEN` / `NOTIFY` on PostgreSQL) carry the news
-//! at once: a job queued anywhere rings the workers' doorbell, a cancel requested anywhere
-//! reaches the planner's flag here, and a job changed anywhere wakes the sync thread. That
-//! thread also polls the store every [`SYNC_EVERY`] (the safety net for a wake-up missed
-//! while the store's listener reconnects), and only for what it has live:
-//! - the jobs its workers run: cancels requested elsewhere (between the run's progress
+//! A tokio task, started only on a shared store, owns the store's wake-ups ([`QueueEvent`],
+//! `LISTEN` / `NOTIFY` on PostgreSQL): the store's thread hands each to it on a channel and
+//! returns at once. A job queued anywhere wakes the runner, a cancel requested anywhere
+//! reaches the planner's flag here, and a job changed anywhere starts a pass. A pass also
+//! runs every [`SYNC_EVERY`] (the safety net for a wake-up missed while the store's listener
+//! reconnects, or dropped when [`EVENT_BACKLOG`] were waiting), off the async threads, and
+//! only for what this instance has live:
+//! - the jobs its planners run: cancels requested elsewhere (between the run's progress
 //!   writes) reach the planner's flag;
 //! - the jobs it watches that another instance runs (or that wait in the queue): their
 //!   stored snapshot (the owner writes progress as often as this polls) goes to the
@@ -18,164 +20,153 @@
 //!   instances).
 //!
 //! A single instance with its embedded store has everything in memory and runs no such
-//! thread.
+//! task.
 
-use std::sync::atomic::Ordering;
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
 use chrono::Utc;
+use futures_util::future::OptionFuture;
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+use tokio::time::MissedTickBehavior;
 use uuid::Uuid;
 
-use super::jobs::{Job, Jobs};
-use crate::service::store::{EventSink, QueueEvent};
+use super::job::Job;
+use super::queue::Queue;
+use super::runner::Wakeups;
+use crate::service::shutdown::Shutdown;
+use crate::service::store::{EventSink, QueueEvent, Store};
 
 /// How often the store is polled for other instances' changes.
 pub const SYNC_EVERY: Duration = Duration::from_millis(250);
 /// Most ids in one re-read of cached jobs.
 const REFRESH_BATCH: usize = 500;
+/// Wake-ups from the store waiting for the task; beyond them one is dropped and the next
+/// poll covers it.
+pub const EVENT_BACKLOG: usize = 256;
 
-impl Jobs {
-    pub(super) fn sync_loop(self: Arc<Self>) {
-        while !self.is_stopping() {
-            let seen = self.sync_bell.generation();
-            self.sync_once();
-            self.sync_bell.wait_since(seen, SYNC_EVERY);
-        }
-    }
+/// The task that keeps this instance's view of other instances' jobs true.
+pub struct LiveSync {
+    queue: Arc<Queue>,
+    store: Arc<dyn Store>,
+    wake: Wakeups,
+    events: mpsc::Receiver<QueueEvent>,
+}
 
-    /// Hears the store's wake-ups from now on (a store without other instances has none).
-    pub(super) fn listen(self: &Arc<Self>) {
-        let me = Arc::downgrade(self);
+impl LiveSync {
+    /// Hears the store's wake-ups from now on (blocking: the store may wait for its
+    /// listener to come up).
+    pub fn subscribe(queue: Arc<Queue>, store: Arc<dyn Store>, wake: Wakeups) -> LiveSync {
+        let (tx, events) = mpsc::channel(EVENT_BACKLOG);
         let sink: EventSink = Box::new(move |ev| {
-            if let Some(j) = me.upgrade() {
-                j.on_event(ev);
-            }
+            let _ = tx.try_send(ev);
         });
-        match self.store.subscribe(sink) {
+        match store.subscribe(sink) {
             Ok(true) => tracing::debug!("listening for the store's wake-ups"),
             Ok(false) => {}
             Err(e) => tracing::warn!(error = %e, "no wake-ups from the store; polling only"),
         }
+        LiveSync {
+            queue,
+            store,
+            wake,
+            events,
+        }
     }
 
-    /// One wake-up, on the store's thread: rings what waits for it and returns at once.
-    fn on_event(&self, ev: QueueEvent) {
+    /// Wake-ups and passes until shutdown; a pass under way is waited for.
+    pub async fn run(mut self, shutdown: Shutdown) {
+        let mut tick = tokio::time::interval(SYNC_EVERY);
+        tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        let mut pass: Option<JoinHandle<()>> = None;
+        let mut again = true;
+        let mut listening = true;
+        loop {
+            if again && pass.is_none() {
+                again = false;
+                let (queue, store) = (self.queue.clone(), self.store.clone());
+                pass = Some(tokio::task::spawn_blocking(move || {
+                    sync_once(&queue, store.as_ref())
+                }));
+            }
+            tokio::select! {
+                biased;
+                _ = shutdown.cancelled() => break,
+                ev = self.events.recv(), if listening => match ev {
+                    Some(ev) => again |= self.on_event(ev),
+                    None => listening = false,
+                },
+                _ = OptionFuture::from(pass.as_mut()), if pass.is_some() => pass = None,
+                _ = tick.tick() => again = true,
+            }
+        }
+        if let Some(p) = pass {
+            let _ = p.await;
+        }
+    }
+
+    /// One wake-up: what it needs at once; whether a pass should follow.
+    fn on_event(&self, ev: QueueEvent) -> bool {
         match ev {
-            QueueEvent::Queued => self.bell.ring(false),
+            QueueEvent::Queued => {
+                self.wake.one();
+                false
+            }
             QueueEvent::CancelRequested(id) => {
-                self.cancel_from_elsewhere(id);
-                self.sync_bell.ring(true);
+                self.queue.cancel_from_elsewhere(id);
+                true
             }
-            QueueEvent::Changed(_) => self.sync_bell.ring(true),
+            QueueEvent::Changed(_) => true,
             QueueEvent::Resync => {
-                self.bell.ring(true);
-                self.sync_bell.ring(true);
-            }
-        }
-    }
-
-    /// A cancel requested through another instance for a job running here: the planner's
-    /// flag, and the watchers see the request.
-    fn cancel_from_elsewhere(&self, id: Uuid) {
-        if let Some(l) = self.hub.get(id) {
-            if l.running_here.load(Ordering::SeqCst) && !l.user_cancel.load(Ordering::SeqCst) {
-                tracing::info!(job = %id, "cancel requested through another instance");
-                l.cancel_by_user();
-                l.tx.send_modify(|v| v.cancel_requested = true);
-            }
-        }
-    }
-
-    /// One poll: cancels for the runs here, snapshots for the jobs watched here, the
-    /// cached status of the rest.
-    pub(super) fn sync_once(&self) {
-        self.refresh_cache();
-        let live = self.hub.all_with_ids();
-        if live
-            .iter()
-            .any(|(_, l)| l.running_here.load(Ordering::SeqCst))
-        {
-            match self.store.cancel_requests(self.instance) {
-                Ok(ids) => {
-                    for id in ids {
-                        self.cancel_from_elsewhere(id);
-                    }
-                }
-                Err(e) => tracing::warn!(error = %e, "polling for cancels failed"),
-            }
-        }
-        for (id, l) in live {
-            if l.running_here.load(Ordering::SeqCst) || l.tx.receiver_count() == 0 {
-                continue;
-            }
-            let rec = match self.store.job(id) {
-                Ok(Some(r)) => r,
-                Ok(None) => continue,
-                Err(e) => {
-                    tracing::warn!(job = %id, error = %e, "polling a watched job failed");
-                    continue;
-                }
-            };
-            let job = Job::of(&rec, Utc::now());
-            // A worker here may have claimed it meanwhile: its own snapshots win.
-            if l.running_here.load(Ordering::SeqCst) {
-                continue;
-            }
-            if job.state.is_terminal() {
-                self.publish_final(job);
-            } else {
-                l.tx.send_if_modified(|v| {
-                    let changed = v.state != job.state
-                        || v.progress != job.progress
-                        || v.cancel_requested != job.cancel_requested
-                        || v.attempts != job.attempts;
-                    if changed {
-                        *v = job;
-                    }
-                    changed
-                });
+                self.wake.all();
+                true
             }
         }
     }
 }
 
-impl Jobs {
-    /// Re-reads the cached jobs that have not finished and do not run here; an entry
-    /// written since it was listed keeps the newer write, one the store no longer has is
-    /// forgotten.
-    fn refresh_cache(&self) {
-        let here = |id| {
-            self.hub
-                .get(id)
-                .is_some_and(|l| l.running_here.load(Ordering::SeqCst))
-        };
-        let pending: Vec<(uuid::Uuid, u64)> = self
-            .cache
-            .unfinished()
-            .into_iter()
-            .filter(|(id, _)| !here(*id))
-            .collect();
-        for batch in pending.chunks(REFRESH_BATCH) {
-            let ids: Vec<uuid::Uuid> = batch.iter().map(|(id, _)| *id).collect();
-            let recs = match self.store.jobs(&ids) {
-                Ok(r) => r,
-                Err(e) => {
-                    tracing::warn!(error = %e, "re-reading cached jobs failed");
-                    return;
-                }
-            };
-            let now = Utc::now();
-            let mut found: std::collections::HashMap<uuid::Uuid, Job> =
-                recs.iter().map(|r| (r.id, Job::of(r, now))).collect();
-            for (id, ver) in batch {
-                match found.remove(id) {
-                    Some(job) => {
-                        self.cache.refresh(*ver, job);
-                    }
-                    None => self.cache.forget(*id),
+/// One pass: the cached status of what does not run here, cancels for the runs here,
+/// snapshots for the jobs watched here.
+fn sync_once(queue: &Queue, store: &dyn Store) {
+    refresh_cache(queue, store);
+    if !queue.runs().is_empty() {
+        match store.cancel_requests(queue.instance) {
+            Ok(ids) => {
+                for id in ids {
+                    queue.cancel_from_elsewhere(id);
                 }
             }
+            Err(e) => tracing::warn!(error = %e, "polling for cancels failed"),
+        }
+    }
+    for id in queue.watched_elsewhere() {
+        match store.job(id) {
+            Ok(Some(rec)) => queue.show_stored(Job::of(&rec, Utc::now())),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(job = %id, error = %e, "polling a watched job failed"),
+        }
+    }
+}
+
+/// Re-reads the cached jobs that have not finished and do not run here; an entry written
+/// since it was listed keeps the newer write, one the store no longer has is forgotten.
+fn refresh_cache(queue: &Queue, store: &dyn Store) {
+    let pending = queue.cached_elsewhere();
+    for batch in pending.chunks(REFRESH_BATCH) {
+        let ids: Vec<Uuid> = batch.iter().map(|(id, _)| *id).collect();
+        let recs = match store.jobs(&ids) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!(error = %e, "re-reading cached jobs failed");
+                return;
+            }
+        };
+        let now = Utc::now();
+        let mut found: HashMap<Uuid, Job> = recs.iter().map(|r| (r.id, Job::of(r, now))).collect();
+        for (id, ver) in batch {
+            queue.refreshed(*id, *ver, found.remove(id));
         }
     }
 }

@@ -164,7 +164,7 @@ async fn export(
                 ApiError::malformed(format!("dz must be a number of mm, got {v:?}"))
             })?),
         };
-    let bytes = s.app.jobs.export(id, format, dz).await?;
+    let bytes = s.app.export(id, format, dz).await?;
     let (ext, mime) = match format {
         ExportFormat::Nifti => ("nii.gz", "application/gzip"),
         ExportFormat::Rtstruct => ("rtstruct.dcm", "application/dicom"),

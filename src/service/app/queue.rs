@@ -1,130 +1,43 @@
-//! Plan jobs: submission, reads, cancellation and watching. The worker pool that runs them
-//! is [`super::workers`].
+//! The queue: submission, reads, cancellation and watching of plan jobs, and the one owner
+//! of what this instance shows of them.
 //!
-//! The queue lives in the store: a submission commits a queued row and rings the workers'
-//! doorbell. While a job runs here its progress is held in memory ([`super::live`]) and
-//! written to the store every `progress_flush`. Cancelling sets the job's flag; the planner
-//! returns its best plan so far. A shutdown sets the same flag without the user's mark, and
-//! the job goes back to the queue.
+//! The queue itself lives in the store: a submission commits a queued row, then tells the
+//! runner ([`super::runner`]) through its wake-up channel. What a status read answers from
+//! is held here and nowhere else: the [`StatusCache`] (the last known view of each job) and
+//! the [`Hub`] (the live snapshot of a job a planner here runs or somebody watches, and the
+//! run's cancel flag). The runner, the progress publisher, the lease keeper, retention and
+//! live sync change them only through the narrow methods at the end of this file, each
+//! after the store has committed the change they report.
+//!
+//! Cancelling a running job sets its run's flag; the planner returns its best plan so far.
+//! A shutdown sets the same flag for another reason ([`super::live::Stop`]), and the job
+//! goes back to the queue.
 
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
-use chrono::{DateTime, Utc};
+use chrono::Utc;
 use serde_json::Value;
 use tokio::sync::watch;
 use uuid::Uuid;
 
 use super::cache::StatusCache;
-use super::live::Hub;
-use super::workers::{Doorbell, Stop};
-use super::{blocking, AppError, AppResult};
+use super::job::{without_nulls, Job, JobList};
+use super::live::{Hub, Run};
+use super::runner::Wakeups;
+use super::{blocking, AppError, AppResult, Limits};
 use crate::control::{parse_request, run_plan, PlanJob};
 use crate::model::problem::from_value;
 use crate::planner::{Progress, Steering};
 use crate::service::metrics::Metrics;
-use crate::service::store::{
-    JobRecord, JobState, NewJob, ProgressSnapshot, Store, StoreError, Submitted,
-};
+use crate::service::shutdown::Shutdown;
+use crate::service::store::{JobRecord, JobState, NewJob, ProgressSnapshot, Store, Submitted};
 
 /// A job left running by this many dead processes is marked failed instead of re-run.
 pub const MAX_ATTEMPTS: u32 = 3;
 /// How long a client should wait before resubmitting to a full queue.
 pub const RETRY_AFTER: Duration = Duration::from_secs(5);
-
-/// A job as the application reports it: the stored record, with the live progress of a
-/// run here and the elapsed time of a running one.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Job {
-    pub id: Uuid,
-    pub state: JobState,
-    pub created_at: DateTime<Utc>,
-    pub started_at: Option<DateTime<Utc>>,
-    pub finished_at: Option<DateTime<Utc>>,
-    pub progress: ProgressSnapshot,
-    pub error: Option<String>,
-    pub cancel_requested: bool,
-    pub attempts: u32,
-    /// The scenario the request names (none for a problem given inline), for job lists.
-    pub scenario: Option<String>,
-    /// The planner kind the request names (none: the default planner).
-    pub planner: Option<String>,
-    /// The name of the API key that submitted it.
-    pub submitted_by: Option<String>,
-}
-
-impl Job {
-    /// The job as its record says, `now` giving a running job's elapsed time.
-    pub fn of(rec: &JobRecord, now: DateTime<Utc>) -> Job {
-        let mut progress = rec.progress.unwrap_or_default();
-        if rec.state == JobState::Running {
-            if let Some(s) = rec.started_at {
-                progress.elapsed_s = ((now - s).num_milliseconds().max(0) as f64) / 1000.0;
-            }
-        }
-        Job {
-            id: rec.id,
-            state: rec.state,
-            created_at: rec.created_at,
-            started_at: rec.started_at,
-            finished_at: rec.finished_at,
-            progress,
-            error: rec.error.clone(),
-            cancel_requested: rec.cancel_requested,
-            attempts: rec.attempts,
-            scenario: rec.body["scenario"].as_str().map(str::to_string),
-            planner: rec.body["planner"]["kind"].as_str().map(str::to_string),
-            submitted_by: rec.submitted_by.clone(),
-        }
-    }
-}
-
-/// A page of jobs, newest first.
-#[derive(Debug, Clone)]
-pub struct JobList {
-    pub jobs: Vec<Job>,
-    /// The seq to list before for the next page; None on the last.
-    pub next_cursor: Option<i64>,
-}
-
-/// How the queue and its workers run.
-#[derive(Debug, Clone, Copy)]
-pub struct JobsConfig {
-    /// Worker threads; 0 queues jobs without running them.
-    pub workers: usize,
-    /// Most jobs waiting in the queue.
-    pub capacity: usize,
-    /// How often a running job's progress is written to the store (which renews its lease).
-    pub progress_flush: Duration,
-    /// How long a claim on a running job lasts unless renewed.
-    pub lease: Duration,
-    /// Scheduling of the worker threads (see [`crate::service::lower_priority`]).
-    pub planner: crate::service::PlannerPriority,
-    /// Deadline cap, memory limit, retention.
-    pub limits: super::Limits,
-}
-
-/// The job side of the service.
-pub struct Jobs {
-    pub(super) store: Arc<dyn Store>,
-    pub(super) hub: Hub,
-    /// What status reads answer from.
-    pub(super) cache: StatusCache,
-    pub(super) bell: Doorbell,
-    /// Wakes the live-sync thread when the store says another instance changed a job.
-    pub(super) sync_bell: Doorbell,
-    /// Wakes the lease keeper at shutdown.
-    pub(super) stop: Stop,
-    pub(super) stopping: AtomicBool,
-    pub(super) busy: AtomicUsize,
-    pub(super) metrics: Arc<Metrics>,
-    pub(super) threads: Mutex<Vec<JoinHandle<()>>>,
-    pub(super) cfg: JobsConfig,
-    /// This process's instance id: the owner of the jobs its workers claim.
-    pub instance: Uuid,
-}
 
 /// The plan of a job cancelled before it ran: no cuts, the initial surface, stop reason
 /// `cancelled`. The planner is not called (the cancel flag is set from the start).
@@ -137,55 +50,49 @@ fn empty_plan(body: &Value) -> Result<String, String> {
     serde_json::to_string(&r).map_err(|e| e.to_string())
 }
 
-impl Jobs {
-    /// Takes back the jobs whose lease expired (their owner died) and starts the workers
-    /// and the lease keeper.
-    pub fn start(
-        store: Arc<dyn Store>,
-        cfg: JobsConfig,
-        metrics: Arc<Metrics>,
-    ) -> Result<Arc<Jobs>, StoreError> {
-        let r = store.recover_expired(MAX_ATTEMPTS, Utc::now())?;
-        if r.requeued + r.failed > 0 {
-            tracing::info!(
-                requeued = r.requeued,
-                failed = r.failed,
-                "recovered jobs whose owner's lease had expired"
-            );
-        }
-        let jobs = Arc::new(Jobs {
-            store,
-            hub: Hub::default(),
-            cache: StatusCache::default(),
-            bell: Doorbell::default(),
-            sync_bell: Doorbell::default(),
-            stop: Stop::default(),
-            stopping: AtomicBool::new(false),
-            busy: AtomicUsize::new(0),
-            metrics,
-            threads: Mutex::new(Vec::new()),
-            cfg,
-            instance: Uuid::new_v4(),
-        });
-        jobs.spawn_threads()?;
-        jobs.listen();
-        Ok(jobs)
-    }
+/// Plan jobs as clients see them (see the module doc).
+pub struct Queue {
+    store: Arc<dyn Store>,
+    cache: StatusCache,
+    hub: Hub,
+    /// Tells the runner that there is work.
+    wake: Wakeups,
+    metrics: Arc<Metrics>,
+    capacity: usize,
+    limits: Limits,
+    shutdown: Shutdown,
+    /// This process's instance id: the owner of the jobs its runner claims.
+    pub instance: Uuid,
+}
 
-    pub fn workers(&self) -> usize {
-        self.cfg.workers
+impl Queue {
+    pub fn new(
+        store: Arc<dyn Store>,
+        capacity: usize,
+        limits: Limits,
+        wake: Wakeups,
+        metrics: Arc<Metrics>,
+        shutdown: Shutdown,
+    ) -> Queue {
+        Queue {
+            store,
+            cache: StatusCache::default(),
+            hub: Hub::default(),
+            wake,
+            metrics,
+            capacity,
+            limits,
+            shutdown,
+            instance: Uuid::new_v4(),
+        }
     }
 
     pub fn capacity(&self) -> usize {
-        self.cfg.capacity
-    }
-
-    pub fn busy(&self) -> usize {
-        self.busy.load(Ordering::Relaxed)
+        self.capacity
     }
 
     pub fn is_stopping(&self) -> bool {
-        self.stopping.load(Ordering::SeqCst)
+        self.shutdown.is_cancelled()
     }
 
     /// Validates and enqueues a job on behalf of the API key named `submitted_by`. Returns
@@ -202,7 +109,7 @@ impl Jobs {
         let me = self.clone();
         let out = blocking(move || {
             let job: PlanJob = parse_request(body.clone())?;
-            me.cfg.limits.admit(&job.validate()?)?;
+            me.limits.admit(&job.validate()?)?;
             let new = NewJob {
                 id: Uuid::new_v4(),
                 body,
@@ -210,7 +117,7 @@ impl Jobs {
                 created_at: Utc::now(),
                 submitted_by,
             };
-            match me.store.submit_job(new, me.cfg.capacity)? {
+            match me.store.submit_job(new, me.capacity)? {
                 Submitted::Created(r) => {
                     let job = Job::of(&r, Utc::now());
                     me.cache.put(job.clone());
@@ -221,7 +128,7 @@ impl Jobs {
                     idempotency_key.unwrap_or_default(),
                 )),
                 Submitted::QueueFull => Err(AppError::QueueFull {
-                    capacity: me.cfg.capacity,
+                    capacity: me.capacity,
                     retry_after: RETRY_AFTER,
                 }),
             }
@@ -229,17 +136,16 @@ impl Jobs {
         .await?;
         if !out.1 {
             tracing::info!(job = %out.0.id, "job queued");
-            self.bell.ring(false);
+            self.wake.one();
         }
         Ok(out)
     }
 
-    /// The job of a record, with the live progress when a worker here runs it.
+    /// The job of a record, with the live progress when a planner here runs it.
     pub fn live(&self, rec: &JobRecord) -> Job {
         let mut v = Job::of(rec, Utc::now());
         if rec.state == JobState::Running {
-            if let Some(l) = self.hub.get(rec.id) {
-                let live = l.tx.borrow();
+            if let Some(live) = self.hub.snapshot(rec.id) {
                 if live.state == JobState::Running {
                     v.progress = live.progress;
                     v.cancel_requested |= live.cancel_requested;
@@ -258,7 +164,7 @@ impl Jobs {
     /// The request body job `id` was submitted with (so a client can draw its problem).
     /// The body as a `PlanJob` document: the stored form writes absent options as `null`
     /// (`"problem": null` beside a scenario), which the document spells by leaving them out.
-    pub async fn request(self: &Arc<Self>, id: Uuid) -> AppResult<serde_json::Value> {
+    pub async fn request(self: &Arc<Self>, id: Uuid) -> AppResult<Value> {
         let me = self.clone();
         blocking(move || Ok(without_nulls(me.record(id)?.body))).await
     }
@@ -283,34 +189,10 @@ impl Jobs {
     /// from its live snapshot, anything else from the status cache (a running job's
     /// elapsed time counted to now).
     pub fn cached(&self, id: Uuid) -> Option<Job> {
-        if let Some(l) = self.hub.get(id) {
-            if l.running_here.load(Ordering::SeqCst) {
-                let v = l.tx.borrow().clone();
-                if v.state == JobState::Running {
-                    return Some(v);
-                }
-            }
+        if let Some(v) = self.hub.running(id) {
+            return Some(v);
         }
-        let mut job = self.cache.get(id)?;
-        if job.state == JobState::Running {
-            if let Some(s) = job.started_at {
-                job.progress.elapsed_s =
-                    ((Utc::now() - s).num_milliseconds().max(0) as f64) / 1000.0;
-            }
-        }
-        Some(job)
-    }
-
-    /// Publishes a job's final view: to the status cache first, then to its watchers (who
-    /// may read the status right after the last snapshot).
-    pub(super) fn publish_final(&self, job: Job) {
-        self.cache.put(job.clone());
-        self.hub.finish(job.id, job);
-    }
-
-    /// Forgets a job whose cached view may be stale (the store could not be read back).
-    pub(super) fn forget_cached(&self, id: Uuid) {
-        self.cache.forget(id);
+        Some(self.cache.get(id)?.aged(Utc::now()))
     }
 
     pub async fn list(
@@ -366,7 +248,7 @@ impl Jobs {
     }
 
     /// Cancels a job: a queued one at once (its result is the empty plan), a running one by
-    /// its flag (the worker stores the best plan so far). Returns the job and whether the
+    /// its flag (the runner stores the best plan so far). Returns the job and whether the
     /// cancellation is complete.
     pub async fn cancel(self: &Arc<Self>, id: Uuid) -> AppResult<(Job, bool)> {
         let me = self.clone();
@@ -392,17 +274,20 @@ impl Jobs {
                             tracing::info!(job = %id, "queued job cancelled");
                             return Ok((job, true));
                         }
-                        // A worker claimed it meanwhile: cancel the run.
+                        // The runner claimed it meanwhile: cancel the run.
                     }
                     JobState::Running => {
                         if !me.store.request_cancel(id)? {
                             continue; // it just finished
                         }
                         me.cache.update(id, |v| v.cancel_requested = true);
-                        if let Some(l) = me.hub.get(id) {
-                            l.cancel_by_user();
-                            l.tx.send_modify(|v| v.cancel_requested = true);
+                        if let Some(run) = me.hub.run(id) {
+                            run.cancel_by_user();
                         }
+                        me.hub.modify(id, |v| {
+                            v.cancel_requested = true;
+                            true
+                        });
                         tracing::info!(job = %id, "running job asked to cancel");
                         let mut v = me.live(&rec);
                         v.cancel_requested = true;
@@ -426,7 +311,7 @@ impl Jobs {
 
     /// Subscribes to a job's snapshots (creating its live entry when needed) and returns
     /// the job as it is now, read after subscribing so that a finish in between is seen.
-    /// Call [`Jobs::unwatch`] when done.
+    /// Call [`Queue::unwatch`] when done.
     pub async fn watch(self: &Arc<Self>, id: Uuid) -> AppResult<(watch::Receiver<Job>, Job)> {
         let first = self.get(id).await?;
         let rx = if first.state.is_terminal() {
@@ -434,7 +319,7 @@ impl Jobs {
             drop(tx);
             rx
         } else {
-            self.hub.entry(id, || first).tx.subscribe()
+            self.hub.subscribe(id, || first)
         };
         let now = self.get(id).await?;
         Ok((rx, now))
@@ -446,17 +331,130 @@ impl Jobs {
     }
 }
 
-/// `v` with every object member whose value is `null` left out, at any depth.
-fn without_nulls(v: serde_json::Value) -> serde_json::Value {
-    use serde_json::Value;
-    match v {
-        Value::Object(m) => Value::Object(
-            m.into_iter()
-                .filter(|(_, v)| !v.is_null())
-                .map(|(k, v)| (k, without_nulls(v)))
-                .collect(),
-        ),
-        Value::Array(a) => Value::Array(a.into_iter().map(without_nulls).collect()),
-        other => other,
+/// The narrow ways in for the runner and the background tasks; each reports a change the
+/// store has already committed.
+impl Queue {
+    /// A planner here claimed `rec`: its run, which status reads now answer from.
+    pub(super) fn begin_run(&self, rec: &JobRecord) -> Arc<Run> {
+        let run = self.hub.begin_run(rec.id, Job::of(rec, Utc::now()));
+        self.cache.put(Job::of(rec, Utc::now()));
+        run
+    }
+
+    /// The runs here.
+    pub(super) fn runs(&self) -> Vec<(Uuid, Arc<Run>)> {
+        self.hub.runs()
+    }
+
+    /// A run's latest progress, to its watchers.
+    pub(super) fn show_progress(&self, id: Uuid, snap: ProgressSnapshot) {
+        self.hub.modify(id, |v| {
+            let news = v.state == JobState::Running && v.progress != snap;
+            if news {
+                v.progress = snap;
+            }
+            news
+        });
+    }
+
+    /// A cancel requested through the store (another instance, or before a restart) for a
+    /// job running here: the planner's flag, and the watchers see the request.
+    pub(super) fn cancel_from_elsewhere(&self, id: Uuid) {
+        let Some(run) = self.hub.run(id) else { return };
+        if run.stop().by_user {
+            return;
+        }
+        tracing::info!(job = %id, "cancel requested through the store");
+        run.cancel_by_user();
+        self.hub.modify(id, |v| {
+            v.cancel_requested = true;
+            true
+        });
+    }
+
+    /// A job's final view: to the status cache first, then to its watchers (who may read
+    /// the status right after the last snapshot); a run here of it ends.
+    pub(super) fn publish_final(&self, job: Job) {
+        self.cache.put(job.clone());
+        self.hub.finish(job.id, job);
+    }
+
+    /// A run here finished as `state` but the store could not be read back: the watchers
+    /// get the last snapshot in that state, and the next read goes to the store.
+    pub(super) fn finished_unread(&self, id: Uuid, state: JobState) {
+        self.cache.forget(id);
+        let mut v = self.hub.snapshot(id);
+        if let Some(v) = v.as_mut() {
+            v.state = state;
+        }
+        match v {
+            Some(v) => self.hub.finish(id, v),
+            None => self.hub.end_run(id),
+        }
+    }
+
+    /// A run here ended without a view to show (handed back to the queue, lost, or
+    /// unreadable): the next read goes to the store.
+    pub(super) fn run_dropped(&self, id: Uuid) {
+        self.cache.forget(id);
+        self.hub.end_run(id);
+    }
+
+    /// After a recovery sweep moved jobs without this instance's doing.
+    pub(super) fn forget_unfinished(&self) {
+        self.cache.forget_unfinished();
+    }
+
+    /// After a retention sweep (this instance's or another's) deleted what finished before
+    /// `cutoff`: a read must answer 404 at once, not a finished view.
+    pub(super) fn forget_finished_before(&self, cutoff: chrono::DateTime<Utc>) {
+        self.cache.forget_finished_before(cutoff);
+    }
+
+    /// The cached jobs that have not finished and do not run here, with their versions.
+    pub(super) fn cached_elsewhere(&self) -> Vec<(Uuid, u64)> {
+        self.cache
+            .unfinished()
+            .into_iter()
+            .filter(|(id, _)| self.hub.run(*id).is_none())
+            .collect()
+    }
+
+    /// What a re-read found for a cached job (`None`: the store no longer has it); an
+    /// entry written since version `ver` keeps the newer write.
+    pub(super) fn refreshed(&self, id: Uuid, ver: u64, job: Option<Job>) {
+        match job {
+            Some(job) => {
+                self.cache.refresh(ver, job);
+            }
+            None => self.cache.forget(id),
+        }
+    }
+
+    /// The jobs watched here that no run here plans.
+    pub(super) fn watched_elsewhere(&self) -> Vec<Uuid> {
+        self.hub.watched_elsewhere()
+    }
+
+    /// A watched job's stored view, read for its watchers; a run here, if one began
+    /// meanwhile, keeps its own snapshots.
+    pub(super) fn show_stored(&self, job: Job) {
+        if job.state.is_terminal() {
+            if self.hub.run(job.id).is_none() {
+                self.cache.put(job.clone());
+                self.hub.finish_watched(job.id, job);
+            }
+            return;
+        }
+        self.hub.modify_watched(job.id, |v| {
+            let changed = v.state != job.state
+                || v.progress != job.progress
+                || v.cancel_requested != job.cancel_requested
+                || v.attempts != job.attempts;
+            if changed {
+                *v = job;
+            }
+            changed
+        });
     }
 }
