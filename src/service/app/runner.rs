@@ -151,13 +151,18 @@ impl Runner {
             cfg,
             shutdown,
         });
-        // Each thread holds a sender; the channel closes when the last one exits.
+        // Each thread holds a sender; the channel closes when the last one exits, after
+        // the thread has let go of the runner (and with it the store: the next process on
+        // the same data directory may open it at once).
         let (alive, mut ended) = mpsc::channel::<()>(1);
         for n in 0..cfg.workers {
             let (r, alive) = (runner.clone(), alive.clone());
             std::thread::Builder::new()
                 .name(format!("planner-{n}"))
-                .spawn(move || r.work(alive))?;
+                .spawn(move || {
+                    r.work();
+                    drop(alive);
+                })?;
         }
         drop(alive);
         tasks.spawn(async move { while ended.recv().await.is_some() {} });
@@ -195,7 +200,8 @@ impl Runner {
         self.bell.ring(true);
     }
 
-    fn work(self: Arc<Self>, _alive: mpsc::Sender<()>) {
+    /// Claims and runs jobs until shutdown; consumes the thread's handle on the runner.
+    fn work(self: Arc<Self>) {
         crate::service::lower_priority(self.cfg.planner);
         loop {
             // Read before the token: a wake-up of the shutdown is never slept through.
