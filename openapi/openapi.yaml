@@ -772,7 +772,8 @@ paths:
         `ablation_http_requests_total{method,route,status}`,
         `ablation_http_request_duration_seconds` (histogram by route),
         `ablation_http_rate_limited_total` (requests refused by `--rate-limit`),
-        `ablation_retention_deleted_total{kind}`, `ablation_uptime_seconds`.
+        `ablation_retention_deleted_total{kind}`, `ablation_deliveries_total{target,outcome}`,
+        `ablation_uptime_seconds`.
       responses:
         '200':
           description: Metrics.
@@ -1292,6 +1293,50 @@ components:
             plan stops with its best so far: state `succeeded`, `stats.stop_reason:
             deadline`. The service caps it by `--max-job-s` (default 900). A plan that
             finishes in time is the same with or without it.
+        callback:
+          type: object
+          additionalProperties: false
+          required: [url]
+          description: |
+            A webhook POSTed when the job ends (succeeded, failed or cancelled), signed per
+            Standard Webhooks (`webhook-id`, the same on every retry; `webhook-timestamp`;
+            `webhook-signature: v1,<base64 HMAC-SHA256 over id.timestamp.body>` keyed by the
+            server's `--webhook-secret-file`); body `{type: job.succeeded | job.failed |
+            job.cancelled, timestamp, data}`, `data` the job's view with its plan's
+            `metrics` (less the histogram), `cuts` and `stop_reason`. A non-2xx answer is
+            retried with exponential backoff; see the job's `deliveries`. 422 naming
+            `callback.url` when the URL is not under a `--webhook-allow` prefix (or the
+            server has none).
+          properties:
+            url: {type: string, format: uri, description: 'An absolute http or https URL without a user name or password.'}
+        deliver:
+          type: object
+          additionalProperties: false
+          description: |
+            Exports stored in other systems once the job succeeds. `dicomweb`: each
+            export named is stored (STOW-RS) on the server's `--dicomweb-url`; 422 naming
+            `deliver.dicomweb` when the server has no PACS configured or the job is not
+            planned on an imported problem (the exports need its `source` and `frame`).
+          properties:
+            dicomweb:
+              type: array
+              minItems: 1
+              items: {enum: [rtstruct, seg]}
+    Delivery:
+      type: object
+      required: [id, target, state, attempts, next_attempt_at, last_error, delivered_at]
+      properties:
+        id: {type: string, format: uuid, description: 'Also the `webhook-id` of every attempt of a webhook.'}
+        target: {enum: [webhook, dicomweb]}
+        format: {enum: [rtstruct, seg], description: 'The DICOM export a dicomweb delivery stores.'}
+        state: {enum: [pending, delivered, failed]}
+        attempts: {type: integer, minimum: 0, description: 'Attempts made so far (one under way included).'}
+        next_attempt_at:
+          oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
+          description: When the next attempt is due; null once delivered or failed.
+        last_error: {type: ['string', 'null'], description: 'What the receiver answered to the last failed attempt (status and the start of its body), or why the delivery cannot be made.'}
+        delivered_at:
+          oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
     JobState:
       enum: [queued, running, succeeded, failed, cancelled]
     Timestamp:
@@ -1315,6 +1360,13 @@ components:
         scenario: {type: ['string', 'null'], description: 'The scenario the request names; null for a problem given inline.'}
         planner: {type: ['string', 'null'], description: 'The planner kind the request names; null for the default planner.'}
         submitted_by: {type: ['string', 'null'], description: 'The name of the API key that submitted the job; null without keys.'}
+        deliveries:
+          type: array
+          items: {$ref: '#/components/schemas/Delivery'}
+          description: |
+            What the job owes other systems (its `callback`, its `deliver`) and how far
+            each delivery got: on `GET /v1/jobs/{id}`, empty until the job ends (and for a
+            job that asks for none); left out of lists and of the submit answer.
         links:
           type: object
           required: [self, result, events]

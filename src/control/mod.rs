@@ -6,6 +6,7 @@
 
 pub mod belief;
 pub mod cost;
+pub mod deliver;
 pub mod feedback;
 pub mod feedforward;
 pub mod identify;
@@ -139,6 +140,12 @@ pub struct PlanJob {
     /// and `stats.stop_reason` says `deadline`. The service caps it by `--max-job-s`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deadline_s: Option<f64>,
+    /// The service only: a signed webhook POSTed when the job ends.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub callback: Option<deliver::Callback>,
+    /// The service only: exports pushed to other systems once the job succeeds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deliver: Option<deliver::Deliver>,
 }
 
 /// The largest `deadline_s` a job may give, s (a year: beyond it the number is a mistake).

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use ipnet::IpNet;
 
+use super::delivery::{DeliveryArgs, DeliveryConfig};
 use super::keys::{read_keys_file, ApiKey, KeyRing};
 pub use crate::service::app::Limits;
 
@@ -130,6 +131,14 @@ pub struct ServeArgs {
     /// deletes older ones every min(retention / 2, 60 s).
     #[arg(long, env = "ABLATION_RETENTION_S", default_value_t = DEFAULT_RETENTION_S)]
     pub retention_s: f64,
+    /// The DICOMweb root of the hospital's PACS (`https://pacs/dicom-web`): a job's
+    /// `deliver.dicomweb` stores its exports there (STOW-RS). None by default: no PACS is
+    /// reached.
+    #[arg(long, env = "ABLATION_DICOMWEB_URL")]
+    pub dicomweb_url: Option<String>,
+    /// Webhooks: the signing secret, the allow-list, the attempts.
+    #[command(flatten)]
+    pub delivery: DeliveryArgs,
 }
 
 /// The resolved configuration of a running service.
@@ -162,6 +171,10 @@ pub struct Config {
     pub planner: PlannerPriority,
     /// Deadlines, work limits and retention.
     pub limits: Limits,
+    /// The PACS's DICOMweb root (`--dicomweb-url`); None: no PACS.
+    pub dicomweb_url: Option<String>,
+    /// Webhooks (secret, allow-list) and the attempts of every delivery.
+    pub delivery: DeliveryConfig,
 }
 
 /// The scheduling of the planner threads (see [`crate::service::lower_priority`]).
@@ -209,6 +222,8 @@ impl Config {
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
             planner: PlannerPriority::default(),
             limits: Limits::default(),
+            dicomweb_url: None,
+            delivery: DeliveryConfig::default(),
         }
     }
 }
@@ -266,6 +281,14 @@ impl TryFrom<&ServeArgs> for Config {
         if a.rate_limit == Some(0) {
             return Err("--rate-limit must be at least 1 request per second".into());
         }
+        let dicomweb_url = match a.dicomweb_url.as_deref().map(str::trim) {
+            None | Some("") => None,
+            Some(u) => {
+                crate::service::delivery::config::web_url(u)
+                    .map_err(|e| format!("--dicomweb-url: {e}"))?;
+                Some(u.trim_end_matches('/').to_string())
+            }
+        };
         let mut base = Config::new(&a.data_dir);
         if database_url.is_some() {
             base = base.shared(database_url.clone());
@@ -309,6 +332,8 @@ impl TryFrom<&ServeArgs> for Config {
                 max_memory: a.max_job_memory as u64,
                 retention: secs(a.retention_s, "retention-s")?,
             },
+            dicomweb_url,
+            delivery: DeliveryConfig::try_from(&a.delivery)?,
             ..base
         })
     }

@@ -59,6 +59,16 @@ struct KindLabel {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct DeliveryLabels {
+    target: &'static str,
+    outcome: &'static str,
+}
+
+/// The targets and outcomes deliveries are counted by (all shown from the first scrape).
+const DELIVERY_TARGETS: [&str; 2] = ["webhook", "dicomweb"];
+const DELIVERY_OUTCOMES: [&str; 3] = ["delivered", "retried", "failed"];
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct InstanceLabels {
     instance: String,
     store: &'static str,
@@ -80,6 +90,8 @@ pub struct Metrics {
     pub rate_limited: Counter,
     /// Records the retention sweep deleted, by kind (`job`, `session`).
     retention_deleted: Family<KindLabel, Counter>,
+    /// Delivery attempts by target and outcome (`retried`: failed, another follows).
+    deliveries: Family<DeliveryLabels, Counter>,
     // Set from [`Gauges`] at scrape time.
     instance: Family<InstanceLabels, Gauge>,
     jobs: Family<StateLabel, Gauge>,
@@ -103,6 +115,7 @@ impl Default for Metrics {
             step_durations: Family::new_with_constructor(|| Histogram::new(STEP_BUCKETS)),
             rate_limited: Counter::default(),
             retention_deleted: Family::default(),
+            deliveries: Family::default(),
             instance: Family::default(),
             jobs: Family::default(),
             queue_depth: Gauge::default(),
@@ -167,6 +180,11 @@ impl Default for Metrics {
             "retention_deleted",
             "Records the retention sweep of this instance deleted",
             m.retention_deleted.clone(),
+        );
+        r.register(
+            "deliveries",
+            "Delivery attempts of this instance, by target and outcome",
+            m.deliveries.clone(),
         );
         r.register(
             "job_duration_seconds",
@@ -246,6 +264,14 @@ impl Metrics {
         }
     }
 
+    /// One delivery attempt: `delivered`, `retried` (failed, another follows) or `failed`
+    /// (the last).
+    pub fn record_delivery(&self, target: &'static str, outcome: &'static str) {
+        self.deliveries
+            .get_or_create(&DeliveryLabels { target, outcome })
+            .inc();
+    }
+
     /// The OpenMetrics text of every metric, with the gauges set from `g`.
     pub fn render(&self, g: &Gauges) -> String {
         let instance = InstanceLabels {
@@ -268,6 +294,13 @@ impl Metrics {
         self.uptime.set(self.started.elapsed().as_secs_f64());
         // Both kinds show from the first scrape, at 0 until a sweep deletes something.
         self.record_retention(0, 0);
+        for target in DELIVERY_TARGETS {
+            for outcome in DELIVERY_OUTCOMES {
+                self.deliveries
+                    .get_or_create(&DeliveryLabels { target, outcome })
+                    .inc_by(0);
+            }
+        }
         let mut out = String::with_capacity(4096);
         // Writing to a String cannot fail.
         let _ = encode(&mut out, &self.registry);
@@ -287,6 +320,7 @@ mod tests {
         m.record_job(JobState::Succeeded, Duration::from_secs(2));
         m.session_steps.inc();
         m.record_retention(3, 1);
+        m.record_delivery("webhook", "retried");
         let g = Gauges {
             jobs: [(JobState::Queued, 4)].into_iter().collect(),
             queue_capacity: 1024,
@@ -310,6 +344,8 @@ mod tests {
             "ablation_http_rate_limited_total 0\n",
             "ablation_retention_deleted_total{kind=\"job\"} 3\n",
             "ablation_retention_deleted_total{kind=\"session\"} 1\n",
+            "ablation_deliveries_total{target=\"webhook\",outcome=\"retried\"} 1\n",
+            "ablation_deliveries_total{target=\"dicomweb\",outcome=\"delivered\"} 0\n",
             "# TYPE ablation_job_duration_seconds histogram\n",
             "ablation_job_duration_seconds_bucket{le=\"1.0\",state=\"succeeded\"} 0\n",
             "ablation_job_duration_seconds_bucket{le=\"2.5\",state=\"succeeded\"} 1\n",

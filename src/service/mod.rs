@@ -8,12 +8,13 @@
 //! - [`store`]: the [`store::Store`] trait, typed records, migrations; SQLite embedded, or
 //!   PostgreSQL shared by N instances (`--database-url`)
 //!
-//! beside [`config`] (flags and environment, resolved into [`Config`]), [`metrics`] (the
-//! counters behind `GET /metrics`) and [`shutdown`] (the one token every long-lived task
-//! stops on). Tests start the service on a listener of their own with [`serve`].
+//! beside [`config`] (flags and environment, resolved into [`Config`]), [`delivery`] (the
+//! outbox's deliverer: signed webhooks, DICOMweb), [`metrics`] (the counters behind
+//! `GET /metrics`) and [`shutdown`] (the one token every long-lived task stops on). Tests start the service on a listener of their own with [`serve`].
 
 pub mod app;
 pub mod config;
+pub mod delivery;
 pub mod http;
 pub mod keys;
 pub mod metrics;
@@ -122,7 +123,23 @@ pub async fn serve_with_store(
         planner: cfg.planner,
         limits: cfg.limits,
     };
-    let app = Arc::new(App::start(store, jobs, stop.clone()).await?);
+    let policy = Arc::new(delivery::Policy::new(
+        cfg.delivery.clone(),
+        cfg.dicomweb_url.clone(),
+    ));
+    let app = Arc::new(App::start(store.clone(), jobs, policy.clone(), stop.clone()).await?);
+    delivery::Deliverer::start(
+        &policy,
+        store,
+        app.jobs.clone(),
+        app.metrics.clone(),
+        cfg.lease,
+        stop.clone(),
+    )
+    .map_err(|e| {
+        stop.cancel();
+        ServiceError::Config(e)
+    })?;
     let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop.clone());
     let router = http::app(state).map_err(ServiceError::Config)?;
     tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");

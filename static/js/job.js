@@ -1,7 +1,8 @@
 // "/jobs/{id}": a job's live state and progress from its event stream (a C* curve that
 // grows), cancel; when it is done, its result on its problem: the 2-D profile with the cuts
 // as beams, or 3-D heatmaps of objective, planned surface and error; the error histogram,
-// the metrics, the sortable cut list and downloads.
+// the metrics, the sortable cut list and downloads; what the job delivers elsewhere (its
+// webhook, its DICOMweb stores) and how far each delivery got.
 
 import { api, raw, events, ApiError } from "./api.js";
 import * as plots from "./plots.js";
@@ -24,7 +25,9 @@ export function jobPage(root, id) {
   const note = h("p.err", { role: "alert" });
   const curveEl = h("div.plot", { testid: "plot-progress", hidden: true, role: "img", "aria-label": "Best cost C* during the run" });
   const result = h("section.result", { "aria-label": "Result" });
-  fill(root, title, meta, h("div.statusbar", {}, h("span", {}, "State: ", state), cancel), progress, note, curveEl, result);
+  const deliveriesEl = h("section.deliveries", { testid: "deliveries", hidden: true, "aria-label": "Deliveries" });
+  let watchingDeliveries = false;
+  fill(root, title, meta, h("div.statusbar", {}, h("span", {}, "State: ", state), cancel), progress, note, curveEl, deliveriesEl, result);
 
   cancel.addEventListener("click", async () => {
     cancel.disabled = true;
@@ -51,6 +54,7 @@ export function jobPage(root, id) {
       h("dt", {}, "Elapsed"), h("dd", {}, `${num(p.elapsed_s, 3)} s`));
     cancel.hidden = TERMINAL.has(j.state);
     if (j.error) note.textContent = j.error;
+    if (Array.isArray(j.deliveries)) showDeliveries(j.deliveries);
     if (p.best_cost !== null && (curve.t.length === 0 || p.elapsed_s !== curve.t[curve.t.length - 1])) {
       curve.t.push(p.elapsed_s);
       curve.c.push(p.best_cost);
@@ -74,6 +78,35 @@ export function jobPage(root, id) {
 
   function failed(e) {
     if (!disposed) note.textContent = e.message;
+  }
+
+  // Deliveries are listed once the job owes some; while any is pending the job is re-read
+  // every two seconds (the outbox retries on its own schedule).
+  function showDeliveries(ds) {
+    deliveriesEl.hidden = ds.length === 0;
+    if (ds.length === 0) return;
+    fill(deliveriesEl, h("h2", {}, "Deliveries"), h("table.kv", { testid: "deliveries-table" },
+      h("thead", {}, h("tr", {}, ["Target", "State", "Attempts", "Next attempt", "Last error"].map((t) => h("th", { scope: "col" }, t)))),
+      h("tbody", {}, ds.map((d) => h("tr", { testid: "delivery" },
+        h("td", {}, d.target + (d.format ? ` (${d.format})` : "")),
+        h("td", { "data-state": d.state }, d.state + (d.delivered_at ? ` ${new Date(d.delivered_at).toLocaleString()}` : "")),
+        h("td", {}, d.attempts),
+        h("td", {}, d.next_attempt_at ? new Date(d.next_attempt_at).toLocaleString() : "–"),
+        h("td", {}, d.last_error || "–"))))));
+    if (!watchingDeliveries && ds.some((d) => d.state === "pending")) watchDeliveries();
+  }
+
+  async function watchDeliveries() {
+    watchingDeliveries = true;
+    while (!disposed) {
+      await new Promise((r) => setTimeout(r, 2000));
+      if (disposed) break;
+      let j;
+      try { j = await api(`/v1/jobs/${encodeURIComponent(id)}`); } catch (_) { continue; }
+      if (Array.isArray(j.deliveries)) showDeliveries(j.deliveries);
+      if (!(j.deliveries || []).some((d) => d.state === "pending")) break;
+    }
+    watchingDeliveries = false;
   }
 
   async function follow() {

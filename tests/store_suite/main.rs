@@ -86,6 +86,7 @@ fn finish(state: JobState, result: Option<&str>) -> Finish {
             elapsed_s: 0.25,
         }),
         finished_at: t0() + Duration::seconds(5),
+        deliveries: Vec::new(),
     }
 }
 
@@ -182,6 +183,7 @@ fn new_session() -> SessionRecord {
     )
 }
 
+mod outbox;
 mod suite;
 
 /// The checks every backend runs.
@@ -203,6 +205,9 @@ macro_rules! all_checks {
             audit_tail_loses_nothing_under_concurrent_appends,
             steps_page_after_a_step,
             retention_deletes_only_what_expired,
+            outbox_enqueues_with_the_finish,
+            outbox_claims_due_rows_under_a_lease,
+            outbox_retention_keeps_what_is_owed,
         );
     };
 }

@@ -187,3 +187,75 @@ fn wakeups_reach_the_other_instances() {
     let lone = ablation_planner::service::store::SqliteStore::open(dir.path()).unwrap();
     assert!(!lone.subscribe(Box::new(|_| {})).unwrap());
 }
+
+/// Deliveries enqueued in a finish on one instance wake another's subscriber, and
+/// deliverers on four instances claiming at once take each due row once.
+#[test]
+fn deliveries_wake_other_instances_and_are_claimed_once() {
+    use ablation_planner::service::store::{DeliveryTarget, NewDelivery, Outbox, QueueEvent};
+    let Some(db) = super::pg::test_db("deliveries_wake_other_instances_and_are_claimed_once")
+    else {
+        return;
+    };
+    let stores = instances(&db, 4);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let tx = std::sync::Mutex::new(tx);
+    assert!(stores[0]
+        .subscribe(Box::new(move |ev| {
+            let _ = tx.lock().unwrap().send(ev);
+        }))
+        .unwrap());
+    let b = &stores[1];
+    let owner = Uuid::new_v4();
+    let id = submit(&**b, json!({"n": 1}));
+    b.claim_next_job(lease(owner, t0() + Duration::seconds(30)), t0())
+        .unwrap()
+        .unwrap();
+    let owed: Vec<NewDelivery> = (0..40)
+        .map(|n| NewDelivery {
+            id: Uuid::new_v4(),
+            target: DeliveryTarget::Webhook,
+            format: None,
+            url: format!("http://127.0.0.1:9/{n}"),
+            payload: "{}".into(),
+        })
+        .collect();
+    let end = Finish {
+        deliveries: owed.clone(),
+        ..finish(JobState::Succeeded, Some("{}"))
+    };
+    assert!(b.finish_job(id, owner, &end).unwrap());
+    loop {
+        match rx.recv_timeout(std::time::Duration::from_secs(30)) {
+            Ok(QueueEvent::Delivery) => break,
+            Ok(_) => continue,
+            Err(e) => panic!("no delivery wake-up: {e}"),
+        }
+    }
+    let now = end.finished_at;
+    let claimed: Vec<Vec<Uuid>> = std::thread::scope(|sc| {
+        let hs: Vec<_> = stores
+            .iter()
+            .map(|s| {
+                sc.spawn(move || {
+                    let me = Uuid::new_v4();
+                    let mut got = Vec::new();
+                    while let Some(d) = s
+                        .claim_delivery(lease(me, now + Duration::seconds(30)), now)
+                        .unwrap()
+                    {
+                        assert_eq!(d.owner, Some(me));
+                        got.push(d.id);
+                    }
+                    got
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut all: Vec<Uuid> = claimed.into_iter().flatten().collect();
+    all.sort();
+    let mut want: Vec<Uuid> = owed.iter().map(|d| d.id).collect();
+    want.sort();
+    assert_eq!(all, want, "each delivery claimed exactly once");
+}

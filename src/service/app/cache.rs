@@ -238,6 +238,7 @@ mod tests {
             scenario: None,
             planner: None,
             submitted_by: None,
+            owes_deliveries: false,
         }
     }
 

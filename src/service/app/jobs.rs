@@ -53,6 +53,9 @@ pub struct Job {
     pub planner: Option<String>,
     /// The name of the API key that submitted it.
     pub submitted_by: Option<String>,
+    /// Whether the request asks for deliveries (`callback`, `deliver`): only then is the
+    /// outbox read for the job's view.
+    pub owes_deliveries: bool,
 }
 
 impl Job {
@@ -77,6 +80,7 @@ impl Job {
             scenario: rec.body["scenario"].as_str().map(str::to_string),
             planner: rec.body["planner"]["kind"].as_str().map(str::to_string),
             submitted_by: rec.submitted_by.clone(),
+            owes_deliveries: !rec.body["callback"].is_null() || !rec.body["deliver"].is_null(),
         }
     }
 }
@@ -120,6 +124,8 @@ pub struct Jobs {
     pub(super) stopping: AtomicBool,
     pub(super) busy: AtomicUsize,
     pub(super) metrics: Arc<Metrics>,
+    /// What jobs may ask to have delivered, and what a finished one owes.
+    pub(super) outbound: Arc<dyn super::Outbound>,
     pub(super) threads: Mutex<Vec<JoinHandle<()>>>,
     pub(super) cfg: JobsConfig,
     /// This process's instance id: the owner of the jobs its workers claim.
@@ -143,6 +149,7 @@ impl Jobs {
     pub fn start(
         store: Arc<dyn Store>,
         cfg: JobsConfig,
+        outbound: Arc<dyn super::Outbound>,
         metrics: Arc<Metrics>,
     ) -> Result<Arc<Jobs>, StoreError> {
         let r = store.recover_expired(MAX_ATTEMPTS, Utc::now())?;
@@ -163,6 +170,7 @@ impl Jobs {
             stopping: AtomicBool::new(false),
             busy: AtomicUsize::new(0),
             metrics,
+            outbound,
             threads: Mutex::new(Vec::new()),
             cfg,
             instance: Uuid::new_v4(),
@@ -202,7 +210,18 @@ impl Jobs {
         let me = self.clone();
         let out = blocking(move || {
             let job: PlanJob = parse_request(body.clone())?;
-            me.cfg.limits.admit(&job.validate()?)?;
+            let valid = job.validate();
+            // Every bad field at once: the deliveries' beside the plan's.
+            match (valid, me.outbound.admit(&job)) {
+                (Ok(v), Ok(())) => {
+                    me.cfg.limits.admit(&v)?;
+                }
+                (Err(mut e), Err(d)) => {
+                    e.errors.extend(d.errors);
+                    return Err(e.into());
+                }
+                (Err(e), _) | (_, Err(e)) => return Err(e.into()),
+            }
             let new = NewJob {
                 id: Uuid::new_v4(),
                 body,
@@ -386,7 +405,9 @@ impl Jobs {
                             .store
                             .cancel_queued(id, result.as_deref(), error.as_deref(), now)?
                         {
-                            let job = Job::of(&me.record(id)?, Utc::now());
+                            let rec = me.record(id)?;
+                            me.owe_after_cancel(&rec);
+                            let job = Job::of(&rec, Utc::now());
                             me.publish_final(job.clone());
                             me.metrics.record_job(JobState::Cancelled, Duration::ZERO);
                             tracing::info!(job = %id, "queued job cancelled");

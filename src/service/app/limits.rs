@@ -74,10 +74,11 @@ impl Jobs {
                         self.cache.forget_finished_before(cutoff);
                         self.metrics
                             .record_retention(d.jobs as u64, d.sessions as u64);
-                        if d.jobs + d.sessions > 0 {
+                        if d.jobs + d.sessions + d.deliveries > 0 {
                             tracing::info!(
                                 jobs = d.jobs,
                                 sessions = d.sessions,
+                                deliveries = d.deliveries,
                                 "retention: deleted expired records"
                             );
                         }

@@ -15,6 +15,7 @@ pub mod imaging;
 pub mod jobs;
 pub mod limits;
 pub mod live;
+pub mod outbound;
 pub mod sessions;
 pub mod sync;
 pub mod workers;
@@ -27,6 +28,7 @@ use tokio::sync::Semaphore;
 pub use error::{AppError, AppResult};
 pub use jobs::{Job, JobList, Jobs, JobsConfig};
 pub use limits::Limits;
+pub use outbound::Outbound;
 pub use sessions::{Session, Sessions, StepPage, Summary};
 
 /// The store's records and formats the application hands out as they are.
@@ -61,15 +63,17 @@ impl App {
     /// Recovers expired jobs and starts the workers over `store`. When `shutdown` is
     /// cancelled the workers stop taking jobs and hand the running ones back to the queue,
     /// and sessions stop their planners.
+    /// `outbound` says what jobs may ask to have delivered and what a finished one owes.
     pub async fn start(
         store: Arc<dyn Store>,
         cfg: JobsConfig,
+        outbound: Arc<dyn Outbound>,
         shutdown: Shutdown,
     ) -> Result<App, StoreError> {
         let metrics = Arc::new(Metrics::default());
         let jobs = {
             let (store, metrics) = (store.clone(), metrics.clone());
-            tokio::task::spawn_blocking(move || Jobs::start(store, cfg, metrics))
+            tokio::task::spawn_blocking(move || Jobs::start(store, cfg, outbound, metrics))
                 .await
                 .map_err(|e| StoreError::Backend(format!("starting the workers: {e}")))??
         };

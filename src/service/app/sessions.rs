@@ -95,6 +95,8 @@ impl SessionRequest {
             }),
             seed: self.seed,
             deadline_s: None,
+            callback: None,
+            deliver: None,
         }
     }
 }

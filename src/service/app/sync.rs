@@ -68,6 +68,8 @@ impl Jobs {
                 self.sync_bell.ring(true);
             }
             QueueEvent::Changed(_) => self.sync_bell.ring(true),
+            // The deliverer's, which subscribes itself.
+            QueueEvent::Delivery => {}
             QueueEvent::Resync => {
                 self.bell.ring(true);
                 self.sync_bell.ring(true);

@@ -206,6 +206,7 @@ impl Jobs {
                             error: Some(msg),
                             progress: None,
                             finished_at: Utc::now(),
+                            deliveries: Vec::new(),
                         };
                         let _ = self.store.finish_job(id, self.instance, &f);
                         match self.store.job(id) {
@@ -406,8 +407,11 @@ impl Jobs {
                 failed(msg)
             }
         };
+        let mut finish = finish;
+        finish.deliveries = self.outbound.owed(&rec, &finish);
         let state = finish.state;
         match self.store.finish_job(id, self.instance, &finish) {
+            Ok(true) if !finish.deliveries.is_empty() => self.outbound.wake(),
             Ok(true) => {}
             Ok(false) => {
                 tracing::warn!(job = %id, "job was no longer ours when it finished; its result is dropped")
@@ -443,6 +447,7 @@ fn failed(msg: String) -> Finish {
         error: Some(msg),
         progress: None,
         finished_at: Utc::now(),
+        deliveries: Vec::new(),
     }
 }
 
@@ -467,6 +472,7 @@ fn finish_of(r: &PlanResult, took: Duration) -> Finish {
             error: None,
             progress: Some(progress),
             finished_at: Utc::now(),
+            deliveries: Vec::new(),
         },
         Err(e) => Finish {
             progress: Some(progress),

@@ -11,6 +11,7 @@ use crate::model::Cut;
 use crate::service::app::{
     ts, AuditEntry, Job, JobList, JobState, ProgressSnapshot, Session, StepPage, StepRecord,
 };
+use crate::service::store::{DeliveryRecord, DeliveryState, DeliveryTarget};
 
 /// Links of a job resource.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -41,7 +42,46 @@ pub struct JobView {
     pub planner: Option<String>,
     /// The name of the API key that submitted it; null without keys.
     pub submitted_by: Option<String>,
+    /// What the job owes other systems (`callback`, `deliver`) and how far each got: on
+    /// `GET /v1/jobs/{id}`, empty until the job ends; left out of lists.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deliveries: Option<Vec<DeliveryView>>,
     pub links: JobLinks,
+}
+
+/// One delivery of a job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DeliveryView {
+    /// Also the `webhook-id` of every attempt of a webhook.
+    pub id: Uuid,
+    pub target: DeliveryTarget,
+    /// The DICOM export a `dicomweb` delivery stores (`rtstruct`, `seg`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub format: Option<String>,
+    pub state: DeliveryState,
+    /// Attempts made so far (one under way included).
+    pub attempts: u32,
+    /// When the next attempt is due; null once delivered or failed.
+    pub next_attempt_at: Option<String>,
+    /// What the receiver answered to the last failed attempt (status and the start of its
+    /// body), or why the delivery cannot be made.
+    pub last_error: Option<String>,
+    pub delivered_at: Option<String>,
+}
+
+impl From<&DeliveryRecord> for DeliveryView {
+    fn from(d: &DeliveryRecord) -> DeliveryView {
+        DeliveryView {
+            id: d.id,
+            target: d.target,
+            format: d.format.clone(),
+            state: d.state,
+            attempts: d.attempts,
+            next_attempt_at: (d.state == DeliveryState::Pending).then(|| ts(d.due_at)),
+            last_error: d.error.clone(),
+            delivered_at: d.delivered_at.map(ts),
+        }
+    }
 }
 
 /// The URL of a job.
@@ -72,6 +112,7 @@ impl JobView {
             scenario: j.scenario,
             planner: j.planner,
             submitted_by: j.submitted_by,
+            deliveries: None,
             links: JobLinks {
                 result: format!("{base}/result"),
                 events: format!("{base}/events"),

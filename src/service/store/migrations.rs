@@ -34,7 +34,7 @@ macro_rules! migrations {
 }
 
 /// Every migration, in order.
-pub const MIGRATIONS: [Migration; 7] = migrations![
+pub const MIGRATIONS: [Migration; 8] = migrations![
     1 "0001_jobs_and_sessions",
     2 "0002_job_leases",
     3 "0003_session_beliefs",
@@ -42,6 +42,7 @@ pub const MIGRATIONS: [Migration; 7] = migrations![
     5 "0005_step_estimate",
     6 "0006_observe_batches",
     7 "0007_plan_repair",
+    8 "0008_outbox",
 ];
 
 /// The schema version this code writes.

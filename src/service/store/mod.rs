@@ -7,11 +7,10 @@
 //! - [`JobReads`]: reading jobs back (by id, pages, results, counts);
 //! - [`SessionStore`]: feedback sessions and their steps;
 //! - [`AuditLog`]: the append-only record of who did what;
+//! - [`Outbox`]: deliveries owed to other systems (webhooks, DICOMweb), enqueued in the
+//!   transaction that finishes a job ([`outbox`]);
 //! - [`Store`]: all of them, plus what concerns the database as a whole (readiness,
 //!   retention across concerns, giving space back).
-//!
-//! A delivery outbox (results pushed to other systems) belongs beside these as its own
-//! trait and table; [`outbox`] says where and how.
 //!
 //! The traits are synchronous: SQLite is, and the planner threads that drive the queue are
 //! plain threads. Async callers go through `spawn_blocking`. The PostgreSQL backend is
@@ -43,6 +42,7 @@ use chrono::{DateTime, SecondsFormat, Utc};
 use uuid::Uuid;
 
 pub use migrations::{Migration, MIGRATIONS};
+pub use outbox::{DeliveryRecord, DeliveryState, DeliveryTarget, NewDelivery, Outbox};
 pub use postgres::{PostgresStore, TlsMode};
 pub use records::*;
 pub use sqlite::SqliteStore;
@@ -84,6 +84,8 @@ pub enum QueueEvent {
     CancelRequested(Uuid),
     /// This job changed state (claimed, finished, cancelled while queued).
     Changed(Uuid),
+    /// A delivery was enqueued (the outbox has work).
+    Delivery,
     /// The listener lost its connection and is back: anything may have happened meanwhile.
     Resync,
 }
@@ -205,7 +207,7 @@ pub trait AuditLog: Send + Sync + 'static {
 }
 
 /// A whole store: every concern, and what concerns the database itself.
-pub trait Store: JobQueue + JobReads + SessionStore + AuditLog {
+pub trait Store: JobQueue + JobReads + SessionStore + AuditLog + Outbox {
     /// A cheap round trip, for readiness.
     fn ping(&self) -> StoreResult<()>;
     /// Which backend this is.
@@ -214,16 +216,21 @@ pub trait Store: JobQueue + JobReads + SessionStore + AuditLog {
     fn reclaim_space(&self) -> StoreResult<()> {
         Ok(())
     }
-    /// Retention across concerns: finished jobs and idle sessions older than `cutoff`,
-    /// then the space they held. Each deletion is one statement, so instances sweeping one
-    /// store at once delete every row once.
+    /// Retention across concerns: finished jobs, idle sessions and settled deliveries
+    /// older than `cutoff`, then the space they held. Each deletion is one statement, so
+    /// instances sweeping one store at once delete every row once.
     fn delete_expired(&self, cutoff: DateTime<Utc>) -> StoreResult<Expired> {
         let jobs = self.delete_finished_jobs(cutoff)?;
         let sessions = self.delete_idle_sessions(cutoff)?;
-        if jobs + sessions > 0 {
+        let deliveries = self.delete_settled_deliveries(cutoff)?;
+        if jobs + sessions + deliveries > 0 {
             self.reclaim_space()?;
         }
-        Ok(Expired { jobs, sessions })
+        Ok(Expired {
+            jobs,
+            sessions,
+            deliveries,
+        })
     }
 }
 

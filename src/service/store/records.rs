@@ -143,6 +143,9 @@ pub struct Finish {
     pub error: Option<String>,
     pub progress: Option<ProgressSnapshot>,
     pub finished_at: DateTime<Utc>,
+    /// What the job owes other systems now that it ends, enqueued in the finish's own
+    /// transaction (due at `finished_at`), so that a crash right after loses none.
+    pub deliveries: Vec<super::outbox::NewDelivery>,
 }
 
 /// What a recovery sweep did with running jobs whose lease had expired.
@@ -159,6 +162,8 @@ pub struct Recovered {
 pub struct Expired {
     pub jobs: usize,
     pub sessions: usize,
+    /// Settled deliveries (delivered or failed).
+    pub deliveries: usize,
 }
 
 /// A feedback session: its request and where its controller stands (the fields of

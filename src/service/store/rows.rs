@@ -10,8 +10,8 @@ use uuid::Uuid;
 
 use crate::model::Cut;
 use crate::service::store::{
-    AuditEntry, JobRecord, JobState, NewAudit, NewStep, SessionRecord, StepRecord, StoreError,
-    StoreResult,
+    AuditEntry, DeliveryRecord, DeliveryState, DeliveryTarget, JobRecord, JobState, NewAudit,
+    NewStep, SessionRecord, StepRecord, StoreError, StoreResult,
 };
 
 /// One column of a backend's row, by position, in the shapes the shared rows hold: text,
@@ -37,6 +37,8 @@ pub(super) const SESSION_COLS: &str = "id, body, created_at, updated_at, cuts_do
 pub(super) const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, reason, \
     predicted_cost, work, estimate, cuts, next_cuts, replanned";
 pub(super) const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
+pub(super) const OUTBOX_COLS: &str = "id, seq, job_id, target, format, url, payload, state, \
+    created_at, due_at, attempts, owner, lease_until, delivered_at, settled_at, error";
 
 /// Names the row being decoded in a [`StoreError::Corrupt`].
 struct Decode(String);
@@ -326,6 +328,74 @@ impl AuditRow {
                 target: self.target,
                 status: d.count("status", self.status)?,
             },
+        })
+    }
+}
+
+/// An outbox row before decoding.
+pub(super) struct DeliveryRow {
+    pub(super) id: String,
+    pub(super) seq: i64,
+    pub(super) job_id: String,
+    pub(super) target: String,
+    pub(super) format: Option<String>,
+    pub(super) url: String,
+    pub(super) payload: String,
+    pub(super) state: String,
+    pub(super) created_at: String,
+    pub(super) due_at: String,
+    pub(super) attempts: i64,
+    pub(super) owner: Option<String>,
+    pub(super) lease_until: Option<String>,
+    pub(super) delivered_at: Option<String>,
+    pub(super) settled_at: Option<String>,
+    pub(super) error: Option<String>,
+}
+
+impl DeliveryRow {
+    /// Reads the columns of [`OUTBOX_COLS`].
+    pub(super) fn read(r: &impl Columns) -> StoreResult<DeliveryRow> {
+        Ok(DeliveryRow {
+            id: r.text(0)?,
+            seq: r.int(1)?,
+            job_id: r.text(2)?,
+            target: r.text(3)?,
+            format: r.opt_text(4)?,
+            url: r.text(5)?,
+            payload: r.text(6)?,
+            state: r.text(7)?,
+            created_at: r.time(8)?,
+            due_at: r.time(9)?,
+            attempts: r.int(10)?,
+            owner: r.opt_text(11)?,
+            lease_until: r.opt_time(12)?,
+            delivered_at: r.opt_time(13)?,
+            settled_at: r.opt_time(14)?,
+            error: r.opt_text(15)?,
+        })
+    }
+
+    pub(super) fn decode(self) -> StoreResult<DeliveryRecord> {
+        let d = Decode(format!("delivery {} (seq {})", self.id, self.seq));
+        Ok(DeliveryRecord {
+            id: d.uuid("id", &self.id)?,
+            seq: self.seq,
+            job_id: d.uuid("job_id", &self.job_id)?,
+            target: DeliveryTarget::parse(&self.target)
+                .ok_or_else(|| d.err("target", format!("unknown target {:?}", self.target)))?,
+            format: self.format,
+            url: self.url,
+            payload: self.payload,
+            state: DeliveryState::parse(&self.state)
+                .ok_or_else(|| d.err("state", format!("unknown state {:?}", self.state)))?,
+            created_at: d.ts("created_at", &self.created_at)?,
+            due_at: d.ts("due_at", &self.due_at)?,
+            attempts: d.count("attempts", self.attempts)?,
+            owner: self.owner.map(|o| d.uuid("owner", &o)).transpose()?,
+            lease_until: d.opt_ts("lease_until", self.lease_until)?,
+            delivered_at: d.opt_ts("delivered_at", self.delivered_at)?,
+            settled_at: d.opt_ts("settled_at", self.settled_at)?,
+            error: self.error,
         })
     }
 }

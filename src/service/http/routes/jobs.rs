@@ -16,7 +16,7 @@ use crate::service::http::access::Caller;
 use crate::service::http::error::ApiError;
 use crate::service::http::extract::{known_params, page_limit, parse_id, JsonBody};
 use crate::service::http::sse::events;
-use crate::service::http::views::{JobPage, JobView};
+use crate::service::http::views::{DeliveryView, JobPage, JobView};
 use crate::service::http::ApiState;
 
 pub const DEFAULT_LIMIT: usize = 50;
@@ -95,7 +95,17 @@ async fn status(
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
     let id = parse_id(&id, "job")?;
-    Ok(Json(JobView::of(s.app.jobs.get(id).await?)))
+    let job = s.app.jobs.get(id).await?;
+    // The outbox is read only for an ended job that asked for deliveries: a status read
+    // otherwise stays in memory.
+    let deliveries = if job.owes_deliveries && job.state.is_terminal() {
+        s.app.jobs.deliveries(id).await?
+    } else {
+        Vec::new()
+    };
+    let mut view = JobView::of(job);
+    view.deliveries = Some(deliveries.iter().map(DeliveryView::from).collect());
+    Ok(Json(view))
 }
 
 async fn result(State(s): State<ApiState>, Path(id): Path<String>) -> Result<Response, ApiError> {

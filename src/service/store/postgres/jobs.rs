@@ -221,7 +221,7 @@ impl JobQueue for PostgresStore {
         let progress = opt_json(f.progress.as_ref())?;
         let f = f.clone();
         self.run(move |pool| async move {
-            let c = conn(&pool).await?;
+            let mut c = conn(&pool).await?;
             let st = stmt(
                 &c,
                 &format!(
@@ -232,7 +232,9 @@ impl JobQueue for PostgresStore {
                 ),
             )
             .await?;
-            let n = c
+            // The deliveries owed commit with the end, or neither does.
+            let tx = c.transaction().await.map_err(pg)?;
+            let n = tx
                 .execute(
                     &st,
                     &[
@@ -247,6 +249,10 @@ impl JobQueue for PostgresStore {
                 )
                 .await
                 .map_err(pg)?;
+            if n == 1 {
+                super::outbox::insert(&tx, id, &f.deliveries, f.finished_at).await?;
+            }
+            tx.commit().await.map_err(pg)?;
             Ok(n == 1)
         })
     }

@@ -74,8 +74,10 @@ impl Listener {
 
 /// What a payload on [`CHANNEL`] means (None: not ours).
 pub(super) fn parse(payload: &str) -> Option<QueueEvent> {
-    if payload == "queued" {
-        return Some(QueueEvent::Queued);
+    match payload {
+        "queued" => return Some(QueueEvent::Queued),
+        "delivery" => return Some(QueueEvent::Delivery),
+        _ => {}
     }
     let (kind, id) = payload.split_once(':')?;
     let id = Uuid::parse_str(id).ok()?;
@@ -164,6 +166,7 @@ mod tests {
     fn payloads_are_read_back() {
         let id = Uuid::new_v4();
         assert_eq!(parse("queued"), Some(QueueEvent::Queued));
+        assert_eq!(parse("delivery"), Some(QueueEvent::Delivery));
         assert_eq!(
             parse(&format!("cancel:{id}")),
             Some(QueueEvent::CancelRequested(id))

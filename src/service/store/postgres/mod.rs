@@ -9,8 +9,8 @@
 //!
 //! Wake-ups travel by `LISTEN` / `NOTIFY` on the channel `ablation_jobs` (see [`listen`]):
 //! a submission, a hand-back or a recovery sends `queued`, a cancel of a running job
-//! `cancel:ID`, a claim or a finish `changed:ID`, each in the statement (and so the commit)
-//! that makes the change. Polling stays as the safety net for a notification missed while
+//! `cancel:ID`, a claim or a finish `changed:ID`, an enqueued delivery `delivery`, each in
+//! the statement (and so the commit) that makes the change. Polling stays as the safety net for a notification missed while
 //! a listener reconnects.
 //!
 //! TLS is rustls, set by the URL's `sslmode` and `sslrootcert` as libpq reads them (see
@@ -25,6 +25,7 @@
 
 mod jobs;
 mod listen;
+mod outbox;
 mod sessions;
 mod tls;
 

@@ -155,20 +155,29 @@ impl JobQueue for SqliteStore {
     fn finish_job(&self, id: Uuid, owner: Uuid, f: &Finish) -> StoreResult<bool> {
         let progress = opt_json(f.progress.as_ref())?;
         self.write(|c| {
-            Ok(c.prepare_cached(
-                "UPDATE jobs SET state = ?3, result = ?4, error = ?5, progress = ?6, \
-                 finished_at = ?7, owner = NULL, lease_until = NULL \
-                 WHERE id = ?1 AND state = 'running' AND owner = ?2",
-            )?
-            .execute(params![
-                id.to_string(),
-                owner.to_string(),
-                f.state.as_str(),
-                f.result,
-                f.error,
-                progress,
-                ts(f.finished_at)
-            ])? == 1)
+            // The deliveries owed commit with the end, or neither does.
+            let tx = c.transaction_with_behavior(TransactionBehavior::Immediate)?;
+            let finished = tx
+                .prepare_cached(
+                    "UPDATE jobs SET state = ?3, result = ?4, error = ?5, progress = ?6, \
+                     finished_at = ?7, owner = NULL, lease_until = NULL \
+                     WHERE id = ?1 AND state = 'running' AND owner = ?2",
+                )?
+                .execute(params![
+                    id.to_string(),
+                    owner.to_string(),
+                    f.state.as_str(),
+                    f.result,
+                    f.error,
+                    progress,
+                    ts(f.finished_at)
+                ])?
+                == 1;
+            if finished {
+                super::outbox::insert(&tx, id, &f.deliveries, f.finished_at)?;
+            }
+            tx.commit()?;
+            Ok(finished)
         })
     }
 

@@ -12,9 +12,10 @@
 //! converted once, at open, before anything else uses it.
 //!
 //! The queue's statements are in `jobs.rs`, the sessions' and the audit log's in
-//! `sessions.rs`.
+//! `sessions.rs`, the outbox's in `outbox.rs`.
 
 mod jobs;
+mod outbox;
 mod sessions;
 
 use std::fs::File;
