@@ -112,7 +112,10 @@ async fn receive(
     let mut left = inbox.fail_first.lock().unwrap();
     if *left > 0 {
         *left -= 1;
-        (StatusCode::INTERNAL_SERVER_ERROR, "receiver is down for maintenance")
+        (
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "receiver is down for maintenance",
+        )
     } else {
         (StatusCode::OK, "ok")
     }
@@ -165,11 +168,15 @@ async fn signed_webhooks_keep_their_id_over_retries_until_a_2xx() {
     let job = s.submit(&with_callback(&rx.url())).await;
     let id = job["id"].as_str().unwrap().to_string();
     // Until the job ends it owes nothing yet.
-    assert!(job["deliveries"].is_null() || job["deliveries"] == json!([]), "{job}");
+    assert!(
+        job["deliveries"].is_null() || job["deliveries"] == json!([]),
+        "{job}"
+    );
 
     // The first answer (500) is recorded with the next attempt's due time.
-    let v = wait_deliveries(&s, &id, |d| d[0]["attempts"].as_u64() >= Some(1)
-        && d[0]["last_error"].is_string())
+    let v = wait_deliveries(&s, &id, |d| {
+        d[0]["attempts"].as_u64() >= Some(1) && d[0]["last_error"].is_string()
+    })
     .await;
     let d = &v["deliveries"][0];
     assert_eq!(d["target"], "webhook", "{v}");
@@ -188,7 +195,10 @@ async fn signed_webhooks_keep_their_id_over_retries_until_a_2xx() {
     let v = wait_deliveries(&s, &id, |d| d[0]["state"] == "delivered").await;
     let d = &v["deliveries"][0];
     assert_eq!(d["attempts"], 3, "{d}");
-    assert!(d["delivered_at"].is_string() && d["next_attempt_at"].is_null(), "{d}");
+    assert!(
+        d["delivered_at"].is_string() && d["next_attempt_at"].is_null(),
+        "{d}"
+    );
     let got = rx.got();
     assert_eq!(got.len(), 3, "{got:?}");
     for r in &got {
@@ -206,7 +216,10 @@ async fn signed_webhooks_keep_their_id_over_retries_until_a_2xx() {
     assert_eq!(data["links"]["result"], format!("/v1/jobs/{id}/result"));
     assert!(data["metrics"]["cost"].is_number(), "{data}");
     assert!(data["metrics"].get("histogram").is_none(), "{data}");
-    assert!(data["cuts"].is_u64() && data["stop_reason"].is_string(), "{data}");
+    assert!(
+        data["cuts"].is_u64() && data["stop_reason"].is_string(),
+        "{data}"
+    );
 
     let metrics = s.get("/metrics").await.text().await.unwrap();
     for line in [
@@ -230,7 +243,10 @@ async fn a_receiver_that_never_accepts_fails_the_delivery_after_its_attempts() {
     let v = wait_deliveries(&s, &id, |d| d[0]["state"] == "failed").await;
     let d = &v["deliveries"][0];
     assert_eq!(d["attempts"], 2, "{d}");
-    assert!(d["next_attempt_at"].is_null() && d["delivered_at"].is_null(), "{d}");
+    assert!(
+        d["next_attempt_at"].is_null() && d["delivered_at"].is_null(),
+        "{d}"
+    );
     assert!(d["last_error"].as_str().unwrap().contains("500"), "{d}");
     assert_eq!(rx.got().len(), 2);
     let metrics = s.get("/metrics").await.text().await.unwrap();
@@ -246,8 +262,14 @@ async fn deliveries_the_server_cannot_make_are_refused_naming_the_field() {
     let s = server_allowing("http://127.0.0.1:9/hooks", 16).await;
     for (url, why) in [
         ("https://evil.example/hooks", "not under an allowed prefix"),
-        ("http://127.0.0.1:9/hooksmith", "not under an allowed prefix"),
-        ("http://127.0.0.1.evil.example:9/hooks", "not under an allowed prefix"),
+        (
+            "http://127.0.0.1:9/hooksmith",
+            "not under an allowed prefix",
+        ),
+        (
+            "http://127.0.0.1.evil.example:9/hooks",
+            "not under an allowed prefix",
+        ),
         ("http://user:pw@127.0.0.1:9/hooks", "user name"),
         ("ftp://127.0.0.1:9/hooks", "http or https"),
         ("/hooks", "absolute URL"),
@@ -281,7 +303,8 @@ async fn deliveries_the_server_cannot_make_are_refused_naming_the_field() {
     s.stop().await;
 
     // With a PACS, a job not planned on an imported problem cannot be exported.
-    let s = TestServer::start(|c| c.dicomweb_url = Some("http://127.0.0.1:9/dicom-web".into())).await;
+    let s =
+        TestServer::start(|c| c.dicomweb_url = Some("http://127.0.0.1:9/dicom-web".into())).await;
     let mut job = fast_job();
     job["deliver"] = json!({"dicomweb": ["seg"]});
     let p = problem(s.post("/v1/jobs", &job).await, 422).await;
@@ -289,14 +312,18 @@ async fn deliveries_the_server_cannot_make_are_refused_naming_the_field() {
     assert!(p.to_string().contains("imported"), "{p}");
     // Without an allow-list every callback is refused, saying why.
     let p = problem(
-        s.post("/v1/jobs", &with_callback("http://127.0.0.1:9/hooks")).await,
+        s.post("/v1/jobs", &with_callback("http://127.0.0.1:9/hooks"))
+            .await,
         422,
     )
     .await;
     assert_eq!(fields(&p), ["callback.url"], "{p}");
     assert!(p.to_string().contains("--webhook-allow"), "{p}");
     // A job that asks for nothing shows no deliveries.
-    let id = s.submit(&fast_job()).await["id"].as_str().unwrap().to_string();
+    let id = s.submit(&fast_job()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let v = s.wait_finished(&id, Duration::from_secs(60)).await;
     assert_eq!(v["deliveries"], json!([]), "{v}");
     s.stop().await;
@@ -338,7 +365,14 @@ async fn delivery_survives_kill9(store_args: &[&str]) {
     let job_url = a.url(&format!("/v1/jobs/{id}"));
     let before = tokio::time::timeout(Duration::from_secs(60), async {
         loop {
-            let v: Value = client.get(&job_url).send().await.unwrap().json().await.unwrap();
+            let v: Value = client
+                .get(&job_url)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
             if v["deliveries"][0]["last_error"].is_string() {
                 return v;
             }
@@ -350,7 +384,10 @@ async fn delivery_survives_kill9(store_args: &[&str]) {
     assert_eq!(before["state"], "succeeded", "{before}");
     let d = &before["deliveries"][0];
     assert_eq!(d["state"], "pending", "{before}");
-    assert!(d["last_error"].as_str().unwrap().contains("no answer"), "{d}");
+    assert!(
+        d["last_error"].as_str().unwrap().contains("no answer"),
+        "{d}"
+    );
     let delivery_id = d["id"].as_str().unwrap().to_string();
     a.kill9();
 
@@ -366,7 +403,14 @@ async fn delivery_survives_kill9(store_args: &[&str]) {
     let job_url = b.url(&format!("/v1/jobs/{id}"));
     let after = tokio::time::timeout(Duration::from_secs(30), async {
         loop {
-            let v: Value = client.get(&job_url).send().await.unwrap().json().await.unwrap();
+            let v: Value = client
+                .get(&job_url)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
             if v["deliveries"][0]["state"] == "delivered" {
                 return v;
             }

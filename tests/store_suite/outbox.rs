@@ -1,9 +1,7 @@
 //! The outbox checks every backend runs (re-exported by [`super::suite`]).
 
 use super::*;
-use ablation_planner::service::store::{
-    DeliveryState, DeliveryTarget, NewDelivery, Outbox as _,
-};
+use ablation_planner::service::store::{DeliveryState, DeliveryTarget, NewDelivery};
 
 fn delivery(target: DeliveryTarget, n: u32) -> NewDelivery {
     NewDelivery {
@@ -55,9 +53,15 @@ pub fn outbox_enqueues_with_the_finish(make: Make) {
             (g.id, g.target, &g.format, &g.url, &g.payload),
             (want.id, want.target, &want.format, &want.url, &want.payload)
         );
-        assert_eq!((g.job_id, g.state, g.attempts), (id, DeliveryState::Pending, 0));
+        assert_eq!(
+            (g.job_id, g.state, g.attempts),
+            (id, DeliveryState::Pending, 0)
+        );
         assert_eq!((g.created_at, g.due_at), (end.finished_at, end.finished_at));
-        assert_eq!((g.owner, g.error.as_deref(), g.delivered_at), (None, None, None));
+        assert_eq!(
+            (g.owner, g.error.as_deref(), g.delivered_at),
+            (None, None, None)
+        );
     }
     assert!(got[0].seq < got[1].seq);
     // A second finish of the same job is refused and owes nothing more.
@@ -83,12 +87,18 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
     let me = Uuid::new_v4();
     let at = |secs: i64| t0() + Duration::seconds(secs);
     // Nothing is due before its time; the earlier due goes first, whatever the order.
-    assert!(s.claim_delivery(lease(me, at(30)), at(-1)).unwrap().is_none());
+    assert!(s
+        .claim_delivery(lease(me, at(30)), at(-1))
+        .unwrap()
+        .is_none());
     let c = s.claim_delivery(lease(me, at(30)), at(1)).unwrap().unwrap();
     assert_eq!((c.id, c.attempts, c.owner), (a.id, 1, Some(me)));
     assert_eq!(c.lease_until, Some(at(30)));
     // Leased, and the other is not due yet.
-    assert!(s.claim_delivery(lease(me, at(30)), at(2)).unwrap().is_none());
+    assert!(s
+        .claim_delivery(lease(me, at(30)), at(2))
+        .unwrap()
+        .is_none());
     // A failed attempt: back to pending, due later, the answer kept.
     assert!(!s
         .record_attempt(a.id, Uuid::new_v4(), "stale", Some(at(3)), at(2))
@@ -98,9 +108,15 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
         .unwrap());
     let now = &s.job_deliveries(job).unwrap()[1];
     assert_eq!(now.id, a.id);
-    assert_eq!((now.state, now.due_at, now.owner), (DeliveryState::Pending, at(4), None));
+    assert_eq!(
+        (now.state, now.due_at, now.owner),
+        (DeliveryState::Pending, at(4), None)
+    );
     assert_eq!(now.error.as_deref(), Some("HTTP 500: boom"));
-    assert!(s.claim_delivery(lease(me, at(30)), at(3)).unwrap().is_none());
+    assert!(s
+        .claim_delivery(lease(me, at(30)), at(3))
+        .unwrap()
+        .is_none());
     let again = s.claim_delivery(lease(me, at(30)), at(4)).unwrap().unwrap();
     assert_eq!((again.id, again.attempts), (a.id, 2));
     assert!(!s.mark_delivered(a.id, Uuid::new_v4(), at(5)).unwrap());
@@ -108,17 +124,29 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
     assert!(!s.mark_delivered(a.id, me, at(5)).unwrap());
     // The other: claimed by an owner that dies; claimable again once its lease is out.
     let dead = Uuid::new_v4();
-    let c = s.claim_delivery(lease(dead, at(20)), at(10)).unwrap().unwrap();
+    let c = s
+        .claim_delivery(lease(dead, at(20)), at(10))
+        .unwrap()
+        .unwrap();
     assert_eq!((c.id, c.attempts), (b.id, 1));
-    assert!(s.claim_delivery(lease(me, at(60)), at(19)).unwrap().is_none());
-    let taken = s.claim_delivery(lease(me, at(60)), at(21)).unwrap().unwrap();
+    assert!(s
+        .claim_delivery(lease(me, at(60)), at(19))
+        .unwrap()
+        .is_none());
+    let taken = s
+        .claim_delivery(lease(me, at(60)), at(21))
+        .unwrap()
+        .unwrap();
     assert_eq!((taken.id, taken.attempts, taken.owner), (b.id, 2, Some(me)));
     assert!(!s.mark_delivered(b.id, dead, at(22)).unwrap());
     // The last attempt: failed, settled, never claimed again.
     assert!(s
         .record_attempt(b.id, me, "no answer: connection refused", None, at(22))
         .unwrap());
-    assert!(s.claim_delivery(lease(me, at(90)), at(80)).unwrap().is_none());
+    assert!(s
+        .claim_delivery(lease(me, at(90)), at(80))
+        .unwrap()
+        .is_none());
     let rows = s.job_deliveries(job).unwrap();
     let (done, failed) = (&rows[1], &rows[0]);
     assert_eq!(
@@ -131,7 +159,10 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
         (failed.state, failed.settled_at, failed.delivered_at),
         (DeliveryState::Failed, Some(at(22)), None)
     );
-    assert_eq!(failed.error.as_deref(), Some("no answer: connection refused"));
+    assert_eq!(
+        failed.error.as_deref(),
+        Some("no answer: connection refused")
+    );
     assert_eq!(failed.attempts, 2);
 }
 
@@ -141,14 +172,18 @@ pub fn outbox_retention_keeps_what_is_owed(make: Make) {
     let f = make();
     let s = &*f.store;
     let job = Uuid::new_v4();
-    let ds: Vec<NewDelivery> = (0..3).map(|n| delivery(DeliveryTarget::Webhook, n)).collect();
+    let ds: Vec<NewDelivery> = (0..3)
+        .map(|n| delivery(DeliveryTarget::Webhook, n))
+        .collect();
     s.enqueue_deliveries(job, &ds, t0()).unwrap();
     let me = Uuid::new_v4();
     let at = |secs: i64| t0() + Duration::seconds(secs);
     let first = s.claim_delivery(lease(me, at(30)), at(1)).unwrap().unwrap();
     assert!(s.mark_delivered(first.id, me, at(1)).unwrap());
     let second = s.claim_delivery(lease(me, at(30)), at(1)).unwrap().unwrap();
-    assert!(s.record_attempt(second.id, me, "HTTP 410", None, at(2)).unwrap());
+    assert!(s
+        .record_attempt(second.id, me, "HTTP 410", None, at(2))
+        .unwrap());
     assert_eq!(s.delete_settled_deliveries(at(1)).unwrap(), 0);
     assert_eq!(s.delete_settled_deliveries(at(3)).unwrap(), 2);
     let left = s.job_deliveries(job).unwrap();

@@ -1,7 +1,7 @@
 //! The checks every backend runs, each a function of a maker of fresh, empty stores.
 
-use super::*;
 pub use super::outbox::*;
+use super::*;
 
 /// The oldest queued job is claimed first, once, with its attempt counted and the
 /// lease set; nothing is left to claim after the last.

@@ -106,7 +106,10 @@ impl Prefix {
         if pp.ends_with('/') {
             up.starts_with(pp)
         } else {
-            up == pp || up.strip_prefix(pp).is_some_and(|rest| rest.starts_with('/'))
+            up == pp
+                || up
+                    .strip_prefix(pp)
+                    .is_some_and(|rest| rest.starts_with('/'))
         }
     }
 }
@@ -121,7 +124,10 @@ impl std::fmt::Display for Prefix {
 pub fn web_url(s: &str) -> Result<Url, String> {
     let u = Url::parse(s).map_err(|e| format!("not an absolute URL: {e}"))?;
     if !matches!(u.scheme(), "http" | "https") {
-        return Err(format!("the scheme must be http or https, not {}", u.scheme()));
+        return Err(format!(
+            "the scheme must be http or https, not {}",
+            u.scheme()
+        ));
     }
     if u.host_str().is_none_or(str::is_empty) {
         return Err("the URL names no host".into());

@@ -36,8 +36,8 @@ use crate::service::app::{AppError, Jobs, Outbound};
 use crate::service::metrics::Metrics;
 use crate::service::shutdown::Shutdown;
 use crate::service::store::{
-    DeliveryRecord, DeliveryTarget, Finish, JobRecord, JobState, Lease, NewDelivery,
-    QueueEvent, Store,
+    DeliveryRecord, DeliveryTarget, Finish, JobRecord, JobState, Lease, NewDelivery, QueueEvent,
+    Store,
 };
 
 /// How often the deliverer looks for due rows without a wake-up.
@@ -91,7 +91,12 @@ impl Policy {
         if self.cfg.webhook_allow.iter().any(|p| p.admits(&u)) {
             return None;
         }
-        let allowed: Vec<String> = self.cfg.webhook_allow.iter().map(|p| p.to_string()).collect();
+        let allowed: Vec<String> = self
+            .cfg
+            .webhook_allow
+            .iter()
+            .map(|p| p.to_string())
+            .collect();
         Some(format!(
             "{url:?} is not under an allowed prefix ({})",
             allowed.join(", ")
@@ -104,7 +109,9 @@ impl Policy {
             return Some("name at least one export: rtstruct or seg".into());
         }
         if self.dicomweb_url.is_none() {
-            return Some("this server has no PACS to store in: start it with --dicomweb-url".into());
+            return Some(
+                "this server has no PACS to store in: start it with --dicomweb-url".into(),
+            );
         }
         match &job.problem {
             None => Some(
@@ -119,7 +126,11 @@ impl Policy {
 impl Outbound for Policy {
     fn admit(&self, job: &PlanJob) -> Result<(), ValidationError> {
         let mut errors = Vec::new();
-        if let Some(why) = job.callback.as_ref().and_then(|c| self.refuse_callback(&c.url)) {
+        if let Some(why) = job
+            .callback
+            .as_ref()
+            .and_then(|c| self.refuse_callback(&c.url))
+        {
             errors.push(FieldError {
                 field: "callback.url".into(),
                 message: why,
@@ -279,10 +290,9 @@ impl Deliverer {
                 owner: self.owner,
                 until: Utc::now() + self.lease,
             };
-            let claimed = tokio::task::spawn_blocking(move || {
-                me.store.claim_delivery(lease, Utc::now())
-            })
-            .await;
+            let claimed =
+                tokio::task::spawn_blocking(move || me.store.claim_delivery(lease, Utc::now()))
+                    .await;
             match claimed {
                 Ok(Ok(Some(d))) => {
                     let me = self.clone();

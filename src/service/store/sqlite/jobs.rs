@@ -157,8 +157,8 @@ impl JobQueue for SqliteStore {
         self.write(|c| {
             // The deliveries owed commit with the end, or neither does.
             let tx = c.transaction_with_behavior(TransactionBehavior::Immediate)?;
-            let finished = tx
-                .prepare_cached(
+            let finished =
+                tx.prepare_cached(
                     "UPDATE jobs SET state = ?3, result = ?4, error = ?5, progress = ?6, \
                      finished_at = ?7, owner = NULL, lease_until = NULL \
                      WHERE id = ?1 AND state = 'running' AND owner = ?2",
@@ -171,8 +171,7 @@ impl JobQueue for SqliteStore {
                     f.error,
                     progress,
                     ts(f.finished_at)
-                ])?
-                == 1;
+                ])? == 1;
             if finished {
                 super::outbox::insert(&tx, id, &f.deliveries, f.finished_at)?;
             }
