@@ -435,3 +435,113 @@ async fn the_outbox_delivers_after_kill9_on_postgres() {
     };
     delivery_survives_kill9(&["--database-url", &db.url]).await;
 }
+
+/// What a STOW-RS endpoint of our own got: the content type and body of each request.
+#[derive(Default)]
+struct Pacs {
+    got: Mutex<Vec<(String, Vec<u8>)>>,
+}
+
+async fn stow(
+    State(pacs): State<Arc<Pacs>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> (StatusCode, &'static str) {
+    let ct = headers
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or_default()
+        .to_string();
+    let mut got = pacs.got.lock().unwrap();
+    got.push((ct, body.to_vec()));
+    if got.len() == 1 {
+        (StatusCode::SERVICE_UNAVAILABLE, "PACS busy, retry later")
+    } else {
+        (StatusCode::OK, "{}")
+    }
+}
+
+/// A job planned on an imported RT Structure Set with `deliver.dicomweb`: once it succeeds
+/// both exports are STOWed to `--dicomweb-url` (here an endpoint of this test, which refuses
+/// the first request), each the instance the export route serves, and the refusal is the
+/// first attempt's `last_error`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dicomweb_deliveries_store_the_exports_and_keep_the_pacs_answer() {
+    let pacs = Arc::new(Pacs::default());
+    let app = axum::Router::new()
+        .route("/dicom-web/studies", post(stow))
+        .with_state(pacs.clone());
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let root = format!("http://{}/dicom-web", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+    let s = TestServer::start(move |c| c.dicomweb_url = Some(root)).await;
+
+    let file = std::fs::read(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/imaging/rtstruct.dcm"),
+    )
+    .unwrap();
+    let grid: Vec<f64> = (-12..=12).map(f64::from).collect();
+    let options = json!({"target": "GTV", "avoid": "Vessel", "grid": {"x": grid, "y": grid},
+        "frame": {"origin": [10.0, -20.0, 41.0], "u": [1.0, 0.0, 0.0], "v": [0.0, 1.0, 0.0]}});
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "file",
+            reqwest::multipart::Part::bytes(file).file_name("rtstruct.dcm"),
+        )
+        .text("options", options.to_string());
+    let r = s
+        .client
+        .post(s.url("/v1/imports"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let imported: Value = r.json().await.unwrap();
+    let job = json!({"problem": imported["problem"],
+                     "planner": {"kind": "nonlinear-opt", "max_rounds": 5},
+                     "deliver": {"dicomweb": ["rtstruct", "seg"]}});
+    let id = s.submit(&job).await["id"].as_str().unwrap().to_string();
+    let v = s
+        .wait_job(&id, Duration::from_secs(120), |v| {
+            v["deliveries"]
+                .as_array()
+                .is_some_and(|d| d.len() == 2 && d.iter().all(|d| d["state"] == "delivered"))
+        })
+        .await;
+    assert_eq!(v["state"], "succeeded", "{v}");
+    let ds = v["deliveries"].as_array().unwrap();
+    assert_eq!(
+        ds.iter().map(|d| d["format"].clone()).collect::<Vec<_>>(),
+        [json!("rtstruct"), json!("seg")]
+    );
+    assert!(ds.iter().all(|d| d["target"] == "dicomweb"), "{v}");
+    // The refused request was retried: its delivery took two attempts and kept the answer.
+    let retried: Vec<&Value> = ds.iter().filter(|d| d["attempts"] == 2).collect();
+    assert_eq!(retried.len(), 1, "{v}");
+    let err = retried[0]["last_error"].as_str().unwrap();
+    assert!(err.contains("503") && err.contains("PACS busy"), "{err}");
+
+    let got = pacs.got.lock().unwrap().clone();
+    assert_eq!(got.len(), 3);
+    for (ct, _) in &got {
+        assert!(
+            ct.starts_with("multipart/related") && ct.contains("application/dicom"),
+            "{ct}"
+        );
+    }
+    for path in ["rtstruct.dcm", "seg.dcm"] {
+        let export = s
+            .get(&format!("/v1/jobs/{id}/export.{path}"))
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        let stored = got
+            .iter()
+            .filter(|(_, body)| body.windows(export.len()).any(|w| w == &export[..]))
+            .count();
+        assert!(stored >= 1, "{path}: no STOW request held the export");
+    }
+    s.stop().await;
+}
