@@ -461,8 +461,8 @@ async fn stow(
     }
 }
 
-/// A job planned on an imported RT Structure Set with `deliver.dicomweb`: once it succeeds
-/// both exports are STOWed to `--dicomweb-url` (here an endpoint of this test, which refuses
+/// A job planned on an imported RT Structure Set with `deliver.dicomweb` (an export named
+/// twice is delivered once): once it succeeds both exports are STOWed to `--dicomweb-url` (here an endpoint of this test, which refuses
 /// the first request), each the instance the export route serves, and the refusal is the
 /// first attempt's `last_error`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -500,7 +500,7 @@ async fn dicomweb_deliveries_store_the_exports_and_keep_the_pacs_answer() {
     let imported: Value = r.json().await.unwrap();
     let job = json!({"problem": imported["problem"],
                      "planner": {"kind": "nonlinear-opt", "max_rounds": 5},
-                     "deliver": {"dicomweb": ["rtstruct", "seg"]}});
+                     "deliver": {"dicomweb": ["rtstruct", "seg", "rtstruct"]}});
     let id = s.submit(&job).await["id"].as_str().unwrap().to_string();
     let v = s
         .wait_job(&id, Duration::from_secs(120), |v| {

@@ -169,8 +169,13 @@ impl Outbound for Policy {
             });
         }
         if finish.state == JobState::Succeeded {
-            let mut formats = job.deliver.map(|d| d.dicomweb).unwrap_or_default();
-            formats.dedup();
+            let mut formats: Vec<DicomFormat> = Vec::new();
+            for f in job.deliver.map(|d| d.dicomweb).unwrap_or_default() {
+                // Each export once, in the order first named.
+                if !formats.contains(&f) {
+                    formats.push(f);
+                }
+            }
             for f in formats {
                 out.push(NewDelivery {
                     id: Uuid::new_v4(),
