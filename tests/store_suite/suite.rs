@@ -1,5 +1,6 @@
 //! The checks every backend runs, each a function of a maker of fresh, empty stores.
 
+pub use super::outbox::*;
 use super::*;
 
 /// The oldest queued job is claimed first, once, with its attempt counted and the

@@ -24,6 +24,9 @@ pub struct Job {
     pub planner: Option<String>,
     /// The name of the API key that submitted it.
     pub submitted_by: Option<String>,
+    /// Whether the request asks for deliveries (`callback`, `deliver`): only then is the
+    /// outbox read for the job's view.
+    pub owes_deliveries: bool,
 }
 
 impl Job {
@@ -48,6 +51,7 @@ impl Job {
             scenario: rec.body["scenario"].as_str().map(str::to_string),
             planner: rec.body["planner"]["kind"].as_str().map(str::to_string),
             submitted_by: rec.submitted_by.clone(),
+            owes_deliveries: !rec.body["callback"].is_null() || !rec.body["deliver"].is_null(),
         }
     }
 
@@ -104,6 +108,7 @@ pub(crate) mod tests {
             scenario: None,
             planner: None,
             submitted_by: None,
+            owes_deliveries: false,
         }
     }
 

@@ -30,6 +30,7 @@ pub mod job;
 pub mod keeper;
 pub mod limits;
 pub mod live;
+pub mod outbound;
 pub mod progress;
 pub mod queue;
 pub mod runner;
@@ -49,6 +50,7 @@ use uuid::Uuid;
 pub use error::{AppError, AppResult};
 pub use job::{Job, JobList};
 pub use limits::Limits;
+pub use outbound::Outbound;
 pub use queue::Queue;
 pub use runner::Runner;
 pub use sessions::{Session, Sessions, StepPage, Summary};
@@ -118,9 +120,11 @@ impl App {
     /// Recovers expired jobs, then starts the runner and the background tasks over
     /// `store`. When `shutdown` is cancelled they stop: the runner stops taking jobs and
     /// hands the running ones back to the queue, and sessions stop their planners.
+    /// `outbound` says what jobs may ask to have delivered and what a finished one owes.
     pub async fn start(
         store: Arc<dyn Store>,
         cfg: JobsConfig,
+        outbound: Arc<dyn Outbound>,
         shutdown: Shutdown,
     ) -> Result<App, StoreError> {
         let metrics = Arc::new(Metrics::default());
@@ -137,6 +141,7 @@ impl App {
             cfg.limits,
             wake.clone(),
             metrics.clone(),
+            outbound,
             shutdown.clone(),
         ));
         let tasks = TaskTracker::new();

@@ -52,7 +52,7 @@ fn empty_plan(body: &Value) -> Result<String, String> {
 
 /// Plan jobs as clients see them (see the module doc).
 pub struct Queue {
-    store: Arc<dyn Store>,
+    pub(super) store: Arc<dyn Store>,
     cache: StatusCache,
     hub: Hub,
     /// Tells the runner that there is work.
@@ -61,6 +61,8 @@ pub struct Queue {
     capacity: usize,
     limits: Limits,
     shutdown: Shutdown,
+    /// What jobs may ask to have delivered, and what a finished one owes.
+    pub(super) outbound: Arc<dyn super::Outbound>,
     /// This process's instance id: the owner of the jobs its runner claims.
     pub instance: Uuid,
 }
@@ -72,6 +74,7 @@ impl Queue {
         limits: Limits,
         wake: Wakeups,
         metrics: Arc<Metrics>,
+        outbound: Arc<dyn super::Outbound>,
         shutdown: Shutdown,
     ) -> Queue {
         Queue {
@@ -83,6 +86,7 @@ impl Queue {
             capacity,
             limits,
             shutdown,
+            outbound,
             instance: Uuid::new_v4(),
         }
     }
@@ -109,7 +113,18 @@ impl Queue {
         let me = self.clone();
         let out = blocking(move || {
             let job: PlanJob = parse_request(body.clone())?;
-            me.limits.admit(&job.validate()?)?;
+            let valid = job.validate();
+            // Every bad field at once: the deliveries' beside the plan's.
+            match (valid, me.outbound.admit(&job)) {
+                (Ok(v), Ok(())) => {
+                    me.limits.admit(&v)?;
+                }
+                (Err(mut e), Err(d)) => {
+                    e.errors.extend(d.errors);
+                    return Err(e.into());
+                }
+                (Err(e), _) | (_, Err(e)) => return Err(e.into()),
+            }
             let new = NewJob {
                 id: Uuid::new_v4(),
                 body,
@@ -268,7 +283,9 @@ impl Queue {
                             .store
                             .cancel_queued(id, result.as_deref(), error.as_deref(), now)?
                         {
-                            let job = Job::of(&me.record(id)?, Utc::now());
+                            let rec = me.record(id)?;
+                            me.owe_after_cancel(&rec);
+                            let job = Job::of(&rec, Utc::now());
                             me.publish_final(job.clone());
                             me.metrics.record_job(JobState::Cancelled, Duration::ZERO);
                             tracing::info!(job = %id, "queued job cancelled");

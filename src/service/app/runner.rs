@@ -309,8 +309,12 @@ impl Runner {
                 failed(msg)
             }
         };
+        let mut finish = finish;
+        // Owed in the finish's own transaction: nothing owed is lost.
+        finish.deliveries = self.queue.outbound.owed(&rec, &finish);
         let state = finish.state;
         match self.store.finish_job(id, self.queue.instance, &finish) {
+            Ok(true) if !finish.deliveries.is_empty() => self.queue.outbound.wake(),
             Ok(true) => {}
             Ok(false) => {
                 tracing::warn!(job = %id, "job was no longer ours when it finished; its result is dropped")
@@ -351,6 +355,7 @@ fn failed(msg: String) -> Finish {
         error: Some(msg),
         progress: None,
         finished_at: Utc::now(),
+        deliveries: Vec::new(),
     }
 }
 
@@ -375,6 +380,7 @@ fn finish_of(r: &PlanResult, took: Duration) -> Finish {
             error: None,
             progress: Some(progress),
             finished_at: Utc::now(),
+            deliveries: Vec::new(),
         },
         Err(e) => Finish {
             progress: Some(progress),

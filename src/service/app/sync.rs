@@ -119,6 +119,8 @@ impl LiveSync {
                 true
             }
             QueueEvent::Changed(_) => true,
+            // The deliverer's, which subscribes itself.
+            QueueEvent::Delivery => false,
             QueueEvent::Resync => {
                 self.wake.all();
                 true

@@ -57,9 +57,14 @@ async fn a_shutdown_ends_every_task_and_hands_the_running_job_back() {
     let dir = tempfile::tempdir().unwrap();
     let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
     let shutdown = Shutdown::new();
-    let app = App::start(store.clone(), config(1), shutdown.clone())
-        .await
-        .unwrap();
+    let app = App::start(
+        store.clone(),
+        config(1),
+        Arc::new(super::outbound::NoDeliveries),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
     let (job, replayed) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     assert!(!replayed);
     let running = wait_for(&app, job.id, JobState::Running).await;
@@ -89,9 +94,14 @@ async fn a_cancel_reaches_the_planner_and_the_run_records_its_best_plan() {
     let dir = tempfile::tempdir().unwrap();
     let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
     let shutdown = Shutdown::new();
-    let app = App::start(store.clone(), config(1), shutdown.clone())
-        .await
-        .unwrap();
+    let app = App::start(
+        store.clone(),
+        config(1),
+        Arc::new(super::outbound::NoDeliveries),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
     let (job, _) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     wait_for(&app, job.id, JobState::Running).await;
     let (asked, complete) = app.jobs.cancel(job.id).await.unwrap();
@@ -116,9 +126,14 @@ async fn without_workers_jobs_wait_in_the_queue_and_the_tasks_still_end() {
     let dir = tempfile::tempdir().unwrap();
     let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
     let shutdown = Shutdown::new();
-    let app = App::start(store.clone(), config(0), shutdown.clone())
-        .await
-        .unwrap();
+    let app = App::start(
+        store.clone(),
+        config(0),
+        Arc::new(super::outbound::NoDeliveries),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
     let (job, _) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     assert_eq!(job.state, JobState::Queued);
     let (cancelled, complete) = app.jobs.cancel(job.id).await.unwrap();
