@@ -550,9 +550,24 @@ paths:
         the volumes, unreachable columns and warnings. An RT Structure Set's patient and study
         attributes go only into `problem.source.attributes` (for the DICOM exports of the
         job), never into the report, a message or a log line.
+
+        The body is one of two, by its Content-Type: an upload (`multipart/form-data`), or
+        (`application/json`) the UIDs of a series in the PACS `--dicomweb-url` names, which
+        the service fetches by WADO-RS (after a QIDO-RS query for its modality) and imports
+        as an upload of the same file: the same options, the same answer. A server without
+        `--dicomweb-url`, UIDs that are not UIDs, a series the PACS does not hold, or one
+        that is not a single RT Structure Set (a SEG, a CT series) is a 422 naming the
+        field (`dicomweb`, `dicomweb.study`, `dicomweb.series`); a series over
+        `--body-limit` is a 413; a PACS that does not answer or answers an error is a 502
+        saying what it said.
       requestBody:
         required: true
         content:
+          application/json:
+            schema: {$ref: '#/components/schemas/DicomwebImport'}
+            examples:
+              from-the-pacs:
+                value: {dicomweb: {study: '1.2.826.0.1.3680043.8.498.2', series: '1.2.826.0.1.3680043.8.498.3'}, options: {target: [GTV]}}
           multipart/form-data:
             schema:
               type: object
@@ -580,6 +595,7 @@ paths:
         '413': {$ref: '#/components/responses/TooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Invalid'}
+        '502': {$ref: '#/components/responses/BadGateway'}
         '503': {$ref: '#/components/responses/Unavailable'}
 
   /v1/imports/inspect:
@@ -973,6 +989,15 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
 
+    BadGateway:
+      description: |
+        A system the request needed (the PACS of `--dicomweb-url`) does not answer or
+        answers an error; `detail` says what it said (type
+        `urn:ablation-planner:problem:upstream`).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+
   schemas:
     Problem:
       type: object
@@ -987,6 +1012,22 @@ components:
           type: array
           description: For validation errors, every bad field.
           items: {$ref: '#/components/schemas/FieldError'}
+    DicomwebImport:
+      type: object
+      description: An RT Structure Set in the PACS, and the import options of an upload.
+      additionalProperties: false
+      required: [dicomweb, options]
+      properties:
+        dicomweb:
+          type: object
+          additionalProperties: false
+          required: [study, series]
+          properties:
+            study: {type: string, description: 'Study Instance UID (digits and dots)', pattern: '^[0-9.]{1,64}$'}
+            series: {type: string, description: 'Series Instance UID of a series of one RTSTRUCT', pattern: '^[0-9.]{1,64}$'}
+        options:
+          type: object
+          description: 'The import options, as in an upload: {target, avoid?, frame?, grid?, floor_margin?, avoid_margin?, tissue?, laser?, frame_of_reference_uid?}'
     FieldError:
       type: object
       required: [field, message]

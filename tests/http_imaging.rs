@@ -181,7 +181,18 @@ async fn bad_uploads_are_problems_naming_what_is_wrong() {
         .await
         .unwrap();
     problem(r, 400).await;
-    // Not multipart at all.
-    problem(s.post("/v1/imports", &json!({"target": 1})).await, 400).await;
+    // JSON is the DICOMweb import's body: the options alone name what is wrong with it.
+    let v = problem(s.post("/v1/imports", &json!({"target": 1})).await, 422).await;
+    assert_eq!(fields(&v), ["target", "dicomweb", "options"], "{v}");
+    // Neither multipart nor JSON.
+    let r = s
+        .client
+        .post(s.url("/v1/imports"))
+        .header("content-type", "text/plain")
+        .body("target=1")
+        .send()
+        .await
+        .unwrap();
+    problem(r, 400).await;
     s.stop().await;
 }

@@ -130,6 +130,10 @@ pub struct ServeArgs {
     /// deletes older ones every min(retention / 2, 60 s).
     #[arg(long, env = "ABLATION_RETENTION_S", default_value_t = DEFAULT_RETENTION_S)]
     pub retention_s: f64,
+    /// The DICOMweb root of the hospital's PACS (`https://pacs/dicom-web`): imports fetch
+    /// RT Structure Sets from it (WADO-RS). None by default: no PACS is reached.
+    #[arg(long, env = "ABLATION_DICOMWEB_URL")]
+    pub dicomweb_url: Option<String>,
 }
 
 /// The resolved configuration of a running service.
@@ -162,6 +166,8 @@ pub struct Config {
     pub planner: PlannerPriority,
     /// Deadlines, work limits and retention.
     pub limits: Limits,
+    /// The PACS's DICOMweb root (`--dicomweb-url`); None: no PACS.
+    pub dicomweb_url: Option<String>,
 }
 
 /// The scheduling of the planner threads (see [`crate::service::lower_priority`]).
@@ -209,6 +215,7 @@ impl Config {
             lease: Duration::from_secs_f64(DEFAULT_LEASE_S),
             planner: PlannerPriority::default(),
             limits: Limits::default(),
+            dicomweb_url: None,
         }
     }
 }
@@ -266,6 +273,14 @@ impl TryFrom<&ServeArgs> for Config {
         if a.rate_limit == Some(0) {
             return Err("--rate-limit must be at least 1 request per second".into());
         }
+        let dicomweb_url = match a.dicomweb_url.as_deref().map(str::trim) {
+            None | Some("") => None,
+            Some(u) => {
+                crate::service::delivery::dicomweb::check_base_url(u)
+                    .map_err(|e| format!("--dicomweb-url: {e}"))?;
+                Some(u.trim_end_matches('/').to_string())
+            }
+        };
         let mut base = Config::new(&a.data_dir);
         if database_url.is_some() {
             base = base.shared(database_url.clone());
@@ -309,6 +324,7 @@ impl TryFrom<&ServeArgs> for Config {
                 max_memory: a.max_job_memory as u64,
                 retention: secs(a.retention_s, "retention-s")?,
             },
+            dicomweb_url,
             ..base
         })
     }
@@ -501,5 +517,31 @@ mod tests {
             "{e}"
         );
         assert!(cfg(&["--max-step-s", "10", "--step-timeout", "20"]).is_ok());
+    }
+
+    #[test]
+    fn a_dicomweb_url_is_an_http_root() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let cfg = |extra: &[&str]| {
+            let mut v = vec!["serve"];
+            v.extend_from_slice(extra);
+            Config::try_from(&Cli::parse_from(v).serve)
+        };
+        assert_eq!(cfg(&[]).unwrap().dicomweb_url, None);
+        let url = cfg(&["--dicomweb-url", "http://127.0.0.1:8042/dicom-web/"]).unwrap();
+        assert_eq!(
+            url.dicomweb_url.as_deref(),
+            Some("http://127.0.0.1:8042/dicom-web")
+        );
+        assert_eq!(cfg(&["--dicomweb-url", " "]).unwrap().dicomweb_url, None);
+        for bad in ["ftp://pacs/dicom-web", "pacs:8042", "http://pacs/?a=b"] {
+            let e = cfg(&["--dicomweb-url", bad]).unwrap_err();
+            assert!(e.contains("--dicomweb-url"), "{bad}: {e}");
+        }
     }
 }

@@ -14,6 +14,7 @@
 
 pub mod app;
 pub mod config;
+pub mod delivery;
 pub mod http;
 pub mod keys;
 pub mod metrics;
@@ -122,7 +123,11 @@ pub async fn serve_with_store(
         planner: cfg.planner,
         limits: cfg.limits,
     };
-    let app = Arc::new(App::start(store, jobs, stop.clone()).await?);
+    let pacs = match &cfg.dicomweb_url {
+        Some(url) => Some(delivery::dicomweb::Pacs::new(url).map_err(ServiceError::Config)?),
+        None => None,
+    };
+    let app = Arc::new(App::start(store, jobs, stop.clone()).await?.with_pacs(pacs));
     let state = http::ApiState::new(Arc::new(cfg), app.clone(), stop.clone());
     let router = http::app(state).map_err(ServiceError::Config)?;
     tracing::info!(addr = %listener.local_addr()?, workers = app.jobs.workers(), instance = %app.jobs.instance, store = app.backend().as_str(), "serving");

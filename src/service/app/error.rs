@@ -36,6 +36,10 @@ pub enum AppError {
     /// field to change is named, with the estimate and the limit.
     #[error("the work is over the server's limit: {0}")]
     WorkLimit(ValidationError),
+    /// A system the service calls for the request (the PACS) does not answer or answers an
+    /// error: what it said, in a line.
+    #[error("{0}")]
+    Upstream(String),
     /// The service's own fault (a store failure, a panic, corrupt data).
     #[error("{0}")]
     Internal(String),

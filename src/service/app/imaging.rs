@@ -10,8 +10,31 @@ use uuid::Uuid;
 
 use super::{blocking, App, AppError, AppResult, Jobs};
 use crate::control::{PlanJob, PlanResult};
-use crate::imaging::{self, ExportFormat, ImportOptions, Imported, Inspection, Limits};
-use crate::model::problem::from_value;
+use crate::imaging::{
+    self, ErrorKind, ExportFormat, ImagingError, ImportOptions, Imported, Inspection, Limits,
+};
+use crate::model::problem::{from_value, FieldError, ValidationError};
+use crate::service::delivery::dicomweb::{self, DicomWebError, Failure};
+
+/// A series in the PACS, by its study's and its own instance UIDs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SeriesRef {
+    pub study: String,
+    pub series: String,
+}
+
+/// The PACS failed the request: its words, for a 502.
+fn upstream(e: DicomWebError) -> AppError {
+    AppError::Upstream(format!("DICOMweb: {e}"))
+}
+
+fn not_rtstruct(what: &str) -> AppError {
+    ValidationError::one(
+        "dicomweb.series",
+        format!("{what}: an import takes a series of one RT Structure Set (RTSTRUCT)"),
+    )
+    .into()
+}
 
 impl App {
     /// Reads `file` with the import options `options` (JSON) into `{problem, import}`.
@@ -27,6 +50,101 @@ impl App {
             Ok(imaging::import(&file, &options)?)
         })
         .await
+    }
+
+    /// Fetches series `at` from the PACS (WADO-RS, at most `max_bytes`: the upload's
+    /// limit) and imports it as [`App::import`] imports an upload of the same file. The
+    /// series must hold one RT Structure Set: another modality, a series the PACS does not
+    /// hold or no PACS configured is a validation error naming the field; a PACS that does
+    /// not answer or answers an error is [`AppError::Upstream`].
+    pub async fn import_dicomweb(
+        &self,
+        at: SeriesRef,
+        options: Value,
+        max_bytes: u64,
+    ) -> AppResult<Imported> {
+        let pacs = self.pacs.clone().ok_or_else(|| {
+            ValidationError::one(
+                "dicomweb",
+                "this server has no PACS to fetch from: it was started without --dicomweb-url",
+            )
+        })?;
+        let mut bad = Vec::new();
+        for (field, uid) in [
+            ("dicomweb.study", &at.study),
+            ("dicomweb.series", &at.series),
+        ] {
+            if let Err(m) = dicomweb::check_uid(uid) {
+                bad.push(FieldError {
+                    field: field.into(),
+                    message: m,
+                });
+            }
+        }
+        if !bad.is_empty() {
+            return Err(ValidationError { errors: bad }.into());
+        }
+        // Options an upload would refuse are refused before the PACS is asked.
+        ImportOptions::from_value(options.clone())?;
+        let missing = || {
+            AppError::from(ValidationError::one(
+                "dicomweb.series",
+                format!(
+                    "the PACS holds no series {} in study {}",
+                    at.series, at.study
+                ),
+            ))
+        };
+        let (client, base) = (&pacs.client, pacs.base_url.as_str());
+        // QIDO-RS first: a CT series of hundreds of megabytes is refused without a download.
+        let found = dicomweb::qido_series(client, base, Some(&at.study), Some(&at.series))
+            .await
+            .map_err(|e| {
+                if e.is_not_found() {
+                    missing()
+                } else {
+                    upstream(e)
+                }
+            })?;
+        let info = found
+            .into_iter()
+            .find(|s| s.series_uid == at.series)
+            .ok_or_else(missing)?;
+        if let Some(m) = info.modality.filter(|m| m != "RTSTRUCT") {
+            return Err(not_rtstruct(&format!("a {m} series")));
+        }
+        let files =
+            dicomweb::retrieve_series_within(client, base, &at.study, &at.series, max_bytes)
+                .await
+                .map_err(|e| match e.kind {
+                    _ if e.is_not_found() => missing(),
+                    Failure::TooLarge => ImagingError::too_large(
+                        "dicomweb.series",
+                        format!("the series is larger than the upload limit of {max_bytes} bytes"),
+                    )
+                    .into(),
+                    _ => upstream(e),
+                })?;
+        let file = match <[Vec<u8>; 1]>::try_from(files) {
+            Ok([f]) => f,
+            Err(files) => {
+                return Err(not_rtstruct(&format!(
+                    "a series of {} instances",
+                    files.len()
+                )))
+            }
+        };
+        self.import(file, options).await.map_err(|e| match e {
+            // The file's kind is the series' fault: the same words, under the series.
+            AppError::Imaging(i) if i.kind == ErrorKind::Unsupported => {
+                let m = i
+                    .errors
+                    .first()
+                    .map_or(String::new(), |f| f.message.clone());
+                not_rtstruct(&m)
+            }
+            e => e,
+        })
     }
 
     /// The labels or ROIs `file` holds (no options: this is how a client learns them).

@@ -34,6 +34,7 @@ pub use crate::service::store::{
     ts, AuditEntry, JobState, NewAudit, ProgressSnapshot, SessionRecord, StepRecord,
 };
 
+use crate::service::delivery::dicomweb::Pacs;
 use crate::service::metrics::{Gauges, Metrics};
 use crate::service::shutdown::Shutdown;
 use crate::service::store::{Backend, Store, StoreError};
@@ -46,6 +47,8 @@ pub struct App {
     store: Arc<dyn Store>,
     /// Bounds the synchronous CPU work of the forward model.
     cpu: Arc<Semaphore>,
+    /// The PACS imports fetch from (`--dicomweb-url`); None: none configured.
+    pacs: Option<Arc<Pacs>>,
 }
 
 /// What readiness reports.
@@ -93,7 +96,14 @@ impl App {
             metrics,
             store,
             cpu: Arc::new(Semaphore::new(crate::service::config::cores())),
+            pacs: None,
         })
+    }
+
+    /// This application with `pacs` as the PACS that DICOMweb imports fetch from.
+    pub fn with_pacs(mut self, pacs: Option<Pacs>) -> App {
+        self.pacs = pacs.map(Arc::new);
+        self
     }
 
     /// Waits (at most `timeout`) for the workers, then hands back what they still run.

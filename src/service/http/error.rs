@@ -32,6 +32,7 @@ pub mod types {
     pub const INTERNAL: &str = "urn:ablation-planner:problem:internal";
     pub const INVALID_IMAGE: &str = "urn:ablation-planner:problem:invalid-image";
     pub const WORK_LIMIT: &str = "urn:ablation-planner:problem:work-limit";
+    pub const UPSTREAM: &str = "urn:ablation-planner:problem:upstream";
 }
 
 /// The problem+json body.
@@ -108,6 +109,7 @@ impl ApiError {
                 AppError::Conflict(_) => StatusCode::CONFLICT,
                 AppError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
                 AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+                AppError::Upstream(_) => StatusCode::BAD_GATEWAY,
                 AppError::Imaging(i) => match i.kind {
                     ErrorKind::Invalid | ErrorKind::Corrupt => StatusCode::UNPROCESSABLE_ENTITY,
                     ErrorKind::Unsupported => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -133,6 +135,7 @@ impl ApiError {
                 AppError::IdempotencyMismatch(_) => (types::IDEMPOTENCY, "Idempotency key reused"),
                 AppError::QueueFull { .. } => (types::QUEUE_FULL, "Queue full"),
                 AppError::Unavailable(_) => (types::UNAVAILABLE, "Service unavailable"),
+                AppError::Upstream(_) => (types::UPSTREAM, "Bad gateway"),
                 AppError::Imaging(i) => match i.kind {
                     ErrorKind::Invalid => (types::VALIDATION, "Invalid request"),
                     ErrorKind::Corrupt => (types::INVALID_IMAGE, "Invalid image"),

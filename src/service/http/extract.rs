@@ -58,7 +58,7 @@ pub fn parse_id(s: &str, what: &'static str) -> Result<Uuid, ApiError> {
 /// limit, parsed as JSON. Syntax errors are 400; a number out of range names its field (422).
 pub struct JsonBody(pub Value);
 
-fn is_json(ct: &str) -> bool {
+pub(crate) fn is_json(ct: &str) -> bool {
     let mime = ct
         .split(';')
         .next()

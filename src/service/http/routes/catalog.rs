@@ -1,8 +1,10 @@
 //! `/v1/simulate` (the forward model, synchronous), `/v1/scenarios`, `/v1/defaults` (what
 //! every optional request field is when left out), and `/v1/imports`
-//! (a label map or RT Structure Set upload becomes a problem).
+//! (a label map or RT Structure Set, uploaded or fetched from the PACS, becomes a problem).
 
-use axum::extract::{Multipart, Path, State};
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
 use serde_json::{json, Value};
@@ -11,9 +13,10 @@ use super::{timeout, Routes};
 use crate::imaging::{Imported, Inspection};
 use crate::job::SimulateResult;
 use crate::model::problem::{FieldError, ValidationError};
+use crate::service::app::imaging::SeriesRef;
 use crate::service::config::Config;
 use crate::service::http::error::ApiError;
-use crate::service::http::extract::JsonBody;
+use crate::service::http::extract::{is_json, JsonBody};
 use crate::service::http::ApiState;
 
 pub fn routes(cfg: &Config) -> Routes {
@@ -122,10 +125,91 @@ fn need_file(file: Option<Vec<u8>>) -> Result<Vec<u8>, ApiError> {
     })
 }
 
-/// `POST /v1/imports`: multipart/form-data with a part `file` (the NIfTI-1 label map, `.nii`
-/// or `.nii.gz`, or the DICOM RT Structure Set) and a part `options` (the import options
-/// JSON); answers `{problem, import}`.
-async fn import(State(s): State<ApiState>, form: Multipart) -> Result<Json<Imported>, ApiError> {
+/// `POST /v1/imports`, by its Content-Type: multipart/form-data with a part `file` (the
+/// NIfTI-1 label map, `.nii` or `.nii.gz`, or the DICOM RT Structure Set) and a part
+/// `options` (the import options JSON); or JSON `{"dicomweb": {"study", "series"},
+/// "options"}`, an RT Structure Set the PACS holds. Either answers `{problem, import}`.
+async fn import(State(s): State<ApiState>, req: Request) -> Response {
+    let ct = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    if is_json(ct) {
+        return match JsonBody::from_request(req, &s).await {
+            Ok(JsonBody(body)) => import_dicomweb(&s, body).await.into_response(),
+            Err(e) => e.into_response(),
+        };
+    }
+    match Multipart::from_request(req, &s).await {
+        Ok(form) => upload(&s, form).await.into_response(),
+        Err(rejection) => rejection.into_response(),
+    }
+}
+
+/// The members of a DICOMweb import body: `dicomweb: {study, series}` (UIDs) and `options`.
+fn dicomweb_body(body: Value) -> Result<(SeriesRef, Value), ApiError> {
+    let Value::Object(mut top) = body else {
+        return Err(ApiError::malformed(
+            "the body must be a JSON object {\"dicomweb\": {\"study\", \"series\"}, \"options\"}",
+        ));
+    };
+    let mut errors = Vec::new();
+    let mut err = |field: &str, message: &str| {
+        errors.push(FieldError {
+            field: field.into(),
+            message: message.into(),
+        })
+    };
+    for k in top
+        .keys()
+        .filter(|k| !["dicomweb", "options"].contains(&k.as_str()))
+    {
+        err(k, "unknown member: the body takes `dicomweb` and `options`");
+    }
+    let (mut study, mut series) = (String::new(), String::new());
+    match top.remove("dicomweb") {
+        Some(Value::Object(d)) => {
+            for k in d
+                .keys()
+                .filter(|k| !["study", "series"].contains(&k.as_str()))
+            {
+                err(
+                    &format!("dicomweb.{k}"),
+                    "unknown member: `dicomweb` takes `study` and `series`",
+                );
+            }
+            for (k, out) in [("study", &mut study), ("series", &mut series)] {
+                match d.get(k) {
+                    Some(Value::String(u)) => *out = u.clone(),
+                    Some(_) => err(&format!("dicomweb.{k}"), "must be a UID string"),
+                    None => err(&format!("dicomweb.{k}"), "required: the instance UID"),
+                }
+            }
+        }
+        Some(_) => err("dicomweb", "must be an object {study, series}"),
+        None => err("dicomweb", "required: {study, series}, the series' UIDs"),
+    }
+    let options = top.remove("options");
+    if options.is_none() {
+        err(
+            "options",
+            "required: the import options (at least {\"target\": ...})",
+        );
+    }
+    match options {
+        Some(o) if errors.is_empty() => Ok((SeriesRef { study, series }, o)),
+        _ => Err(ValidationError { errors }.into()),
+    }
+}
+
+async fn import_dicomweb(s: &ApiState, body: Value) -> Result<Json<Imported>, ApiError> {
+    let (at, options) = dicomweb_body(body)?;
+    let max = s.cfg.body_limit as u64;
+    Ok(Json(s.app.import_dicomweb(at, options, max).await?))
+}
+
+async fn upload(s: &ApiState, form: Multipart) -> Result<Json<Imported>, ApiError> {
     let form = read_form(form).await?;
     let file = need_file(form.file)?;
     let options = form.options.ok_or_else(|| {
