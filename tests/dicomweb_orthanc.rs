@@ -171,6 +171,7 @@ async fn our_rtstruct_and_seg_are_stored_listed_and_read_back_from_the_pacs() {
     )
     .await;
     assert_eq!(fields(&v), ["dicomweb.series"], "{v}");
+    eprintln!("a SEG series: {v}");
     let m = v["errors"][0]["message"].as_str().unwrap();
     assert!(m.contains("SEG") && m.contains("RT Structure Set"), "{m}");
     let r = import_json(
@@ -244,6 +245,18 @@ async fn a_structure_set_in_the_pacs_imports_as_its_upload_does() {
         );
     }
     s.stop().await;
+
+    // A series larger than the upload limit is refused as an upload that large would be.
+    let url = pacs.dicomweb_url();
+    let small = TestServer::start(move |c| {
+        c.dicomweb_url = Some(url);
+        c.body_limit = 4096;
+    })
+    .await;
+    let body = from_pacs(&study, &series, options("GTV"));
+    let v = problem(import_json(&small, &body).await, 413).await;
+    assert_eq!(fields(&v), ["dicomweb.series"], "{v}");
+    small.stop().await;
 }
 
 #[tokio::test]
@@ -257,6 +270,7 @@ async fn a_pacs_that_refuses_or_is_gone_says_why() {
     let e = dicomweb::stow(&client, &base, vec![b"not a DICOM file".to_vec()])
         .await
         .unwrap_err();
+    eprintln!("STOW of a non-DICOM body: {e}");
     assert_eq!((e.status, e.kind), (Some(400), Failure::Status), "{e}");
     assert!(
         e.to_string()
@@ -275,6 +289,7 @@ async fn a_pacs_that_refuses_or_is_gone_says_why() {
     )
     .await;
     assert_eq!(v["type"], "urn:ablation-planner:problem:upstream");
+    eprintln!("502 with Orthanc stopped: {v}");
     let detail = v["detail"].as_str().unwrap().to_lowercase();
     assert!(
         detail.contains("the pacs does not answer") && detail.contains("connection refused"),
