@@ -23,8 +23,10 @@ pub struct SeriesRef {
     pub series: String,
 }
 
-/// The PACS failed the request: its words, for a 502.
+/// The PACS failed the request: its words, for a 502, and for the operator's log (URLs and
+/// UIDs, never a data set's attributes).
 fn upstream(e: DicomWebError) -> AppError {
+    tracing::warn!(error = %e, "DICOMweb import: the PACS failed the request");
     AppError::Upstream(format!("DICOMweb: {e}"))
 }
 
