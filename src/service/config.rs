@@ -132,8 +132,8 @@ pub struct ServeArgs {
     #[arg(long, env = "ABLATION_RETENTION_S", default_value_t = DEFAULT_RETENTION_S)]
     pub retention_s: f64,
     /// The DICOMweb root of the hospital's PACS (`https://pacs/dicom-web`): a job's
-    /// `deliver.dicomweb` stores its exports there (STOW-RS). None by default: no PACS is
-    /// reached.
+    /// `deliver.dicomweb` stores its exports there (STOW-RS), and imports fetch RT Structure
+    /// Sets from it (WADO-RS). None by default: no PACS is reached.
     #[arg(long, env = "ABLATION_DICOMWEB_URL")]
     pub dicomweb_url: Option<String>,
     /// Webhooks: the signing secret, the allow-list, the attempts.
@@ -284,7 +284,7 @@ impl TryFrom<&ServeArgs> for Config {
         let dicomweb_url = match a.dicomweb_url.as_deref().map(str::trim) {
             None | Some("") => None,
             Some(u) => {
-                crate::service::delivery::config::web_url(u)
+                crate::service::delivery::dicomweb::check_base_url(u)
                     .map_err(|e| format!("--dicomweb-url: {e}"))?;
                 Some(u.trim_end_matches('/').to_string())
             }
@@ -526,5 +526,31 @@ mod tests {
             "{e}"
         );
         assert!(cfg(&["--max-step-s", "10", "--step-timeout", "20"]).is_ok());
+    }
+
+    #[test]
+    fn a_dicomweb_url_is_an_http_root() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let cfg = |extra: &[&str]| {
+            let mut v = vec!["serve"];
+            v.extend_from_slice(extra);
+            Config::try_from(&Cli::parse_from(v).serve)
+        };
+        assert_eq!(cfg(&[]).unwrap().dicomweb_url, None);
+        let url = cfg(&["--dicomweb-url", "http://127.0.0.1:8042/dicom-web/"]).unwrap();
+        assert_eq!(
+            url.dicomweb_url.as_deref(),
+            Some("http://127.0.0.1:8042/dicom-web")
+        );
+        assert_eq!(cfg(&["--dicomweb-url", " "]).unwrap().dicomweb_url, None);
+        for bad in ["ftp://pacs/dicom-web", "pacs:8042", "http://pacs/?a=b"] {
+            let e = cfg(&["--dicomweb-url", bad]).unwrap_err();
+            assert!(e.contains("--dicomweb-url"), "{bad}: {e}");
+        }
     }
 }

@@ -127,7 +127,15 @@ pub async fn serve_with_store(
         cfg.delivery.clone(),
         cfg.dicomweb_url.clone(),
     ));
-    let app = Arc::new(App::start(store.clone(), jobs, policy.clone(), stop.clone()).await?);
+    let pacs = match &cfg.dicomweb_url {
+        Some(url) => Some(delivery::dicomweb::Pacs::new(url).map_err(ServiceError::Config)?),
+        None => None,
+    };
+    let app = Arc::new(
+        App::start(store.clone(), jobs, policy.clone(), stop.clone())
+            .await?
+            .with_pacs(pacs),
+    );
     delivery::Deliverer::start(
         &policy,
         store,

@@ -60,6 +60,7 @@ pub use crate::service::store::{
     ts, AuditEntry, JobState, NewAudit, ProgressSnapshot, SessionRecord, StepRecord,
 };
 
+use crate::service::delivery::dicomweb::Pacs;
 use crate::service::metrics::{Gauges, Metrics};
 use crate::service::shutdown::Shutdown;
 use crate::service::store::{Backend, Lease, Store, StoreError};
@@ -105,6 +106,8 @@ pub struct App {
     /// The long-lived tasks (and, through one of them, the planner threads): each ends when
     /// the shutdown token is cancelled, and [`App::join`] waits for them.
     tasks: TaskTracker,
+    /// The PACS imports fetch from (`--dicomweb-url`); None: none configured.
+    pacs: Option<Arc<Pacs>>,
 }
 
 /// What readiness reports.
@@ -190,7 +193,14 @@ impl App {
             store,
             cpu: Arc::new(Semaphore::new(crate::service::config::cores())),
             tasks,
+            pacs: None,
         })
+    }
+
+    /// This application with `pacs` as the PACS that DICOMweb imports fetch from.
+    pub fn with_pacs(mut self, pacs: Option<Pacs>) -> App {
+        self.pacs = pacs.map(Arc::new);
+        self
     }
 
     /// After the shutdown token was cancelled: waits (at most `timeout`) for the tasks and
