@@ -457,7 +457,12 @@ async fn stow(
     if got.len() == 1 {
         (StatusCode::SERVICE_UNAVAILABLE, "PACS busy, retry later")
     } else {
-        (StatusCode::OK, "{}")
+        // As a PACS answers (PS3.18 STOW-RS): the one instance of the request stored, in
+        // the Referenced SOP Sequence (0008,1199).
+        (
+            StatusCode::OK,
+            r#"{"00081199": {"vr": "SQ", "Value": [{"00081155": {"vr": "UI", "Value": ["2.25.1"]}}]}}"#,
+        )
     }
 }
 
