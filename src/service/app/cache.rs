@@ -221,25 +221,11 @@ impl StatusCache {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::service::store::{JobState, ProgressSnapshot};
+    use crate::service::store::JobState;
     use chrono::Utc;
 
     fn job(state: JobState) -> Job {
-        Job {
-            id: Uuid::new_v4(),
-            state,
-            created_at: Utc::now(),
-            started_at: None,
-            finished_at: None,
-            progress: ProgressSnapshot::default(),
-            error: None,
-            cancel_requested: false,
-            attempts: 0,
-            scenario: None,
-            planner: None,
-            submitted_by: None,
-            owes_deliveries: false,
-        }
+        crate::service::app::job::tests::job(Uuid::new_v4(), state)
     }
 
     #[test]

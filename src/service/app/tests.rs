@@ -52,19 +52,26 @@ async fn wait_for(app: &App, id: uuid::Uuid, state: JobState) -> Job {
     job
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_shutdown_ends_every_task_and_hands_the_running_job_back() {
+/// An application on a fresh SQLite store with `workers` planner threads (the directory
+/// lives as long as the first value).
+async fn started(workers: usize) -> (tempfile::TempDir, Arc<dyn Store>, Shutdown, App) {
     let dir = tempfile::tempdir().unwrap();
     let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
     let shutdown = Shutdown::new();
     let app = App::start(
         store.clone(),
-        config(1),
+        config(workers),
         Arc::new(super::outbound::NoDeliveries),
         shutdown.clone(),
     )
     .await
     .unwrap();
+    (dir, store, shutdown, app)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_shutdown_ends_every_task_and_hands_the_running_job_back() {
+    let (_dir, store, shutdown, app) = started(1).await;
     let (job, replayed) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     assert!(!replayed);
     let running = wait_for(&app, job.id, JobState::Running).await;
@@ -91,17 +98,7 @@ async fn a_shutdown_ends_every_task_and_hands_the_running_job_back() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancel_reaches_the_planner_and_the_run_records_its_best_plan() {
-    let dir = tempfile::tempdir().unwrap();
-    let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
-    let shutdown = Shutdown::new();
-    let app = App::start(
-        store.clone(),
-        config(1),
-        Arc::new(super::outbound::NoDeliveries),
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+    let (_dir, _store, shutdown, app) = started(1).await;
     let (job, _) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     wait_for(&app, job.id, JobState::Running).await;
     let (asked, complete) = app.jobs.cancel(job.id).await.unwrap();
@@ -123,17 +120,7 @@ async fn a_cancel_reaches_the_planner_and_the_run_records_its_best_plan() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_workers_jobs_wait_in_the_queue_and_the_tasks_still_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let store: Arc<dyn Store> = Arc::new(SqliteStore::open(dir.path()).unwrap());
-    let shutdown = Shutdown::new();
-    let app = App::start(
-        store.clone(),
-        config(0),
-        Arc::new(super::outbound::NoDeliveries),
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+    let (_dir, _store, shutdown, app) = started(0).await;
     let (job, _) = app.jobs.submit(slow_job(), None, None).await.unwrap();
     assert_eq!(job.state, JobState::Queued);
     let (cancelled, complete) = app.jobs.cancel(job.id).await.unwrap();
