@@ -1378,6 +1378,7 @@ components:
         last_error: {type: ['string', 'null'], description: 'What the receiver answered to the last failed attempt (status and the start of its body), or why the delivery cannot be made.'}
         delivered_at:
           oneOf: [{$ref: '#/components/schemas/Timestamp'}, {type: 'null'}]
+        sop_instance_uid: {type: string, description: 'A delivered dicomweb store: the SOP Instance UID the PACS stored.'}
     JobState:
       enum: [queued, running, succeeded, failed, cancelled]
     Timestamp:

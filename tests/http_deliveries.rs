@@ -521,6 +521,8 @@ async fn dicomweb_deliveries_store_the_exports_and_keep_the_pacs_answer() {
         [json!("rtstruct"), json!("seg")]
     );
     assert!(ds.iter().all(|d| d["target"] == "dicomweb"), "{v}");
+    // What the PACS answered it stored.
+    assert!(ds.iter().all(|d| d["sop_instance_uid"] == "2.25.1"), "{v}");
     // The refused request was retried: its delivery took two attempts and kept the answer.
     let retried: Vec<&Value> = ds.iter().filter(|d| d["attempts"] == 2).collect();
     assert_eq!(retried.len(), 1, "{v}");

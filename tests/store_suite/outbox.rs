@@ -119,9 +119,15 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
         .is_none());
     let again = s.claim_delivery(lease(me, at(30)), at(4)).unwrap().unwrap();
     assert_eq!((again.id, again.attempts), (a.id, 2));
-    assert!(!s.mark_delivered(a.id, Uuid::new_v4(), at(5)).unwrap());
-    assert!(s.mark_delivered(a.id, me, at(5)).unwrap());
-    assert!(!s.mark_delivered(a.id, me, at(5)).unwrap());
+    assert!(!s.mark_delivered(a.id, Uuid::new_v4(), None, at(5)).unwrap());
+    assert!(s.mark_delivered(a.id, me, Some("2.25.7"), at(5)).unwrap());
+    assert!(!s.mark_delivered(a.id, me, None, at(5)).unwrap());
+    let done = s.job_deliveries(job).unwrap();
+    let done = done.iter().find(|d| d.id == a.id).expect("listed");
+    assert_eq!(
+        (done.state, done.sop_instance_uid.as_deref()),
+        (DeliveryState::Delivered, Some("2.25.7"))
+    );
     // The other: claimed by an owner that dies; claimable again once its lease is out.
     let dead = Uuid::new_v4();
     let c = s
@@ -138,7 +144,7 @@ pub fn outbox_claims_due_rows_under_a_lease(make: Make) {
         .unwrap()
         .unwrap();
     assert_eq!((taken.id, taken.attempts, taken.owner), (b.id, 2, Some(me)));
-    assert!(!s.mark_delivered(b.id, dead, at(22)).unwrap());
+    assert!(!s.mark_delivered(b.id, dead, None, at(22)).unwrap());
     // The last attempt: failed, settled, never claimed again.
     assert!(s
         .record_attempt(b.id, me, "no answer: connection refused", None, at(22))
@@ -179,7 +185,7 @@ pub fn outbox_retention_keeps_what_is_owed(make: Make) {
     let me = Uuid::new_v4();
     let at = |secs: i64| t0() + Duration::seconds(secs);
     let first = s.claim_delivery(lease(me, at(30)), at(1)).unwrap().unwrap();
-    assert!(s.mark_delivered(first.id, me, at(1)).unwrap());
+    assert!(s.mark_delivered(first.id, me, None, at(1)).unwrap());
     let second = s.claim_delivery(lease(me, at(30)), at(1)).unwrap().unwrap();
     assert!(s
         .record_attempt(second.id, me, "HTTP 410", None, at(2))

@@ -341,9 +341,9 @@ impl Deliverer {
         let recorded = tokio::task::spawn_blocking(move || {
             let now = Utc::now();
             match outcome {
-                Ok(()) => me
+                Ok(uid) => me
                     .store
-                    .mark_delivered(d.id, me.owner, now)
+                    .mark_delivered(d.id, me.owner, uid.as_deref(), now)
                     .map(|held| (held, "delivered", None)),
                 Err(f) => {
                     let next = (f.retry && d.attempts < me.cfg.attempts)
@@ -379,7 +379,7 @@ impl Deliverer {
         }
     }
 
-    async fn webhook(&self, d: &DeliveryRecord) -> Result<(), Failure> {
+    async fn webhook(&self, d: &DeliveryRecord) -> Result<Option<String>, Failure> {
         let secret = self.cfg.secret.as_ref().ok_or_else(|| {
             Failure::fatal("this server has no --webhook-secret-file to sign webhooks with")
         })?;
@@ -393,10 +393,12 @@ impl Deliverer {
             self.timeout,
         )
         .await
+        .map(|_| None)
         .map_err(Failure::retry)
     }
 
-    async fn dicomweb(&self, d: &DeliveryRecord) -> Result<(), Failure> {
+    /// Stores the export; the SOP Instance UID the PACS stored.
+    async fn dicomweb(&self, d: &DeliveryRecord) -> Result<Option<String>, Failure> {
         if d.url.is_empty() {
             return Err(Failure::fatal(
                 "this server has no --dicomweb-url to store the export in",
@@ -425,7 +427,7 @@ impl Deliverer {
             })?;
         dicomweb::stow(&self.client, &d.url, vec![bytes])
             .await
-            .map(drop)
+            .map(|o| o.stored.into_iter().next().map(|s| s.sop_instance_uid))
             .map_err(|e| Failure::retry(e.to_string()))
     }
 }

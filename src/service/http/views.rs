@@ -67,6 +67,9 @@ pub struct DeliveryView {
     /// body), or why the delivery cannot be made.
     pub last_error: Option<String>,
     pub delivered_at: Option<String>,
+    /// A delivered DICOMweb store: the SOP Instance UID the PACS stored.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sop_instance_uid: Option<String>,
 }
 
 impl From<&DeliveryRecord> for DeliveryView {
@@ -80,6 +83,7 @@ impl From<&DeliveryRecord> for DeliveryView {
             next_attempt_at: (d.state == DeliveryState::Pending).then(|| ts(d.due_at)),
             last_error: d.error.clone(),
             delivered_at: d.delivered_at.map(ts),
+            sop_instance_uid: d.sop_instance_uid.clone(),
         }
     }
 }

@@ -117,6 +117,8 @@ pub struct DeliveryRecord {
     pub owner: Option<Uuid>,
     pub lease_until: Option<DateTime<Utc>>,
     pub delivered_at: Option<DateTime<Utc>>,
+    /// What a DICOMweb store stored: the instance's SOP Instance UID, as the PACS listed it.
+    pub sop_instance_uid: Option<String>,
     /// When it became delivered or failed: what retention counts from.
     pub settled_at: Option<DateTime<Utc>>,
     /// What the receiver answered to the last failed attempt (status and a bit of body),
@@ -153,7 +155,14 @@ pub trait Outbox: Send + Sync + 'static {
         now: DateTime<Utc>,
     ) -> StoreResult<bool>;
     /// Pending -> delivered, if `owner` holds it.
-    fn mark_delivered(&self, id: Uuid, owner: Uuid, now: DateTime<Utc>) -> StoreResult<bool>;
+    /// Marks a claimed delivery delivered; `sop_instance_uid`: what a DICOMweb store stored.
+    fn mark_delivered(
+        &self,
+        id: Uuid,
+        owner: Uuid,
+        sop_instance_uid: Option<&str>,
+        now: DateTime<Utc>,
+    ) -> StoreResult<bool>;
     /// The deliveries job `job` owes or owed, in the order they were enqueued.
     fn job_deliveries(&self, job: Uuid) -> StoreResult<Vec<DeliveryRecord>>;
     /// Retention: deletes the deliveries settled (delivered or failed) before `cutoff`;

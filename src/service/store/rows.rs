@@ -38,7 +38,8 @@ pub(super) const STEP_COLS: &str = "step, at, cut, observed, metrics, next_cut, 
     predicted_cost, work, estimate, cuts, next_cuts, replanned";
 pub(super) const AUDIT_COLS: &str = "seq, at, actor, client_ip, action, target, status";
 pub(super) const OUTBOX_COLS: &str = "id, seq, job_id, target, format, url, payload, state, \
-    created_at, due_at, attempts, owner, lease_until, delivered_at, settled_at, error";
+    created_at, due_at, attempts, owner, lease_until, delivered_at, settled_at, error, \
+    sop_instance_uid";
 
 /// Names the row being decoded in a [`StoreError::Corrupt`].
 struct Decode(String);
@@ -350,6 +351,7 @@ pub(super) struct DeliveryRow {
     pub(super) delivered_at: Option<String>,
     pub(super) settled_at: Option<String>,
     pub(super) error: Option<String>,
+    pub(super) sop_instance_uid: Option<String>,
 }
 
 impl DeliveryRow {
@@ -372,6 +374,7 @@ impl DeliveryRow {
             delivered_at: r.opt_time(13)?,
             settled_at: r.opt_time(14)?,
             error: r.opt_text(15)?,
+            sop_instance_uid: r.opt_text(16)?,
         })
     }
 
@@ -396,6 +399,7 @@ impl DeliveryRow {
             delivered_at: d.opt_ts("delivered_at", self.delivered_at)?,
             settled_at: d.opt_ts("settled_at", self.settled_at)?,
             error: self.error,
+            sop_instance_uid: self.sop_instance_uid,
         })
     }
 }

@@ -128,18 +128,25 @@ impl Outbox for PostgresStore {
         })
     }
 
-    fn mark_delivered(&self, id: Uuid, owner: Uuid, now: DateTime<Utc>) -> StoreResult<bool> {
+    fn mark_delivered(
+        &self,
+        id: Uuid,
+        owner: Uuid,
+        sop_instance_uid: Option<&str>,
+        now: DateTime<Utc>,
+    ) -> StoreResult<bool> {
+        let uid = sop_instance_uid.map(str::to_string);
         self.run(move |pool| async move {
             let c = conn(&pool).await?;
             let st = stmt(
                 &c,
                 "UPDATE outbox SET state = 'delivered', delivered_at = $3, settled_at = $3, \
-                 owner = NULL, lease_until = NULL \
+                 owner = NULL, lease_until = NULL, sop_instance_uid = $4 \
                  WHERE id = $1 AND owner = $2 AND state = 'pending'",
             )
             .await?;
             let n = c
-                .execute(&st, &[&id.to_string(), &owner.to_string(), &ms(now)])
+                .execute(&st, &[&id.to_string(), &owner.to_string(), &ms(now), &uid])
                 .await
                 .map_err(pg)?;
             Ok(n == 1)

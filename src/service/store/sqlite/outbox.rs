@@ -98,15 +98,25 @@ impl Outbox for SqliteStore {
         })
     }
 
-    fn mark_delivered(&self, id: Uuid, owner: Uuid, now: DateTime<Utc>) -> StoreResult<bool> {
+    fn mark_delivered(
+        &self,
+        id: Uuid,
+        owner: Uuid,
+        sop_instance_uid: Option<&str>,
+        now: DateTime<Utc>,
+    ) -> StoreResult<bool> {
         self.write(|c| {
             Ok(c.prepare_cached(
                 "UPDATE outbox SET state = 'delivered', delivered_at = ?3, settled_at = ?3, \
-                 owner = NULL, lease_until = NULL \
+                 owner = NULL, lease_until = NULL, sop_instance_uid = ?4 \
                  WHERE id = ?1 AND owner = ?2 AND state = 'pending'",
             )?
-            .execute(params![id.to_string(), owner.to_string(), ts(now)])?
-                == 1)
+            .execute(params![
+                id.to_string(),
+                owner.to_string(),
+                ts(now),
+                sop_instance_uid
+            ])? == 1)
         })
     }
 

@@ -5,7 +5,8 @@
 -- oldest due pending row under a lease (owner, lease_until, FOR UPDATE SKIP LOCKED), as
 -- workers claim jobs; a failed attempt moves due_at on by the backoff and keeps the
 -- receiver's answer in error; after the last attempt the row is 'failed'. The payload is
--- fixed at enqueue, so every retry sends the same bytes under the same id.
+-- fixed at enqueue, so every retry sends the same bytes under the same id; a DICOMweb
+-- store keeps the SOP Instance UID the PACS stored.
 CREATE TABLE IF NOT EXISTS outbox (
     seq BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     id TEXT NOT NULL UNIQUE,
@@ -21,6 +22,7 @@ CREATE TABLE IF NOT EXISTS outbox (
     owner TEXT,
     lease_until TIMESTAMPTZ,
     delivered_at TIMESTAMPTZ,
+    sop_instance_uid TEXT,
     settled_at TIMESTAMPTZ,
     error TEXT
 );

@@ -5,7 +5,7 @@
 -- pending row under a lease (owner, lease_until), as workers claim jobs; a failed attempt
 -- moves due_at on by the backoff and keeps the receiver's answer in error; after the last
 -- attempt the row is 'failed'. The payload is fixed at enqueue, so every retry sends the
--- same bytes under the same id. Times are RFC 3339 text, as everywhere in this store.
+-- same bytes under the same id; a DICOMweb store keeps the SOP Instance UID the PACS stored. Times are RFC 3339 text, as everywhere in this store.
 CREATE TABLE IF NOT EXISTS outbox (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     id TEXT NOT NULL UNIQUE,
@@ -21,6 +21,7 @@ CREATE TABLE IF NOT EXISTS outbox (
     owner TEXT,
     lease_until TEXT,
     delivered_at TEXT,
+    sop_instance_uid TEXT,
     settled_at TEXT,
     error TEXT
 );
