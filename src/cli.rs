@@ -61,12 +61,19 @@ pub fn print_text(text: &str) -> ExitCode {
     }
 }
 
-/// A job read on stdin, parsed and validated.
-fn read_job() -> Result<control::ValidJob, ExitCode> {
+/// A job read on stdin, parsed and validated. `plan` refuses deliveries (`callback`,
+/// `deliver`): only the service owes them, and a silently ignored one would be lost.
+fn read_job(refuse_deliveries: bool) -> Result<control::ValidJob, ExitCode> {
+    use crate::service::app::{outbound::NoDeliveries, Outbound};
     let text = read_stdin()?;
     from_json_str::<serde_json::Value>(&text)
         .and_then(control::parse_job)
-        .and_then(|j| j.validate())
+        .and_then(|j| {
+            if refuse_deliveries {
+                NoDeliveries.admit(&j)?;
+            }
+            j.validate()
+        })
         .map_err(|e| bad_input(&e))
 }
 
@@ -89,7 +96,7 @@ pub fn simulate() -> ExitCode {
 /// `plan`: a job on stdin, its result out. A job estimated over `max_memory` bytes is
 /// refused before it runs, as the service refuses it (the same estimate and message).
 pub fn plan(max_memory: u64) -> ExitCode {
-    let job = match read_job() {
+    let job = match read_job(true) {
         Ok(j) => j,
         Err(code) => return code,
     };
@@ -101,7 +108,7 @@ pub fn plan(max_memory: u64) -> ExitCode {
 
 /// `estimate`: a job on stdin, `{memory_bytes, seconds}` out.
 pub fn estimate() -> ExitCode {
-    match read_job() {
+    match read_job(false) {
         Ok(j) => print_json(&cost::estimate(&j)),
         Err(code) => code,
     }

@@ -236,6 +236,28 @@ fn plan_refuses_a_job_over_the_memory_limit_as_the_service_does() {
     assert!(v["cuts"].is_array(), "{v}");
 }
 
+/// The command line delivers nothing: a job asking for a delivery is refused naming the
+/// field (a silently ignored callback would be lost), while `estimate` sizes it.
+#[test]
+fn plan_refuses_deliveries_naming_the_field() {
+    for (field, extra) in [
+        ("callback", json!({"url": "https://tps.example/hooks/a"})),
+        ("deliver", json!({"dicomweb": ["rtstruct"]})),
+    ] {
+        let mut job = json!({"scenario": "two-cut", "planner": {"kind": "nonlinear-opt"}});
+        job[field] = extra;
+        let (code, out, err) = run(&["plan"], &job.to_string());
+        assert_eq!(code, 2, "{field}: {out} {err}");
+        assert!(out.is_empty(), "{out}");
+        assert!(
+            err.contains(field) && err.contains("POST /v1/jobs"),
+            "{field}: {err}"
+        );
+        let (code, _, err) = run(&["estimate"], &job.to_string());
+        assert_eq!(code, 0, "{field}: {err}");
+    }
+}
+
 #[test]
 fn a_cut_with_an_unknown_member_is_refused_naming_it() {
     let req = json!({"problem": problem(), "cuts": [{"x": 0.0, "theta": 0.3, "power": 9.0}]});

@@ -70,13 +70,13 @@ impl Outbound for NoDeliveries {
         if job.callback.is_some() {
             return Err(ValidationError::one(
                 "callback",
-                "this application delivers nothing",
+                "this program delivers nothing: submit the job to the service (POST /v1/jobs)",
             ));
         }
         if job.deliver.is_some() {
             return Err(ValidationError::one(
                 "deliver",
-                "this application delivers nothing",
+                "this program delivers nothing: submit the job to the service (POST /v1/jobs)",
             ));
         }
         Ok(())
