@@ -256,19 +256,28 @@ pub fn innovations(
     reached: &[bool],
     gated: &[bool],
 ) -> Innovations {
+    let r: Vec<f64> = observed
+        .points
+        .iter()
+        .enumerate()
+        .map(|(i, q)| predicted.surface.get(i).map_or(f64::NAN, |p| q.z - p[2]))
+        .collect();
+    innovations_of(&r, sd, reached, gated)
+}
+
+/// The same from the residuals `r` themselves (NaN: not measured), in grid order.
+pub fn innovations_of(r: &[f64], sd: &[f64], reached: &[bool], gated: &[bool]) -> Innovations {
     let mut inn = Innovations::default();
-    for (i, q) in observed.points.iter().enumerate() {
+    for (i, r) in r.iter().enumerate() {
         if gated.get(i).copied().unwrap_or(false) {
             inn.gated += 1;
             continue;
         }
-        let (Some(p), Some(&s), Some(true)) =
-            (predicted.surface.get(i), sd.get(i), reached.get(i).copied())
-        else {
+        let (Some(&s), Some(true)) = (sd.get(i), reached.get(i).copied()) else {
             continue;
         };
-        if q.z.is_finite() && s > 0.0 {
-            inn.add(q.z - p[2], s * s);
+        if r.is_finite() && s > 0.0 {
+            inn.add(*r, s * s);
         }
     }
     inn

@@ -40,9 +40,10 @@ pub fn read_heights(
         Some(est) => {
             let mut est = est.clone();
             // Where the current estimate puts the points: which of them the sensor saw.
-            let seen = seen_heights(&prior.surface(), &p.grid, z).0;
+            let predicted = prior.surface();
+            let seen = seen_heights(&predicted, &p.grid, z).0;
             let (on, rel) = fired_on(&est, before);
-            let (b, o) = seen_subset(&on, &prior.surface(), &seen);
+            let (b, o) = seen_subset(&on, &predicted, &seen);
             match cuts {
                 [cut] => est.observe_cut(&b, &o, cut, laser, rel),
                 _ => est.observe_batch(&b, &o, cuts, laser, rel),
@@ -111,19 +112,7 @@ fn check_heights(
         Some(_) => model_check::gate_residuals(&r, &sd),
         None => vec![false; r.len()],
     };
-    let mut inn = Innovations::default();
-    for (k, r) in r.iter().enumerate() {
-        if gated[k] {
-            inn.gated += 1;
-            continue;
-        }
-        let (Some(&s), Some(true)) = (sd.get(k), reached.get(k).copied()) else {
-            continue;
-        };
-        if r.is_finite() && s > 0.0 {
-            inn.add(*r, s * s);
-        }
-    }
+    let inn = model_check::innovations_of(&r, &sd, &reached, &gated);
     let z = z
         .iter()
         .zip(&gated)
