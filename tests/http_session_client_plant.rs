@@ -90,9 +90,14 @@ async fn a_client_with_an_out_of_class_tissue_and_a_gappy_sensor_ends_safe() {
         assert_eq!(last["done"], true, "{kind}: ends within its budget: {last}");
         assert!(nulls > 0, "the sensor dropped heights");
         // The spot the estimator ended with is the client's, within 5 %.
-        let w = last["estimate"]["shape"]["w"].as_f64().expect("a shape estimate");
+        let w = last["estimate"]["shape"]["w"]
+            .as_f64()
+            .expect("a shape estimate");
         let true_w = 0.9 * problem.laser.w;
-        assert!((w - true_w).abs() <= 0.05 * true_w, "{kind}: w {w}, true {true_w}");
+        assert!(
+            (w - true_w).abs() <= 0.05 * true_w,
+            "{kind}: w {w}, true {true_w}"
+        );
         let m = metrics::evaluate(&problem, &problem.initial_surface(), &truth, 2.0);
         assert_eq!(
             m.violating_points, 0,

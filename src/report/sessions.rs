@@ -191,31 +191,35 @@ async fn robots(args: &SessionsArgs) -> Result<(), String> {
         let _ = rx.await;
     }));
     let t0 = Instant::now();
+    // Every robot creates its session, then all step at once: the step latencies are those
+    // of robots stepping together, not of steps queued behind other robots' first plans.
+    let ready = Arc::new(tokio::sync::Barrier::new(args.robots));
     let mut tasks = Vec::new();
     for r in 0..args.robots {
         let seed = 1 + r as u64;
         let steps = args.robot_steps;
         let replan = args.robot_replan.clone();
+        let ready = ready.clone();
         tasks.push(tokio::spawn(async move {
-            robot(addr, seed, &replan, steps).await
+            robot(addr, seed, &replan, steps, &ready).await
         }));
     }
-    let mut lat = Vec::new();
-    let mut create = Vec::new();
+    let (mut lat, mut create, mut fulls) = (Vec::new(), Vec::new(), 0);
     for t in tasks {
-        let (c, l) = t.await.map_err(|e| e.to_string())??;
+        let (c, l, f) = t.await.map_err(|e| e.to_string())??;
         create.push(c);
         lat.extend(l);
+        fulls += f;
     }
     let wall = t0.elapsed().as_secs_f64();
     let _ = tx.send(());
     let _ = server.await;
     let _ = std::fs::remove_dir_all(&dir);
     println!();
-    println!("| robots (HTTP, 2d-graph, replan {}) | steps | create p50 s | create max s | step p50 ms | step p99 ms | step max ms | wall s |", args.robot_replan);
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| robots (HTTP, 2d-graph, replan {}) | steps | full plans | create p50 s | create max s | step p50 ms | step p99 ms | step max ms | wall s |", args.robot_replan);
+    println!("|---|---|---|---|---|---|---|---|---|");
     println!(
-        "| {} | {} | {:.2} | {:.2} | {} | {} | {} | {wall:.1} |",
+        "| {} | {} | {fulls} | {:.2} | {:.2} | {} | {} | {} | {wall:.1} |",
         args.robots,
         lat.len(),
         quantile(&create, 0.5),
@@ -227,14 +231,16 @@ async fn robots(args: &SessionsArgs) -> Result<(), String> {
     Ok(())
 }
 
-/// One robot: create a session without a plant, run the plant here, post what it measures.
-/// Returns the creation time and each step's latency, s.
+/// One robot: create a session without a plant, wait for every robot to have one, then run
+/// the plant here and post what it measures. Returns the creation time and each step's
+/// latency, s.
 async fn robot(
     addr: std::net::SocketAddr,
     seed: u64,
     replan: &str,
     steps: usize,
-) -> Result<(f64, Vec<f64>), String> {
+    ready: &tokio::sync::Barrier,
+) -> Result<(f64, Vec<f64>, usize), String> {
     let j = case_job("2d-graph", replan, seed, None).ok_or("no case")?;
     let job: PlanJob = from_value(j.clone()).map_err(|e| e.to_string())?;
     let valid = Arc::new(job.validate().map_err(|e| e.to_string())?);
@@ -242,12 +248,15 @@ async fn robot(
     let body = json!({"scenario": j["scenario"], "planner": j["planner"],
         "seed": seed, "noise_std": NOISE, "replan": replan});
     let t = Instant::now();
-    let mut s = post(addr, "/v1/sessions", &body).await?;
+    let created = post(addr, "/v1/sessions", &body).await;
     let create = t.elapsed().as_secs_f64();
+    // A robot whose session failed still reaches the barrier, so that the others go on.
+    ready.wait().await;
+    let mut s = created?;
     let id = s["id"].as_str().ok_or("no session id")?.to_string();
     let mut truth = valid.problem.initial_surface();
     let mut cuts = 0;
-    let mut lat = Vec::new();
+    let (mut lat, mut fulls) = (Vec::new(), 0);
     for _ in 0..steps {
         let pending: Vec<crate::model::Cut> = match (s.get("next_cuts"), s.get("next_cut")) {
             (Some(v), _) if v.as_array().is_some_and(|a| !a.is_empty()) => {
@@ -270,8 +279,9 @@ async fn robot(
         let t = Instant::now();
         s = post(addr, &format!("/v1/sessions/{id}/observations"), &obs).await?;
         lat.push(t.elapsed().as_secs_f64());
+        fulls += usize::from(s["replanned"] == "full");
     }
-    Ok((create, lat))
+    Ok((create, lat, fulls))
 }
 
 /// A minimal HTTP/1.1 POST of JSON (one connection per request): the benchmark needs no
