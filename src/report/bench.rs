@@ -42,6 +42,12 @@ pub struct BenchArgs {
     /// default, and print time, violations, remaining, overcut and the estimate.
     #[arg(long)]
     pub feedback_3d: bool,
+    /// Run only tumor-3d in identifying feedback against a plant outside the model (issue
+    /// 30's case): the spot 10 % tighter than the laser's and a softer core (beta -12 %, phi
+    /// -10 % in the box x in [-8, 6], y in [-7, 6] around the tumour; nominal elsewhere),
+    /// noise 0.01 mm, graph search defaults; printed as `--feedback-3d` prints.
+    #[arg(long)]
+    pub out_of_class_3d: bool,
     /// With `--feedback-3d`: `control.observe_every` (default: the 3-D default).
     #[arg(long)]
     pub observe_every: Option<usize>,
@@ -115,17 +121,30 @@ pub enum BenchWhat {
     Sessions(super::sessions::SessionsArgs),
 }
 
-/// `bench --feedback-3d`: the 3-D closed-loop target (a mismatched, noisy plant), printed.
-fn feedback_3d(observe_every: Option<usize>) {
+/// `bench --feedback-3d`: the 3-D closed-loop target (a mismatched, noisy plant), printed;
+/// with `out_of_class`, issue 30's plant outside the model (a tighter spot, a softer core).
+fn feedback_3d(observe_every: Option<usize>, out_of_class: bool) {
     let t = crate::model::Tissue::default();
-    let (beta, phi) = (t.beta * 0.90, t.phi * 0.92);
+    let (beta, phi, plant) = if out_of_class {
+        let w = crate::model::beam::DEFAULT_W;
+        let plant = serde_json::json!({"beta": t.beta, "phi": t.phi, "w": 0.9 * w,
+            "noise_std": 0.01, "patches": [{"x": [-8.0, 6.0], "y": [-7.0, 6.0],
+            "beta": 0.88 * t.beta, "phi": 0.90 * t.phi}]});
+        (t.beta, t.phi, plant)
+    } else {
+        let (beta, phi) = (t.beta * 0.90, t.phi * 0.92);
+        (
+            beta,
+            phi,
+            serde_json::json!({"beta": beta, "phi": phi, "noise_std": 0.01}),
+        )
+    };
     let mut j = serde_json::json!({"scenario": "tumor-3d", "planner": {"kind": "graph-search"},
-        "control": {"mode": "feedback", "identify": true,
-                    "plant": {"beta": beta, "phi": phi, "noise_std": 0.01}}, "seed": 1});
+        "control": {"mode": "feedback", "identify": true, "plant": plant}, "seed": 1});
     if let Some(n) = observe_every {
         j["control"]["observe_every"] = serde_json::json!(n);
     }
-    println!("== tumor-3d feedback + identification, plant beta {beta:.4} phi {phi:.4}, noise 0.01 mm ==");
+    println!("== tumor-3d feedback + identification, plant {plant} ==");
     println!("{j}");
     let job: crate::control::PlanJob = crate::model::problem::from_value(j).expect("bench job");
     let (r, secs) = report::timed(|| report::run(&job));
@@ -150,6 +169,18 @@ fn feedback_3d(observe_every: Option<usize>) {
             .map(|h| format!("{}: beta {:.4} phi {:.4}", h.cuts, h.beta, h.phi))
             .collect();
         println!("first observations (cuts: estimate): {}", shown.join("; "));
+        if let Some(sh) = &id.shape {
+            println!(
+                "shape w {:.4} (box [{:.4}, {:.4}]) order {:.1}",
+                sh.w, sh.w_box.lo, sh.w_box.hi, sh.order
+            );
+        }
+    }
+    if let Some(c) = &r.model_check {
+        println!(
+            "model check {:?}: statistic {:.3} threshold {:.3} since step {}",
+            c.status, c.statistic, c.threshold, c.since_step
+        );
     }
 }
 
@@ -193,8 +224,8 @@ pub fn bench(args: BenchArgs) -> ExitCode {
         graph_vs_numpy(&args);
         return ExitCode::SUCCESS;
     }
-    if args.feedback_3d {
-        feedback_3d(args.observe_every);
+    if args.feedback_3d || args.out_of_class_3d {
+        feedback_3d(args.observe_every, args.out_of_class_3d);
         return ExitCode::SUCCESS;
     }
     if let Some(planner) = args.tumor_child {
