@@ -1548,13 +1548,14 @@ components:
         model_check: {$ref: '#/components/schemas/ModelCheck'}
     ModelCheck:
       type: object
-      description: Feedback only. Whether the model explains the observations (docs/model.md 5.6) - the mean normalised innovation squared over the last 5 observations against its chi-square bound.
+      description: Feedback only. Whether the model explains the observations (docs/model.md 5.6) - the mean normalised innovation squared over the last 5 observations against its chi-square bound - and whether the laser's own crater shape still holds.
       required: [status, statistic, threshold, since_step]
       properties:
         status: {enum: [consistent, mismatch]}
         statistic: {type: number, minimum: 0}
         threshold: {type: number, minimum: 0}
         since_step: {type: integer, minimum: 0, description: 'The observation since which the status holds (0 - from the start).'}
+        cause: {enum: [residuals, shape], description: 'With mismatch only - residuals (the model in use does not explain the observations; the controller cuts more cautiously) or shape (the identification rejected the laser''s own crater shape, a focus shift say, and explains the observations with the shape it found).'}
     ShapeEstimate:
       type: object
       description: The crater shape in use (beam radius w, super-Gaussian order) and the ranges of the credible shapes.

@@ -98,6 +98,18 @@ async fn a_client_with_an_out_of_class_tissue_and_a_gappy_sensor_ends_safe() {
             (w - true_w).abs() <= 0.05 * true_w,
             "{kind}: w {w}, true {true_w}"
         );
+        // The laser's own spot is wrong, and the check says so, whether or not the spot
+        // found in its place explains the residuals.
+        let check = &last["model_check"];
+        assert_eq!(check["status"], "mismatch", "{kind}: {check}");
+        assert!(
+            matches!(check["cause"].as_str(), Some("shape" | "residuals")),
+            "{check}"
+        );
+        assert!(
+            check["since_step"].as_u64().is_some_and(|k| k <= 10),
+            "{check}"
+        );
         let m = metrics::evaluate(&problem, &problem.initial_surface(), &truth, 2.0);
         assert_eq!(
             m.violating_points, 0,

@@ -281,6 +281,12 @@ pub fn step(
         let (belief, inn) = update_belief(job, &state.belief, &fired, &observed);
         next.belief = belief;
         next.model_check.record(inn);
+        let rejected = next
+            .belief
+            .estimator
+            .as_ref()
+            .is_some_and(|e| e.shape_rejected());
+        next.model_check.record_shape(rejected);
         if let Some(est) = &mut next.belief.estimator {
             est.check = Some(next.model_check.clone());
         }

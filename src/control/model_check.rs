@@ -57,6 +57,19 @@ pub struct ModelCheckReport {
     pub threshold: f64,
     /// The observation (1 = the first) since which the status holds (0: from the start).
     pub since_step: usize,
+    /// With `mismatch`: `residuals` (the model in use does not explain what the sensor saw)
+    /// or `shape` (it does, with a crater shape the identification found in place of the
+    /// laser's own); absent while `consistent`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cause: Option<Cause>,
+}
+
+/// Why the model check says `mismatch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Cause {
+    Residuals,
+    Shape,
 }
 
 /// One observation's innovations, summed.
@@ -93,6 +106,10 @@ pub struct ModelCheck {
     /// The first observation at which the status was `mismatch`, if ever.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     first_mismatch: Option<usize>,
+    /// The observation since which the identification holds the laser's own crater shape
+    /// rejected (a spot or an order other than the request's), if it does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shape_rejected_at: Option<usize>,
 }
 
 impl ModelCheck {
@@ -126,11 +143,30 @@ impl ModelCheck {
         }
     }
 
+    /// Records, after the same observation, whether the identification now rejects the
+    /// laser's own crater shape. The model the request described is then wrong even where
+    /// the shape identified in its place explains the residuals: the report says
+    /// `mismatch` (the focus has moved, say), while the controller's caution follows the
+    /// residuals alone ([`ModelCheck::mismatch`]).
+    pub fn record_shape(&mut self, rejected: bool) {
+        match (rejected, self.shape_rejected_at) {
+            (true, None) => {
+                self.shape_rejected_at = Some(self.observations);
+                if self.first_mismatch.is_none() {
+                    self.first_mismatch = Some(self.observations);
+                }
+            }
+            (false, Some(_)) => self.shape_rejected_at = None,
+            _ => {}
+        }
+    }
+
+    /// Whether the residuals exceed their bound: what the controller turns cautious on.
     pub fn mismatch(&self) -> bool {
         self.status == Status::Mismatch
     }
 
-    /// The first observation that found a mismatch.
+    /// The first observation that found a mismatch, of the residuals or of the shape.
     pub fn first_mismatch(&self) -> Option<usize> {
         self.first_mismatch
     }
@@ -149,16 +185,34 @@ impl ModelCheck {
         }
     }
 
+    /// The report: `mismatch` while the residuals exceed their bound or the laser's own
+    /// crater shape is rejected, since the earlier of the two; else `consistent` since the
+    /// residuals last came within the bound.
     pub fn report(&self) -> ModelCheckReport {
+        let (status, since_step) = match (self.status, self.shape_rejected_at) {
+            (Status::Mismatch, Some(at)) => (Status::Mismatch, self.since_step.min(at)),
+            (_, Some(at)) => (Status::Mismatch, at),
+            (status, None) => (status, self.since_step),
+        };
         ModelCheckReport {
-            status: self.status,
+            status,
             statistic: self.statistic,
             threshold: if self.threshold > 0.0 {
                 self.threshold
             } else {
                 chi2_bound_mean(1)
             },
-            since_step: self.since_step,
+            since_step,
+            cause: self.cause(),
+        }
+    }
+
+    /// Why the report says `mismatch`; None while it says `consistent`.
+    fn cause(&self) -> Option<Cause> {
+        match (self.status, self.shape_rejected_at) {
+            (Status::Mismatch, _) => Some(Cause::Residuals),
+            (_, Some(_)) => Some(Cause::Shape),
+            _ => None,
         }
     }
 }
@@ -327,5 +381,38 @@ mod tests {
         let r = c.report();
         assert_eq!((r.status, r.since_step), (Status::Consistent, 3 + WINDOW));
         assert_eq!(c.first_mismatch(), Some(3));
+    }
+
+    #[test]
+    fn a_rejected_shape_is_a_mismatch_of_the_shape_until_it_is_taken_back() {
+        let mut c = ModelCheck::default();
+        let quiet = || {
+            let mut i = Innovations::default();
+            i.add(0.01, 1e-4);
+            i
+        };
+        c.record(quiet());
+        c.record_shape(false);
+        assert_eq!(c.report().status, Status::Consistent);
+        assert_eq!(c.report().cause, None);
+        c.record(quiet());
+        c.record_shape(true);
+        let r = c.report();
+        assert_eq!(
+            (r.status, r.since_step, r.cause),
+            (Status::Mismatch, 2, Some(Cause::Shape))
+        );
+        assert!(
+            !c.mismatch(),
+            "the residuals alone make the controller cautious"
+        );
+        assert_eq!(c.first_mismatch(), Some(2));
+        c.record(quiet());
+        c.record_shape(true);
+        assert_eq!(c.report().since_step, 2, "held since the rejection");
+        c.record(quiet());
+        c.record_shape(false);
+        assert_eq!(c.report().status, Status::Consistent);
+        assert_eq!(c.first_mismatch(), Some(2));
     }
 }

@@ -228,7 +228,7 @@ function identification(res) {
 function modelCheckRow(mc) {
   if (!mc) return null;
   return h("tr", { testid: "model-check" }, h("th", { scope: "row" }, "Model check"),
-    h("td", {}, `${mc.status} since observation ${mc.since_step}`), h("td", {}, `${num(mc.statistic)} / bound ${num(mc.threshold)}`));
+    h("td", {}, `${mc.status}${mc.cause ? ` (${mc.cause})` : ""} since observation ${mc.since_step}`), h("td", {}, `${num(mc.statistic)} / bound ${num(mc.threshold)}`));
 }
 
 /** The cut list; a column header's button sorts by it (again: the other way). */

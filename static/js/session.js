@@ -125,7 +125,7 @@ export function sessionPage(root, id) {
     const box = range;
     fill(estimate,
       current ? h("p", {}, `Current: β ${num(current.beta)} ± ${num(current.beta_sd)} J/mm³, box ${box(current.box && current.box.beta)}; φ ${num(current.phi)} ± ${num(current.phi_sd)} J/mm², box ${box(current.box && current.box.phi)}`) : null,
-      current && current.model_check ? h("p", { testid: "model-check" }, `Model check: ${current.model_check.status} since observation ${current.model_check.since_step} (statistic ${num(current.model_check.statistic)}, bound ${num(current.model_check.threshold)})`) : null,
+      current && current.model_check ? h("p", { testid: "model-check" }, `Model check: ${current.model_check.status}${current.model_check.cause ? ` (${current.model_check.cause})` : ""} since observation ${current.model_check.since_step} (statistic ${num(current.model_check.statistic)}, bound ${num(current.model_check.threshold)})`) : null,
       h("div.scroll", {}, h("table.list", {},
         h("caption", {}, "Estimate after each step"),
         h("thead", {}, h("tr", {}, ["Step", "β (J/mm³)", "β box", "φ (J/mm²)", "φ box"].map((c) => h("th", { scope: "col" }, c)))),
