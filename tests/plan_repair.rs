@@ -10,6 +10,9 @@ use ablation_planner::planner::{robust, unsteered};
 use proptest::prelude::*;
 use serde_json::{json, Value};
 
+#[path = "common/feedback.rs"]
+mod fbtest;
+
 fn job(v: Value) -> ValidJob {
     from_value::<PlanJob>(v).unwrap().validate().unwrap()
 }
@@ -135,4 +138,50 @@ fn a_bad_replan_is_refused_naming_the_field() {
             e.errors
         );
     }
+}
+
+/// The session of tests/sensor_heights.rs (two-cut, graph search k_f 3000, a client's
+/// tissue beta -6 % and phi +3 %, noise 0.01 mm), seed 2, fed points: repaired with the
+/// local search appended after the kept cuts, its answered cuts were stale ones of older
+/// plans, and it ended at 3.3 % remaining (MSE 5.1e-3) where full plans end at 1.8 %
+/// (4.4e-4). Re-rooted at the believed surface, the repair ends within 1.25x of full's MSE
+/// (or 2e-4), with no violating point in either.
+#[test]
+fn a_repaired_session_ends_as_well_as_full_plans_on_the_plant_that_stalled_it() {
+    use ablation_planner::control::PlantSpec;
+    use ablation_planner::metrics;
+    let seed = 2;
+    let end = |replan: &str| {
+        let v = job(json!({
+            "scenario": "two-cut",
+            "planner": {"kind": "graph-search", "k_f": 3000, "max_cuts": 150},
+            "control": {"mode": "feedback", "noise_std": 0.01, "replan": replan},
+            "seed": seed
+        }));
+        let t = v.problem.tissue;
+        let mut spec = PlantSpec::tissue(0.94 * t.beta, 1.03 * t.phi);
+        spec.noise_std = Some(0.01);
+        let plant = spec.resolve(&v.problem, seed).unwrap();
+        let d = fbtest::drive(&v, &plant, fbtest::Report::Points, seed);
+        let p = &v.problem;
+        metrics::evaluate(
+            p,
+            &p.initial_surface(),
+            &d.truth,
+            v.planner.horizon().lambda,
+        )
+    };
+    let (full, repair) = (end("full"), end("repair"));
+    eprintln!(
+        "full: mse {:.3e} viol {}; repair: mse {:.3e} viol {}",
+        full.mse, full.violating_points, repair.mse, repair.violating_points
+    );
+    assert_eq!(full.violating_points, 0);
+    assert_eq!(repair.violating_points, 0);
+    assert!(
+        repair.mse <= 1.25 * full.mse || repair.mse <= full.mse + 2e-4,
+        "repair {:.3e}, full {:.3e}",
+        repair.mse,
+        full.mse
+    );
 }

@@ -3,8 +3,8 @@
 //! the decision keeps the rest of the last plan, re-simulates it from the believed surface
 //! with the current estimate, keeps the cuts that are still safe and still gain, and
 //! searches again only where the observation departed from the prediction: a small tree (or
-//! a few nonlinear iterations) rooted at the state the kept cuts reach, where the error left
-//! is what the departure left. It plans in full only when the repaired plan keeps clearly
+//! a few nonlinear iterations) rooted at the believed surface, the kept cuts following its
+//! cuts as a tail. It plans in full only when the repaired plan keeps clearly
 //! less of the gain the last plan promised. Every cut a decision answers, repaired or not,
 //! is checked on the credible box's deepest corner ([`feedback::safe_batch`]).
 //!
@@ -24,9 +24,9 @@ use crate::planner::{GraphParams, NlpParams, PlannerSpec, Progress, RoundPlan, S
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Replan {
-    /// A full plan after every observation (the paper's loop). The default: under repair,
-    /// graph-search sessions on two-cut can steer into states that no plan can finish
-    /// (seed 2 of tests/sensor_heights.rs ends at 3.3 % remaining against 0.2 % in full).
+    /// A full plan after every observation (the paper's loop). The default: on the plant of
+    /// tests/sensor_heights.rs (seeds 1-4) graph-search repair now ends at or below full's
+    /// MSE, but nonlinear repair still ends at about 1.6 times full's (docs/model.md 5.7).
     #[default]
     Full,
     /// Repair the rest of the last plan; plan in full only when the repair falls short, would
@@ -38,8 +38,9 @@ pub enum Replan {
 /// of milliseconds in 2-D, against the full plan's 1e5.
 pub const LOCAL_K_F: usize = 1_500;
 /// Outer iterations of the local nonlinear solve of a repair (the full plan's default is
-/// 200), from the repaired state: the kept cuts are the warm start.
-pub const LOCAL_NLP_ITER: usize = 20;
+/// 200), from the believed surface. (20 ended at 1.76x full's MSE on the plant of
+/// tests/sensor_heights.rs, seeds 1-4; 60 at 1.58x, as 200 did: the solve has converged.)
+pub const LOCAL_NLP_ITER: usize = 60;
 /// A repaired plan is clearly worse, and the decision plans in full, when it keeps less than
 /// this fraction of the gain that the last plan still promised from the observed state.
 pub const FALLBACK_GAIN: f64 = 0.5;
@@ -148,6 +149,15 @@ fn full(r: &Replanning) -> RoundPlan {
 }
 
 /// The repaired plan, or None when it is clearly worse than the last plan promised.
+///
+/// The local search is rooted at the believed surface, not at the state the kept cuts
+/// reach. Rooted there (appending its cuts after the kept ones), the answered cut was
+/// always the front of an older plan, planned against an older state and a wider box and
+/// weakened by the checks to near the threshold: on the plant of tests/sensor_heights.rs
+/// (seed 2, points) the first repaired cut, a 6.6 W cut tilted 0.35 rad from the first
+/// plan, left the top of the angled crater's right wall (x ~ 1.93) steep and uncut, the
+/// weak stale cuts answered after it never reached it, and from cut ~21 no plan that keeps
+/// the objective could remove it: 3.3 % remaining (MSE 5.1e-3) against full's 1.8 %.
 fn repair(r: &Replanning) -> Option<RoundPlan> {
     let lambda = r.job.planner.horizon().lambda;
     let cost_now = metrics::cost(r.problem, r.now, lambda);
@@ -155,15 +165,18 @@ fn repair(r: &Replanning) -> Option<RoundPlan> {
     let promised = r.state.predicted_cost;
     let departed = (kept.cost - promised).abs() > DEPARTED_REL * promised.abs().max(1e-12);
     if departed && !r.steer.cancelled() {
-        let local = local_search(r, &kept.state);
-        let mut all = kept.cuts.clone();
-        all.extend_from_slice(&local.cuts);
-        let work = local.work;
+        // Re-rooted where the observation departed: the local search plans from the
+        // believed surface itself, so that the answered cut is one a search from the
+        // observed state chose, and the kept cuts follow it as a tail (re-simulated after
+        // it, weakened or dropped by [`checked`] where they no longer fit).
+        let local = local_search(r, r.now);
+        let mut all = local.cuts.clone();
+        all.extend_from_slice(&kept.cuts);
         let joined = checked(r, &all, r.now);
         if joined.cost < kept.cost {
             kept = joined;
         }
-        kept.work = work;
+        kept.work = local.work;
     }
     let promised_gain = cost_now - promised;
     let gain = cost_now - kept.cost;
@@ -174,10 +187,10 @@ fn repair(r: &Replanning) -> Option<RoundPlan> {
     Some(kept)
 }
 
-/// The local search of a repair, rooted at `from` (the state the kept cuts reach): the
-/// job's planner with a small tree ([`LOCAL_K_F`]) or a few outer iterations
-/// ([`LOCAL_NLP_ITER`]). Its first cut is only the answered one where nothing was kept,
-/// and [`checked`] keeps every cut safe whichever it is.
+/// The local search of a repair, rooted at `from` (the believed surface): the job's planner
+/// with a small tree ([`LOCAL_K_F`]) or a few outer iterations ([`LOCAL_NLP_ITER`]). Its
+/// first cut is the answered one unless [`checked`] drops it; [`checked`] keeps every cut
+/// safe whichever it is.
 fn local_search(r: &Replanning, from: &Surface) -> RoundPlan {
     let spec = local_spec(r.spec);
     let planner = policy::resolve(&spec, r.problem, Execution::FirstCutOnly);
@@ -208,10 +221,11 @@ pub fn local_spec(spec: &PlannerSpec) -> PlannerSpec {
 fn checked(r: &Replanning, cuts: &[Cut], now: &Surface) -> RoundPlan {
     let lambda = r.job.planner.horizon().lambda;
     let (tissue, laser) = (&r.problem.tissue, &r.problem.laser);
+    let planned = on_planning_floor(r, now, cuts);
     let safe = feedback::safe_batch(
         r.problem,
         now,
-        cuts,
+        &planned,
         r.worst,
         usize::MAX,
         r.state.belief.sensed,
@@ -253,4 +267,74 @@ fn checked(r: &Replanning, cuts: &[Cut], now: &Surface) -> RoundPlan {
         cost,
         work: 0,
     }
+}
+
+/// The pseudo-constraint the job's planner keeps every cut of its plans on (docs/model.md
+/// 5.4): the graph search's (default 1, the objective), the nonlinear planner's (default
+/// 0, the floor itself).
+fn planning_pseudo(spec: &PlannerSpec) -> f64 {
+    match spec {
+        PlannerSpec::GraphSearch(g) => g
+            .pseudo_constraint
+            .unwrap_or(crate::planner::graph::DEFAULT_PSEUDO_CONSTRAINT),
+        PlannerSpec::NonlinearOpt(n) => n.pseudo_constraint.unwrap_or(0.0),
+    }
+}
+
+/// `cuts` from `now`, each kept only where, fired with the planning tissue, it moves no
+/// point below the planner's planning floor ([`planning_pseudo`]), as every node of the
+/// planner's own tree is kept; a cut that would is weakened by bisection on its power
+/// ([`feedback::SAFE_POWER_STEPS`] halvings) or left out where even that ablates nothing.
+///
+/// Without it a repaired plan could promise a cost by overcutting the objective that the
+/// planner, which never plans below it, cannot reach from there. (Measured on the plant of
+/// tests/sensor_heights.rs with cuts appended at the end: heights, seed 4, MSE 3.8e-2 to
+/// 1.1e-3; seed 2 unchanged, see [`repair`].) With a planning floor of the floor itself
+/// (pseudo 0, the nonlinear default) the worst-corner check of [`feedback::safe_batch`] is
+/// the stronger one and this keeps every cut.
+fn on_planning_floor(r: &Replanning, now: &Surface, cuts: &[Cut]) -> Vec<Cut> {
+    let pseudo = planning_pseudo(r.spec);
+    if pseudo <= 0.0 {
+        return cuts.to_vec();
+    }
+    let p = r.problem;
+    let (tissue, laser) = (&p.tissue, &p.laser);
+    let fired = |s: &Surface, c: &Cut| {
+        let mut next = s.clone();
+        next.apply(c, tissue, laser);
+        let keeps = s
+            .points
+            .iter()
+            .zip(&next.points)
+            .all(|(b, a)| a.z >= b.z || a.z >= p.planning_floor(a.x, a.y, pseudo) - LEAD_TOL);
+        keeps.then_some(next)
+    };
+    let threshold = tissue.phi / laser.dt;
+    let mut s = now.clone();
+    let mut kept = Vec::with_capacity(cuts.len());
+    for c in cuts {
+        if let Some(next) = fired(&s, c) {
+            s = next;
+            kept.push(*c);
+            continue;
+        }
+        let (mut lo, mut hi) = (threshold, c.power);
+        let mut best = None;
+        for _ in 0..feedback::SAFE_POWER_STEPS {
+            let mid = 0.5 * (lo + hi);
+            let weaker = Cut { power: mid, ..*c };
+            match fired(&s, &weaker) {
+                Some(next) => {
+                    best = Some((weaker, next));
+                    lo = mid;
+                }
+                None => hi = mid,
+            }
+        }
+        if let Some((weaker, next)) = best {
+            s = next;
+            kept.push(weaker);
+        }
+    }
+    kept
 }
