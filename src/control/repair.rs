@@ -165,18 +165,28 @@ fn repair(r: &Replanning) -> Option<RoundPlan> {
     let promised = r.state.predicted_cost;
     let departed = (kept.cost - promised).abs() > DEPARTED_REL * promised.abs().max(1e-12);
     if departed && !r.steer.cancelled() {
-        // Re-rooted where the observation departed: the local search plans from the
-        // believed surface itself, so that the answered cut is one a search from the
-        // observed state chose, and the kept cuts follow it as a tail (re-simulated after
-        // it, weakened or dropped by [`checked`] where they no longer fit).
-        let local = local_search(r, r.now);
-        let mut all = local.cuts.clone();
+        // Two small searches: one rooted where the kept cuts end (its cuts appended, the
+        // answered cut the kept plan's front), one re-rooted at the believed surface (the
+        // kept cuts following its cuts as a tail, the answered cut one a search from the
+        // observed state chose). The lower predicted cost wins, the re-rooted one on a tie.
+        let appended = local_search(r, &kept.state);
+        let mut all = kept.cuts.clone();
+        all.extend_from_slice(&appended.cuts);
+        let behind = checked(r, &all, r.now);
+        let rerooted = local_search(r, r.now);
+        let mut all = rerooted.cuts.clone();
         all.extend_from_slice(&kept.cuts);
-        let joined = checked(r, &all, r.now);
-        if joined.cost < kept.cost {
-            kept = joined;
+        let ahead = checked(r, &all, r.now);
+        let work = appended.work + rerooted.work;
+        let best = if behind.cost < ahead.cost {
+            behind
+        } else {
+            ahead
+        };
+        if best.cost < kept.cost {
+            kept = best;
         }
-        kept.work = local.work;
+        kept.work = work;
     }
     let promised_gain = cost_now - promised;
     let gain = cost_now - kept.cost;
