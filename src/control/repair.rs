@@ -4,7 +4,8 @@
 //! with the current estimate, keeps the cuts that are still safe and still gain, and
 //! searches again only where the observation departed from the prediction: a small tree (or
 //! a few nonlinear iterations) rooted at the believed surface, the kept cuts following its
-//! cuts as a tail. It plans in full only when the repaired plan keeps clearly
+//! cuts as a tail (graph search: also one appended after the kept cuts, the cheaper plan
+//! wins). It plans in full only when the repaired plan keeps clearly
 //! less of the gain the last plan promised. Every cut a decision answers, repaired or not,
 //! is checked on the credible box's deepest corner ([`feedback::safe_batch`]).
 //!
@@ -169,17 +170,25 @@ fn repair(r: &Replanning) -> Option<RoundPlan> {
         // answered cut the kept plan's front), one re-rooted at the believed surface (the
         // kept cuts following its cuts as a tail, the answered cut one a search from the
         // observed state chose). The lower predicted cost wins, the re-rooted one on a tie.
-        let appended = local_search(r, &kept.state);
-        let mut all = kept.cuts.clone();
-        all.extend_from_slice(&appended.cuts);
-        let behind = checked(r, &all, r.now);
+        // The nonlinear planner searches re-rooted only: its appended plans won on cost and
+        // then stalled (sensor_heights plant, seeds 1-4: MSE 1.1e-2 with both, 5.1e-3
+        // re-rooted only, full 3.3e-3), and its solve from the observed state is fast.
         let rerooted = local_search(r, r.now);
         let mut all = rerooted.cuts.clone();
         all.extend_from_slice(&kept.cuts);
         let ahead = checked(r, &all, r.now);
-        let work = appended.work + rerooted.work;
-        let best = if behind.cost < ahead.cost {
-            behind
+        let mut work = rerooted.work;
+        let best = if matches!(r.spec, PlannerSpec::GraphSearch(_)) {
+            let appended = local_search(r, &kept.state);
+            let mut all = kept.cuts.clone();
+            all.extend_from_slice(&appended.cuts);
+            let behind = checked(r, &all, r.now);
+            work += appended.work;
+            if behind.cost < ahead.cost {
+                behind
+            } else {
+                ahead
+            }
         } else {
             ahead
         };
