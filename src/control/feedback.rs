@@ -17,7 +17,7 @@ use super::identify::{
 };
 pub use super::sensor::Observation;
 use batch::{batch_planning, decide_batch, rest_of};
-pub use batch::{safe_batch, SAFE_POWER_STEPS};
+pub use batch::{keep_or_weaken, safe_batch, SAFE_POWER_STEPS};
 
 mod batch;
 mod observe;

@@ -329,31 +329,5 @@ fn on_planning_floor(r: &Replanning, now: &Surface, cuts: &[Cut]) -> Vec<Cut> {
         keeps.then_some(next)
     };
     let threshold = tissue.phi / laser.dt;
-    let mut s = now.clone();
-    let mut kept = Vec::with_capacity(cuts.len());
-    for c in cuts {
-        if let Some(next) = fired(&s, c) {
-            s = next;
-            kept.push(*c);
-            continue;
-        }
-        let (mut lo, mut hi) = (threshold, c.power);
-        let mut best = None;
-        for _ in 0..feedback::SAFE_POWER_STEPS {
-            let mid = 0.5 * (lo + hi);
-            let weaker = Cut { power: mid, ..*c };
-            match fired(&s, &weaker) {
-                Some(next) => {
-                    best = Some((weaker, next));
-                    lo = mid;
-                }
-                None => hi = mid,
-            }
-        }
-        if let Some((weaker, next)) = best {
-            s = next;
-            kept.push(weaker);
-        }
-    }
-    kept
+    feedback::keep_or_weaken(now, cuts, threshold, usize::MAX, fired)
 }

@@ -65,8 +65,6 @@ pub fn safe_batch(
     n: usize,
     tunnels: bool,
 ) -> Vec<Cut> {
-    let mut shadow = now.clone();
-    let mut kept = Vec::new();
     let fired = |shadow: &Surface, c: &Cut| {
         let mut next = shadow.clone();
         next.apply(c, worst, &problem.laser);
@@ -76,7 +74,24 @@ pub fn safe_batch(
     };
     // Below this power the low corner ablates nothing.
     let threshold = worst.phi / problem.laser.dt;
-    for c in plan {
+    keep_or_weaken(now, plan, threshold, n, fired)
+}
+
+/// `cuts` in order from `now`, at most `n`: each kept where `fired` accepts it on the state
+/// the cuts kept before it reach (`fired` returns the state after it), else fired at the
+/// highest power it accepts (bisection between `threshold` and the cut's power,
+/// [`SAFE_POWER_STEPS`] halvings), else left out. The one rule of [`safe_batch`] and of a
+/// repair's planning-floor check.
+pub fn keep_or_weaken(
+    now: &Surface,
+    cuts: &[Cut],
+    threshold: f64,
+    n: usize,
+    fired: impl Fn(&Surface, &Cut) -> Option<Surface>,
+) -> Vec<Cut> {
+    let mut shadow = now.clone();
+    let mut kept = Vec::new();
+    for c in cuts {
         if kept.len() >= n {
             break;
         }
