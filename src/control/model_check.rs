@@ -189,10 +189,15 @@ impl ModelCheck {
     /// crater shape is rejected, since the earlier of the two; else `consistent` since the
     /// residuals last came within the bound.
     pub fn report(&self) -> ModelCheckReport {
-        let (status, since_step) = match (self.status, self.shape_rejected_at) {
-            (Status::Mismatch, Some(at)) => (Status::Mismatch, self.since_step.min(at)),
-            (_, Some(at)) => (Status::Mismatch, at),
-            (status, None) => (status, self.since_step),
+        let (status, since_step, cause) = match (self.status, self.shape_rejected_at) {
+            (Status::Mismatch, Some(at)) => (
+                Status::Mismatch,
+                self.since_step.min(at),
+                Some(Cause::Residuals),
+            ),
+            (Status::Mismatch, None) => (Status::Mismatch, self.since_step, Some(Cause::Residuals)),
+            (Status::Consistent, Some(at)) => (Status::Mismatch, at, Some(Cause::Shape)),
+            (Status::Consistent, None) => (Status::Consistent, self.since_step, None),
         };
         ModelCheckReport {
             status,
@@ -203,16 +208,7 @@ impl ModelCheck {
                 chi2_bound_mean(1)
             },
             since_step,
-            cause: self.cause(),
-        }
-    }
-
-    /// Why the report says `mismatch`; None while it says `consistent`.
-    fn cause(&self) -> Option<Cause> {
-        match (self.status, self.shape_rejected_at) {
-            (Status::Mismatch, _) => Some(Cause::Residuals),
-            (_, Some(_)) => Some(Cause::Shape),
-            _ => None,
+            cause,
         }
     }
 }
